@@ -1,0 +1,68 @@
+"""`facefit <command>`: one subcommand per stage.
+
+Each command lives in its own module, which defines `add_arguments(parser)` and `run(args) -> int`.
+Bad input raises FacefitError: one line on stderr, exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+from .errors import FacefitError
+
+# (command, module, one-line help); modules are imported only when their command runs
+COMMANDS = [
+    ("assets", "facefit.assets_cmd", "download (hash-checked) and cache the MakeHuman CC0 assets"),
+    ("make-db", "facefit.synth.make_db", "simulate a database of Cyberware-like face scans with ground truth"),
+    ("clean", "facefit.cleanup", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
+    ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
+    ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
+    ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
+    ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facefit", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"facefit {__version__}")
+    parser.add_argument("--config", help="TOML file merged over configs/default.toml")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module, help_text in COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            p.set_defaults(_missing=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    if getattr(args, "_missing", False):
+        print(f"facefit {args.command}: not available in this build", file=sys.stderr)
+        return 2
+    if args.config:
+        import os
+
+        os.environ["FACEFIT_CONFIG"] = args.config
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except FacefitError as exc:
+        print(f"facefit {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"facefit {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Readers for the MakeHuman assets: the base mesh (hm08) and sparse morph targets.
+
+Coordinates are returned in millimetres: x to the subject's left, y up, z forward (MakeHuman's frame).
+"""
+from __future__ import annotations
+
+import gzip
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .assets import asset_path, facefit_home
+from .config import load_config
+
+
+def _mm() -> float:
+    return float(load_config()["assets"]["makehuman_unit_mm"])
+
+
+@lru_cache(maxsize=1)
+def load_base_mesh() -> dict:
+    """The hm08 base mesh.
+
+    Returns dict with
+      vertices (19158, 3) float mm; quads (q, 4) int; quad_uv (q, 4) int indices into uv;
+      uv (t, 2) float; quad_group (q,) int index into group_names; group_names list[str].
+    Parsed once and cached as .npz in $FACEFIT_HOME.
+    """
+    src = asset_path("3dobjs/base.obj")
+    cache = facefit_home() / "cache" / "base_mesh.npz"
+    if cache.is_file() and cache.stat().st_mtime >= src.stat().st_mtime:
+        z = np.load(cache, allow_pickle=False)
+        d = {k: z[k] for k in z.files}
+        d["group_names"] = [str(s) for s in d["group_names"]]
+        d["vertices"] = d["vertices_units"] * _mm()
+        return d
+    verts, uvs, quads, quad_uv, quad_group, groups = [], [], [], [], [], []
+    current = -1
+    with open(src) as fh:
+        for line in fh:
+            tag = line[:2]
+            if tag == "v ":
+                verts.append(line.split()[1:4])
+            elif tag == "vt":
+                uvs.append(line.split()[1:3])
+            elif tag == "g ":
+                groups.append(line.split()[1])
+                current = len(groups) - 1
+            elif tag == "f ":
+                corners = [c.split("/") for c in line.split()[1:]]
+                if len(corners) == 3:  # hm08 is all quads; keep triangles as degenerate quads
+                    corners.append(corners[2])
+                quads.append([int(c[0]) - 1 for c in corners])
+                quad_uv.append([int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners])
+                quad_group.append(current)
+    d = {
+        "vertices_units": np.array(verts, np.float64),
+        "uv": np.array(uvs, np.float64),
+        "quads": np.array(quads, np.int64),
+        "quad_uv": np.array(quad_uv, np.int64),
+        "quad_group": np.array(quad_group, np.int64),
+        "group_names": np.array(groups),
+    }
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp.npz")
+    np.savez(tmp, **d)
+    tmp.replace(cache)
+    d["group_names"] = list(groups)
+    d["vertices"] = d["vertices_units"] * _mm()
+    return d
+
+
+def group_quads(name: str) -> np.ndarray:
+    """(k, 4) quads of one OBJ group of the base mesh (e.g. 'body', 'helper-l-eye')."""
+    base = load_base_mesh()
+    gid = base["group_names"].index(name)
+    return base["quads"][base["quad_group"] == gid]
+
+
+@lru_cache(maxsize=4096)
+def load_target(rel: str) -> tuple[np.ndarray, np.ndarray]:
+    """A sparse morph target, e.g. 'nose/nose-scale-vert-incr'.
+
+    Returns (indices (k,) int, deltas (k, 3) float mm) over the base mesh's vertices.
+    """
+    if not rel.endswith(".target.gz"):
+        rel = rel + ".target.gz"
+    path = asset_path(f"targets/{rel}")
+    with gzip.open(path, "rt") as fh:
+        rows = [ln.split() for ln in fh if ln.strip() and not ln.startswith("#")]
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    arr = np.array(rows, np.float64)
+    return arr[:, 0].astype(np.int64), arr[:, 1:4] * _mm()
+
+
+def list_targets(folder: str) -> list[str]:
+    """Target names (without .target.gz) in one targets/ sub-folder, sorted."""
+    root = asset_path("targets") / folder
+    return sorted(str(p.relative_to(asset_path("targets")))[: -len(".target.gz")] for p in root.glob("*.target.gz"))
+
+
+@lru_cache(maxsize=1)
+def mirror_map() -> np.ndarray:
+    """(19158,) index of each base vertex's mirror partner (itself on the midline)."""
+    path = asset_path("mesh_metadata/hm08.mirror")
+    arr = np.loadtxt(path, dtype=str)
+    n = len(load_base_mesh()["vertices"])
+    out = np.arange(n)
+    out[arr[:, 0].astype(np.int64)] = arr[:, 1].astype(np.int64)
+    return out
+
+
+@lru_cache(maxsize=1)
+def vertex_groups() -> dict:
+    """MakeHuman's named vertex groups as {name: (k,) int array}."""
+    raw = json.loads(asset_path("mesh_metadata/basemesh_vertex_groups.json").read_text())
+    return {k: np.concatenate([np.arange(a, b + 1) for a, b in v]) for k, v in raw.items()}
+
+
+def texture_mask(name: str) -> np.ndarray:
+    """A greyscale UV mask from textures/ ('face', 'lips', 'ears', 'eyelids') as (h, w) float in [0, 1]."""
+    import cv2
+
+    img = cv2.imread(str(asset_path(f"textures/mpfb_{name}.jpg")), cv2.IMREAD_GRAYSCALE)
+    return img.astype(np.float64) / 255.0

@@ -1,0 +1,227 @@
+"""One small mesh type and the geometric operations the stages share (arrays in, arrays out)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import FacefitError
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh (or a point cloud when `faces` is empty).
+
+    vertices: (n, 3) float64, millimetres inside the toolkit.
+    faces: (m, 3) int64 vertex indices (may be (0, 3)).
+    uv: (n, 2) float per-vertex texture coordinates in [0, 1], v up (OBJ convention), or None.
+    vertex_colors: (n, 3) float in [0, 1], or None.
+    texture: (h, w, 3) uint8 RGB image that `uv` points into, or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    uv: np.ndarray | None = None
+    vertex_colors: np.ndarray | None = None
+    texture: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        if self.uv is not None:
+            self.uv = np.asarray(self.uv, dtype=np.float64).reshape(-1, 2)
+        if self.vertex_colors is not None:
+            self.vertex_colors = np.asarray(self.vertex_colors, dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def is_point_cloud(self) -> bool:
+        return len(self.faces) == 0
+
+    def copy(self, **changes) -> "Mesh":
+        out = replace(self, **changes)
+        for name in ("vertices", "faces", "uv", "vertex_colors", "texture"):
+            if name not in changes and getattr(out, name) is not None:
+                setattr(out, name, getattr(out, name).copy())
+        return out
+
+    def transformed(self, T: np.ndarray) -> "Mesh":
+        """The mesh under a 4x4 similarity transform (rotation, uniform scale, translation)."""
+        return self.copy(vertices=apply_transform(T, self.vertices))
+
+    def face_normals(self) -> np.ndarray:
+        return face_normals(self.vertices, self.faces)
+
+    def vertex_normals(self) -> np.ndarray:
+        return vertex_normals(self.vertices, self.faces)
+
+    def to_o3d(self):
+        """open3d.geometry.TriangleMesh (or PointCloud when there are no faces)."""
+        import open3d as o3d
+
+        if self.is_point_cloud:
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices))
+            if self.vertex_colors is not None:
+                pc.colors = o3d.utility.Vector3dVector(self.vertex_colors)
+            return pc
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.faces.astype(np.int32))
+        )
+        if self.vertex_colors is not None:
+            m.vertex_colors = o3d.utility.Vector3dVector(self.vertex_colors)
+        if self.uv is not None:
+            # Open3D stores per-corner uvs with v down
+            corner = self.uv[self.faces].reshape(-1, 2).copy()
+            corner[:, 1] = 1.0 - corner[:, 1]
+            m.triangle_uvs = o3d.utility.Vector2dVector(corner)
+            m.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(self.faces), np.int32))
+            if self.texture is not None:
+                m.textures = [o3d.geometry.Image(np.ascontiguousarray(self.texture))]
+        return m
+
+    @staticmethod
+    def from_o3d(geom) -> "Mesh":
+        import open3d as o3d
+
+        if isinstance(geom, o3d.geometry.PointCloud):
+            cols = np.asarray(geom.colors) if geom.has_colors() else None
+            return Mesh(np.asarray(geom.points), vertex_colors=cols)
+        v = np.asarray(geom.vertices)
+        f = np.asarray(geom.triangles)
+        cols = np.asarray(geom.vertex_colors) if geom.has_vertex_colors() else None
+        uv = tex = None
+        if geom.has_triangle_uvs() and len(f):
+            corner = np.asarray(geom.triangle_uvs).reshape(-1, 3, 2)
+            uv = np.zeros((len(v), 2))
+            uv[f.ravel()] = corner.reshape(-1, 2)  # seams: last corner wins
+            uv[:, 1] = 1.0 - uv[:, 1]
+            if geom.has_textures() and len(geom.textures) and not geom.textures[0].is_empty():
+                tex = np.asarray(geom.textures[0])[..., :3].copy()
+        return Mesh(v, f, uv=uv, vertex_colors=cols, texture=tex)
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """points (n, 3) under the 4x4 matrix T."""
+    T = np.asarray(T, dtype=np.float64)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> np.ndarray:
+    """(m, 3) normals (unit, or with length twice the triangle area)."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if unit:
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals."""
+    fn = face_normals(vertices, faces, unit=False)
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+
+def edges_unique(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) sorted unique undirected edges."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return np.unique(e, axis=0)
+
+
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(b, 2) edges used by exactly one face, oriented as in that face."""
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = np.sort(e, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return e[counts[inv.ravel()] == 1]
+
+
+def boundary_vertex_mask(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    mask = np.zeros(n_vertices, bool)
+    mask[boundary_edges(faces).ravel()] = True
+    return mask
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Closed boundary loops as vertex index arrays, longest first."""
+    be = boundary_edges(faces)
+    nxt = {int(a): int(b) for a, b in be}
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if len(loop) > 2:
+            loops.append(np.array(loop))
+    return sorted(loops, key=len, reverse=True)
+
+
+def vertex_adjacency(n_vertices: int, faces: np.ndarray):
+    """Symmetric (n, n) scipy.sparse CSR adjacency (1 where an edge joins two vertices)."""
+    import scipy.sparse as sp
+
+    e = edges_unique(faces)
+    data = np.ones(2 * len(e))
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    return sp.csr_matrix((data, (rows, cols)), shape=(n_vertices, n_vertices))
+
+
+def uniform_laplacian(n_vertices: int, faces: np.ndarray):
+    """(n, n) sparse L = I - D^-1 A (umbrella operator)."""
+    import scipy.sparse as sp
+
+    A = vertex_adjacency(n_vertices, faces)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    Dinv = sp.diags(1.0 / np.maximum(deg, 1))
+    return sp.identity(n_vertices, format="csr") - Dinv @ A
+
+
+def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(n,) component label per vertex (isolated vertices get their own label)."""
+    from scipy.sparse.csgraph import connected_components as cc
+
+    return cc(vertex_adjacency(n_vertices, faces), directed=False)[1]
+
+
+def submesh(mesh: Mesh, face_mask: np.ndarray) -> tuple[Mesh, np.ndarray]:
+    """The faces where face_mask holds, with unused vertices dropped.
+
+    Returns (mesh, kept) where kept (k,) are the old indices of the kept vertices.
+    """
+    faces = mesh.faces[np.asarray(face_mask, bool)]
+    kept = np.unique(faces)
+    remap = np.full(mesh.n_vertices, -1, np.int64)
+    remap[kept] = np.arange(len(kept))
+    out = Mesh(
+        mesh.vertices[kept],
+        remap[faces],
+        uv=None if mesh.uv is None else mesh.uv[kept],
+        vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[kept],
+        texture=mesh.texture,
+    )
+    return out, kept
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    return 0.5 * np.linalg.norm(face_normals(vertices, faces, unit=False), axis=1)
+
+
+def bbox_diagonal(points: np.ndarray) -> float:
+    return float(np.linalg.norm(points.max(0) - points.min(0)))
+
+
+def check_finite(points: np.ndarray, what: str) -> None:
+    if points.size == 0:
+        raise FacefitError(f"{what} is empty: give a file with geometry in it")
+    if not np.isfinite(points).all():
+        raise FacefitError(f"{what} has NaN or infinite coordinates: clean the file or run facefit's cleanup")
