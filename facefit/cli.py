@@ -20,6 +20,7 @@ COMMANDS = [
     ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
     ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
+    ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
     ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
 ]
 
@@ -50,9 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_missing", False):
         print(f"facefit {args.command}: not available in this build", file=sys.stderr)
         return 2
-    if args.config:
-        import os
+    import os
 
+    saved_config = os.environ.get("FACEFIT_CONFIG")
+    if args.config:
+        # through the environment, so that spawned worker processes read the same configuration
         os.environ["FACEFIT_CONFIG"] = args.config
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
@@ -62,6 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"facefit {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        # main() may be called in-process (demo, tests): leave the environment as it was
+        if saved_config is None:
+            os.environ.pop("FACEFIT_CONFIG", None)
+        else:
+            os.environ["FACEFIT_CONFIG"] = saved_config
 
 
 if __name__ == "__main__":

@@ -94,12 +94,88 @@ class GenericHead:
             raise FacefitError(f"unknown region '{name}': expected one of {sorted(regions)}")
         return self.head_index(regions[name])
 
+    def region_names(self) -> list[str]:
+        """Names of the feature regions, in file order."""
+        return list(self.annotations.get("regions", {}))
+
+    def groups(self, kind: str = "feature_points") -> dict[str, list[str]]:
+        """{group: [point names in polyline order]} of an annotation file (e.g. the 2D feature mask)."""
+        return dict(self.annotations.get(f"{kind}.groups", {}))
+
+    def ear_vertices(self, side: str) -> np.ndarray:
+        """Head vertex indices (k,) int of one ear, side 'l' or 'r' (the subject's own side)."""
+        sets = self.annotations.get("ear_points.vertex_sets", {})
+        key = f"ear_{side}"
+        if key not in sets:
+            raise FacefitError(f"no vertex set '{key}' in facefit/data/ear_points.json: side must be 'l' or 'r'")
+        return self.head_index(sets[key])
+
+    def ear_box(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounding box (lo (3,), hi (3,)) mm of one ear in the MakeHuman frame."""
+        P = self.vertices[self.ear_vertices(side)]
+        return P.min(0), P.max(0)
+
+    def landmark_positions(self, vertices: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """{landmark name: (3,)} on these (n, 3) generic-topology vertices (default: the generic head)."""
+        V = self.vertices if vertices is None else np.asarray(vertices, np.float64)
+        return {k: V[i] for k, i in self.points("landmarks").items()}
+
+    def head_frame(self, vertices: np.ndarray | None = None) -> np.ndarray:
+        """4x4 rigid similarity (scale 1) from the MakeHuman frame to the head frame.
+
+        Head frame: origin midway between the tragions t_l, t_r; x towards t_l (subject's left);
+        z forward, in the Frankfurt plane through t_l, t_r and the orbitales' midpoint; y = z x x up.
+        Derived from the landmarks on `vertices` (n, 3) (default: the generic head), so nothing is stored.
+        """
+        return head_frame_from_landmarks(self.landmark_positions(vertices))
+
+    def cylinder(self, vertices: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The cylinder of the cylindrical texture, in the MakeHuman frame.
+
+        Returns dict(axis_point (3,), axis_dir (3,) up, seam_dir (3,) unit, perpendicular to the axis,
+        pointing to the back of the head where the texture's u wraps).
+        """
+        T = self.head_frame(vertices)
+        R = T[:3, :3]
+        origin = -R.T @ T[:3, 3]
+        return {"axis_point": origin, "axis_dir": R[1].copy(), "seam_dir": -R[2].copy()}
+
+
+def head_frame_from_landmarks(landmarks: dict[str, np.ndarray]) -> np.ndarray:
+    """4x4 rigid transform to the head frame from landmarks {t_l, t_r, or_l, or_r: (3,)} (see GenericHead.head_frame)."""
+    missing = [k for k in ("t_l", "t_r", "or_l", "or_r") if k not in landmarks]
+    if missing:
+        raise FacefitError(f"the head frame needs landmarks {missing}: give tragions and orbitales")
+    t_l, t_r, or_l, or_r = (np.asarray(landmarks[k], np.float64) for k in ("t_l", "t_r", "or_l", "or_r"))
+    origin = 0.5 * (t_l + t_r)
+    x = t_l - t_r
+    if np.linalg.norm(x) < 1e-9:
+        raise FacefitError("the tragions t_l and t_r coincide: check the landmarks")
+    x /= np.linalg.norm(x)
+    fwd = 0.5 * (or_l + or_r) - origin
+    z = fwd - (fwd @ x) * x
+    if np.linalg.norm(z) < 1e-9:
+        raise FacefitError("the orbitales lie on the tragion line: check the landmarks")
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ origin
+    return T
+
 
 def _load_annotations() -> dict:
+    """{file stem: base_vertices} for each facefit/data/<kind>.json; other keys of a file (groups,
+    vertex_sets) are kept as '<stem>.<key>'."""
     out = {}
     for path in sorted(DATA_DIR.glob("*.json")):
         data = json.loads(path.read_text())
         out[path.stem] = data.get("base_vertices", data)
+        if "base_vertices" in data:
+            for key in ("groups", "vertex_sets"):
+                if key in data:
+                    out[f"{path.stem}.{key}"] = data[key]
     return out
 
 

@@ -1,0 +1,290 @@
+"""Scan cleanup: NaN/inf vertices, duplicates, degenerate triangles, spikes across depth jumps,
+vertices far from their neighbours, small disconnected pieces, unreferenced vertices.
+
+Each step is a function (arrays in, a keep-mask out) so it can be tested on its own; `clean_scan`
+runs them in order, keeps uv / colours / texture consistent, and counts what each removed.
+`facefit clean SCAN --out OUT` is the command.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .config import load_config
+from .errors import FacefitError
+from .mesh import Mesh, triangle_areas
+
+# -------------------------------------------------------------------------------------------
+# fast helpers (np.unique(axis=0) sorts rows as objects: ~2 s per call on a 270k-face scan)
+
+
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, inverse) for the rows of a (n, k) array: first (u,) the index of each distinct row's
+    first occurrence, inverse (n,) the distinct-row number of each row."""
+    a = np.ascontiguousarray(a)
+    if len(a) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    new = np.ones(len(a), bool)
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    group = np.cumsum(new) - 1
+    inverse = np.empty(len(a), np.int64)
+    inverse[order] = group
+    first = np.full(int(group[-1]) + 1, len(a), np.int64)
+    np.minimum.at(first, group, order)
+    return first, inverse
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) sorted undirected edges of (m, 3) faces, each once (1-D unique on a packed key)."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    if len(e) == 0:
+        return e
+    n = int(e.max()) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.column_stack([key // n, key % n])
+
+
+def face_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(m,) connected-piece label of each face (pieces joined by shared vertices)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.concatenate([faces[:, 0], faces[:, 1]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    A = sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    return connected_components(A, directed=False)[1][faces[:, 0]]
+
+
+# -------------------------------------------------------------------------------------------
+# one function per test: arrays in, masks out
+
+
+def nonfinite_vertices(vertices: np.ndarray) -> np.ndarray:
+    """(n,) bool: vertices with a NaN or infinite coordinate. vertices (n, 3) float."""
+    return ~np.isfinite(vertices).all(axis=1)
+
+
+def duplicate_vertex_map(vertices: np.ndarray, attributes: list[np.ndarray], tol: float = 0.0) -> np.ndarray:
+    """(n,) int: for each vertex the index of the first vertex with the same position (within
+    `tol`, 0 = exact) and the same attributes (uv, colours: a uv seam is not a duplicate)."""
+    pos = vertices if tol <= 0 else np.round(vertices / tol)
+    key = np.hstack([pos] + [np.asarray(a, np.float64) for a in attributes])
+    first, inverse = unique_rows(key)
+    return first[inverse]
+
+
+def degenerate_triangles(vertices: np.ndarray, faces: np.ndarray, min_area: float) -> np.ndarray:
+    """(m,) bool: triangles with a repeated corner or area below min_area. faces (m, 3) int."""
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    return repeated | (triangle_areas(vertices, faces) <= min_area)
+
+
+def duplicate_triangles(faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: triangles over the same three vertices as an earlier one (either orientation)."""
+    if len(faces) == 0:
+        return np.zeros(0, bool)
+    first, _ = unique_rows(np.sort(faces, axis=1))
+    dup = np.ones(len(faces), bool)
+    dup[first] = False
+    return dup
+
+
+def triangle_max_edge(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) float: the longest edge of each triangle."""
+    t = vertices[faces]
+    e = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
+    return np.linalg.norm(e, axis=2).max(axis=1)
+
+
+def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
+    e = unique_edges(faces)
+    if len(e) == 0:
+        return 0.0
+    return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))
+
+
+def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge: float) -> np.ndarray:
+    """(n,) bool: vertices whose SHORTEST edge is longer than max_shortest_edge (a lone point
+    pulled away from the surface: every edge to it is long)."""
+    e = unique_edges(faces)
+    length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    shortest = np.full(len(vertices), np.inf)
+    np.minimum.at(shortest, e[:, 0], length)
+    np.minimum.at(shortest, e[:, 1], length)
+    return np.isfinite(shortest) & (shortest > max_shortest_edge)
+
+
+def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int]:
+    """((m,) bool, pieces): triangles of connected pieces whose area is below min_fraction x the
+    largest piece's, and how many such pieces."""
+    if len(faces) == 0:
+        return np.zeros(0, bool), 0
+    label = face_components(len(vertices), faces)
+    area = np.bincount(label, weights=triangle_areas(vertices, faces))
+    used = np.unique(label)
+    small = area < min_fraction * area.max()
+    return small[label], int(small[used].sum())
+
+
+def cloud_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """(n,) bool: Open3D statistical outliers (mean distance to the k nearest neighbours more
+    than std_ratio standard deviations above the average)."""
+    import open3d as o3d
+
+    if len(points) <= neighbors:
+        return np.zeros(len(points), bool)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, kept = pc.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
+    out = np.ones(len(points), bool)
+    out[np.asarray(kept, np.int64)] = False
+    return out
+
+
+# -------------------------------------------------------------------------------------------
+# applying masks while keeping uv / colours / texture consistent
+
+
+def keep_vertices(mesh: Mesh, keep: np.ndarray) -> tuple[Mesh, int]:
+    """The mesh without the vertices where keep is False and without the faces that used them.
+    Returns (mesh, number of faces removed)."""
+    keep = np.asarray(keep, bool)
+    remap = np.full(mesh.n_vertices, -1, np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    faces = remap[mesh.faces] if len(mesh.faces) else mesh.faces
+    ok = (faces >= 0).all(axis=1) if len(faces) else np.zeros(0, bool)
+    out = Mesh(
+        mesh.vertices[keep],
+        faces[ok],
+        uv=None if mesh.uv is None else mesh.uv[keep],
+        vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[keep],
+        texture=mesh.texture,
+    )
+    return out, int((~ok).sum())
+
+
+def keep_faces(mesh: Mesh, keep: np.ndarray) -> Mesh:
+    return mesh.copy(faces=mesh.faces[np.asarray(keep, bool)])
+
+
+def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
+    """Clean a scan (mm). Returns (mesh, report) where report counts what each step removed.
+
+    mesh: vertices (n, 3) float (may hold NaN/inf), faces (m, 3) int (or none: a point cloud).
+    cfg: the [cleanup] section (defaults from configs/default.toml).
+    """
+    if not isinstance(mesh, Mesh):
+        raise FacefitError(f"clean_scan needs a facefit Mesh, got {type(mesh).__name__}")
+    cfg = {**load_config().get("cleanup", {}), **(cfg or {})}
+    if mesh.n_vertices == 0:
+        raise FacefitError("the scan has no vertices: nothing to clean; give a scan with geometry")
+    if len(mesh.faces) and (mesh.faces.min() < 0 or mesh.faces.max() >= mesh.n_vertices):
+        raise FacefitError("the scan's faces index missing vertices: the file is corrupt; re-export it")
+    report: dict = {"input": {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}, "removed": {}}
+    removed = report["removed"]
+    is_cloud = mesh.is_point_cloud
+
+    bad = nonfinite_vertices(mesh.vertices)
+    mesh, nf = keep_vertices(mesh, ~bad)
+    removed["nonfinite_vertices"] = int(bad.sum())
+    removed["nonfinite_faces"] = nf
+    if mesh.n_vertices == 0:
+        raise FacefitError("every vertex of the scan is NaN or infinite: nothing is left; check the scanner export")
+
+    # duplicate vertices: faces re-pointed to the first copy, the copies become unreferenced
+    attrs = [a for a in (mesh.uv, mesh.vertex_colors) if a is not None]
+    first = duplicate_vertex_map(mesh.vertices, attrs, float(cfg.get("duplicate_vertex_tol_mm", 0.0)))
+    dup = first != np.arange(mesh.n_vertices)
+    removed["duplicate_vertices"] = int(dup.sum())
+    if dup.any():
+        if not is_cloud:
+            mesh = mesh.copy(faces=first[mesh.faces])
+        mesh, _ = keep_vertices(mesh, ~dup)  # first copies are kept, so no face is lost
+
+    if is_cloud:
+        out = cloud_outliers(mesh.vertices, int(cfg.get("cloud_outlier_neighbors", 20)),
+                             float(cfg.get("cloud_outlier_std_ratio", 3.0)))
+        mesh, _ = keep_vertices(mesh, ~out)
+        removed["outlier_vertices"] = int(out.sum())
+    else:
+        med = median_edge_length(mesh.vertices, mesh.faces)
+        report["median_edge_mm"] = med
+        deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.get("degenerate_area_rel", 1e-12)) * med**2)
+        mesh = keep_faces(mesh, ~deg)
+        removed["degenerate_triangles"] = int(deg.sum())
+
+        dt = duplicate_triangles(mesh.faces)
+        mesh = keep_faces(mesh, ~dt)
+        removed["duplicate_triangles"] = int(dt.sum())
+
+        med = median_edge_length(mesh.vertices, mesh.faces)
+        report["median_edge_mm"] = med
+        iso = isolated_vertices(mesh.vertices, mesh.faces, float(cfg.get("outlier_edge_factor", 6.0)) * med)
+        mesh, nf = keep_vertices(mesh, ~iso)
+        removed["outlier_vertices"] = int(iso.sum())
+        removed["outlier_faces"] = nf
+
+        spike = triangle_max_edge(mesh.vertices, mesh.faces) > float(cfg.get("spike_edge_factor", 8.0)) * med
+        mesh = keep_faces(mesh, ~spike)
+        removed["spike_triangles"] = int(spike.sum())
+
+        small, pieces = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg.get("min_piece_area_fraction", 0.05)))
+        mesh = keep_faces(mesh, ~small)
+        removed["small_piece_triangles"] = int(small.sum())
+        removed["small_pieces"] = pieces
+
+        used = np.zeros(mesh.n_vertices, bool)
+        used[mesh.faces.ravel()] = True
+        mesh, _ = keep_vertices(mesh, used)
+        # vertices emptied by the steps above, duplicates included
+        removed["unreferenced_vertices"] = int((~used).sum())
+    if mesh.n_vertices == 0 or (not is_cloud and len(mesh.faces) == 0):
+        raise FacefitError("cleanup removed the whole scan: loosen the [cleanup] thresholds in the config")
+    report["output"] = {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}
+    return mesh, report
+
+
+def format_report(report: dict) -> str:
+    """A few readable lines: input, what was removed (non-zero counts), output."""
+    lines = [f"input: {report['input']['vertices']} vertices, {report['input']['faces']} faces"]
+    for key, count in report["removed"].items():
+        if count:
+            lines.append(f"  removed {count} {key.replace('_', ' ')}")
+    lines.append(f"output: {report['output']['vertices']} vertices, {report['output']['faces']} faces")
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------------------
+# `facefit clean`
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scan", help="scan file (.obj with .mtl/texture, .ply, .stl, .off, .glb, .pcd, .xyz)")
+    p.add_argument("--out", required=True, help="cleaned scan (format by extension); the report goes to OUT.json")
+    p.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
+                   help="units of SCAN (default: declared by the file or detected from the head's size)")
+
+
+def run(args) -> int:
+    from .io import write_mesh
+    from .io.atomic import atomic_write_text
+    from .io.meshes import read_scan
+
+    out = Path(args.out)
+    report_path = out.with_suffix(".json")
+    if out.suffix.lower() == ".json":
+        raise FacefitError(f"--out {out} is the report's name: give a mesh file (.obj, .ply, ...)")
+    mesh, info = read_scan(args.scan, units=args.units, allow_nonfinite=True)
+    cleaned, report = clean_scan(mesh)
+    report["scan"] = str(args.scan)
+    report["units"] = info["units"]
+    written = write_mesh(out, cleaned, units=info["units"])  # the same units as the input
+    report["written"] = [str(p) for p in written]
+    atomic_write_text(report_path, json.dumps(report, indent=1) + "\n")
+    print(format_report(report))
+    print(f"wrote {out} ({info['units']}) and {report_path}", file=sys.stderr)
+    return 0

@@ -1,0 +1,180 @@
+"""The artifact cache: atomic writes, content digests, artifact keys and completion markers.
+
+A stage writes its artifact into a folder; the folder is complete when its `.key` file (written
+last) holds the artifact key, a hash of the stage name, its inputs' contents, its configuration and
+the facefit version. A rerun with the same key skips the item; any change makes a new key.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from pathlib import Path
+from typing import Iterator
+
+from ..errors import FacefitError
+
+KEY_FILE = ".key"
+
+
+def _temp_sibling(path: Path, suffix: str = "") -> Path:
+    """A unique temporary name in the same folder as `path` (same filesystem, so os.replace is atomic).
+
+    The name matches the `*.tmp.*` pattern that .gitignore and clean-ups recognise.
+    """
+    return path.with_name(f"{path.stem}.tmp.{os.getpid()}{secrets.token_hex(4)}{suffix}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary file path beside `path` (same suffix); os.replace it onto `path` on success.
+
+    If the body raises, the temporary file is removed and `path` is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_sibling(path, path.suffix)
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise FacefitError(f"nothing was written to the temporary file for {path}: the writer must write the yielded path")
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` atomically (temp file in the same folder, fsync, os.replace)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` (UTF-8) to `path` atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> Path:
+    """Write `obj` as indented, key-sorted JSON to `path` atomically (numpy scalars/arrays allowed)."""
+    return atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=_json_default) + "\n")
+
+
+def _json_default(obj):
+    # numpy values without importing numpy here
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary folder beside `path`; on success it replaces `path` (old contents removed).
+
+    If the body raises, the temporary folder is removed and `path` is left as it was. Readers see
+    either the old folder or the new one, except for the instant between two renames.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_sibling(path)
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = None
+        if path.exists():
+            # a folder cannot be os.replace'd onto a non-empty folder: move the old one aside first
+            old = _temp_sibling(path, ".old")
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    path = Path(path)
+    if not path.is_file():
+        raise FacefitError(f"cannot hash {path}: it is not a file; give an existing input file")
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def tree_digest(path: str | os.PathLike) -> str:
+    """SHA-256 over a folder's files (relative names and contents), ignoring `.key` and temp files."""
+    path = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        rel = f.relative_to(path).as_posix()
+        if f.name == KEY_FILE or ".tmp." in f.name:
+            continue
+        h.update(rel.encode() + b"\0" + file_digest(f).encode() + b"\0")
+    return h.hexdigest()
+
+
+def _input_digest(item) -> str:
+    if isinstance(item, bytes):
+        return "b:" + hashlib.sha256(item).hexdigest()
+    if isinstance(item, os.PathLike):
+        p = Path(item)
+        if p.is_dir():
+            return "d:" + tree_digest(p)
+        return "f:" + file_digest(p)
+    if isinstance(item, str):
+        return "s:" + hashlib.sha256(item.encode()).hexdigest()
+    raise FacefitError(f"artifact_key input of type {type(item).__name__}: give a Path, str or bytes")
+
+
+def artifact_key(stage: str, inputs: list, config: dict) -> str:
+    """The cache key of one artifact: SHA-256 hex over stage, inputs, config and facefit.__version__.
+
+    inputs: a list of pathlib.Path (hashed by content; a folder by its files), str (hashed as
+    text, e.g. a scan id or a parameter) or bytes (hashed as given). Order matters.
+    config: a JSON-serialisable dict (the stage's configuration section).
+    """
+    from .. import __version__
+
+    if not isinstance(stage, str) or not stage:
+        raise FacefitError("artifact_key needs a stage name: give a non-empty string")
+    try:
+        cfg_text = json.dumps(config, sort_keys=True, default=_json_default)
+    except TypeError as exc:
+        raise FacefitError(f"artifact_key config is not JSON serialisable ({exc}): pass plain values") from exc
+    h = hashlib.sha256()
+    for part in (f"facefit {__version__}", f"stage {stage}", f"config {cfg_text}"):
+        h.update(part.encode() + b"\n")
+    for item in inputs:
+        h.update(_input_digest(item).encode() + b"\n")
+    return h.hexdigest()
+
+
+def is_complete(artifact_dir: str | os.PathLike, key: str) -> bool:
+    """True when `artifact_dir/.key` exists and holds `key` (the artifact was finished for this key)."""
+    marker = Path(artifact_dir) / KEY_FILE
+    try:
+        return marker.read_text().strip() == key
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+
+
+def mark_complete(artifact_dir: str | os.PathLike, key: str) -> None:
+    """Write `artifact_dir/.key` (atomically, and after every other file of the artifact)."""
+    artifact_dir = Path(artifact_dir)
+    if not artifact_dir.is_dir():
+        raise FacefitError(f"cannot mark {artifact_dir} complete: the folder does not exist; write the artifact first")
+    atomic_write_text(artifact_dir / KEY_FILE, key + "\n")

@@ -1,0 +1,284 @@
+"""Fit the generic head to one scan (paper section 4): rigid normalisation, feature points, RBF warp,
+local deformation. `fit_scan` is the Python API, `FitResult` its saved form (fit.ply, landmarks.json,
+report.json, fit.npz).
+
+method="paper": RBF warp from the feature points (Eq. 1-4), then every vertex to its closest scan point.
+method="facefit" (default): the same RBF warp, then a Laplacian-regularised non-rigid refinement with
+many automatic correspondences, then the local deformation with binding (holes, distance, normals) and
+a harmonic fill of the unbound vertices' displacements.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import load_config
+from ..errors import FacefitError
+from ..mesh import Mesh, apply_transform, check_finite, face_normals
+from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
+    similarity_from_points
+from .local import ScanSurface, local_deform, nonrigid_refine
+from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
+from .warp import rbf_warp
+
+METHODS = ("facefit", "paper")
+
+
+@dataclass
+class FitResult:
+    """A fitted generic head. Arrays in the scan's frame, millimetres.
+
+    vertices (n, 3); faces (m, 3) the generic head's; uv (n, 2) scan texture coordinates (NaN where
+    unbound); bound (n,) bool; distance (n,) mm from the pre-projection position to the scan surface;
+    scan_from_head (4, 4) similarity (generic head frame -> scan frame); head_frame_vertices (n, 3) mm,
+    the fit rigidly (rotation + translation) normalised onto the generic head, for PCA;
+    landmarks {name: (3,)} every model landmark in the scan frame; report dict."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    bound: np.ndarray
+    distance: np.ndarray
+    scan_from_head: np.ndarray
+    head_frame_vertices: np.ndarray
+    landmarks: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+
+    @property
+    def mesh(self) -> Mesh:
+        uv = None if np.isnan(self.uv).all() else np.nan_to_num(self.uv, nan=0.0)
+        return Mesh(self.vertices, self.faces, uv=uv)
+
+    def save(self, out_dir: str | os.PathLike, units: str = "mm") -> Path:
+        """Write fit.ply, landmarks.json, report.json and fit.npz into out_dir, in `units` (each atomically)."""
+        from ..io import write_mesh
+        from ..io.units import UNIT_SCALE_MM
+        from ..pipeline.cache import atomic_path, atomic_write_json
+
+        if units not in UNIT_SCALE_MM:
+            raise FacefitError(f"unknown units '{units}': expected one of {', '.join(UNIT_SCALE_MM)}")
+        k = 1.0 / UNIT_SCALE_MM[units]
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        S = np.diag([k, k, k, 1.0]) @ self.scan_from_head
+        with atomic_path(out / "fit.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, vertices=self.vertices * k, faces=self.faces, uv=self.uv, bound=self.bound,
+                         distance=self.distance, scan_from_head=S, head_frame_vertices=self.head_frame_vertices,
+                         units=np.array(units))
+        write_mesh(out / "fit.ply", self.mesh, units=units)
+        atomic_write_json(out / "landmarks.json", {
+            "units": units, "landmarks": {n: (np.asarray(p) * k).tolist() for n, p in self.landmarks.items()}})
+        atomic_write_json(out / "report.json", self.report)
+        return out
+
+    @classmethod
+    def load(cls, out_dir: str | os.PathLike) -> "FitResult":
+        """Read a saved fit back (arrays converted to mm)."""
+        from ..io.units import UNIT_SCALE_MM
+
+        out = Path(out_dir)
+        if not (out / "fit.npz").is_file():
+            raise FacefitError(f"{out} has no fit.npz: give a folder written by `facefit fit`")
+        z = np.load(out / "fit.npz", allow_pickle=False)
+        k = UNIT_SCALE_MM[str(z["units"])]
+        lm = json.loads((out / "landmarks.json").read_text())
+        report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
+        S = np.diag([k, k, k, 1.0]) @ z["scan_from_head"]
+        return cls(z["vertices"] * k, z["faces"], z["uv"], z["bound"], z["distance"], S,
+                   z["head_frame_vertices"], {n: np.asarray(p) * k for n, p in lm["landmarks"].items()}, report)
+
+
+def _rigid_onto(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 least-squares rigid transform (no scale) taking source (n, 3) onto target (n, 3)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    U, _, Vt = np.linalg.svd((target - mu_t).T @ (source - mu_s))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = mu_t - R @ mu_s
+    return T
+
+
+def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
+    """Triangles (m,) of vertices (n, 3) whose normal points against reference_normals (m, 3)."""
+    fn = face_normals(vertices, faces)
+    return int(((fn * reference_normals).sum(1) < 0).sum())
+
+
+def _face_vertex_mask(head, cfg: dict) -> np.ndarray:
+    """(n,) bool: generic-head vertices of the inner face (the eyes, nose, mouth and chin regions,
+    which every face scan shows), or of the rigid template's region without region annotations."""
+    try:
+        idx = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
+        mask = np.zeros(head.n_vertices, bool)
+        mask[idx] = True
+        return mask
+    except FacefitError:
+        pass
+    v = head.vertices
+    lo, hi = v.min(0), v.max(0)
+    return (v[:, 2] > lo[2] + cfg["face_min_z_frac"] * (hi[2] - lo[2])) & \
+           (v[:, 1] > lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1]))
+
+
+def _confidence(rc: dict, rigid_rep: dict, face_bound: float, face_resid: float, foldovers: int) -> dict:
+    """A confidence in [0, 1] with the reasons that lowered it."""
+    reasons = []
+    c = 1.0
+    if face_bound < rc["confidence_face_bound"]:
+        c *= face_bound / rc["confidence_face_bound"]
+        reasons.append(f"only {100 * face_bound:.0f}% of the face bound to the scan (partial scan, holes?)")
+    if rigid_rep.get("score", 1.0) < rc["confidence_rigid_score"]:
+        c *= rigid_rep["score"] / rc["confidence_rigid_score"]
+        reasons.append(f"weak rigid alignment (score {rigid_rep['score']:.2f})")
+    if rigid_rep.get("runner_up_score", 0.0) > rc["confidence_ambiguity"] * rigid_rep.get("score", 1.0):
+        c *= 0.5
+        reasons.append("another pose scored almost as well (ambiguous alignment)")
+    if face_resid > rc["confidence_residual_mm"]:
+        c *= rc["confidence_residual_mm"] / face_resid
+        reasons.append(f"large residual before projection ({face_resid:.1f} mm)")
+    if foldovers:
+        c *= 0.5
+        reasons.append(f"{foldovers} folded-over triangles")
+    return {"value": round(float(np.clip(c, 0, 1)), 3),
+            "level": "high" if c >= 0.75 else "medium" if c >= 0.4 else "low", "reasons": reasons}
+
+
+def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
+             head=None) -> FitResult:
+    """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
+    model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit."""
+    from ..generic import load_generic_head
+
+    times = {}
+    t_all = t0 = time.perf_counter()
+    if method not in METHODS:
+        raise FacefitError(f"unknown fit method '{method}': expected one of {', '.join(METHODS)}")
+    cfg = cfg or load_config()
+    rc, rbf_cfg = cfg["register"], cfg.get("rbf", {})
+    head = head or load_generic_head()
+    if not isinstance(scan, Mesh):
+        raise FacefitError(f"fit_scan needs a facefit Mesh, got {type(scan).__name__}: read it with facefit.io.read_scan")
+    check_finite(scan.vertices, "scan")
+    if scan.n_vertices < rc["min_scan_points"]:
+        raise FacefitError(f"scan has only {scan.n_vertices} points: a face needs at least {rc['min_scan_points']}")
+    report: dict = {"method": method, "scan_vertices": scan.n_vertices, "scan_faces": len(scan.faces)}
+
+    if rc["cleanup"]:
+        try:
+            from ..cleanup import clean_scan
+        except ImportError:
+            clean_scan = None
+        if clean_scan is not None:
+            scan, clean_rep = clean_scan(scan, cfg)
+            report["cleanup"] = clean_rep
+            check_finite(scan.vertices, "cleaned scan")
+    times["cleanup"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    surface = ScanSurface.build(scan)
+    times["surface"] = time.perf_counter() - t0
+
+    # 2. rigid normalisation ----------------------------------------------------------
+    t0 = time.perf_counter()
+    given = None
+    if landmarks:
+        names, idx, pos, unknown = match_landmarks(landmarks, head)
+        report["landmarks_unknown"] = unknown
+        report["landmarks_used"] = names
+        dist = check_on_surface(names, pos, surface, rc["landmark_max_off_mm"])
+        report["landmarks_off_surface_mm"] = float(dist.max())
+        given = (names, idx, pos)
+    if given is not None and len(given[0]) >= 3:
+        S = similarity_from_points(head.vertices[given[1]], given[2])
+        s = decompose_similarity(S)[0]
+        if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):
+            raise FacefitError(f"the landmarks imply a head {s:.2g} times the generic one: check their names, "
+                               "sides (_l is the subject's left) and units")
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"])
+        tmpl = face_template(head, rc, rc["rigid_template_points"])
+        S = icp_similarity(tmpl, scan_ps, S, rc["rigid_fine_iterations"] // 2, rc)
+        rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
+                     "scale": decompose_similarity(S)[0], "from_landmarks": True}
+    else:
+        S, rigid_rep = rigid_align(scan, head, rc)
+    if rigid_rep["score"] < rc["rigid_min_score"]:
+        raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * rigid_rep['score']:.0f}% "
+                           "of the face template): give a face scan, or landmarks with --landmarks")
+    report["rigid"] = rigid_rep
+    s, R, _ = decompose_similarity(S)
+    G = apply_transform(S, head.vertices)
+    times["rigid"] = time.perf_counter() - t0
+
+    # 3. feature points ---------------------------------------------------------------
+    t0 = time.perf_counter()
+    anchors = None
+    if given is not None:
+        fp_names, fp_idx, fp_pos = given
+        anchors = dict(zip(fp_idx.tolist(), fp_pos))
+        auto_fit = None
+    else:
+        auto_fit, nr_rep = nonrigid_refine(G, head.faces, surface, rc)
+        report["automatic_fit"] = nr_rep
+        auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
+        pts = model_points(head)
+        # one centre per vertex (two names may share a vertex)
+        _, first = np.unique([pts[n] for n in auto], return_index=True)
+        fp_names = [list(auto)[i] for i in np.sort(first)]
+        fp_idx = np.array([pts[n] for n in fp_names])
+        fp_pos = np.array([auto[n] for n in fp_names])
+    report["feature_points"] = {"source": "file" if given is not None else "automatic", "count": len(fp_names)}
+    times["feature_points"] = time.perf_counter() - t0
+
+    # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
+    t0 = time.perf_counter()
+    if len(fp_names) >= 4:
+        W, _ = rbf_warp(G, G[fp_idx], fp_pos, rbf_cfg, names=fp_names)
+    else:
+        W = G.copy()  # too few points for an affine RBF: the similarity is the warp
+        report["rbf_skipped"] = f"only {len(fp_names)} feature points"
+    times["rbf_warp"] = time.perf_counter() - t0
+
+    # 5. local deformation ------------------------------------------------------------
+    t0 = time.perf_counter()
+    if method == "paper":
+        c = surface.closest(W)
+        V = c["point"]
+        uv = c["uv"] if c["uv"] is not None else np.full((len(V), 2), np.nan)
+        bound = np.ones(len(V), bool)
+        distance = c["distance"]
+    else:
+        start = W if auto_fit is None else auto_fit
+        if auto_fit is None or rc["refine_after_rbf"]:
+            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors)
+            report["refinement"] = nr_rep
+        out = local_deform(start, head.faces, surface, rc)
+        V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
+    times["local_deformation"] = time.perf_counter() - t0
+
+    # quality ---------------------------------------------------------------------------
+    ref_n = face_normals(head.vertices, head.faces) @ R.T
+    folds = count_foldovers(V, head.faces, ref_n)
+    face_mask = _face_vertex_mask(head, rc)
+    face_bound = float(bound[face_mask].mean())
+    resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
+    lm_idx = head.points("landmarks")
+    lms = {n: V[i].copy() for n, i in lm_idx.items()}
+    H = _rigid_onto(V, head.vertices)
+    report.update({
+        "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
+        "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,
+                        "p95_bound": float(np.quantile(distance[bound], 0.95)) if bound.any() else None},
+        "foldovers": folds, "scale": s,
+        "confidence": _confidence(rc, rigid_rep, face_bound, resid, folds),
+    })
+    times["total"] = time.perf_counter() - t_all
+    report["seconds"] = {k: round(v, 4) for k, v in times.items()}
+    return FitResult(V, head.faces.copy(), uv, bound, distance, S, apply_transform(H, V), lms, report)

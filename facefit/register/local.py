@@ -1,0 +1,179 @@
+"""Local deformation (registration step 5) and the regularised non-rigid refinement.
+
+Each generic-head vertex moves to the closest point of the scan surface (Open3D RaycastingScene
+compute_closest_points) and takes that point's texture coordinates (barycentric interpolation of the
+scan's per-vertex uv). A vertex whose closest point lies on a triangle touching the scan's border (a
+hole), is too far, or whose normal disagrees with the surface's stays UNBOUND: its displacement is the
+harmonic interpolation of its bound neighbours' displacements (one sparse solve), so nothing spikes
+into holes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
+
+from ..errors import FacefitError
+from ..mesh import Mesh, boundary_vertex_mask, face_normals, vertex_normals
+
+
+@dataclass
+class ScanSurface:
+    """A scan prepared for closest-point queries.
+
+    mesh: the scan (mm). border_face (m,) bool: triangles with a vertex on a boundary (hole/edge).
+    face_normal (m, 3) outward unit normals. For a point cloud the closest point is the nearest vertex.
+    """
+
+    mesh: Mesh
+    scene: object = None
+    tree: object = None
+    border_face: np.ndarray | None = None
+    face_normal: np.ndarray | None = None
+    vertex_normal: np.ndarray | None = None
+
+    @classmethod
+    def build(cls, mesh: Mesh) -> "ScanSurface":
+        from .rigid import oriented_outward
+
+        if mesh.is_point_cloud:
+            import open3d as o3d
+            from scipy.spatial import cKDTree
+
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+            pc.orient_normals_towards_camera_location(mesh.vertices.mean(0))
+            return cls(mesh, tree=cKDTree(mesh.vertices), vertex_normal=-np.asarray(pc.normals))
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+        border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
+        fn = face_normals(mesh.vertices, mesh.faces)
+        if not oriented_outward(mesh):
+            fn = -fn
+        return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn)
+
+    def closest(self, points: np.ndarray) -> dict:
+        """Closest scan points of points (n, 3): dict(point (n, 3), distance (n,), normal (n, 3),
+        border (n,) bool, uv (n, 2) or None)."""
+        m = self.mesh
+        if self.scene is None:
+            d, j = self.tree.query(points)
+            return {"point": m.vertices[j], "distance": d, "normal": self.vertex_normal[j],
+                    "border": np.zeros(len(points), bool), "uv": None if m.uv is None else m.uv[j]}
+        import open3d as o3d
+
+        ans = self.scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+        fid = ans["primitive_ids"].numpy().astype(np.int64)
+        buv = ans["primitive_uvs"].numpy().astype(np.float64)
+        bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
+        tri = m.faces[fid]
+        # recompute the point in float64 from the barycentrics (the scene works in float32)
+        p = np.einsum("ij,ijk->ik", bary, m.vertices[tri])
+        uv = None if m.uv is None else np.einsum("ij,ijk->ik", bary, m.uv[tri])
+        return {"point": p, "distance": np.linalg.norm(p - points, axis=1), "normal": self.face_normal[fid],
+                "border": self.border_face[fid], "uv": uv}
+
+
+def bind_vertices(surface: ScanSurface, vertices: np.ndarray, normals: np.ndarray, max_distance: float,
+                  max_normal_deg: float) -> dict:
+    """Closest points of vertices (n, 3) with unit normals (n, 3) and which of them bind.
+
+    Returns the closest() dict plus bound (n,) bool: not on a border triangle, within max_distance mm,
+    surface normal within max_normal_deg of the vertex normal."""
+    c = surface.closest(vertices)
+    agree = (c["normal"] * normals).sum(1) > np.cos(np.radians(max_normal_deg))
+    c["bound"] = (~c["border"]) & (c["distance"] <= max_distance) & agree
+    return c
+
+
+def harmonic_fill(n_vertices: int, faces: np.ndarray, values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """values (n, k) with the rows where known (n,) bool is False replaced by the harmonic
+    interpolation (uniform Laplacian, one sparse solve) of the known rows. Unknown rows in a
+    component with no known row get zeros."""
+    from ..mesh import uniform_laplacian
+
+    values = np.asarray(values, np.float64)
+    out = values.copy()
+    unk = ~np.asarray(known, bool)
+    if not unk.any():
+        return out
+    if not (~unk).any():
+        out[:] = 0.0
+        return out
+    L = uniform_laplacian(n_vertices, faces).tocsr()
+    Luu = L[unk][:, unk]
+    Luk = L[unk][:, ~unk]
+    rhs = -(Luk @ values[~unk])
+    # a tiny diagonal keeps components without known rows solvable (they go to zero)
+    x = sp.linalg.spsolve((Luu + 1e-8 * sp.identity(Luu.shape[0])).tocsc(), rhs)
+    out[unk] = x.reshape(-1, values.shape[1])
+    return out
+
+
+def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
+                 smooth_unbound: bool = True) -> dict:
+    """Move every vertex (n, 3) to its closest scan point where it binds (paper section 4).
+
+    Unbound vertices get the harmonic interpolation of the bound displacements (smooth_unbound) or keep
+    their position. Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
+    distance (n,) from the input position to its closest scan point)."""
+    vn = vertex_normals(vertices, faces)
+    c = bind_vertices(surface, vertices, vn, cfg["bind_max_mm"], cfg["bind_normal_deg"])
+    bound = c["bound"].copy()
+    ref = face_normals(vertices, faces)
+    for _ in range(cfg["foldover_passes"] + 1):
+        disp = np.where(bound[:, None], c["point"] - vertices, 0.0)
+        if smooth_unbound:
+            disp = harmonic_fill(len(vertices), faces, disp, bound)
+        # dense small triangles projected onto a coarser scan can flip: unbind their corners, refill
+        flipped = (face_normals(vertices + disp, faces) * ref).sum(1) < 0
+        if not flipped.any() or not smooth_unbound:
+            break
+        bound[faces[flipped].ravel()] = False
+    uv = np.full((len(vertices), 2), np.nan)
+    if c["uv"] is not None:
+        uv[bound] = c["uv"][bound]
+    return {"vertices": vertices + disp, "uv": uv, "bound": bound, "distance": c["distance"]}
+
+
+def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
+                    anchors: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """Regularised non-rigid fit (beyond the paper): a few rounds of closest-point correspondences,
+    each solved for the vertices (n, 3) minimising  sum_bound |v_i - c_i|^2 + alpha |L (V - V0)|^2
+    (+ anchor weight * |v_a - target_a|^2 for given feature points), alpha decreasing.
+
+    V0 is the input shape (the RBF warp), so the generic head's detail is kept where the scan has none.
+    Returns (vertices (n, 3), report dict)."""
+    from ..mesh import uniform_laplacian
+
+    n = len(vertices)
+    V0 = np.asarray(vertices, np.float64)
+    L = uniform_laplacian(n, faces).tocsr()
+    LtL = (L.T @ L).tocsr()
+    LtLV0 = LtL @ V0
+    anchors = anchors or {}
+    a_idx = np.array(list(anchors), np.int64)
+    a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
+    V = V0.copy()
+    rounds = []
+    for alpha, dmax in zip(cfg["nonrigid_alphas"], cfg["nonrigid_max_mm"]):
+        for _ in range(cfg["nonrigid_inner"]):
+            vn = vertex_normals(V, faces)
+            c = bind_vertices(surface, V, vn, dmax, cfg["bind_normal_deg"])
+            w = c["bound"].astype(np.float64)
+            rhs = w[:, None] * c["point"] + alpha * LtLV0
+            wa = np.zeros(n)
+            if len(a_idx):
+                np.add.at(wa, a_idx, cfg["anchor_weight"])
+                rhs[a_idx] += cfg["anchor_weight"] * a_pos
+            A = (sp.diags(w + wa) + alpha * LtL).tocsc()
+            V = sp.linalg.splu(A).solve(rhs)
+        rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()),
+                       "mean_mm": float(c["distance"][c["bound"]].mean()) if c["bound"].any() else None})
+    if not np.isfinite(V).all():
+        raise FacefitError("non-rigid refinement diverged (NaN): check the scan for degenerate geometry")
+    return V, {"rounds": rounds}

@@ -1,0 +1,218 @@
+"""A simulated population of adult heads from MakeHuman's CC0 morph targets.
+
+A subject is a JSON-able dict of parameters: macro sliders (gender, age, muscle, weight, a race mix),
+signed local sliders (an incr/decr pair is one slider in [-1, 1]) and appearance (skin tone, cap
+and hair colours). `subject_base_vertices(params)` turns it into the subject's (19158, 3) base-mesh
+vertices in mm, rigidly aligned back onto the base head so every subject sits in the same place.
+Sampling is deterministic per (seed, index): subject i does not depend on how many are drawn.
+"""
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+
+import numpy as np
+
+from .. import makehuman as mh
+from ..config import load_config
+from ..errors import FacefitError
+
+RACES = ("african", "asian", "caucasian")
+
+
+def _cfg(cfg: dict | None) -> dict:
+    return cfg if cfg is not None else load_config()["synth"]
+
+
+@lru_cache(maxsize=1)
+def local_sliders(folders: tuple[str, ...], exclude: tuple[str, ...]) -> list[dict]:
+    """The local sliders of MakeHuman's target.json for the given folders.
+
+    Returns [{"name", "folder", "neg": [targets], "pos": [targets], "single": bool}]; a sided slider
+    lists its left and right targets. Sliders whose name contains an `exclude` word are left out.
+    """
+    meta = json.loads(mh.asset_path("targets/target.json").read_text())
+    out = []
+    for folder in folders:
+        if folder not in meta:
+            raise FacefitError(f"target folder '{folder}' is not in MakeHuman's target.json: fix [synth] folders")
+        for cat in meta[folder]["categories"]:
+            name = cat["name"]
+            if any(word in name for word in exclude):
+                continue
+            if "opposites" in cat:
+                o = cat["opposites"]
+                if cat.get("has_left_and_right"):
+                    neg = [o["negative-left"], o["negative-right"]]
+                    pos = [o["positive-left"], o["positive-right"]]
+                else:
+                    neg, pos = [o["negative-unsided"]], [o["positive-unsided"]]
+                out.append({"name": name, "folder": folder, "neg": [f"{folder}/{t}" for t in neg if t],
+                            "pos": [f"{folder}/{t}" for t in pos if t], "single": False})
+            else:
+                out.append({"name": name, "folder": folder, "neg": [],
+                            "pos": [f"{folder}/{t}" for t in cat["targets"]], "single": True})
+    return out
+
+
+def _age_param(age_years: float, young_years: float, old_years: float) -> float:
+    """MakeHuman's age slider in [0.5, 1] (young..old); adults younger than `young` use the young target."""
+    return 0.5 + 0.5 * float(np.clip((age_years - young_years) / (old_years - young_years), 0.0, 1.0))
+
+
+def sample_subject(index: int, seed: int = 0, cfg: dict | None = None) -> dict:
+    """One subject's parameters, deterministic per (seed, index). See sample_subjects."""
+    cfg = _cfg(cfg)
+    rng = np.random.default_rng([int(seed), int(index), 7001])
+    # ages: most subjects 18-60 (a clipped normal), a few older
+    lo, hi = cfg["age_range_years"]
+    age = float(np.clip(rng.normal(cfg["age_mean_years"], cfg["age_sd_years"]), lo, hi))
+    # mostly clearly female or male, some in between
+    sex = float(rng.random() < 0.5)
+    gender = sex + (1.0 - 2.0 * sex) * min(abs(rng.normal(0.0, cfg["gender_sd"])), 0.5)
+    race = rng.dirichlet(np.full(3, cfg["race_concentration"]))
+    muscle = float(np.clip(rng.normal(0.5, cfg["muscle_sd"]), 0.0, 1.0))
+    weight = float(np.clip(rng.normal(0.5, cfg["weight_sd"]), 0.0, 1.0))
+    sliders = {}
+    sd = cfg["slider_sd"]
+    for s in local_sliders(tuple(cfg["folders"]), tuple(cfg["exclude"])):
+        if s["single"]:
+            # face-shape targets (oval, square ...): most subjects use a little of one or two
+            v = float(rng.random() * cfg["shape_target_max"]) if rng.random() < cfg["shape_target_prob"] else 0.0
+        else:
+            v = float(np.clip(rng.normal(0.0, sd.get(s["folder"], sd["default"])), -cfg["slider_max"],
+                              cfg["slider_max"]))
+        sliders[s["name"]] = round(v, 4)
+    # skin tone 0 (light) .. 1 (dark), loosely tied to the race mix
+    tone = float(np.clip(0.85 * race[0] + 0.35 * race[1] + 0.08 * race[2] + rng.normal(0, 0.08), 0, 1))
+    cap_colors = np.asarray(cfg["cap_colors"], np.float64)
+    cap = cap_colors[rng.integers(len(cap_colors))] * rng.uniform(0.85, 1.1)
+    return {
+        "id": f"s{index:04d}",
+        "index": int(index),
+        "seed": int(seed),
+        "gender": round(gender, 4),
+        "age_years": round(age, 2),
+        "age": round(_age_param(age, cfg["young_years"], cfg["old_years"]), 4),
+        "muscle": round(muscle, 4),
+        "weight": round(weight, 4),
+        "race": {r: round(float(w), 4) for r, w in zip(RACES, race)},
+        "sliders": sliders,
+        "skin_tone": round(tone, 4),
+        "cap_color": [round(float(c), 4) for c in np.clip(cap, 0, 1)],
+        "hair_color": [round(float(c), 4) for c in rng.uniform(0.03, 0.12) * np.array([1.0, 0.85, 0.7])],
+        "brow_darkness": round(float(rng.uniform(0.45, 0.85)), 4),
+        # the bathing cap's lower edge: a plane cap_front_mm above the eyes at the front, tilting down backwards
+        "cap_front_mm": round(float(rng.uniform(*cfg["cap_front_mm"])), 2),
+        "cap_tilt_deg": round(float(rng.uniform(*cfg["cap_tilt_deg"])), 2),
+        "hair_band_mm": round(float(rng.uniform(*cfg["hair_band_mm"])), 2),
+        "iris_color": [round(float(c), 4) for c in rng.choice([[0.25, 0.15, 0.08], [0.3, 0.4, 0.55], [0.3, 0.35, 0.2]])],
+        "albedo_seed": int(rng.integers(2**31)),
+        "scan_seed": int(rng.integers(2**31)),
+    }
+
+
+def sample_subjects(n: int, seed: int = 0, cfg: dict | None = None) -> list[dict]:
+    """n subjects' parameter dicts (JSON-able), deterministic per (seed, index)."""
+    if int(n) < 0:
+        raise FacefitError(f"cannot sample {n} subjects: give n >= 0")
+    return [sample_subject(i, seed, cfg) for i in range(int(n))]
+
+
+def _pairs(x: float, lo: str, mid: str, hi: str) -> list[tuple[str, float]]:
+    """MakeHuman's piecewise-linear blend of a slider x in [0, 1] over three target names."""
+    if x < 0.5:
+        return [(lo, 1 - 2 * x), (mid, 2 * x)]
+    return [(mid, 2 - 2 * x), (hi, 2 * x - 1)]
+
+
+def macro_weights(params: dict) -> dict[str, float]:
+    """{macrodetails target: weight} for the subject's gender, age, muscle, weight and race mix.
+
+    Race targets weigh race * gender * age; universal targets gender * age * muscle * weight
+    (MakeHuman's macro modifier scheme; age between the young and old targets).
+    """
+    g = float(params["gender"])
+    a = (float(params["age"]) - 0.5) * 2.0  # 0 young .. 1 old
+    genders = [("female", 1 - g), ("male", g)]
+    ages = [("young", 1 - a), ("old", a)]
+    muscles = _pairs(float(params["muscle"]), "minmuscle", "averagemuscle", "maxmuscle")
+    weights = _pairs(float(params["weight"]), "minweight", "averageweight", "maxweight")
+    out: dict[str, float] = {}
+    for race, wr in params["race"].items():
+        for gn, wg in genders:
+            for an, wa in ages:
+                w = wr * wg * wa
+                if w > 1e-6:
+                    out[f"macrodetails/{race}-{gn}-{an}"] = w
+    for gn, wg in genders:
+        for an, wa in ages:
+            for mn, wm in muscles:
+                for wn, ww in weights:
+                    w = wg * wa * wm * ww
+                    if w > 1e-6:
+                        out[f"macrodetails/universal-{gn}-{an}-{mn}-{wn}"] = w
+    return out
+
+
+def local_weights(params: dict, cfg: dict | None = None) -> dict[str, float]:
+    """{local target: weight} from the subject's signed sliders (a negative value drives the decr target)."""
+    cfg = _cfg(cfg)
+    out: dict[str, float] = {}
+    for s in local_sliders(tuple(cfg["folders"]), tuple(cfg["exclude"])):
+        v = float(params["sliders"].get(s["name"], 0.0))
+        names = s["pos"] if v > 0 or s["single"] else s["neg"]
+        if abs(v) > 1e-6:
+            for t in names:
+                out[t] = out.get(t, 0.0) + abs(v)
+    return out
+
+
+def apply_targets(base_vertices: np.ndarray, weights: dict[str, float]) -> np.ndarray:
+    """base (n, 3) mm plus sum of weight * target deltas: (n, 3)."""
+    v = np.array(base_vertices, np.float64, copy=True)
+    for name, w in weights.items():
+        idx, d = mh.load_target(name)
+        np.add.at(v, idx, w * d)
+    return v
+
+
+def rigid_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 rotation+translation (no scale) taking source (k, 3) onto target (k, 3) in least squares."""
+    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3 or len(source) < 3:
+        raise FacefitError("Procrustes needs two (k, 3) point sets with k >= 3: check the inputs")
+    cs, ct = source.mean(0), target.mean(0)
+    H = (source - cs).T @ (target - ct)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = ct - R @ cs
+    return T
+
+
+@lru_cache(maxsize=1)
+def _head_base_indices() -> np.ndarray:
+    from ..generic import load_generic_head
+
+    bi = load_generic_head().base_index
+    return bi[bi >= 0]
+
+
+def subject_base_vertices(params: dict, cfg: dict | None = None) -> np.ndarray:
+    """The subject's (19158, 3) base-mesh vertices in mm, rigidly aligned onto the base head.
+
+    Macro targets move and turn the head (body height, posture); a rotation+translation
+    Procrustes of the head vertices onto the base head's puts every subject in one head position.
+    """
+    for key in ("gender", "age", "muscle", "weight", "race", "sliders"):
+        if key not in params:
+            raise FacefitError(f"subject parameters lack '{key}': make them with sample_subjects")
+    base = mh.load_base_mesh()["vertices"]
+    v = apply_targets(base, macro_weights(params))
+    head = _head_base_indices()
+    T = rigid_procrustes(v[head], base[head])
+    v = v @ T[:3, :3].T + T[:3, 3]
+    # local targets are defined on the aligned head
+    return apply_targets(v, local_weights(params, cfg))

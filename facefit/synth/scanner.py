@@ -1,0 +1,247 @@
+"""A Cyberware-like cylindrical range scanner, simulated by ray casting (Open3D RaycastingScene).
+
+The scene is the subject's MakeHuman body near the head (the 'body' group, triangulated) plus the
+eyeballs (helper-l-eye / helper-r-eye): never the generic-head mesh, so registration is not tested
+on its own topology. Rays start outside a vertical cylinder and point at its axis, one column per
+longitude and one row per height. The range grid becomes a triangle mesh (neighbours joined where
+both are valid and no edge is long) with per-vertex uv into a registered colour image.
+Faults: range noise along the ray, dropouts at grazing angles, nothing on downward-facing surfaces
+(under the chin), dark hair lost in patches, patches of the cap lost. A near-upright head pose
+during the scan, then a random rigid move of the whole scan (and its truth).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .. import makehuman as mh
+from ..config import load_config
+from ..errors import FacefitError
+from ..mesh import Mesh, apply_transform, face_normals
+from . import albedo as alb
+
+
+@dataclass
+class Scan:
+    """One simulated scan.
+
+    mesh: the range mesh in the scan frame (mm) with uv (n, 2) into texture (rows, columns, 3) uint8.
+    scan_from_subject: (4, 4) rigid transform, scan coords = T @ subject (MakeHuman-frame) coords.
+    valid: (rows, columns) bool, which grid cells have a range sample.
+    grid_index: (rows, columns) int, the mesh vertex of each cell (-1 where none).
+    """
+
+    mesh: Mesh
+    scan_from_subject: np.ndarray
+    valid: np.ndarray
+    grid_index: np.ndarray
+    info: dict
+
+
+def _scfg(cfg: dict | None) -> dict:
+    return cfg if cfg is not None else load_config()["scanner"]
+
+
+@lru_cache(maxsize=1)
+def _scene_topology():
+    """Triangles of the scanned parts: (tris (t, 3), tri_uv (t, 3, 2), part (t,) 0 skin / 1 left eye / 2 right eye)."""
+    base = mh.load_base_mesh()
+    tris, tuv = alb.body_triangles()
+    parts = [np.zeros(len(tris), np.int64)]
+    all_t, all_uv = [tris], [tuv]
+    for k, g in enumerate(("helper-l-eye", "helper-r-eye"), start=1):
+        t, _, _ = alb.triangulate_quads(mh.group_quads(g))
+        all_t.append(t)
+        all_uv.append(np.zeros((len(t), 3, 2)))
+        parts.append(np.full(len(t), k))
+    del base
+    return np.concatenate(all_t), np.concatenate(all_uv), np.concatenate(parts)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) rotation drawn uniformly (a normalised Gaussian quaternion)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def euler_xyz(ax: float, ay: float, az: float) -> np.ndarray:
+    """(3, 3) rotation Rz @ Ry @ Rx for angles in radians."""
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def scan_pose(eyes: np.ndarray, rng: np.random.Generator, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(scanner_from_subject, scan_from_scanner), two 4x4 rigid transforms.
+
+    The first turns the head a little about the eyes' midpoint (near-upright in the scanner); the
+    second moves the finished scan: a uniform rotation (pose "any") or a yaw only ("upright"), plus
+    a translation.
+    """
+    if cfg["pose"] not in ("any", "upright"):
+        raise FacefitError(f"scanner pose '{cfg['pose']}' is unknown: use \"any\" or \"upright\"")
+    c = eyes.mean(0)
+    t, y = np.radians(cfg["tilt_deg"]), np.radians(cfg["yaw_deg"])
+    R0 = euler_xyz(rng.uniform(-t, t), rng.uniform(-y, y), rng.uniform(-t, t) * 0.5)
+    T0 = np.eye(4)
+    T0[:3, :3] = R0
+    T0[:3, 3] = c - R0 @ c
+    T1 = np.eye(4)
+    T1[:3, :3] = random_rotation(rng) if cfg["pose"] == "any" else euler_xyz(0, rng.uniform(-np.pi, np.pi), 0)
+    T1[:3, 3] = rng.uniform(-1, 1, 3) * cfg["translation_mm"]
+    return T0, T1
+
+
+def cylinder_rays(center_xz: np.ndarray, y_top: float, y_bottom: float, rows: int, columns: int,
+                  radius: float) -> np.ndarray:
+    """(rows, columns, 6) float32 rays (origin, unit direction) from a cylinder of `radius` towards its
+    vertical axis through center_xz (2,). Row 0 is the top; column 0 and the last are at the back
+    (the image seam), the face (+z) is in the middle."""
+    theta = -np.pi + 2 * np.pi * (np.arange(columns) + 0.5) / columns
+    ys = y_top - (y_top - y_bottom) * (np.arange(rows) + 0.5) / rows
+    d = np.stack([np.sin(theta), np.zeros(columns), np.cos(theta)], 1)  # outward, per column
+    rays = np.zeros((rows, columns, 6), np.float32)
+    rays[..., 0] = center_xz[0] + radius * d[None, :, 0]
+    rays[..., 1] = ys[:, None]
+    rays[..., 2] = center_xz[1] + radius * d[None, :, 2]
+    rays[..., 3:] = -d[None, :, :]
+    return rays
+
+
+def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | float):
+    """Triangulate a (rows, columns, 3) range grid that wraps around in columns.
+
+    Cells join their right and lower neighbours where all three corners of a triangle are valid
+    and no edge is longer than max_edge (a float, or (rows, columns) per cell: the triangle uses
+    its corners' largest). The seam (last column to first) is closed with copies of
+    the first column's vertices so each vertex keeps one uv.
+    Returns (vertices (n, 3), faces (m, 3), uv (n, 2), grid_index (rows, columns) int, -1 where none).
+    """
+    rows, cols = valid.shape
+    # extended grid: column `cols` is a copy of column 0
+    P = np.concatenate([points, points[:, :1]], 1)
+    V = np.concatenate([valid, valid[:, :1]], 1)
+    idx = np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
+    a, b = idx[:-1, :-1], idx[:-1, 1:]
+    c, d = idx[1:, :-1], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    Pf, Vf = P.reshape(-1, 3), V.ravel()
+    ok = Vf[tris].all(1)
+    tris = tris[ok]
+    e = np.stack([Pf[tris[:, 0]] - Pf[tris[:, 1]], Pf[tris[:, 1]] - Pf[tris[:, 2]], Pf[tris[:, 2]] - Pf[tris[:, 0]]])
+    limit = np.broadcast_to(np.asarray(max_edge, np.float64), valid.shape)
+    limit = np.concatenate([limit, limit[:, :1]], 1).ravel()[tris].max(1)
+    tris = tris[(np.linalg.norm(e, axis=2) <= limit).all(0)]
+    used = np.unique(tris)
+    remap = np.full(len(Pf), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    jj, ii = np.divmod(used, cols + 1)
+    u = np.where(ii == cols, 1.0, (ii + 0.5) / cols)
+    v = 1.0 - (jj + 0.5) / rows
+    grid_index = remap.reshape(rows, cols + 1)[:, :cols].copy()
+    # a first-column cell used only through its seam copy is still that cell
+    seam_only = (grid_index[:, 0] < 0) & (remap.reshape(rows, cols + 1)[:, cols] >= 0)
+    grid_index[seam_only, 0] = remap.reshape(rows, cols + 1)[seam_only, cols]
+    return Pf[used], remap[tris], np.stack([u, v], 1), grid_index
+
+
+def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "full",
+                 cfg: dict | None = None, synth_cfg: dict | None = None,
+                 brow_height_mm: float | None = None) -> tuple[Scan, dict]:
+    """Scan one subject. base_vertices (19158, 3) mm from subject_base_vertices.
+
+    brow_height_mm: the annotated brows' height above the eyes (albedo.brow_height), else the config's.
+    Deterministic per params["scan_seed"]. Returns (Scan, timings {stage: seconds}).
+    """
+    import time
+
+    import open3d as o3d
+
+    cfg, scfg = _scfg(cfg), synth_cfg if synth_cfg is not None else load_config()["synth"]
+    if resolution not in ("full", "low"):
+        raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
+    rows, cols = (cfg["rows"], cfg["columns"]) if resolution == "full" else (cfg["rows_low"], cfg["columns_low"])
+    rng = np.random.default_rng(int(params["scan_seed"]))
+    t0 = time.perf_counter()
+    eyes = alb.eye_centers(base_vertices)
+    T0, T1 = scan_pose(eyes, rng, cfg)
+    tris, tri_uv, part = _scene_topology()
+    sv = apply_transform(T0, base_vertices)  # scanner frame
+    y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
+    y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
+    near = (sv[tris][:, :, 1].max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
+    tris, tri_uv, part = tris[near], tri_uv[near], part[near]
+    head_pts = sv[np.unique(tris[part == 0])]
+    head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
+    center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
+                       (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(sv.astype(np.float32), tris.astype(np.uint32))
+    rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"])
+    ans = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
+    t_hit = ans["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit)
+    prim = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), 0)
+    buv = ans["primitive_uvs"].numpy().astype(np.float64)
+    t1 = time.perf_counter()
+
+    R = rays.reshape(-1, 6).astype(np.float64)
+    d = R[:, 3:]
+    n = face_normals(sv, tris)[prim]
+    n = np.where((np.einsum("ij,ij->i", n, d) > 0)[:, None], -n, n)  # face the ray: the side seen
+    cos_inc = -np.einsum("ij,ij->i", n, d)
+    pts = R[:, :3] + np.where(hit, t_hit, 0.0)[:, None] * d
+    subj = apply_transform(np.linalg.inv(T0), pts)  # subject frame, for colours and the cap
+    is_eye = part[prim] > 0
+    cap, hair = alb.cap_hair_masks(subj, eyes, params)
+
+    # faults
+    lo, hi = cfg["grazing_cos"]
+    p_graze = np.clip((hi - cos_inc) / (hi - lo), 0, 1)
+    valid = hit & (rng.random(len(hit)) >= p_graze) & (n[:, 1] >= cfg["down_facing_ny"])
+    field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()
+    valid &= ~(hair & (field < cfg["hair_dropout"]))
+    back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
+    field2 = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()
+    valid &= ~(back_cap & (field2 < cfg["cap_back_dropout"]))
+    sigma = rng.uniform(*cfg["depth_noise_mm"])
+    pts = pts + (sigma * rng.standard_normal(len(pts)))[:, None] * d
+
+    # colours: albedo under mild light from the scanner head, cap and hair painted over
+    col = np.zeros((len(pts), 3))
+    skin = valid & ~is_eye
+    bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
+    mh_uv = np.einsum("ij,ijk->ik", bary[skin], tri_uv[prim[skin]])
+    col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm)
+    for k, eye in ((1, eyes[0]), (2, eyes[1])):
+        m = valid & (part[prim] == k)
+        col[m] = alb.eye_colors(subj[m], eye, params, scfg)
+    col[valid & cap & ~is_eye] = params["cap_color"]
+    col[valid & hair & ~is_eye] = params["hair_color"]
+    light = cfg["light_ambient"] + cfg["light_diffuse"] * np.clip(cos_inc, 0, 1)
+    col = np.clip(col * light[:, None] + cfg["color_noise"] * rng.standard_normal(col.shape), 0, 1)
+    col[~valid] = 0.0
+    image = (col.reshape(rows, cols, 3) * 255 + 0.5).astype(np.uint8)
+
+    # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
+    rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
+    spacing = np.maximum((y_top - y_bot) / rows, 2 * np.pi / cols * rho)
+    verts, faces, uv, grid_index = grid_mesh(pts.reshape(rows, cols, 3), valid.reshape(rows, cols),
+                                             cfg["max_edge_spacings"] * spacing.reshape(rows, cols))
+    T = T1 @ T0
+    # the grid's subject-frame geometry moves with the scan; vertices were in the scanner frame
+    mesh = Mesh(apply_transform(T1, verts), faces, uv=uv, texture=image)
+    t2 = time.perf_counter()
+    info = {"rows": rows, "columns": cols, "depth_noise_mm": float(sigma), "n_valid": int(valid.sum()),
+            "resolution": resolution}
+    return Scan(mesh, T, valid.reshape(rows, cols), grid_index, info), {"ray_casting": t1 - t0, "faults_color_mesh": t2 - t1}

@@ -1,0 +1,52 @@
+"""Shared fixtures.
+
+FACEFIT_HOME: the tests use the assets that tools/setup.sh fetched (`facefit assets`), in
+$FACEFIT_HOME or, by default, the user cache ~/.cache/facefit. A user's FACEFIT_CONFIG is ignored so
+that every test sees configs/default.toml.
+
+small_db: a small simulated database (facefit make-db at low resolution), built once per session
+and only when a test asks for it and the synth module is in this build.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+# the test database: few subjects, coarse scans, so the whole suite stays fast on 2 cores
+SMALL_DB_SUBJECTS = 3
+
+
+def pytest_configure(config):
+    from facefit.assets import facefit_home
+
+    os.environ.pop("FACEFIT_CONFIG", None)
+    # pin the resolved home so subprocesses and spawned workers use the same cache
+    os.environ["FACEFIT_HOME"] = str(facefit_home())
+
+
+@pytest.fixture(scope="session")
+def facefit_home() -> Path:
+    """The FACEFIT_HOME folder with the MakeHuman assets in it (fetched on first use)."""
+    from facefit.assets import ensure_assets, facefit_home as home
+
+    ensure_assets(quiet=True)
+    return home()
+
+
+@pytest.fixture(scope="session")
+def small_db(facefit_home, tmp_path_factory) -> Path:
+    """A database folder made by `facefit make-db` with SMALL_DB_SUBJECTS low-resolution scans."""
+    import importlib.util
+
+    if importlib.util.find_spec("facefit.synth.make_db") is None:
+        pytest.skip("facefit.synth.make_db is not in this build")
+    from facefit.cli import main
+    from facefit.pipeline.demo import _make_db_argv, _make_db_options
+
+    db = tmp_path_factory.mktemp("small_db") / "db"
+    extra = ["--resolution", "low"] if "--resolution" in _make_db_options() else []
+    rc = main(_make_db_argv(db, SMALL_DB_SUBJECTS, extra))
+    assert rc == 0, f"make-db failed with status {rc}"
+    return db

@@ -1,0 +1,140 @@
+"""The command line: help for every command, bad input exits 2 with one line, the thin tool scripts."""
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import facefit
+from facefit.cli import COMMANDS, main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _has(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def _one_line_error(capsys, command: str) -> str:
+    err = capsys.readouterr().err.strip()
+    lines = err.splitlines()
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{err}"
+    assert lines[0].startswith(f"facefit {command}: error: "), lines[0]
+    # "what is wrong: what to do"
+    assert lines[0].count(":") >= 3, lines[0]
+    return lines[0]
+
+
+def test_top_level_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for name, _module, help_text in COMMANDS:
+        assert name in out
+        assert help_text.split()[0] in out
+
+
+def test_no_command_prints_help_and_exits_2(capsys):
+    assert main([]) == 2
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"facefit {facefit.__version__}"
+
+
+@pytest.mark.parametrize("name", [c[0] for c in COMMANDS])
+def test_each_command_help(name, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([name, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: facefit {name}")
+
+
+def test_unknown_command_exits_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["no-such-stage"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_missing_config_file_exits_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("FACEFIT_CONFIG", raising=False)
+    rc = main(["--config", str(tmp_path / "missing.toml"), "demo", "--out", str(tmp_path / "o"), "--n", "1"])
+    assert rc == 2
+    assert "missing.toml" in _one_line_error(capsys, "demo")
+
+
+@pytest.mark.skipif(not _has("facefit.register.fit_cmd"), reason="facefit fit is not in this build")
+def test_fit_on_missing_file_exits_2(tmp_path, capsys):
+    rc = main(["fit", str(tmp_path / "no_scan.obj"), "--out", str(tmp_path / "fit")])
+    assert rc == 2
+    assert "no_scan.obj" in _one_line_error(capsys, "fit")
+    assert not (tmp_path / "fit").exists()
+
+
+@pytest.mark.skipif(not _has("facefit.synth.make_db"), reason="facefit make-db is not in this build")
+def test_make_db_with_no_subjects_exits_2(tmp_path, capsys):
+    from facefit.pipeline.demo import _make_db_argv
+
+    rc = main(_make_db_argv(tmp_path / "db", 0, []))
+    assert rc == 2
+    assert "0" in _one_line_error(capsys, "make-db")
+
+
+def test_demo_with_no_subjects_exits_2(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "out"), "--n", "0"]) == 2
+    assert "--n 0" in _one_line_error(capsys, "demo")
+
+
+def test_status_on_folder_without_catalog_exits_2(tmp_path, capsys):
+    assert main(["status", str(tmp_path)]) == 2
+    assert "catalog.sqlite" in _one_line_error(capsys, "status")
+
+
+def test_status_reports_catalog_counts(tmp_path, capsys):
+    from facefit.pipeline.catalog import Catalog
+
+    cat = Catalog(tmp_path)
+    cat.add_scan("s1", "scans/s1/scan.obj")
+    cat.add_scan("s2", "scans/s2/scan.obj")
+    cat.record("register", "s1", "ok", seconds=2.0)
+    cat.record("register", "s2", "failed", seconds=1.0, error="no face: check the scan")
+    assert main(["status", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "2 scans" in out and "register: failed 1, ok 1; 2.00 s mean" in out
+    assert main(["status", str(tmp_path), "--failed", "register"]) == 0
+    assert capsys.readouterr().out.strip() == "s2\tno face: check the scan"
+
+
+@pytest.mark.skipif(not _has("facefit.register.batch"), reason="facefit register is not in this build")
+def test_register_on_folder_without_catalog_exits_2(tmp_path, capsys):
+    rc = main(["register", str(tmp_path / "nothing_here")])
+    assert rc == 2
+    _one_line_error(capsys, "register")
+
+
+@pytest.mark.parametrize("script,stage", [("tools/fit.py", "fit"), ("tools/register.py", "register"),
+                                          ("tools/assets.py", "assets")])
+def test_thin_tool_scripts_forward_to_the_cli(script, stage):
+    proc = subprocess.run([sys.executable, str(ROOT / script), "--help"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"usage: facefit {stage}")
+
+
+def test_module_entry_point_exit_status():
+    proc = subprocess.run([sys.executable, "-m", "facefit.cli", "status", "/nonexistent/db"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("facefit status: error:")

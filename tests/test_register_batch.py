@@ -1,0 +1,199 @@
+"""`facefit register DB` (batch registration into DB/fits, catalog rows, resume, failures, Dask) and the
+measures of tools/bench_register.py (similarity, fold-overs, surface distance, landmark errors).
+
+The database is made by the toolkit itself: `facefit make-db --n 3 --resolution low`.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facefit.mesh import Mesh, apply_transform
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_bench():
+    spec = importlib.util.spec_from_file_location("bench_register", REPO / "tools" / "bench_register.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def random_similarity(rng, scale=1.3) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    T = np.eye(4)
+    T[:3, :3] = scale * q
+    T[:3, 3] = rng.normal(scale=100.0, size=3)
+    return T
+
+
+# ------------------------------------------------------------------------------------------
+# bench measures (fast, no database)
+def test_similarity_transform_recovers_a_similarity():
+    bench = load_bench()
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(50, 3)) * 40
+    T = random_similarity(rng)
+    got = bench.similarity_transform(src, apply_transform(T, src))
+    assert np.allclose(got, T, atol=1e-8)
+
+
+def test_fold_overs_flag_swapped_triangles_only():
+    from facefit.generic import load_generic_head
+
+    bench = load_bench()
+    head = load_generic_head()
+    T = random_similarity(np.random.default_rng(2), scale=0.8)
+    moved = apply_transform(T, head.vertices)
+    assert bench.fold_over_faces(moved, head.vertices, head.faces).sum() == 0
+    # swapping the positions of an edge's two ends turns the two triangles on that edge inside out
+    a, b = head.faces[100, 0], head.faces[100, 1]
+    swapped = moved.copy()
+    swapped[[a, b]] = swapped[[b, a]]
+    folded = bench.fold_over_faces(swapped, head.vertices, head.faces)
+    on_edge = np.isin(head.faces, [a, b]).sum(1) == 2
+    assert folded[on_edge].all()
+    assert 2 <= folded.sum() <= 12  # only the neighbourhood of the edge
+    # a triangle collapsed to a point is folded flat
+    collapsed = moved.copy()
+    collapsed[head.faces[500]] = collapsed[head.faces[500, 0]]
+    assert bench.fold_over_faces(collapsed, head.vertices, head.faces)[500]
+
+
+def test_surface_distance_and_coverage_on_a_plane():
+    bench = load_bench()
+    # a 100 x 100 mm square in z = 0 (two triangles)
+    plane = Mesh(np.array([[0, 0, 0], [100, 0, 0], [100, 100, 0], [0, 100, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]]))
+    pts = np.array([[50, 50, 3.0], [20, 70, -1.5], [150, 50, 0.0]])
+    d = bench.surface_distance(pts, plane.vertices, plane.faces)
+    assert np.allclose(d, [3.0, 1.5, 50.0], atol=1e-4)
+    assert bench.covered_vertices(pts, plane, 2.0).tolist() == [False, True, False]
+
+
+def test_landmark_errors_and_missing_truth():
+    from facefit.errors import FacefitError
+
+    bench = load_bench()
+    truth = {"prn": np.zeros(3), "sn": np.array([0, -10.0, 0])}
+    pred = {"prn": np.array([3.0, 4.0, 0]), "sn": np.array([0, -10.0, 1])}
+    assert bench.landmark_errors(pred, truth, ["prn", "sn"]) == pytest.approx({"prn": 5.0, "sn": 1.0})
+    with pytest.raises(FacefitError, match="truth landmarks lack"):
+        bench.landmark_errors(pred, truth, ["prn", "gn"])
+
+
+# ------------------------------------------------------------------------------------------
+# batch registration on a tiny database
+@pytest.fixture(scope="module")
+def tiny_db(tmp_path_factory) -> Path:
+    from facefit.cli import main
+
+    db = tmp_path_factory.mktemp("regdb") / "db"
+    assert main(["make-db", str(db), "--n", "3", "--resolution", "low"]) == 0
+    return db
+
+
+def _copy_db(src: Path, dst: Path, with_truth: bool = False) -> Path:
+    # the register stage must never need DB/truth: the copies leave it out
+    shutil.copytree(src, dst, ignore=None if with_truth else shutil.ignore_patterns("truth"))
+    return dst
+
+
+def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, capsys):
+    from facefit.cli import main
+    from facefit.pipeline.catalog import Catalog
+
+    db = _copy_db(tiny_db, tmp_path / "db")
+    assert not (db / "truth").exists()
+    scans = Catalog(db).scans()
+    assert len(scans) == 3
+    bad = scans[1]["scan_id"]
+    (db / scans[1]["path"]).write_text("v 1 2\nf garbage\n")  # a corrupted scan file
+
+    rc = main(["register", str(db), "--workers", "2"])
+    out = capsys.readouterr().out
+    assert rc == 1  # one scan failed
+    assert "2 fitted" in out and "1 failed" in out and bad in out
+    cat = Catalog(db)
+    for s in scans:
+        row = cat.latest("register", s["scan_id"])
+        assert row is not None
+        fit_dir = db / "fits" / s["scan_id"]
+        if s["scan_id"] == bad:
+            assert row["status"] == "failed" and row["error"]
+            assert not (fit_dir / ".key").exists()
+        else:
+            assert row["status"] == "ok" and row["error"] is None and row["seconds"] > 0
+            assert row["artifact"] == f"fits/{s['scan_id']}"
+            assert 0.3 < row["metrics"]["bound_fraction"] <= 1.0
+            assert row["metrics"]["residual_median_mm"] < 2.0
+            for name in ("fit.ply", "fit.npz", "report.json", "landmarks.json", ".key"):
+                assert (fit_dir / name).is_file(), name
+            z = np.load(fit_dir / "fit.npz")
+            assert z["vertices"].shape == z["head_frame_vertices"].shape
+            assert np.isfinite(z["vertices"]).all()
+            assert (fit_dir / ".key").read_text().strip() == row["key"]
+
+    # a rerun skips the finished fits (cached, same key), retries the failed one
+    mtime = {s["scan_id"]: (db / "fits" / s["scan_id"] / "fit.npz").stat().st_mtime_ns
+             for s in scans if s["scan_id"] != bad}
+    rc = main(["register", str(db), "--workers", "2"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "2 already done" in out and "1 failed" in out
+    for sid, t in mtime.items():
+        assert (db / "fits" / sid / "fit.npz").stat().st_mtime_ns == t
+        row = Catalog(db).latest("register", sid)
+        assert row["status"] == "cached" and row["metrics"]["bound_fraction"] > 0.3
+    assert Catalog(db).latest("register", bad)["status"] == "failed"
+    assert len(Catalog(db).results("register")) == 6
+
+
+def test_plan_uses_landmarks_beside_the_scan_and_rekeys(tiny_db, tmp_path):
+    from facefit.config import load_config
+    from facefit.register.batch import plan_tasks
+
+    db = _copy_db(tiny_db, tmp_path / "db", with_truth=True)
+    cfg = load_config()
+    todo, done = plan_tasks(db, cfg)
+    assert len(todo) == 3 and not done and all(t["landmarks_path"] is None for t in todo)
+    sid = todo[0]["scan_id"]
+    # a user's own points beside the scan are used (here: copied from the truth, as a user might click them)
+    truth = json.loads((db / "truth" / sid / "landmarks.json").read_text())
+    lm = Path(todo[0]["scan_path"]).parent / "landmarks.json"
+    lm.write_text(json.dumps(truth))
+    todo2, _ = plan_tasks(db, cfg)
+    first = next(t for t in todo2 if t["scan_id"] == sid)
+    assert first["landmarks_path"] == str(lm)
+    assert first["key"] != todo[0]["key"]  # new input, new key
+    assert [t["key"] for t in todo2[1:]] == [t["key"] for t in todo[1:]]
+    # another method or configuration makes other keys
+    assert plan_tasks(db, cfg, method="paper")[0][1]["key"] != todo2[1]["key"]
+
+
+def test_register_bad_database_is_a_clear_error(tmp_path, capsys):
+    from facefit.cli import main
+
+    assert main(["register", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert "not found" in err and "make-db" in err
+
+
+def test_register_on_a_dask_cluster(tiny_db, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from facefit.pipeline.catalog import Catalog
+    from facefit.register.batch import register_database
+
+    db = _copy_db(tiny_db, tmp_path / "db")
+    sid = Catalog(db).scans()[0]["scan_id"]
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1",
+                                  protocol="tcp", dashboard_address=None) as cluster:
+        rows = register_database(db, dask_scheduler=cluster.scheduler_address, scan_ids=[sid])
+    assert [r["status"] for r in rows] == ["ok"]
+    row = Catalog(db).latest("register", sid)
+    assert row["status"] == "ok" and (db / "fits" / sid / ".key").read_text().strip() == row["key"]

@@ -1,0 +1,194 @@
+"""The simulated scan database: population, albedo, scanner and `facefit make-db` (low resolution fixtures)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from facefit.config import load_config
+from facefit.errors import FacefitError
+
+
+@pytest.fixture(scope="module")
+def db(facefit_home, tmp_path_factory):
+    from facefit.synth.make_db import make_db
+
+    out = tmp_path_factory.mktemp("synth") / "db"
+    report = make_db(out, n=2, seed=3, workers=1, resolution="low")
+    assert all("error" not in r for r in report), report
+    return out
+
+
+def _scan(db, sid):
+    from facefit.io import read_scan
+
+    return read_scan(db / "scans" / sid / "scan.obj")[0]
+
+
+def _pose(db, sid):
+    return np.array(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+
+
+def test_files_exist_and_parse(db):
+    from facefit.io import read_mesh
+    from facefit.pipeline.catalog import Catalog
+
+    for sid in ("s0000", "s0001"):
+        for name in ("scan.obj", "scan.mtl", "scan.png"):
+            assert (db / "scans" / sid / name).is_file()
+        for name in ("head.ply", "landmarks.json", "pose.json", "subject.json", "albedo.png"):
+            assert (db / "truth" / sid / name).is_file()
+        subject = json.loads((db / "truth" / sid / "subject.json").read_text())
+        assert subject["id"] == sid
+        lm = json.loads((db / "truth" / sid / "landmarks.json").read_text())
+        assert lm["units"] == "mm" and "prn" in lm["landmarks"]
+        assert read_mesh(db / "truth" / sid / "head.ply").n_vertices > 0
+    assert sorted(s["scan_id"] for s in Catalog(db).scans()) == ["s0000", "s0001"]
+
+
+def test_grid_shape_and_vertex_count(db):
+    cfg = load_config()["scanner"]
+    m = _scan(db, "s0000")
+    assert m.texture.shape == (cfg["rows_low"], cfg["columns_low"], 3)
+    # every vertex is a grid cell (plus seam copies of the first column)
+    assert 0.3 * cfg["rows_low"] * cfg["columns_low"] < m.n_vertices <= cfg["rows_low"] * (cfg["columns_low"] + 1)
+    assert len(m.faces) > m.n_vertices  # a connected range surface, not loose points
+    assert m.uv.min() >= 0.0 and m.uv.max() <= 1.0
+
+
+def test_truth_has_generic_topology(db):
+    from facefit.generic import load_generic_head
+    from facefit.io import read_mesh
+
+    head = load_generic_head()
+    truth = read_mesh(db / "truth" / "s0000" / "head.ply")
+    assert truth.n_vertices == head.n_vertices
+    np.testing.assert_array_equal(truth.faces, head.faces)
+
+
+def test_pose_rigid_and_truth_on_scan(db):
+    import open3d as o3d
+
+    from facefit.generic import load_generic_head
+    from facefit.io import read_mesh
+
+    for sid in ("s0000", "s0001"):
+        T = _pose(db, sid)
+        R = T[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert abs(np.linalg.det(R) - 1) < 1e-9
+        scan = _scan(db, sid)
+        truth = read_mesh(db / "truth" / sid / "head.ply")
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(scan.vertices.astype(np.float32), scan.faces.astype(np.uint32))
+        face_v = truth.vertices[load_generic_head().region("nose")]
+        d = scene.compute_distance(o3d.core.Tensor(face_v.astype(np.float32))).numpy()
+        scanned = d < 5.0  # where the scan has a surface nearby (not in a hole)
+        assert scanned.mean() > 0.5
+        assert np.median(d[scanned]) < 1.0
+
+
+def test_subjects_differ_and_seed_is_deterministic(facefit_home):
+    from facefit.synth.population import sample_subject, sample_subjects, subject_base_vertices
+
+    a, b = sample_subjects(2, seed=5)
+    va, vb = subject_base_vertices(a), subject_base_vertices(b)
+    assert np.abs(va - vb).max() > 5.0
+    assert sample_subject(1, seed=5) == b  # subject i does not depend on n
+    np.testing.assert_array_equal(subject_base_vertices(sample_subject(0, seed=5)), va)
+    assert sample_subject(0, seed=6) != a
+
+
+def test_same_seed_same_scan(facefit_home):
+    from facefit.synth.population import sample_subject, subject_base_vertices
+    from facefit.synth.scanner import scan_subject
+
+    p = sample_subject(0, seed=11)
+    s1, _ = scan_subject(subject_base_vertices(p), p, "low")
+    s2, _ = scan_subject(subject_base_vertices(p), p, "low")
+    np.testing.assert_array_equal(s1.mesh.vertices, s2.mesh.vertices)
+    np.testing.assert_array_equal(s1.mesh.texture, s2.mesh.texture)
+    np.testing.assert_array_equal(s1.scan_from_subject, s2.scan_from_subject)
+
+
+def _subject_frame_scan(db, sid):
+    from facefit.mesh import apply_transform
+
+    m = _scan(db, sid)
+    return apply_transform(np.linalg.inv(_pose(db, sid)), m.vertices), m
+
+
+def test_no_data_under_the_chin(db):
+    import open3d as o3d
+
+    from facefit.generic import load_generic_head
+    from facefit.io import read_mesh
+    from facefit.mesh import apply_transform, vertex_normals
+
+    head = load_generic_head()
+    T = _pose(db, "s0000")
+    truth = apply_transform(np.linalg.inv(T), read_mesh(db / "truth" / "s0000" / "head.ply").vertices)
+    n = vertex_normals(truth, head.faces)
+    lm = json.loads((db / "truth" / "s0000" / "landmarks.json").read_text())["landmarks"]
+    gn = apply_transform(np.linalg.inv(T), np.array([lm["gn"]]))[0]
+    under = (n[:, 1] < -0.7) & (truth[:, 1] < gn[1] + 2) & (truth[:, 1] > gn[1] - 40) & (truth[:, 2] > gn[2] - 60)
+    nose = head.region("nose")
+    pts, m = _subject_frame_scan(db, "s0000")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(pts.astype(np.float32), m.faces.astype(np.uint32))
+
+    def covered(p):
+        return (scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy() < 2.0).mean()
+
+    covered_under, covered_nose = covered(truth[under]), covered(truth[nose])
+    assert under.sum() > 10
+    assert covered_nose > 0.7  # the check can see data where there is some ...
+    assert covered_under < 0.3  # ... and there is (almost) none under the chin
+
+
+def _color_at(mesh, points):
+    from scipy.spatial import cKDTree
+
+    _, i = cKDTree(mesh.vertices).query(points)
+    uv = mesh.uv[i]
+    h, w = mesh.texture.shape[:2]
+    x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
+    y = np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1)
+    return mesh.texture[y, x].astype(float) / 255
+
+
+def test_colours_skin_at_nose_cap_on_top(db):
+    from facefit.synth.albedo import skin_color
+
+    cfg = load_config()["synth"]
+    for sid in ("s0000", "s0001"):
+        subject = json.loads((db / "truth" / sid / "subject.json").read_text())
+        lm = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
+        m = _scan(db, sid)
+        nose = _color_at(m, np.array([lm["prn"]]))[0]
+        skin = skin_color(subject["skin_tone"], cfg)
+        assert np.abs(nose - skin).max() < 0.2, (nose, skin)
+        # the vertex (top of the head): cap colour, scanned near it from the sides
+        top = np.array([lm["v"]])
+        T = _pose(db, sid)
+        down = T[:3, :3] @ np.array([0.0, -25.0, 0.0])  # a little below the vertex, still under the cap
+        cap = _color_at(m, top + down)[0]
+        assert np.abs(cap - np.asarray(subject["cap_color"])).max() < 0.2, (cap, subject["cap_color"])
+
+
+def test_make_db_skips_complete_scans(db):
+    from facefit.synth.make_db import make_db
+
+    report = make_db(db, n=2, seed=3, workers=1, resolution="low")
+    assert all(r["skipped"] for r in report)
+
+
+def test_bad_input_messages(tmp_path, facefit_home):
+    from facefit.synth.make_db import make_db
+    from facefit.synth.population import sample_subjects
+
+    with pytest.raises(FacefitError):
+        sample_subjects(-1)
+    with pytest.raises(FacefitError):
+        make_db(tmp_path / "x", n=1, resolution="huge")

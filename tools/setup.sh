@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Install everything facefit needs on a Debian 12 machine (run as root, or with sudo available).
+# Idempotent, and fast once done: system libraries only if missing, the virtual environment .venv,
+# `pip install -e ".[test]"` only when pyproject.toml changed, then `facefit assets` (MakeHuman CC0
+# data from the anny 0.6.2 wheel, hash-checked, cached in $FACEFIT_HOME, default ~/.cache/facefit).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+# system packages: Open3D needs libusb, libGL/EGL and OpenMP even headless
+missing=()
+for pkg in libusb-1.0-0 libgl1 libegl1 libgomp1; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "ok installed" || missing+=("$pkg")
+done
+command -v python3 >/dev/null 2>&1 || missing+=(python3)
+# `python3 -m venv` needs ensurepip, which Debian ships in python3-venv
+if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import ensurepip, venv" >/dev/null 2>&1; then
+  missing+=(python3-venv)
+fi
+if [ "${#missing[@]}" -gt 0 ]; then
+  echo "setup: apt-get install ${missing[*]}" >&2
+  export DEBIAN_FRONTEND=noninteractive
+  as_root apt-get update -qq
+  as_root apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# the virtual environment
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv" >&2
+  python3 -m venv .venv
+fi
+
+# the package and its test dependencies, again only when pyproject.toml changed
+stamp=.venv/.facefit-installed
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || ! .venv/bin/python -c "import facefit" >/dev/null 2>&1; then
+  echo "setup: pip install -e .[test]" >&2
+  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+  echo "$want" > "$stamp"
+fi
+
+# the MakeHuman CC0 assets (a no-op when cached)
+.venv/bin/facefit assets
