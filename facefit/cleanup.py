@@ -45,7 +45,8 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     if len(e) == 0:
         return e
     n = int(e.max()) + 1
-    key = np.unique(e[:, 0] * n + e[:, 1])
+    key = np.sort(e[:, 0] * n + e[:, 1])
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     return np.column_stack([key // n, key % n])
 
 

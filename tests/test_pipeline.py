@@ -152,7 +152,7 @@ def test_file_digest_and_completion_marker(tmp_path):
 
 
 # catalog -------------------------------------------------------------------------------------
-def test_catalog_scans_results_and_queries(tmp_path):
+def test_catalog_scans_results_and_queries(tmp_path, monkeypatch):
     cat = Catalog(tmp_path)
     cat.add_scan("s002", tmp_path / "scans" / "s002" / "scan.obj", meta={"age": 30})
     cat.add_scan("s001", "scans/s001/scan.obj", source="user")
@@ -162,6 +162,10 @@ def test_catalog_scans_results_and_queries(tmp_path):
     assert scans[0]["path"] == "scans/s001/scan.ply" and scans[1]["path"] == "scans/s002/scan.obj"
     assert scans[1]["meta"] == {"age": 30} and scans[0]["source"] == "user"
     assert cat.scan_path("s002") == tmp_path / "scans" / "s002" / "scan.obj"
+    # a relative path given from the working directory is made relative to the database folder
+    monkeypatch.chdir(tmp_path.parent)
+    cat.add_scan("s003", Path(tmp_path.name) / "scans" / "s003" / "scan.obj")
+    assert cat.scans()[2]["path"] == "scans/s003/scan.obj"
     cat.record("register", "s001", "failed", seconds=1.5, error="no face found: check the scan")
     cat.record("register", "s001", "ok", key="k", seconds=2.0, metrics={"rms": 0.7})
     cat.record("register", "s002", "failed", error="boom")
@@ -179,7 +183,7 @@ def test_catalog_scans_results_and_queries(tmp_path):
     with pytest.raises(FacefitError):
         cat.scan_path("nope")
     # reopening sees the same data; the file is in WAL mode
-    assert len(Catalog(tmp_path).results()) == 4
+    assert len(Catalog(tmp_path).results()) == 4 and len(Catalog(tmp_path).scans()) == 3
     with sqlite3.connect(tmp_path / "catalog.sqlite") as con:
         assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 

@@ -1,7 +1,7 @@
 """`facefit register DB` (batch registration into DB/fits, catalog rows, resume, failures, Dask) and the
 measures of tools/bench_register.py (similarity, fold-overs, surface distance, landmark errors).
 
-The database is made by the toolkit itself: `facefit make-db --n 3 --resolution low`.
+The database is made by the toolkit itself: `facefit make-db --out DB --n 3 --resolution low`.
 """
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def tiny_db(tmp_path_factory) -> Path:
     from facefit.cli import main
 
     db = tmp_path_factory.mktemp("regdb") / "db"
-    assert main(["make-db", str(db), "--n", "3", "--resolution", "low"]) == 0
+    assert main(["make-db", "--out", str(db), "--n", "3", "--resolution", "low"]) == 0
     return db
 
 

@@ -176,7 +176,8 @@ def _fit_facefit(scan, landmarks, method):
     res = fit_scan(scan, landmarks=landmarks, method=method)
     total = time.perf_counter() - t0
     report = dict(getattr(res, "report", None) or {})
-    timings = {k: float(v) for k, v in (report.get("timings") or {}).items() if isinstance(v, (int, float))}
+    timings = {k: float(v) for k, v in (report.get("seconds") or {}).items()
+               if isinstance(v, (int, float)) and k != "total"}
     return np.asarray(res.vertices, np.float64), timings, total
 
 
@@ -381,10 +382,10 @@ def compare_figure(result: dict, scan: Mesh, faces: np.ndarray, size: int = 320)
 
 # ------------------------------------------------------------------------------------------
 def make_database(db: Path, n: int, resolution: str) -> None:
-    """`facefit make-db DB --n N --resolution R` (the synth stage's command)."""
+    """`facefit make-db --out DB --n N --resolution R` (the synth stage's command)."""
     from facefit.cli import main as facefit_main
 
-    rc = facefit_main(["make-db", str(db), "--n", str(n), "--resolution", resolution])
+    rc = facefit_main(["make-db", "--out", str(db), "--n", str(n), "--resolution", resolution])
     check(rc == 0, f"facefit make-db failed (exit {rc}): run it by hand to see why")
 
 

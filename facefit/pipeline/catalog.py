@@ -58,7 +58,7 @@ class Catalog:
     """The catalog of the database folder `db_dir` (created on first use)."""
 
     def __init__(self, db_dir: str | os.PathLike):
-        self.db_dir = Path(db_dir)
+        self.db_dir = Path(db_dir).absolute()  # a later chdir must not move the catalog
         self.path = self.db_dir / CATALOG_FILE
         if self.db_dir.exists() and not self.db_dir.is_dir():
             raise FacefitError(f"{self.db_dir} is a file, not a database folder: give a folder")
@@ -102,13 +102,15 @@ class Catalog:
 
     # scans -----------------------------------------------------------------------------
     def _relative(self, path: str | os.PathLike) -> str:
+        """`path` relative to db_dir when it lies inside it (an absolute path, or a relative one that
+        the caller meant from the working directory, e.g. 'out/db/scans/..'); else as given."""
         p = Path(path)
-        if p.is_absolute():
-            try:
-                p = p.resolve().relative_to(self.db_dir.resolve())
-            except ValueError:
-                pass  # outside the database folder: kept absolute
-        return p.as_posix()
+        root = self.db_dir.resolve()
+        candidate = p if p.is_absolute() else Path.cwd() / p
+        try:
+            return candidate.resolve().relative_to(root).as_posix()
+        except ValueError:
+            return p.as_posix()  # relative to db_dir already, or outside it (kept absolute)
 
     def add_scan(self, scan_id: str, path: str | os.PathLike, source: str = "synthetic", meta: dict | None = None) -> None:
         """Add or update one scan; `path` is stored relative to db_dir when it lies inside it."""

@@ -102,7 +102,11 @@ def picture_scans_and_fits(db: Path, out: Path, scan_ids: list[str], size: int) 
     cat = Catalog(db)
     images, titles = [], []
     for sid in scan_ids:
-        scan, _info = io.read_scan(cat.scan_path(sid))
+        try:
+            scan, _info = io.read_scan(cat.scan_path(sid))
+        except (FacefitError, OSError) as exc:
+            _note(f"no picture of {sid}: {exc}")
+            continue
         fit_dir = db / "fits" / sid
         T = _subject_view_transform(db, sid, fit_dir / "fit.npz")
         scan_h = scan.transformed(T)
@@ -168,7 +172,7 @@ def run(args) -> int:
     cfg = load_config()["demo"]
     n = cfg["n_subjects"] if args.n is None else args.n
     check(n >= 1, f"--n {n} is not a positive number of subjects: give 1 or more")
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     check(not out.is_file(), f"--out {out} is a file: give a folder")
     out.mkdir(parents=True, exist_ok=True)
     db = out / "db"

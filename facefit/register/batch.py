@@ -51,7 +51,8 @@ def fit_config(cfg: dict) -> dict:
 
 
 def fit_metrics(result) -> dict:
-    """Catalog metrics of a FitResult: bound fraction, residual (mm) over bound vertices, confidence."""
+    """Catalog metrics of a FitResult: bound fraction (all / face), residual (mm) over bound vertices,
+    fold-overs, confidence and the time of each step (from its report)."""
     bound = np.asarray(result.bound, bool)
     dist = np.asarray(result.distance, np.float64)
     dist_b = dist[bound & np.isfinite(dist)]
@@ -62,12 +63,19 @@ def fit_metrics(result) -> dict:
         "residual_median_mm": float(np.median(dist_b)) if len(dist_b) else None,
         "residual_p95_mm": float(np.percentile(dist_b, 95)) if len(dist_b) else None,
     }
-    for name in ("confidence", "landmarks_source", "method", "seconds"):
-        if name in report and isinstance(report[name], (int, float, str, bool)):
+    for name in ("face_bound_fraction", "foldovers", "method", "scale"):
+        if isinstance(report.get(name), (int, float, str)):
             metrics[name] = report[name]
-    timings = report.get("timings")
-    if isinstance(timings, dict):
-        metrics["timings"] = {k: float(v) for k, v in timings.items() if isinstance(v, (int, float))}
+    conf = report.get("confidence")
+    if isinstance(conf, dict):
+        metrics["confidence"] = conf.get("value")
+        metrics["confidence_level"] = conf.get("level")
+        metrics["confidence_reasons"] = list(conf.get("reasons") or [])
+    elif isinstance(conf, (int, float)):
+        metrics["confidence"] = float(conf)
+    seconds = report.get("seconds")
+    if isinstance(seconds, dict):
+        metrics["step_seconds"] = {k: float(v) for k, v in seconds.items() if isinstance(v, (int, float))}
     return metrics
 
 
@@ -88,9 +96,9 @@ def fit_one(task: dict) -> dict:
             from ..io import read_landmarks
 
             points, units = read_landmarks(task["landmarks_path"])
-            check(units in UNIT_SCALE_MM, f"landmarks file {task['landmarks_path']} has unknown units '{units}': "
-                                          f"use one of {sorted(UNIT_SCALE_MM)}")
-            landmarks = {k: np.asarray(v, np.float64) * UNIT_SCALE_MM[units] for k, v in points.items()}
+            # a file without units is in the scan file's own coordinates
+            to_mm = UNIT_SCALE_MM[units] if units else float(info.get("scale_to_mm", 1.0))
+            landmarks = {k: np.asarray(v, np.float64) * to_mm for k, v in points.items()}
         result = fit_scan(scan, landmarks=landmarks, cfg=task["cfg"], method=task["method"])
         out_dir = Path(task["out_dir"])
         out_dir.parent.mkdir(parents=True, exist_ok=True)

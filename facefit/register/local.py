@@ -115,16 +115,17 @@ def harmonic_fill(n_vertices: int, faces: np.ndarray, values: np.ndarray, known:
 
 
 def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                 smooth_unbound: bool = True) -> dict:
+                 smooth_unbound: bool = True, reference_normals: np.ndarray | None = None) -> dict:
     """Move every vertex (n, 3) to its closest scan point where it binds (paper section 4).
 
     Unbound vertices get the harmonic interpolation of the bound displacements (smooth_unbound) or keep
-    their position. Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
+    their position. Triangles whose normal turns against reference_normals (m, 3) (default: the input
+    shape's) unbind their corners, for a few passes: no fold-overs. Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
     distance (n,) from the input position to its closest scan point)."""
     vn = vertex_normals(vertices, faces)
     c = bind_vertices(surface, vertices, vn, cfg["bind_max_mm"], cfg["bind_normal_deg"])
     bound = c["bound"].copy()
-    ref = face_normals(vertices, faces)
+    ref = face_normals(vertices, faces) if reference_normals is None else reference_normals
     for _ in range(cfg["foldover_passes"] + 1):
         disp = np.where(bound[:, None], c["point"] - vertices, 0.0)
         if smooth_unbound:
@@ -141,12 +142,14 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
 
 
 def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                    anchors: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+                    anchors: dict[int, np.ndarray] | None = None,
+                    reference_normals: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Regularised non-rigid fit (beyond the paper): a few rounds of closest-point correspondences,
     each solved for the vertices (n, 3) minimising  sum_bound |v_i - c_i|^2 + alpha |L (V - V0)|^2
     (+ anchor weight * |v_a - target_a|^2 for given feature points), alpha decreasing.
 
     V0 is the input shape (the RBF warp), so the generic head's detail is kept where the scan has none.
+    Corners of triangles that flip against reference_normals (m, 3) (default V0's) lose their data term.
     Returns (vertices (n, 3), report dict)."""
     from ..mesh import uniform_laplacian
 
@@ -159,20 +162,27 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
     V = V0.copy()
+    ref = face_normals(V0, faces) if reference_normals is None else reference_normals
+    frozen = np.zeros(n, bool)  # corners of triangles that flipped: no data term from then on
+    wa = np.zeros(n)
+    if len(a_idx):
+        np.add.at(wa, a_idx, cfg["anchor_weight"])
     rounds = []
     for alpha, dmax in zip(cfg["nonrigid_alphas"], cfg["nonrigid_max_mm"]):
         for _ in range(cfg["nonrigid_inner"]):
             vn = vertex_normals(V, faces)
             c = bind_vertices(surface, V, vn, dmax, cfg["bind_normal_deg"])
-            w = c["bound"].astype(np.float64)
+            w = (c["bound"] & ~frozen).astype(np.float64)
             rhs = w[:, None] * c["point"] + alpha * LtLV0
-            wa = np.zeros(n)
             if len(a_idx):
-                np.add.at(wa, a_idx, cfg["anchor_weight"])
                 rhs[a_idx] += cfg["anchor_weight"] * a_pos
-            A = (sp.diags(w + wa) + alpha * LtL).tocsc()
-            V = sp.linalg.splu(A).solve(rhs)
-        rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()),
+            A = (sp.diags(w + wa) + alpha * LtL).tocsr()
+            # SPD system, warm-started from the previous shape: a few CG steps per coordinate suffice
+            V = np.stack([sp.linalg.cg(A, rhs[:, k], x0=V[:, k], rtol=1e-7, maxiter=cfg["nonrigid_cg_iterations"])[0]
+                          for k in range(3)], 1)
+            flipped = (face_normals(V, faces) * ref).sum(1) < 0
+            frozen[faces[flipped].ravel()] = True
+        rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()), "frozen": int(frozen.sum()),
                        "mean_mm": float(c["distance"][c["bound"]].mean()) if c["bound"].any() else None})
     if not np.isfinite(V).all():
         raise FacefitError("non-rigid refinement diverged (NaN): check the scan for degenerate geometry")
