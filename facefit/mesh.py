@@ -127,18 +127,26 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
 
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Directed edges (3m, 2) of the faces and one int64 key per undirected edge (1-D unique is fast)."""
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
+    return e, lo * (int(faces.max(initial=0)) + 1) + hi
+
+
 def edges_unique(faces: np.ndarray) -> np.ndarray:
     """(e, 2) sorted unique undirected edges."""
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    return np.unique(e, axis=0)
+    _, key = _edge_keys(faces)
+    n = int(faces.max(initial=0)) + 1
+    key = np.unique(key)
+    return np.stack([key // n, key % n], axis=1)
 
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """(b, 2) edges used by exactly one face, oriented as in that face."""
-    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return e[counts[inv.ravel()] == 1]
+    e, key = _edge_keys(faces)
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return e[counts[inv] == 1]
 
 
 def boundary_vertex_mask(n_vertices: int, faces: np.ndarray) -> np.ndarray:
@@ -188,9 +196,14 @@ def uniform_laplacian(n_vertices: int, faces: np.ndarray):
 
 def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """(n,) component label per vertex (isolated vertices get their own label)."""
+    import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components as cc
 
-    return cc(vertex_adjacency(n_vertices, faces), directed=False)[1]
+    # two edges per face are enough to connect it; duplicate entries do no harm here
+    rows = np.concatenate([faces[:, 0], faces[:, 1]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    graph = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
+    return cc(graph, directed=False)[1]
 
 
 def submesh(mesh: Mesh, face_mask: np.ndarray) -> tuple[Mesh, np.ndarray]:

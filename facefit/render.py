@@ -51,12 +51,14 @@ def render(
     center: np.ndarray | None = None,
     extent: float | None = None,
     face_colors: np.ndarray | None = None,
+    smooth: bool = False,
 ) -> np.ndarray:
     """An orthographic (h, w, 3) uint8 RGB image of `mesh`.
 
     view: a name (see view_direction) or a (3,) direction from the object to the camera.
     points: (k, 3) or {name: (3,)} drawn as dots where visible. mode: 'shaded', 'color' (vertex
     colours or texture, lightly shaded) or 'auto'. face_colors (m, 3) in [0, 1] paints triangles.
+    smooth: interpolate vertex normals (Phong) instead of flat face normals, for noisy range scans.
     """
     import cv2
     import open3d as o3d
@@ -80,9 +82,14 @@ def render(
     hit = np.isfinite(t)
     fid = ans["primitive_ids"].numpy().astype(np.int64)
     buv = ans["primitive_uvs"].numpy()
-    fn = mesh.face_normals()
     img = np.full((h * w, 3), 1.0)
-    n = fn[fid[hit]]
+    bary = np.stack([1 - buv[hit, 0] - buv[hit, 1], buv[hit, 0], buv[hit, 1]], 1)
+    tri = mesh.faces[fid[hit]]
+    if smooth:
+        n = np.einsum("ij,ijk->ik", bary, mesh.vertex_normals()[tri])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    else:
+        n = mesh.face_normals()[fid[hit]]
     n = np.where((n @ -d)[:, None] > 0, -n, n)  # two-sided
     light = np.clip(n @ d, 0, 1) * 0.75 + 0.25 * np.clip(n @ look_at(d, 0 * d, up)[1], 0, 1) + 0.1
     if mode == "auto":
@@ -90,8 +97,6 @@ def render(
                             or face_colors is not None) else "shaded"
     base = np.broadcast_to(np.asarray(color, np.float64), (hit.sum(), 3)).copy()
     if mode == "color":
-        bary = np.stack([1 - buv[hit, 0] - buv[hit, 1], buv[hit, 0], buv[hit, 1]], 1)
-        tri = mesh.faces[fid[hit]]
         if face_colors is not None:
             base = np.asarray(face_colors, np.float64)[fid[hit]]
         elif mesh.uv is not None and mesh.texture is not None:

@@ -349,3 +349,22 @@ def test_landmarks_edit_without_display_exits_2(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "needs a display" in err and "xvfb-run" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "l.pp").exists()
+
+
+def test_landmark_groups_allow_aliases_across_groups(tmp_path):
+    """Truth files list landmarks and feature points together; a feature point may share a landmark's vertex."""
+    lm = {"al_l": [1.0, 2.0, 3.0], "prn": [0.0, 5.0, 9.0], "nose_08": [1.0, 2.0, 3.0]}
+    groups = {"landmarks": ["al_l", "prn"], "feature_points": ["nose_08"]}
+    write_landmarks(tmp_path / "t.json", lm, groups=groups)
+    got, units = read_landmarks(tmp_path / "t.json")
+    assert units == "mm" and set(got) == set(lm)
+    from facefit.io import read_landmark_groups
+
+    assert read_landmark_groups(tmp_path / "t.json") == groups
+    assert main(["landmarks", "convert", str(tmp_path / "t.json"), str(tmp_path / "u.json")]) == 0
+    assert read_landmark_groups(tmp_path / "u.json") == groups
+    # within one group the same position is still an error
+    with pytest.raises(FacefitError, match="same position"):
+        write_landmarks(tmp_path / "v.json", lm, groups={"all": list(lm)})
+    with pytest.raises(FacefitError, match="same position"):
+        write_landmarks(tmp_path / "v.pp", lm)

@@ -3,7 +3,9 @@
 Coordinates are stored and returned exactly as given (shortest float repr, so a round trip is
 bit-exact); `units` is the label that travels with them. Convert with `landmarks_to_mm`.
 
-JSON: {"units": "mm", "landmarks": {"prn": [x, y, z], ...}}
+JSON: {"units": "mm", "landmarks": {"prn": [x, y, z], ...}, "groups": {"landmarks": [names], ...}}
+      ("groups" optional: the simulated truth files list landmarks and feature points together, and a
+      feature point may sit on a landmark's vertex; coincidence is an error only within a group)
 .pp:  MeshLab XML, <point x= y= z= name= active="1"/>; units in <DocumentData><Units name=.../>
 CSV:  optional first line "# units: mm", then a header name,x,y,z and one row per landmark.
 """
@@ -43,18 +45,29 @@ def read_landmarks(path: str | os.PathLike, units: str | None = None) -> tuple[d
     if not text.strip():
         raise FacefitError(f"landmark file {path} is empty: give a file with named points")
     reader = {".json": _parse_json, ".pp": _parse_pp, ".csv": _parse_csv}[ext]
-    pairs, file_units = reader(text, path)
+    pairs, file_units, groups = reader(text, path)
     if file_units is not None and file_units not in UNIT_SCALE_MM:
         raise FacefitError(f"landmark file {path} has unknown units {file_units!r}: use mm, cm or m")
     if units is not None and units not in UNIT_SCALE_MM:
         raise FacefitError(f"units {units!r} are not known: use mm, cm or m")
     landmarks = _to_dict(pairs, str(path))
-    check_landmarks(landmarks, str(path))
+    check_landmarks(landmarks, str(path), groups)
     return landmarks, file_units or units
 
 
-def write_landmarks(path: str | os.PathLike, landmarks: dict, units: str = "mm") -> Path:
-    """Write {name: (3,)} landmarks (coordinates as given, labelled `units`) atomically, format by extension."""
+def read_landmark_groups(path: str | os.PathLike) -> dict[str, list[str]]:
+    """The "groups" of a JSON landmark file ({} when it has none or is not JSON)."""
+    path = Path(path)
+    if path.suffix.lower() != ".json":
+        return {}
+    return _parse_json(path.read_text(encoding="utf-8", errors="replace"), path)[2] or {}
+
+
+def write_landmarks(path: str | os.PathLike, landmarks: dict, units: str = "mm",
+                    groups: dict[str, list[str]] | None = None) -> Path:
+    """Write {name: (3,)} landmarks (coordinates as given, labelled `units`) atomically, format by extension.
+
+    groups: optional {group: [names]} (stored in JSON only); coincident points are allowed across groups."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in LANDMARK_FORMATS:
@@ -64,14 +77,29 @@ def write_landmarks(path: str | os.PathLike, landmarks: dict, units: str = "mm")
     if not isinstance(landmarks, dict) or not landmarks:
         raise FacefitError(f"no landmarks to write to {path}: give a non-empty {{name: [x, y, z]}} dict")
     lm = {str(k): _point(v, str(k), str(path)) for k, v in landmarks.items()}
-    check_landmarks(lm, str(path))
+    check_landmarks(lm, str(path), groups)
     text = {".json": _format_json, ".pp": _format_pp, ".csv": _format_csv}[ext](lm, units)
+    if groups and ext == ".json":
+        doc = json.loads(text)
+        doc["groups"] = {str(g): [str(n) for n in names] for g, names in groups.items()}
+        text = json.dumps(doc, indent=1) + "\n"
     atomic_write_text(path, text)
     return path
 
 
-def check_landmarks(landmarks: dict[str, np.ndarray], where: str = "landmarks") -> None:
-    """NaN/inf coordinates and coincident landmarks are errors (the RBF system would be singular)."""
+def check_landmarks(landmarks: dict[str, np.ndarray], where: str = "landmarks",
+                    groups: dict[str, list[str]] | None = None) -> None:
+    """NaN/inf coordinates and coincident landmarks are errors (the RBF system would be singular).
+
+    groups: {group: [names]}; coincidence is checked within each group (and among the names in no group)."""
+    if groups:
+        grouped = {n for names in groups.values() for n in names}
+        sets = [[n for n in names if n in landmarks] for names in groups.values()]
+        sets.append([n for n in landmarks if n not in grouped])
+        for names in sets:
+            if names:
+                check_landmarks({n: landmarks[n] for n in names}, where)
+        return
     names = list(landmarks)
     if not names:
         raise FacefitError(f"{where} holds no landmarks: give at least one named point")
@@ -170,7 +198,12 @@ def _parse_json(text: str, path: Path):
     keys = [k for k, _ in doc]
     if len(set(keys)) != len(keys):
         raise FacefitError(f"landmark file {path}: a top-level key appears twice: fix the file")
-    return body, units
+    groups = top.get("groups") if "landmarks" in top else None
+    if groups is not None:
+        if not isinstance(groups, list) or not all(isinstance(v, list) for _, v in groups):
+            raise FacefitError(f"landmark file {path}: 'groups' must map group names to lists of landmark names")
+        groups = {str(k): [str(n) for n in v] for k, v in groups}
+    return body, units, groups
 
 
 def _parse_pp(text: str, path: Path):
@@ -195,7 +228,7 @@ def _parse_pp(text: str, path: Path):
         pairs.append((p.get("name", ""), xyz))
     if not pairs:
         raise FacefitError(f"landmark file {path} has no active <point> elements: pick some points")
-    return pairs, units
+    return pairs, units, None
 
 
 def _parse_csv(text: str, path: Path):
@@ -224,7 +257,7 @@ def _parse_csv(text: str, path: Path):
             raise FacefitError(f"landmark file {path}: row {k} ({','.join(row)}) has a non-number: fix it") from exc
     if not pairs:
         raise FacefitError(f"landmark file {path} has a header but no landmarks")
-    return pairs, units
+    return pairs, units, None
 
 
 def _format_json(lm: dict, units: str) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacefitError
-from .landmarks import landmarks_from_picks, read_landmarks, write_landmarks
+from .landmarks import landmarks_from_picks, read_landmark_groups, read_landmarks, write_landmarks
 from .units import UNIT_SCALE_MM
 
 
@@ -52,7 +52,8 @@ def run_convert(args) -> int:
         s = UNIT_SCALE_MM[units] / UNIT_SCALE_MM[args.to_units]
         lm = {k: v * s for k, v in lm.items()}
         units = args.to_units
-    write_landmarks(args.output, lm, units=units)
+    # groups travel with JSON; other formats hold the names only
+    write_landmarks(args.output, lm, units=units, groups=read_landmark_groups(args.input) or None)
     print(f"wrote {len(lm)} landmarks ({units}) to {args.output}")
     return 0
 

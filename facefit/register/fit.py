@@ -22,7 +22,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
-from .local import ScanSurface, local_deform, nonrigid_refine
+from .local import ScanSurface, local_deform, nonrigid_refine, repair_foldovers
 from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
 from .warp import rbf_warp
 
@@ -215,6 +215,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
+    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
     times["rigid"] = time.perf_counter() - t0
 
     # 3. feature points ---------------------------------------------------------------
@@ -225,7 +226,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         anchors = dict(zip(fp_idx.tolist(), fp_pos))
         auto_fit = None
     else:
-        auto_fit, nr_rep = nonrigid_refine(G, head.faces, surface, rc)
+        auto_fit, nr_rep = nonrigid_refine(G, head.faces, surface, rc, reference_normals=ref_n)
         report["automatic_fit"] = nr_rep
         auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
         pts = model_points(head)
@@ -257,14 +258,17 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     else:
         start = W if auto_fit is None else auto_fit
         if auto_fit is None or rc["refine_after_rbf"]:
-            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors)
+            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n)
             report["refinement"] = nr_rep
-        out = local_deform(start, head.faces, surface, rc)
+        out = local_deform(start, head.faces, surface, rc, reference_normals=ref_n)
         V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
+        V, touched = repair_foldovers(V, G, head.faces, rc["foldover_ring"], rc["foldover_passes"])
+        bound &= ~touched
+        uv[touched] = np.nan
+        report["foldover_repaired_vertices"] = int(touched.sum())
     times["local_deformation"] = time.perf_counter() - t0
 
     # quality ---------------------------------------------------------------------------
-    ref_n = face_normals(head.vertices, head.faces) @ R.T
     folds = count_foldovers(V, head.faces, ref_n)
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())

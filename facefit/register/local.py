@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
-from ..mesh import Mesh, boundary_vertex_mask, face_normals, vertex_normals
+from ..mesh import Mesh, boundary_vertex_mask, face_normals, vertex_adjacency, vertex_normals
 
 
 @dataclass
@@ -162,6 +162,7 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
     V = V0.copy()
+    adj = vertex_adjacency(n, faces)
     ref = face_normals(V0, faces) if reference_normals is None else reference_normals
     frozen = np.zeros(n, bool)  # corners of triangles that flipped: no data term from then on
     wa = np.zeros(n)
@@ -181,9 +182,38 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
             V = np.stack([sp.linalg.cg(A, rhs[:, k], x0=V[:, k], rtol=1e-7, maxiter=cfg["nonrigid_cg_iterations"])[0]
                           for k in range(3)], 1)
             flipped = (face_normals(V, faces) * ref).sum(1) < 0
-            frozen[faces[flipped].ravel()] = True
+            if flipped.any():
+                hit = np.zeros(n, bool)
+                hit[faces[flipped].ravel()] = True
+                for _ in range(cfg["foldover_ring"]):  # and their neighbours: a fold is pulled from around it
+                    hit |= (adj @ hit.astype(np.float64)) > 0
+                frozen |= hit
         rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()), "frozen": int(frozen.sum()),
                        "mean_mm": float(c["distance"][c["bound"]].mean()) if c["bound"].any() else None})
     if not np.isfinite(V).all():
         raise FacefitError("non-rigid refinement diverged (NaN): check the scan for degenerate geometry")
     return V, {"rounds": rounds}
+
+
+def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, rings: int = 2,
+                     passes: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Unfold flipped triangles: where a triangle of vertices (n, 3) points against the same triangle
+    of reference (n, 3) (the generic head after the similarity), its corners and `rings` rings around
+    them take the harmonic interpolation of the surrounding displacement (vertices - reference).
+
+    Returns (repaired vertices (n, 3), touched (n,) bool: the vertices that were re-interpolated)."""
+    ref_n = face_normals(reference, faces)
+    adj = vertex_adjacency(len(vertices), faces)
+    V = np.asarray(vertices, np.float64).copy()
+    touched = np.zeros(len(V), bool)
+    for _ in range(passes):
+        flipped = (face_normals(V, faces) * ref_n).sum(1) < 0
+        if not flipped.any():
+            break
+        hit = np.zeros(len(V), bool)
+        hit[faces[flipped].ravel()] = True
+        for _ in range(rings):
+            hit |= (adj @ hit.astype(np.float64)) > 0
+        touched |= hit
+        V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
+    return V, touched
