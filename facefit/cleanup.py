@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import load_config
 from .errors import FacefitError
-from .mesh import Mesh, triangle_areas
+from .mesh import Mesh, connected_components, edges_unique, triangle_areas
 
 # -------------------------------------------------------------------------------------------
 # fast helpers (np.unique(axis=0) sorts rows as objects: ~2 s per call on a 270k-face scan)
@@ -37,28 +37,6 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     first = np.full(int(group[-1]) + 1, len(a), np.int64)
     np.minimum.at(first, group, order)
     return first, inverse
-
-
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(e, 2) sorted undirected edges of (m, 3) faces, each once (1-D unique on a packed key)."""
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
-    if len(e) == 0:
-        return e
-    n = int(e.max()) + 1
-    key = np.sort(e[:, 0] * n + e[:, 1])
-    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
-    return np.column_stack([key // n, key % n])
-
-
-def face_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """(m,) connected-piece label of each face (pieces joined by shared vertices)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
-    A = sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
-    return connected_components(A, directed=False)[1][faces[:, 0]]
 
 
 # -------------------------------------------------------------------------------------------
@@ -103,7 +81,7 @@ def triangle_max_edge(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
-    e = unique_edges(faces)
+    e = edges_unique(faces)
     if len(e) == 0:
         return 0.0
     return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))
@@ -112,7 +90,7 @@ def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
 def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge: float) -> np.ndarray:
     """(n,) bool: vertices whose SHORTEST edge is longer than max_shortest_edge (a lone point
     pulled away from the surface: every edge to it is long)."""
-    e = unique_edges(faces)
+    e = edges_unique(faces)
     length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
     shortest = np.full(len(vertices), np.inf)
     np.minimum.at(shortest, e[:, 0], length)
@@ -125,7 +103,7 @@ def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction:
     largest piece's, and how many such pieces."""
     if len(faces) == 0:
         return np.zeros(0, bool), 0
-    label = face_components(len(vertices), faces)
+    label = connected_components(len(vertices), faces)[faces[:, 0]]
     area = np.bincount(label, weights=triangle_areas(vertices, faces))
     used = np.unique(label)
     small = area < min_fraction * area.max()

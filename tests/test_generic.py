@@ -222,3 +222,61 @@ def test_cylinder(head, lm):
     assert abs(c["axis_dir"] @ c["seam_dir"]) < 1e-9
     assert c["axis_dir"][1] > 0.9 and c["seam_dir"][2] < -0.9  # up; seam at the back of the head
     assert np.allclose(c["axis_point"], 0.5 * (lm["t_l"] + lm["t_r"]))
+
+
+def test_glabella_zygion_gonion_placement(head, lm):
+    """g just above n between the brows; zy on the arch at the orbitale's height; go at the jaw angle."""
+    fp = head.points("feature_points")
+    V = head.vertices
+    brow_top = max(V[i, 1] for n, i in fp.items() if n.startswith("brow_"))
+    assert 5.0 <= lm["g"][1] - lm["n"][1] <= 20.0, "g is the glabella, 10-20 mm above the nasion"
+    assert lm["g"][1] <= brow_top + 5.0, "g lies between the eyebrows, not high on the forehead"
+    ear = np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])
+    not_ear = np.ones(head.n_vertices, bool)
+    not_ear[ear] = False
+    for s in "lr":
+        zy, t, orb, go, ch = (lm[f"{k}_{s}"] for k in ("zy", "t", "or", "go", "ch"))
+        lo, hi = min(orb[1], t[1]), max(orb[1], t[1])
+        assert lo - 8.0 <= zy[1] <= hi + 3.0, "zy lies about at the orbitale's height, not up at the temple"
+        assert zy[2] > t[2] + 10.0 and zy[2] < lm[f"ex_{s}"][2], "zy is on the arch in front of the tragus"
+        assert lm["gn"][1] < go[1] < ch[1]
+        assert t[2] - 5.0 < go[2] < t[2] + 45.0, "go lies below the ear, not under the cheek"
+        assert 0.6 < abs(go[0]) / abs(zy[0]) < 0.9, "bigonial / bizygomatic width as in adults"
+        # go is on the jaw's outline in the front view: nothing in front of the ear much wider at its height
+        slab = not_ear & (np.abs(V[:, 1] - go[1]) < 3.0) & (V[:, 2] > t[2]) & (np.sign(V[:, 0]) == np.sign(go[0]))
+        assert np.abs(V[slab, 0]).max() - abs(go[0]) < 6.0, "go lies inside the face outline"
+
+
+def test_eyebrow_shape(head, lm):
+    """brow_<s>_k (upper contour) above brow_<s>_(9-k) (lower contour) by a brow's height, over the upper lid."""
+    fp = head.points("feature_points")
+    V = head.vertices
+    for s in "lr":
+        ps = lm[f"ps_{s}"][1]
+        for k in range(5):
+            up, low = V[fp[f"brow_{s}_{k:02d}"]], V[fp[f"brow_{s}_{9 - k:02d}"]]
+            assert 4.0 <= up[1] - low[1] <= 15.0, f"brow_{s} column {k}: an eyebrow is 5-15 mm tall"
+            assert abs(up[0] - low[0]) < 8.0, f"brow_{s} column {k} is not vertical"
+            assert low[1] > ps + 2.0, "the brow's lower contour lies above the upper lid"
+            assert up[1] < ps + 22.0, "the brow's upper contour is not up on the forehead"
+        xs = [abs(V[fp[f"brow_{s}_{k:02d}"], 0]) for k in range(5)]
+        assert (np.diff(xs) > 0).all(), "upper contour runs medial to lateral"
+
+
+def test_region_extents(head, lm):
+    """Fig. 5 features with a modest margin: eyes stop above the brows, the chin is the mentum only."""
+    fp = head.points("feature_points")
+    V = head.vertices
+    brow_top = max(V[i, 1] for n, i in fp.items() if n.startswith("brow_"))
+    eyes = V[head.region("eyes")]
+    assert eyes[:, 1].max() <= brow_top + 8.0, "the eyes region runs up the forehead"
+    assert eyes[:, 1].min() >= lm["or_l"][1] - 15.0, "the eyes region runs down the cheek"
+    assert np.abs(eyes[:, 0]).max() <= abs(lm["ex_l"][0]) + 20.0
+    chin_idx = head.region("chin")
+    chin = V[chin_idx]
+    assert np.abs(chin[:, 0]).max() <= abs(lm["ch_l"][0]) + 12.0, "the chin region runs along the jaw"
+    assert chin[:, 1].max() < lm["li"][1], "the chin region starts below the lower lip"
+    assert chin[:, 1].min() >= lm["gn"][1] - 10.0 and chin[:, 2].min() >= lm["gn"][2] - 25.0, \
+        "the chin region runs under the jaw towards the neck"
+    lmi = head.points("landmarks")
+    assert np.isin([lmi["pg"], lmi["gn"]], chin_idx).all()

@@ -55,8 +55,8 @@ def cylinder_scan(vertices: np.ndarray, faces: np.ndarray, n_theta: int = 160, n
     scene.add_triangles(vertices.astype(np.float32), faces.astype(np.uint32))
     t = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).reshape(-1, 6).astype(np.float32)))["t_hit"]
     t = t.numpy().reshape(T.shape)
-    P = o + d * t[..., None]
     ok = np.isfinite(t)
+    P = o + d * np.where(ok, t, 0.0)[..., None]
     if hole:  # a hole in the subject's left cheek (x > 0, forward, mid height)
         cheek = (P[..., 0] > 35) & (P[..., 0] < 60) & (P[..., 2] > c[2]) & (np.abs(P[..., 1] - (c[1] + 10)) < 12)
         ok &= ~cheek
@@ -86,3 +86,163 @@ def make_case(seed: int, **scan_args):
     T[:3, :3] = random_rotation(rng)
     T[:3, 3] = rng.uniform(-300, 300, 3)
     return scan.transformed(T), apply_transform(T, truth), T
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def case():
+    return make_case(3)
+
+
+@pytest.fixture(scope="module")
+def head():
+    from facefit.generic import load_generic_head
+
+    return load_generic_head()
+
+
+def _covered(scan, truth):
+    from facefit.register.local import ScanSurface
+
+    return ScanSurface.build(scan).closest(truth)["distance"] < 2.0
+
+
+def _landmark_errors(result, truth, head):
+    return np.array([np.linalg.norm(result.landmarks[n] - truth[i]) for n, i in head.points("landmarks").items()])
+
+
+def test_rigid_alignment_any_pose(head):
+    from facefit.config import load_config
+    from facefit.register.rigid import decompose_similarity, rigid_align
+
+    rc = load_config()["register"]
+    for seed in (11, 12):
+        scan, truth, T = make_case(seed, n_theta=120, n_height=130)
+        S, rep = rigid_align(scan, head, rc)
+        s, R, _ = decompose_similarity(S)
+        angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ T[:3, :3]) - 1) / 2, -1, 1)))
+        assert angle < 6.0, (seed, angle, rep)
+        assert 0.85 < s < 1.2
+
+
+def test_fit_with_true_landmarks(case, head):
+    from facefit.register.fit import fit_scan
+
+    scan, truth, _ = case
+    lms = {n: truth[i] for n, i in head.points("landmarks").items()}
+    r = fit_scan(scan, lms)
+    err = np.linalg.norm(r.vertices - truth, axis=1)
+    cov = _covered(scan, truth)
+    # measured 0.9-1.4 mm on such scans (see docs/registration.md); bound with margin
+    assert err[cov].mean() < 2.0
+    assert r.report["foldovers"] == 0
+    assert _landmark_errors(r, truth, head).mean() < 1.5
+    assert r.bound.sum() > 1000 and np.isnan(r.uv[~r.bound]).all() and np.isfinite(r.uv[r.bound]).all()
+
+
+def test_automatic_fit_and_holes(case, head):
+    from facefit.register.fit import fit_scan
+
+    scan, truth, T = case
+    r = fit_scan(scan)
+    cov = _covered(scan, truth)
+    err = np.linalg.norm(r.vertices - truth, axis=1)
+    assert err[cov].mean() < 3.0  # measured 1.6 mm for this case
+    assert _landmark_errors(r, truth, head).mean() < 2.5  # measured 1.3 mm
+    assert r.report["foldovers"] == 0
+    # the cheek hole (subject's left, forward, mid height): truth vertices there are not scanned,
+    # and the fit must leave them unbound and smooth (no spike into the hole)
+    Tinv = np.linalg.inv(T)
+    tv = apply_transform(Tinv, truth)
+    c = tv.mean(0)
+    in_hole = (tv[:, 0] > 40) & (tv[:, 0] < 55) & (tv[:, 2] > c[2] + 20) & (np.abs(tv[:, 1] - (c[1] + 10)) < 6) & ~cov
+    assert in_hole.sum() >= 3
+    assert not r.bound[in_hole].any()
+    assert err[in_hole].max() < 8.0
+    # the rigid normalisation for PCA is rotation + translation only (sizes kept)
+    ext = np.ptp(r.head_frame_vertices, axis=0)
+    assert np.allclose(ext, np.ptp(apply_transform(Tinv, r.vertices), axis=0), rtol=0.05)
+
+
+def test_paper_method_moves_every_vertex(case):
+    from facefit.register.fit import fit_scan
+    from facefit.register.local import ScanSurface
+
+    scan, truth, _ = case
+    r = fit_scan(scan, method="paper")
+    assert r.bound.all()
+    d = ScanSurface.build(scan).closest(r.vertices)["distance"]
+    assert np.quantile(d, 0.99) < 0.05  # every vertex lies on the scan
+
+
+def test_cli_writes_four_files(tmp_path, case, head):
+    from facefit.cli import main
+    from facefit.io import write_mesh
+    from facefit.register.fit import FitResult
+
+    scan, truth, _ = case
+    # the scan in centimetres, units given: outputs come back in cm
+    write_mesh(tmp_path / "scan.obj", scan, units="cm")
+    lm = {n: (truth[i] / 10).tolist() for n, i in list(head.points("landmarks").items())[:12]}
+    (tmp_path / "lm.json").write_text(json.dumps({"units": "cm", "landmarks": lm}))
+    rc = main(["fit", str(tmp_path / "scan.obj"), "--out", str(tmp_path / "fit"), "--units", "cm",
+               "--landmarks", str(tmp_path / "lm.json")])
+    assert rc == 0
+    out = tmp_path / "fit"
+    assert {p.name for p in out.iterdir()} >= {"fit.ply", "landmarks.json", "report.json", "fit.npz"}
+    lms = json.loads((out / "landmarks.json").read_text())
+    assert lms["units"] == "cm" and set(lms["landmarks"]) == set(head.points("landmarks"))
+    rep = json.loads((out / "report.json").read_text())
+    assert {"seconds", "residual_mm", "bound", "confidence", "foldovers"} <= set(rep)
+    back = FitResult.load(out)  # back in mm
+    cov = _covered(scan, truth)
+    assert np.linalg.norm(back.vertices - truth, axis=1)[cov].mean() < 2.5
+    z = np.load(out / "fit.npz")
+    assert {"vertices", "uv", "bound", "distance", "scan_from_head", "head_frame_vertices"} <= set(z.files)
+
+
+def test_bad_inputs_exit_2(tmp_path, case, head, capsys):
+    from facefit.cli import main
+    from facefit.io import write_mesh
+
+    scan, truth, _ = case
+    write_mesh(tmp_path / "scan.obj", scan)
+    names = list(head.points("landmarks"))
+
+    def fit(*extra):
+        return main(["fit", str(tmp_path / "scan.obj"), "--out", str(tmp_path / "o"), *extra])
+
+    # a scan in metres declared as mm
+    write_mesh(tmp_path / "m.ply", scan.copy(vertices=scan.vertices / 1000.0), units="mm")
+    assert main(["fit", str(tmp_path / "m.ply"), "--out", str(tmp_path / "o"), "--units", "mm"]) == 2
+    # two landmarks at one spot
+    lm = {n: truth[i].tolist() for n, i in head.points("landmarks").items()}
+    lm["en_r"] = lm["en_l"]
+    (tmp_path / "dup.json").write_text(json.dumps({"units": "mm", "landmarks": lm}))
+    assert fit("--landmarks", str(tmp_path / "dup.json")) == 2
+    # a landmark far off the surface
+    lm = {n: truth[i].tolist() for n, i in head.points("landmarks").items()}
+    lm["prn"] = (np.array(lm["prn"]) + 80.0).tolist()
+    (tmp_path / "far.json").write_text(json.dumps({"units": "mm", "landmarks": lm}))
+    assert fit("--landmarks", str(tmp_path / "far.json")) == 2
+    # an empty scan, and a non-face scan (a sphere the size of a head)
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    assert main(["fit", str(tmp_path / "empty.obj"), "--out", str(tmp_path / "o")]) == 2
+    import open3d as o3d
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=90.0, resolution=60)
+    write_mesh(tmp_path / "sphere.ply", Mesh.from_o3d(sphere))
+    assert main(["fit", str(tmp_path / "sphere.ply"), "--out", str(tmp_path / "o"), "--units", "mm"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "fit.ply").exists()
+
+
+def test_nan_scan_is_an_error():
+    from facefit.errors import FacefitError
+    from facefit.register.fit import fit_scan
+
+    v = np.random.default_rng(0).normal(size=(1000, 3)) * 80
+    v[5] = np.nan
+    with pytest.raises(FacefitError, match="NaN"):
+        fit_scan(Mesh(v))

@@ -131,8 +131,9 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
         else:
             assert row["status"] == "ok" and row["error"] is None and row["seconds"] > 0
             assert row["artifact"] == f"fits/{s['scan_id']}"
-            assert 0.2 < row["metrics"]["bound_fraction"] <= 1.0
-            assert row["metrics"]["residual_median_mm"] < 2.0
+            # fit quality is tested in test_register.py; here: the metrics are recorded and sane
+            assert 0.05 < row["metrics"]["bound_fraction"] <= 1.0
+            assert 0.0 <= row["metrics"]["residual_median_mm"] < 5.0 and "step_seconds" in row["metrics"]
             for name in ("fit.ply", "fit.npz", "report.json", "landmarks.json", ".key"):
                 assert (fit_dir / name).is_file(), name
             z = np.load(fit_dir / "fit.npz")
@@ -149,7 +150,7 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
     for sid, t in mtime.items():
         assert (db / "fits" / sid / "fit.npz").stat().st_mtime_ns == t
         row = Catalog(db).latest("register", sid)
-        assert row["status"] == "cached" and row["metrics"]["bound_fraction"] > 0.2
+        assert row["status"] == "cached" and row["metrics"]["bound_fraction"] > 0.05
     assert Catalog(db).latest("register", bad)["status"] == "failed"
     assert len(Catalog(db).results("register")) == 6
 
@@ -197,3 +198,30 @@ def test_register_on_a_dask_cluster(tiny_db, tmp_path):
     assert [r["status"] for r in rows] == ["ok"]
     row = Catalog(db).latest("register", sid)
     assert row["status"] == "ok" and (db / "fits" / sid / ".key").read_text().strip() == row["key"]
+
+
+def test_bench_scores_the_truth_as_perfect_and_a_shifted_fit_by_the_shift(tiny_db, monkeypatch):
+    from facefit.io import read_scan
+    from facefit.pipeline.catalog import Catalog
+
+    bench = load_bench()
+    sid = Catalog(tiny_db).scans()[0]["scan_id"]
+    truth_head = read_scan(tiny_db / "truth" / sid / "head.ply", units="mm")[0].vertices
+    shift = np.zeros(3)
+
+    def fake_fit(scan, landmarks, method):  # stands in for fit_scan: the truth itself, moved by `shift`
+        return truth_head + shift, {"rbf_warp": 0.1}, 0.2
+
+    monkeypatch.setattr(bench, "_fit_facefit", fake_fit)
+    task = {"db": str(tiny_db), "scan_id": sid, "scan_path": str(tiny_db / "scans" / sid / "scan.obj"),
+            "methods": ["facefit"], "modes": ["given"]}
+    run = bench.bench_scan(task)["runs"]["facefit (given)"]
+    assert run["error"] is None and len(run["landmark_errors"]) == 38
+    # files store the truth to about 1e-4 mm
+    assert run["landmark_mean"] < 1e-3 and run["dense_face"]["p95"] < 1e-3 and run["dense_head"]["max"] < 1e-3
+    assert run["scan_to_fit"]["median"] < 1.0  # the scan samples the truth surface (plus scanner noise)
+    shift[:] = [0.0, 3.0, 4.0]
+    run = bench.bench_scan(task)["runs"]["facefit (given)"]
+    assert run["landmark_mean"] == pytest.approx(5.0, abs=1e-3) and run["dense_face"]["mean"] == pytest.approx(5.0, abs=1e-3)
+    assert run["fold_overs"] == bench.bench_scan(task)["truth_fold_overs"]  # a translation folds nothing new
+    assert not run["failed"]

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from facefit import makehuman as mh
 from facefit.config import load_config
 from facefit.generic import DATA_DIR, build_generic_head
-from facefit.mesh import vertex_adjacency
+from facefit.mesh import vertex_adjacency, vertex_normals
 
 LANDMARK_NAMES = [
     "n", "se", "g", "prn", "sn", "ls", "li", "sto", "sl", "pg", "gn", "v",
@@ -143,10 +143,9 @@ class Annotator:
 
         p = {"v": int(self.midline[y[self.midline].argmax()])}
         p["prn"] = prn = int(face[z[face].argmax()])
-        # se: deepest point of the nasal bridge; n a little above it; g most anterior point of the brow ridge
+        # se: deepest point of the nasal bridge; n a little above it (g needs the brows: see glabella())
         p["se"] = se = pick(y[prn], y[prn] + 60, lambda s: -z[s])
         p["n"] = pick(y[se] + self.cfg["nasion_above_se_mm"], y[se] + 40, lambda s: -y[s])
-        p["g"] = pick(y[se] + 5, y[se] + 35, lambda s: z[s])
         # ls: most anterior upper-lip point; sn deepest point between prn and ls
         p["ls"] = ls = pick(y[prn] - 35, y[prn] - 12, lambda s: z[s])
         p["sn"] = deepest(prn, ls)
@@ -163,6 +162,20 @@ class Annotator:
         below = face[(y[face] < y[pg]) & (z[face] > z[pg] - 40)]
         p["gn"] = int(below[np.argmax(z[below] - y[below])])
         return p
+
+    def glabella(self, n: int, top_y: float) -> int:
+        """g: the most anterior frontal-profile midline vertex between the eyebrows, from a little above the
+        nasion n up to a little above top_y (the brows' highest point). The generic forehead has no brow ridge: the
+        unbounded "most anterior" point lies high on the forehead."""
+        V = self.V
+        face = self.midline[self.front_visible[self.midline]]
+        face = face[V[face, 2] > 60.0]
+        lo = V[n, 1] + self.cfg["glabella_above_n_mm"][0]
+        hi = min(top_y + self.cfg["glabella_above_brows_mm"], V[n, 1] + self.cfg["glabella_above_n_mm"][1])
+        s = face[(V[face, 1] >= lo) & (V[face, 1] <= hi)]
+        if not len(s):  # the window is narrower than the profile's vertex spacing: the vertex nearest to it
+            return int(face[np.argmin(np.abs(V[face, 1] - 0.5 * (lo + hi)))])
+        return int(s[V[s, 2].argmax()])
 
     def lid_margins(self) -> tuple[np.ndarray, np.ndarray]:
         """Head vertices on the left upper and lower lid margins (nearest to the eyelash helper roots)."""
@@ -255,44 +268,54 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     pl["t"] = ear_pts["t"]
     not_ear = np.ones(len(V), bool)
     not_ear[ear] = False
-    # zygion: widest point of the face in front of the ear, between orbitale and the eye level
-    zy = np.nonzero(not_ear & (V[:, 1] > V[pl["or"], 1] - 15) & (V[:, 1] < V[ex, 1] + 5)
+    # zygion: the widest non-ear point in front of the tragion, in a band at the orbitale's height (the side
+    # of the MakeHuman head is nearly vertical from the cheek to the temple, so "widest" alone drifts upwards)
+    zy = np.nonzero(not_ear & (V[:, 1] > V[pl["or"], 1] - cfg["zygion_below_or_mm"])
+                    & (V[:, 1] < V[pl["or"], 1] + cfg["zygion_above_or_mm"])
                     & (V[:, 2] > V[pl["t"], 2] + cfg["zygion_front_of_t_mm"]))[0]
     pl["zy"] = int(zy[V[zy, 0].argmax()])
-    d = np.array(cfg["gonion_direction"], np.float64)
+    # gonion: where the jaw angle's surface faces lateral-inferior-posterior (normal along gonion_normal), among
+    # the side-of-jaw vertices between the gnathion and mouth-corner heights, in front of the tragion
+    d = np.array(cfg["gonion_normal"], np.float64)
     d /= np.linalg.norm(d)
-    # gonion: extreme point of the jaw angle among the vertices the jaw-bone target moves
-    idx, delta = mh.load_target(cfg["gonion_target"])
-    n = np.linalg.norm(delta, axis=1)
-    jaw = np.zeros(len(A.mirror_base), bool)
-    jaw[idx[n > cfg["gonion_fraction"] * n.max()]] = True
-    go = np.nonzero(jaw[np.maximum(A.base, 0)] & (A.base >= 0) & not_ear & (V[:, 0] > 0))[0]
-    pl["go"] = int(go[np.argmax((V[go] - V[pl["t"]]) @ d)])
+    N = vertex_normals(V, A.F)
+    go = np.nonzero(not_ear & (V[:, 0] > 0) & (V[:, 1] > V[L["gn"], 1]) & (V[:, 1] < V[pl["ch"], 1])
+                    & (V[:, 2] > V[pl["t"], 2]) & (V[:, 2] < V[pl["t"], 2] + cfg["gonion_max_front_of_t_mm"]))[0]
+    pl["go"] = int(go[np.argmax(N[go] @ d)])
 
     for k, i in pl.items():
         L[f"{k}_l"] = i
         L[f"{k}_r"] = int(A.mirror[i])
-    landmarks = {k: L[k] for k in LANDMARK_NAMES}
 
     # feature points (83) ----------------------------------------------------------------------
     fp: dict[str, int] = {}
     groups: dict[str, list[str]] = {}
 
-    # eyebrows: upper and lower contour of the brow region (eyebrow targets), 5 columns
+    # eyebrows: MakeHuman has no brow mask. The eyebrow targets' band gives the brow's medial and lateral ends;
+    # the lower contour follows the upper lid's arch brow_above_lid_mm higher (the lid height at the column,
+    # clamped to en..ex), the upper contour lies brow_height_mm above it (tall medially, tapering laterally);
+    # both are cast from the front, 5 columns
     brow_infl = A.influence(["eyebrows"])
     brow = np.nonzero((brow_infl > cfg["brow_threshold"]) & (V[:, 0] > 0) & A.front_visible
                       & (V[:, 1] < V[pl["ps"], 1] + cfg["brow_max_above_ps_mm"]) & (V[:, 1] > V[pl["ps"], 1] + 3))[0]
     bx0, bx1 = np.percentile(V[brow, 0], cfg["brow_percentiles"])
+    h0, h1 = cfg["brow_height_mm"]
+    lid_x = np.concatenate([[V[en, 0]], V[upper, 0], [V[ex, 0]]])
+    lid_y = np.concatenate([[V[en, 1]], V[upper, 1], [V[ex, 1]]])
+    o = np.argsort(lid_x)
     top, bot = [], []
     for f in np.linspace(0, 1, 5):
-        width = cfg["brow_slab_mm"]
-        while True:  # widen the column until it holds distinct upper and lower contour vertices
-            s = brow[np.abs(V[brow, 0] - (bx0 + f * (bx1 - bx0))) < width]
-            if len(s) and V[s, 1].argmax() != V[s, 1].argmin():
-                break
-            width *= 1.5
-        top.append(int(s[V[s, 1].argmax()]))
-        bot.append(int(s[V[s, 1].argmin()]))
+        x = bx0 + f * (bx1 - bx0)
+        yb = np.interp(x, lid_x[o], lid_y[o]) + cfg["brow_above_lid_mm"]
+        b = A.front(x, yb)
+        t = A.front(x, yb + h0 + f * (h1 - h0))
+        if t == b:  # the cast fell back onto the lower contour: take the next vertex up in the column
+            col = np.nonzero(A.front_visible & (np.abs(V[:, 0] - x) < cfg["brow_slab_mm"]) & (V[:, 1] > V[b, 1] + 1))[0]
+            t = int(col[V[col, 1].argmin()])
+        top.append(int(t))
+        bot.append(int(b))
+    L["g"] = A.glabella(L["n"], max(V[i, 1] for i in top))
+    landmarks = {k: L[k] for k in LANDMARK_NAMES}
     brow_l = top + bot[::-1]
     for side, seq in (("l", brow_l), ("r", [int(A.mirror[i]) for i in brow_l])):
         names = [f"brow_{side}_{k:02d}" for k in range(10)]
@@ -367,7 +390,15 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     ears.update({f"ear_r_{k}": int(A.mirror[v]) for k, v in ear_pts.items()})
     ear_sets = {"ear_l": sorted(int(i) for i in ear), "ear_r": sorted(int(A.mirror[i]) for i in ear)}
 
-    regions = build_regions(A, cfg, floor_y=V[L["gn"], 1] - cfg["region_below_gn_mm"])
+    brow_top = max(V[i, 1] for i in top)
+    limits = {  # (lo, hi) box per region and axis (x as |x|), from the landmarks: the paper's Fig. 5 features
+        "eyes": {"ax": (None, V[ex, 0] + cfg["eyes_lateral_of_ex_mm"]),
+                 "y": (V[pl["or"], 1] - cfg["eyes_below_or_mm"], brow_top + cfg["eyes_above_brow_mm"])},
+        "chin": {"ax": (None, V[pl["ch"], 0] + cfg["chin_lateral_of_ch_mm"]),
+                 "y": (V[L["gn"], 1] - cfg["chin_below_gn_mm"], V[L["sl"], 1] + cfg["chin_above_sl_mm"]),
+                 "z": (V[L["gn"], 2] - cfg["chin_behind_gn_mm"], None)},
+    }
+    regions = build_regions(A, cfg, floor_y=V[L["gn"], 1] - cfg["region_below_gn_mm"], limits=limits)
     return A, dict(landmarks=landmarks, feature_points=fp, groups=groups, ear_points=ears, ear_sets=ear_sets,
                    regions=regions)
 
@@ -402,21 +433,32 @@ def ear_points(A: Annotator, ear: np.ndarray, cfg: dict) -> dict[str, int]:
     return {k: out[k] for k in EAR_POINT_NAMES}
 
 
-def build_regions(A: Annotator, cfg: dict, floor_y: float) -> dict[str, list[int]]:
+def build_regions(A: Annotator, cfg: dict, floor_y: float, limits: dict | None = None) -> dict[str, list[int]]:
     """eyes / nose / mouth / chin: each vertex goes to the feature whose targets move it most (relative),
-    if that exceeds the region's threshold and the vertex is above floor_y (not the neck); each region is then reduced to its largest connected piece (eyes: one
-    piece per side)."""
+    if that exceeds the region's threshold and the vertex is above floor_y (not the neck); a region with limits
+    {"ax": (lo, hi) of |x|, "y": (lo, hi)} (None = open) is clipped to that box (the targets also move the
+    forehead and the jaw); each region is then reduced to its largest connected piece (eyes: one piece per side)."""
     names = list(REGION_FOLDERS)
     infl = np.stack([A.influence(REGION_FOLDERS[r]) for r in names], 1)
     best = infl.argmax(1)
     thr = np.array([cfg["region_thresholds"][r] for r in names])
-    strong = (infl > thr).any(1) & (A.V[:, 1] > floor_y)
+    strong = (infl > thr).any(1)
+    limits = limits or {}
+    above_floor = A.V[:, 1] > floor_y
     infl = np.where(infl > thr, infl, 0.0)
     best = infl.argmax(1)
     out = {}
     V = A.V
     for k, r in enumerate(names):
         mask = strong & (best == k)
+        if "y" not in limits.get(r, {}):
+            mask &= above_floor
+        for axis, (lo, hi) in limits.get(r, {}).items():
+            c = np.abs(V[:, 0]) if axis == "ax" else V[:, "xyz".index(axis)]
+            if lo is not None:
+                mask &= c >= lo
+            if hi is not None:
+                mask &= c <= hi
         if r == "eyes":
             keep = []
             for side in (1, -1):

@@ -8,7 +8,8 @@ DB/truth/<id>/landmarks.json) and fully automatically. Reported per method and m
 * landmark error (mm) per Farkas landmark: the fit's landmark vertex vs the truth landmark;
 * dense correspondence error: fitted vertex i vs truth head vertex i, over the face (truth vertices
   the scan covers) and over the whole head (mean, p95);
-* scan-to-fit surface distance over the scanned region (median, p95), Open3D RaycastingScene;
+* scan-to-fit surface distance over the scanned region of the head (scan points near the truth head;
+  median, p95), Open3D RaycastingScene;
 * fold-overs: triangles whose normal flips against the generic head's (after the best similarity);
 * failures (exceptions, non-finite output, mean landmark error above a threshold) and timings.
 
@@ -201,9 +202,15 @@ def bench_scan(task: dict) -> dict:
 
     scan, _ = read_scan(task["scan_path"], units="mm")
     truth = _read_truth(db, task["scan_id"])
-    given = {n: truth["landmarks"][n] for n in fp_names}
+    # the truth feature points a user could click on this scan (the scanner misses some)
+    fp_truth = np.array([truth["landmarks"][n] for n in fp_names])
+    on_scan = covered_vertices(fp_truth, scan, float(cfg["given_max_off_mm"]))
+    given = {n: fp_truth[j] for j, n in enumerate(fp_names) if on_scan[j]}
     face = covered_vertices(truth["head"], scan, float(cfg["coverage_mm"]))
+    # the scan points on the head (not the shoulders below the generic head's neck cut)
+    scanned_head = surface_distance(scan.vertices, truth["head"], faces) <= float(cfg["coverage_mm"])
     out = {"scan_id": task["scan_id"], "n_scan_vertices": int(scan.n_vertices), "face_vertices": int(face.sum()),
+           "given_points": len(given),
            "scan_from_subject": truth["scan_from_subject"].tolist(), "runs": {},
            # the truth itself against the generic head: the floor for fold-overs (targets fold a few)
            "truth_fold_overs": int(fold_over_faces(truth["head"], head.vertices, faces).sum())}
@@ -218,13 +225,14 @@ def bench_scan(task: dict) -> dict:
         try:
             if method == "nricp":
                 if mode == "given":
-                    positions = np.array([given[n] for n in fp_names])
+                    use = np.array([n in given for n in fp_names])
+                    positions = np.array([given[n] for n in fp_names if n in given])
                 else:
                     check(auto_feature_points is not None,
                           "nricp (auto) uses facefit's automatic feature points: the facefit (auto) fit failed")
-                    positions = auto_feature_points
+                    use, positions = np.ones(len(fp_names), bool), auto_feature_points
                 t0 = time.perf_counter()
-                verts, timings = nricp_peer(head.mesh, scan, fp_idx, positions, cfg)
+                verts, timings = nricp_peer(head.mesh, scan, fp_idx[use], positions, cfg)
                 total = time.perf_counter() - t0
             else:
                 verts, timings, total = _fit_facefit(scan, given if mode == "given" else None, method)
@@ -238,7 +246,7 @@ def bench_scan(task: dict) -> dict:
             continue
         lerr = landmark_errors({n: verts[i] for n, i in zip(lm_names, lm_idx)}, truth["landmarks"], lm_names)
         dense = correspondence_errors(verts, truth["head"])
-        s2f = surface_distance(scan.vertices, verts, faces)
+        s2f = surface_distance(scan.vertices[scanned_head], verts, faces)
         folded = fold_over_faces(verts, head.vertices, faces)
         run.update({
             "seconds": total, "timings": timings, "landmark_errors": lerr,
@@ -297,12 +305,16 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
              f"{meta['scan_vertices']:.0f} scan vertices on average; the generic head has {meta['head_vertices']} vertices "
              f"and {meta['head_faces']} triangles. All distances in mm, averaged over scans "
              "(landmark max: the worst over all scans).", "",
-             "* **given**: the 83 ground-truth feature points are passed to the fit; **auto**: no points are given "
+             f"* **given**: the ground-truth feature points that lie on the scan (within {meta['given_mm']} mm of its "
+             f"surface; {meta['given_points']:.0f} of 83 on average, the scanner misses some) are passed to the fit; "
+             "**auto**: no points are given "
              "(facefit finds its own; the paper's method and nricp get facefit's automatic feature points where they "
              "need points).",
              "* **face**: the truth vertices within "
              f"{meta['coverage_mm']} mm of the scan (what the scanner saw); **head**: every vertex, the unseen back of "
              "the head included, where any method can only guess.",
+             "* **scan-to-fit**: distance from the scan points on the head (within "
+             f"{meta['coverage_mm']} mm of the truth head, so not the shoulders) to the fitted surface.",
              "* **fold-overs**: triangles whose normal flips against the generic head's after the best similarity "
              "(or collapse to nothing). Read the distances together with them: a method that drags every vertex "
              "to its closest scan point gets small surface distances and a folded, unusable mesh.",
@@ -444,6 +456,7 @@ def main(argv: list[str] | None = None) -> int:
             "n_scans": len(results), "db": "made by make-db, " + args.resolution if args.db is None else str(args.db),
             "scan_vertices": float(np.mean([r["n_scan_vertices"] for r in results])),
             "head_vertices": head.n_vertices, "head_faces": len(head.faces), "coverage_mm": cfg["coverage_mm"],
+            "given_mm": cfg["given_max_off_mm"], "given_points": float(np.mean([r["given_points"] for r in results])),
             "failure_mm": cfg["failure_landmark_mm"]}
     print(console_table(agg))
     print(f"{'truth':18s} fold-overs {np.mean([r['truth_fold_overs'] for r in results]):.0f} (the floor)")

@@ -202,13 +202,13 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):
             raise FacefitError(f"the landmarks imply a head {s:.2g} times the generic one: check their names, "
                                "sides (_l is the subject's left) and units")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"])
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward)
         tmpl = face_template(head, rc, rc["rigid_template_points"])
         S = icp_similarity(tmpl, scan_ps, S, rc["rigid_fine_iterations"] // 2, rc)
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
-        S, rigid_rep = rigid_align(scan, head, rc)
+        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward)
     if rigid_rep["score"] < rc["rigid_min_score"]:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * rigid_rep['score']:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
@@ -241,7 +241,15 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
     t0 = time.perf_counter()
     if len(fp_names) >= 4:
-        W, _ = rbf_warp(G, G[fp_idx], fp_pos, rbf_cfg, names=fp_names)
+        src = G[fp_idx]
+        sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
+        overrides = {}
+        if sv[-1] < rc["affine_min_spread"] * sv[0]:
+            # e.g. midline landmarks only: an affine part is undetermined across the plane; the
+            # similarity already aligned the head, so the radial part alone carries the warp
+            overrides["affine"] = False
+            report["rbf_affine"] = "off: the feature points are (nearly) coplanar"
+        W, _ = rbf_warp(G, src, fp_pos, rbf_cfg, names=fp_names, **overrides)
     else:
         W = G.copy()  # too few points for an affine RBF: the similarity is the warp
         report["rbf_skipped"] = f"only {len(fp_names)} feature points"

@@ -33,11 +33,10 @@ class ScanSurface:
     border_face: np.ndarray | None = None
     face_normal: np.ndarray | None = None
     vertex_normal: np.ndarray | None = None
+    outward: bool | None = None  # the mesh's own face orientation points outward
 
     @classmethod
     def build(cls, mesh: Mesh) -> "ScanSurface":
-        from .rigid import oriented_outward
-
         if mesh.is_point_cloud:
             import open3d as o3d
             from scipy.spatial import cKDTree
@@ -51,10 +50,12 @@ class ScanSurface:
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
-        fn = face_normals(mesh.vertices, mesh.faces)
-        if not oriented_outward(mesh):
-            fn = -fn
-        return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn)
+        fn = face_normals(mesh.vertices, mesh.faces, unit=False)
+        # outward when the normals point away from the centroid on (area-weighted) average
+        outward = float(((mesh.vertices[mesh.faces].mean(1) - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn if outward else -fn,
+                   outward=outward)
 
     def closest(self, points: np.ndarray) -> dict:
         """Closest scan points of points (n, 3): dict(point (n, 3), distance (n,), normal (n, 3),
@@ -212,8 +213,9 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
             break
         hit = np.zeros(len(V), bool)
         hit[faces[flipped].ravel()] = True
-        for _ in range(rings):
-            hit |= (adj @ hit.astype(np.float64)) > 0
         touched |= hit
+        # a fold that survives a fill needs a wider patch (a gentler displacement gradient): grow it
+        for _ in range(rings):
+            touched |= (adj @ touched.astype(np.float64)) > 0
         V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
     return V, touched

@@ -60,8 +60,9 @@ def oriented_outward(mesh: Mesh) -> bool:
     return float(((fc - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
 
 
-def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> PointSet:
-    """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals."""
+def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None) -> PointSet:
+    """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals.
+    outward: whether the mesh's faces already point outward (None: find out with oriented_outward)."""
     rng = np.random.default_rng(seed)
     if mesh.is_point_cloud:
         import open3d as o3d
@@ -79,8 +80,10 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0) -> PointSet:
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     b = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
     pts = np.einsum("ij,ijk->ik", b, mesh.vertices[mesh.faces[f]])
-    nrm = face_normals(mesh.vertices, mesh.faces)[f]
-    if not oriented_outward(mesh):
+    tri = mesh.vertices[mesh.faces[f]]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    if not (oriented_outward(mesh) if outward is None else outward):
         nrm = -nrm
     return PointSet(pts, nrm)
 
@@ -231,11 +234,11 @@ def check_scan_size(scan: Mesh, cfg: dict) -> float:
     return ext
 
 
-def rigid_align(scan: Mesh, head, cfg: dict) -> tuple[np.ndarray, dict]:
+def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
     """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict
     (score of the winner, the runner-up's score and pose distance, hypotheses tried)."""
     check_scan_size(scan, cfg)
-    scan_ps = sample_surface(scan, cfg["rigid_scan_points"])
+    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward)
     tmpl = face_template(head, cfg, cfg["rigid_template_points"])
     step_t = max(1, len(tmpl.points) // cfg["rigid_coarse_points"])
     coarse = PointSet(tmpl.points[::step_t], tmpl.normals[::step_t])

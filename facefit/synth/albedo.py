@@ -162,7 +162,8 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     skin = skin_color(float(params["skin_tone"]), cfg)
     var = 1.0 + cfg["skin_variation"] * np.clip(smooth_field(points, rng), -1.5, 1.5)
     img = skin[None, :] * var[:, None]
-    lips = sample_mask("lips", uv)[:, None]
+    lo, hi = cfg["lip_mask_edges"]
+    lips = np.clip((sample_mask("lips", uv) - lo) / (hi - lo), 0, 1)[:, None]  # a crisp vermilion border
     lids = sample_mask("eyelids", uv)[:, None]
     img *= (1 - lips) + lips * np.asarray(cfg["lip_tint"])
     img *= (1 - lids) + lids * np.asarray(cfg["eyelid_tint"])

@@ -80,7 +80,8 @@ def sample_subject(index: int, seed: int = 0, cfg: dict | None = None) -> dict:
             # face-shape targets (oval, square ...): most subjects use a little of one or two
             v = float(rng.random() * cfg["shape_target_max"]) if rng.random() < cfg["shape_target_prob"] else 0.0
         else:
-            v = float(np.clip(rng.normal(0.0, sd.get(s["folder"], sd["default"])), -cfg["slider_max"],
+            # a slider's own standard deviation (by name) overrides its folder's
+            v = float(np.clip(rng.normal(0.0, sd.get(s["name"], sd.get(s["folder"], sd["default"]))), -cfg["slider_max"],
                               cfg["slider_max"]))
         sliders[s["name"]] = round(v, 4)
     # skin tone 0 (light) .. 1 (dark), loosely tied to the race mix

@@ -44,11 +44,65 @@ def _scfg(cfg: dict | None) -> dict:
     return cfg if cfg is not None else load_config()["scanner"]
 
 
+def mouth_loop(vertices: np.ndarray, tris: np.ndarray, eyes: np.ndarray) -> np.ndarray:
+    """The boundary loop of the mouth opening of a triangle mesh (vertex indices, mesh orientation).
+
+    vertices (n, 3) mm (head frame), tris (t, 3), eyes (2, 3) the eyeball centres: the mouth is the
+    opening whose centre lies on the midline (|x| < 10 mm) 40-110 mm below the eyes, the frontmost such.
+    """
+    from ..mesh import boundary_loops
+
+    best, best_z = None, -np.inf
+    for loop in boundary_loops(tris):
+        c = vertices[loop].mean(0)
+        below = eyes[:, 1].mean() - c[1]
+        if abs(c[0]) < 10.0 and 40.0 < below < 110.0 and c[2] > best_z:
+            best, best_z = loop, c[2]
+    if best is None:
+        raise FacefitError("the MakeHuman body mesh has no mouth opening below the eyes: check the assets (facefit assets)")
+    return best
+
+
+def drop_mouth_cavity(vertices: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray):
+    """The body triangles (t, 3) without MakeHuman's oral cavity (its own UV island behind the lips).
+
+    tri_uv (t, 3, 2) per-corner uv; vertices (n, 3) mm; eyes (2, 3). The cavity is the uv island
+    (triangles joined by shared uv corners) centred on the midline 40-120 mm below the eyes and
+    behind the eyes' plane. Returns (tris, tri_uv) without it (unchanged when there is none).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    # uv corners are shared by value (the OBJ vt index is gone): label equal uv pairs
+    _, corner = np.unique(np.round(tri_uv.reshape(-1, 2), 6), axis=0, return_inverse=True)
+    corner = corner.reshape(-1, 3)
+    t = np.repeat(np.arange(len(tris)), 3)
+    inc = coo_matrix((np.ones(len(t)), (t, corner.ravel())), shape=(len(tris), corner.max() + 1)).tocsr()
+    _, label = connected_components(inc @ inc.T, directed=False)
+    c = vertices[tris].mean(1)
+    mid = eyes.mean(0)
+    drop = np.zeros(len(tris), bool)
+    for L in np.unique(label[np.linalg.norm(c - (mid - [0, 75, 0]), axis=1) < 60]):
+        m = label == L
+        cm = c[m].mean(0)
+        if m.sum() < 0.2 * len(tris) and abs(cm[0]) < 5 and 40 < mid[1] - cm[1] < 120 and cm[2] < mid[2]:
+            drop |= m
+    return tris[~drop], tri_uv[~drop]
+
+
 @lru_cache(maxsize=1)
 def _scene_topology():
-    """Triangles of the scanned parts: (tris (t, 3), tri_uv (t, 3, 2), part (t,) 0 skin / 1 left eye / 2 right eye)."""
+    """Triangles of the scanned parts.
+
+    Returns (tris (t, 3), tri_uv (t, 3, 2), part (t,), mouth (k,) loop vertex indices). part is 0 skin,
+    1 / 2 left / right eye, 3 the fan closing the mouth opening (to the extra vertex n_base, the
+    loop's centroid: so rays do not enter the mouth and the lips meet in a line).
+    """
     base = mh.load_base_mesh()
+    n_base = len(base["vertices"])
     tris, tuv = alb.body_triangles()
+    eyes = alb.eye_centers(base["vertices"])
+    tris, tuv = drop_mouth_cavity(base["vertices"], tris, tuv, eyes)
     parts = [np.zeros(len(tris), np.int64)]
     all_t, all_uv = [tris], [tuv]
     for k, g in enumerate(("helper-l-eye", "helper-r-eye"), start=1):
@@ -56,8 +110,22 @@ def _scene_topology():
         all_t.append(t)
         all_uv.append(np.zeros((len(t), 3, 2)))
         parts.append(np.full(len(t), k))
-    del base
-    return np.concatenate(all_t), np.concatenate(all_uv), np.concatenate(parts)
+    loop = mouth_loop(base["vertices"], tris, eyes)
+    vuv = np.zeros((n_base, 2))
+    vuv[tris.ravel()] = tuv.reshape(-1, 2)  # a vertex's uv (the mouth is far from any uv seam)
+    nxt = np.roll(loop, -1)
+    # boundary loops run with the mesh's orientation; the fan goes the other way round
+    fan = np.stack([nxt, loop, np.full(len(loop), n_base)], 1)
+    fan_uv = np.stack([vuv[nxt], vuv[loop], np.broadcast_to(vuv[loop].mean(0), (len(loop), 2))], 1)
+    all_t.append(fan)
+    all_uv.append(fan_uv)
+    parts.append(np.full(len(fan), 3))
+    return np.concatenate(all_t), np.concatenate(all_uv), np.concatenate(parts), loop
+
+
+def scene_vertices(base_vertices: np.ndarray, mouth: np.ndarray) -> np.ndarray:
+    """(19159, 3) the subject's base vertices plus the mouth fan's centre (the loop's centroid)."""
+    return np.concatenate([base_vertices, base_vertices[mouth].mean(0, keepdims=True)])
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -174,45 +242,56 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     t0 = time.perf_counter()
     eyes = alb.eye_centers(base_vertices)
     T0, T1 = scan_pose(eyes, rng, cfg)
-    tris, tri_uv, part = _scene_topology()
-    sv = apply_transform(T0, base_vertices)  # scanner frame
+    tris, tri_uv, part, mouth = _scene_topology()
+    sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
     y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
     y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
     near = (sv[tris][:, :, 1].max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
+    near &= sv[tris][:, :, 1].min(1) < y_top + 1.0
     tris, tri_uv, part = tris[near], tri_uv[near], part[near]
     head_pts = sv[np.unique(tris[part == 0])]
     head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
     center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
                        (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
 
-    scene = o3d.t.geometry.RaycastingScene()
+    scene = o3d.t.geometry.RaycastingScene()  # one scene per subject: the scan and the camera test
     scene.add_triangles(sv.astype(np.float32), tris.astype(np.uint32))
-    rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"])
-    ans = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
-    t_hit = ans["t_hit"].numpy().astype(np.float64)
-    hit = np.isfinite(t_hit)
-    prim = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), 0)
-    buv = ans["primitive_uvs"].numpy().astype(np.float64)
+    rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"]).reshape(-1, 6)
+    # only rows within the scene's height can hit: the rest are misses without casting
+    ys = rays[:, 1]
+    cast = np.nonzero((ys <= sv[tris][:, :, 1].max() + 1.0) & (ys >= sv[tris][:, :, 1].min() - 1.0))[0]
+    ans = scene.cast_rays(o3d.core.Tensor(rays[cast]))
+    t_c = ans["t_hit"].numpy()
+    ok = np.isfinite(t_c)
+    idx = cast[ok]  # the grid cells with a hit
+    prim = ans["primitive_ids"].numpy()[ok].astype(np.int64)
+    buv = ans["primitive_uvs"].numpy()[ok].astype(np.float64)
+    d = rays[idx, 3:].astype(np.float64)
+    pts = rays[idx, :3].astype(np.float64) + t_c[ok, None].astype(np.float64) * d
     t1 = time.perf_counter()
 
-    R = rays.reshape(-1, 6).astype(np.float64)
-    d = R[:, 3:]
     n = face_normals(sv, tris)[prim]
     n = np.where((np.einsum("ij,ij->i", n, d) > 0)[:, None], -n, n)  # face the ray: the side seen
     cos_inc = -np.einsum("ij,ij->i", n, d)
-    pts = R[:, :3] + np.where(hit, t_hit, 0.0)[:, None] * d
     subj = apply_transform(np.linalg.inv(T0), pts)  # subject frame, for colours and the cap
-    is_eye = part[prim] > 0
+    pk = part[prim]
+    is_eye = (pk == 1) | (pk == 2)
     cap, hair = alb.cap_hair_masks(subj, eyes, params)
 
-    # faults
+    # faults. The triangulation camera sits above the laser: a point is seen when it faces the
+    # camera and nothing lies between (under the chin and the nose is lost, the eyelids are not)
     lo, hi = cfg["grazing_cos"]
     p_graze = np.clip((hi - cos_inc) / (hi - lo), 0, 1)
-    valid = hit & (rng.random(len(hit)) >= p_graze) & (n[:, 1] >= cfg["down_facing_ny"])
-    field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()
+    valid = rng.random(len(idx)) >= p_graze
+    el = np.radians(cfg["camera_elevation_deg"])
+    to_cam = -d * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
+    valid &= np.einsum("ij,ij->i", n, to_cam) >= cfg["camera_min_cos"]
+    shadow = np.concatenate([pts + 0.2 * n, to_cam], 1).astype(np.float32)
+    valid &= ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=cfg["radius_mm"]).numpy()
+    field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
     valid &= ~(hair & (field < cfg["hair_dropout"]))
     back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
-    field2 = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()
+    field2 = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
     valid &= ~(back_cap & (field2 < cfg["cap_back_dropout"]))
     sigma = rng.uniform(*cfg["depth_noise_mm"])
     pts = pts + (sigma * rng.standard_normal(len(pts)))[:, None] * d
@@ -223,15 +302,23 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
     mh_uv = np.einsum("ij,ijk->ik", bary[skin], tri_uv[prim[skin]])
     col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm)
+    col[skin & (pk == 3)] *= cfg["lip_line_shade"]  # where the lips meet: a shadowed line
     for k, eye in ((1, eyes[0]), (2, eyes[1])):
-        m = valid & (part[prim] == k)
+        m = valid & (pk == k)
         col[m] = alb.eye_colors(subj[m], eye, params, scfg)
     col[valid & cap & ~is_eye] = params["cap_color"]
     col[valid & hair & ~is_eye] = params["hair_color"]
     light = cfg["light_ambient"] + cfg["light_diffuse"] * np.clip(cos_inc, 0, 1)
     col = np.clip(col * light[:, None] + cfg["color_noise"] * rng.standard_normal(col.shape), 0, 1)
     col[~valid] = 0.0
-    image = (col.reshape(rows, cols, 3) * 255 + 0.5).astype(np.uint8)
+    image = np.zeros((rows * cols, 3), np.uint8)
+    image[idx] = (col * 255 + 0.5).astype(np.uint8)
+    image = image.reshape(rows, cols, 3)
+    grid_valid = np.zeros(rows * cols, bool)
+    grid_valid[idx] = valid
+    grid_pts = np.zeros((rows * cols, 3))
+    grid_pts[idx] = pts
+    pts, valid = grid_pts, grid_valid
 
     # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
     rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)

@@ -1,0 +1,54 @@
+"""`facefit fit SCAN --out DIR [--landmarks FILE] [--units auto|mm|cm|m] [--method facefit|paper]`:
+fit the generic head to one scan and write fit.ply, landmarks.json, report.json and fit.npz."""
+from __future__ import annotations
+
+import sys
+import time
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("scan", help="the scan: any mesh or point cloud facefit.io.read_scan takes")
+    parser.add_argument("--out", required=True, help="output folder (fit.ply, landmarks.json, report.json, fit.npz)")
+    parser.add_argument("--landmarks", help="JSON / MeshLab .pp / CSV file with any subset of named points "
+                                            "(Farkas names or the model's feature-point names)")
+    parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
+                        help="units of the scan (default: declared by the file or detected from its size)")
+    parser.add_argument("--method", default="facefit", choices=["facefit", "paper"],
+                        help="facefit: regularised fit with binding (default); paper: RBF + closest points")
+
+
+def run(args) -> int:
+    from ..config import load_config
+    from ..io import read_scan
+    from .fit import fit_scan
+
+    t0 = time.perf_counter()
+    scan, info = read_scan(args.scan, units=args.units)
+    t_read = time.perf_counter() - t0
+    landmarks = None
+    if args.landmarks:
+        from ..io.landmarks import landmarks_to_mm, read_landmarks
+
+        raw, lm_units = read_landmarks(args.landmarks)
+        # a file that does not say its units is in the scan's frame and units
+        landmarks = landmarks_to_mm(raw, lm_units or info["units"])
+    result = fit_scan(scan, landmarks, load_config(), method=args.method)
+    result.report["scan"] = {"path": str(args.scan), "units": info["units"], "format": info.get("format"),
+                             "units_detected": info.get("units_detected")}
+    result.report["seconds"]["read"] = round(t_read, 4)
+    t1 = time.perf_counter()
+    result.report["seconds"]["write"] = 0.0
+    result.save(args.out, units=info["units"])
+    result.report["seconds"]["write"] = round(time.perf_counter() - t1, 4)
+    result.report["seconds"]["command"] = round(time.perf_counter() - t0, 4)
+    from ..pipeline.cache import atomic_write_json
+    from pathlib import Path
+
+    atomic_write_json(Path(args.out) / "report.json", result.report)  # with the write time
+    conf = result.report["confidence"]
+    print(f"fit {args.scan}: {result.report['bound']}/{result.report['vertices']} vertices bound, "
+          f"{result.report['foldovers']} fold-overs, confidence {conf['value']} ({conf['level']}) "
+          f"in {result.report['seconds']['command']:.2f} s -> {args.out}", file=sys.stderr)
+    for reason in conf["reasons"]:
+        print(f"  note: {reason}", file=sys.stderr)
+    return 0
