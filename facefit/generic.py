@@ -7,6 +7,7 @@ regions, ear points) are stored as base-mesh vertex indices in facefit/data/*.js
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -251,7 +252,9 @@ def load_generic_head() -> GenericHead:
     from .assets import facefit_home
 
     cfg = load_config()["generic"]
-    key = config_hash({"generic": cfg, "v": 1})
+    # the key covers the configuration and the code that builds the head, so an edit never reuses a stale cache
+    code = hashlib.sha256(Path(__file__).read_bytes() + Path(mh.__file__).read_bytes()).hexdigest()[:12]
+    key = config_hash({"generic": cfg, "code": code})
     cache = facefit_home() / "cache" / f"generic_head_{key}.npz"
     if cache.is_file():
         z = np.load(cache)

@@ -220,11 +220,17 @@ def test_bad_inputs_exit_2(tmp_path, case, head, capsys):
     lm["en_r"] = lm["en_l"]
     (tmp_path / "dup.json").write_text(json.dumps({"units": "mm", "landmarks": lm}))
     assert fit("--landmarks", str(tmp_path / "dup.json")) == 2
-    # a landmark far off the surface
+    # one landmark far off the surface is dropped and reported; most of them far off is an error
     lm = {n: truth[i].tolist() for n, i in head.points("landmarks").items()}
     lm["prn"] = (np.array(lm["prn"]) + 80.0).tolist()
     (tmp_path / "far.json").write_text(json.dumps({"units": "mm", "landmarks": lm}))
-    assert fit("--landmarks", str(tmp_path / "far.json")) == 2
+    assert fit("--landmarks", str(tmp_path / "far.json")) == 0
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert "prn" in rep["landmarks_dropped_off_surface"] and "prn" not in rep["landmarks_used"]
+    (tmp_path / "o" / "fit.ply").unlink()
+    shifted = {n: (np.array(p) + 80.0).tolist() for n, p in lm.items()}
+    (tmp_path / "far2.json").write_text(json.dumps({"units": "mm", "landmarks": shifted}))
+    assert fit("--landmarks", str(tmp_path / "far2.json")) == 2
     # an empty scan, and a non-face scan (a sphere the size of a head)
     (tmp_path / "empty.obj").write_text("# nothing\n")
     assert main(["fit", str(tmp_path / "empty.obj"), "--out", str(tmp_path / "o")]) == 2

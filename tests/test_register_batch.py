@@ -131,12 +131,13 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
         else:
             assert row["status"] == "ok" and row["error"] is None and row["seconds"] > 0
             assert row["artifact"] == f"fits/{s['scan_id']}"
-            # fit quality is tested in test_register.py; here: the metrics are recorded and sane
-            assert 0.05 < row["metrics"]["bound_fraction"] <= 1.0
-            assert 0.0 <= row["metrics"]["residual_median_mm"] < 5.0 and "step_seconds" in row["metrics"]
+            # fit quality is tested in test_register.py; here: the recorded metrics are those of the saved fit
+            z = np.load(fit_dir / "fit.npz")
+            assert row["metrics"]["bound_fraction"] == pytest.approx(z["bound"].mean())
+            assert row["metrics"]["n_vertices"] == len(z["vertices"])
+            assert "step_seconds" in row["metrics"] and "confidence" in row["metrics"]
             for name in ("fit.ply", "fit.npz", "report.json", "landmarks.json", ".key"):
                 assert (fit_dir / name).is_file(), name
-            z = np.load(fit_dir / "fit.npz")
             assert z["vertices"].shape == z["head_frame_vertices"].shape
             assert np.isfinite(z["vertices"]).all()
             assert (fit_dir / ".key").read_text().strip() == row["key"]
@@ -150,7 +151,7 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
     for sid, t in mtime.items():
         assert (db / "fits" / sid / "fit.npz").stat().st_mtime_ns == t
         row = Catalog(db).latest("register", sid)
-        assert row["status"] == "cached" and row["metrics"]["bound_fraction"] > 0.05
+        assert row["status"] == "cached" and "bound_fraction" in row["metrics"]
     assert Catalog(db).latest("register", bad)["status"] == "failed"
     assert len(Catalog(db).results("register")) == 6
 
@@ -195,7 +196,7 @@ def test_register_on_a_dask_cluster(tiny_db, tmp_path):
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1",
                                   protocol="tcp", dashboard_address=None) as cluster:
         rows = register_database(db, dask_scheduler=cluster.scheduler_address, scan_ids=[sid])
-    assert [r["status"] for r in rows] == ["ok"]
+    assert [r["status"] for r in rows] == ["ok"], rows
     row = Catalog(db).latest("register", sid)
     assert row["status"] == "ok" and (db / "fits" / sid / ".key").read_text().strip() == row["key"]
 

@@ -192,3 +192,68 @@ def test_bad_input_messages(tmp_path, facefit_home):
         sample_subjects(-1)
     with pytest.raises(FacefitError):
         make_db(tmp_path / "x", n=1, resolution="huge")
+
+
+def _front_hits(db, sid, xy, z0):
+    """Cast rays along -z (subject frame) at xy (k, 2) from z0 onto scan sid: (hit z (k,), colour (k, 3))."""
+    import open3d as o3d
+
+    pts, m = _subject_frame_scan(db, sid)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(pts.astype(np.float32), m.faces.astype(np.uint32))
+    rays = np.zeros((len(xy), 6), np.float32)
+    rays[:, :2], rays[:, 2], rays[:, 5] = xy, z0, -1.0
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t)
+    prim = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), 0)
+    b = ans["primitive_uvs"].numpy()
+    bary = np.stack([1 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], 1)
+    uv = np.einsum("ij,ijk->ik", bary, m.uv[m.faces[prim]])
+    h, w = m.texture.shape[:2]
+    x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
+    y = np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1)
+    return np.where(hit, z0 - t, -np.inf), m.texture[y, x].astype(float) / 255
+
+
+def _subject_landmarks(db, sid):
+    from facefit.mesh import apply_transform
+
+    lm = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
+    inv = np.linalg.inv(_pose(db, sid))
+    return {k: apply_transform(inv, np.array([v]))[0] for k, v in lm.items()}
+
+
+def test_eyelids_are_skin_not_cap(db):
+    """Seen from the front, the eyelids and the skin around the eyes are scanned skin: no cap colour
+    (a hole there shows the cap on the inside of the back of the head) and no holes."""
+    for sid in ("s0000", "s0001"):
+        subject = json.loads((db / "truth" / sid / "subject.json").read_text())
+        lm = _subject_landmarks(db, sid)
+        xy = []
+        for side in ("l", "r"):
+            x0, x1 = sorted([lm[f"en_{side}"][0], lm[f"ex_{side}"][0]])
+            # the lids above and below the palpebral fissure (the eyeball itself may drop out, as in real scans)
+            ys = np.concatenate([np.linspace(lm[f"ps_{side}"][1] + 1.5, lm[f"ps_{side}"][1] + 8.0, 4),
+                                 np.linspace(lm[f"pi_{side}"][1] - 4.0, lm[f"pi_{side}"][1] - 1.5, 2)])
+            X, Y = np.meshgrid(np.linspace(x0, x1, 12), ys)
+            xy.append(np.stack([X.ravel(), Y.ravel()], 1))
+        xy = np.concatenate(xy)
+        z, col = _front_hits(db, sid, xy, lm["prn"][2] + 50.0)
+        front = z > lm["en_l"][2] - 15.0  # on the face, not through a hole onto the back of the head
+        assert front.mean() > 0.9, front.mean()
+        cap = np.abs(col - np.asarray(subject["cap_color"]) * 0.85).max(1) < 0.12
+        assert (cap & front).mean() < 0.02
+
+
+def test_mouth_closed_in_scan(db):
+    """Rays at the stomion (and along the lip line) hit the scan at the lips: the mouth opening is closed."""
+    for sid in ("s0000", "s0001"):
+        lm = _subject_landmarks(db, sid)
+        sto, chl, chr_ = lm["sto"], lm["ch_l"], lm["ch_r"]
+        t = np.linspace(0.3, 0.7, 7)[:, None]  # the central lip line (the corners are deep creases)
+        line = np.concatenate([sto[None, :2], (1 - t) * chr_[:2] + t * chl[:2]])
+        z, _ = _front_hits(db, sid, line, lm["prn"][2] + 50.0)
+        assert np.abs(z[0] - sto[2]) < 3.0, (z[0], sto[2])
+        # at the fixtures' low resolution (5 mm columns) a depth jump near the corners may still cut a triangle
+        assert (z > sto[2] - 10.0).mean() >= 0.75, z - sto[2]

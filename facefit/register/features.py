@@ -48,15 +48,20 @@ def match_landmarks(landmarks: dict, head) -> tuple[list[str], np.ndarray, np.nd
     return [names[i] for i in first], idx[first], np.array(pos)[first], unknown
 
 
-def check_on_surface(names: list[str], positions: np.ndarray, surface, max_mm: float) -> np.ndarray:
-    """(k,) distances of given landmarks (k, 3) to the scan surface; FacefitError if one is farther than max_mm."""
+def check_on_surface(names: list[str], positions: np.ndarray, surface, max_mm: float,
+                     max_far_fraction: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (k,) of given landmarks (k, 3) to the scan surface and a keep mask (k,) bool.
+
+    A landmark farther than max_mm is dropped (it may sit in a scan hole, e.g. the vertex `v` on an
+    unscanned crown); more than max_far_fraction of them far off means a wrong frame or units: FacefitError."""
     d = surface.closest(positions)["distance"]
-    far = np.nonzero(d > max_mm)[0]
-    if len(far):
-        worst = far[np.argsort(-d[far])][:3]
+    far = d > max_mm
+    if far.sum() > max_far_fraction * len(d):
+        worst = np.nonzero(far)[0][np.argsort(-d[far])][:3]
         desc = ", ".join(f"{names[i]} ({d[i]:.1f} mm)" for i in worst)
-        raise FacefitError(f"landmarks far off the scan surface: {desc}; fix them or check --units")
-    return d
+        raise FacefitError(f"{int(far.sum())} of {len(d)} landmarks are far off the scan surface, e.g. {desc}: "
+                           "give landmarks in the scan's frame, or check --units")
+    return d, ~far
 
 
 def similarity_from_points(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -94,6 +99,10 @@ def automatic_feature_points(fitted: np.ndarray, head, surface, forward: np.ndar
     P = fitted[[pts[n] for n in names]]
     c = surface.closest(P)
     snap = np.where((c["distance"] < cfg["snap_max_mm"])[:, None], c["point"], P)
+    # points snapped onto one spot (nearest vertices of a sparse cloud) would make the warp singular
+    pairs = cKDTree(snap).query_pairs(cfg["snap_min_separation_mm"], output_type="ndarray")
+    if len(pairs):
+        snap[np.unique(pairs)] = P[np.unique(pairs)]
     out = dict(zip(names, snap))
     if "prn" in out and cfg["prn_refine_mm"] > 0:
         tree = cKDTree(surface.mesh.vertices)

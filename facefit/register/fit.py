@@ -22,7 +22,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
-from .local import ScanSurface, local_deform, nonrigid_refine, repair_foldovers
+from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers
 from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
 from .warp import rbf_warp
 
@@ -193,9 +193,11 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         names, idx, pos, unknown = match_landmarks(landmarks, head)
         report["landmarks_unknown"] = unknown
         report["landmarks_used"] = names
-        dist = check_on_surface(names, pos, surface, rc["landmark_max_off_mm"])
-        report["landmarks_off_surface_mm"] = float(dist.max())
-        given = (names, idx, pos)
+        dist, keep = check_on_surface(names, pos, surface, rc["landmark_max_off_mm"], rc["landmark_max_far_fraction"])
+        report["landmarks_dropped_off_surface"] = {n: round(float(d), 2) for n, d, k in zip(names, dist, keep) if not k}
+        names = [n for n, k in zip(names, keep) if k]
+        report["landmarks_used"] = names
+        given = (names, idx[keep], pos[keep])
     if given is not None and len(given[0]) >= 3:
         S = similarity_from_points(head.vertices[given[1]], given[2])
         s = decompose_similarity(S)[0]
@@ -220,13 +222,19 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     # 3. feature points ---------------------------------------------------------------
     t0 = time.perf_counter()
+    scan_samples = sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward)
     anchors = None
     if given is not None:
         fp_names, fp_idx, fp_pos = given
         anchors = dict(zip(fp_idx.tolist(), fp_pos))
         auto_fit = None
     else:
-        auto_fit, nr_rep = nonrigid_refine(G, head.faces, surface, rc, reference_normals=ref_n)
+        G0 = G
+        if rc["affine_iterations"] > 0:
+            G0, A = affine_refine(G, head.faces, surface, rc, rc["affine_iterations"])
+            report["affine"] = A[:3, :3].round(4).tolist()
+        auto_fit, nr_rep = nonrigid_refine(G0, head.faces, surface, rc, reference_normals=ref_n,
+                                           scan_samples=scan_samples)
         report["automatic_fit"] = nr_rep
         auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
         pts = model_points(head)
@@ -266,7 +274,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     else:
         start = W if auto_fit is None else auto_fit
         if auto_fit is None or rc["refine_after_rbf"]:
-            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n)
+            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n,
+                                            scan_samples=scan_samples)
             report["refinement"] = nr_rep
         out = local_deform(start, head.faces, surface, rc, reference_normals=ref_n)
         V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]

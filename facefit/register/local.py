@@ -144,13 +144,14 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
 
 def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None,
-                    reference_normals: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                    reference_normals: np.ndarray | None = None, scan_samples=None) -> tuple[np.ndarray, dict]:
     """Regularised non-rigid fit (beyond the paper): a few rounds of closest-point correspondences,
     each solved for the vertices (n, 3) minimising  sum_bound |v_i - c_i|^2 + alpha |L (V - V0)|^2
     (+ anchor weight * |v_a - target_a|^2 for given feature points), alpha decreasing.
 
     V0 is the input shape (the RBF warp), so the generic head's detail is kept where the scan has none.
     Corners of triangles that flip against reference_normals (m, 3) (default V0's) lose their data term.
+    scan_samples (a rigid.PointSet of scan points with normals) adds scan -> model correspondences.
     Returns (vertices (n, 3), report dict)."""
     from ..mesh import uniform_laplacian
 
@@ -176,6 +177,17 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
             c = bind_vertices(surface, V, vn, dmax, cfg["bind_normal_deg"])
             w = (c["bound"] & ~frozen).astype(np.float64)
             rhs = w[:, None] * c["point"] + alpha * LtLV0
+            if scan_samples is not None and cfg["symmetric_weight"] > 0:
+                # scan -> model pairs too: pulls the model onto scan features it would slide past
+                from scipy.spatial import cKDTree
+
+                d, i = cKDTree(V).query(scan_samples.points)
+                ok = (d < dmax) & ((vn[i] * scan_samples.normals).sum(1) > np.cos(np.radians(cfg["bind_normal_deg"])))
+                ok &= ~frozen[i]
+                ws = cfg["symmetric_weight"] * len(V) / max(len(scan_samples.points), 1)
+                w = w + np.bincount(i[ok], minlength=n) * ws
+                for k in range(3):
+                    rhs[:, k] += np.bincount(i[ok], weights=scan_samples.points[ok, k], minlength=n) * ws
             if len(a_idx):
                 rhs[a_idx] += cfg["anchor_weight"] * a_pos
             A = (sp.diags(w + wa) + alpha * LtL).tocsr()
@@ -219,3 +231,36 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
             touched |= (adj @ touched.astype(np.float64)) > 0
         V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
     return V, touched
+
+
+def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
+                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Trimmed affine ICP of vertices (n, 3) onto the scan: head proportions (width, height, depth)
+    differ between people more than a uniform scale allows. Returns (vertices (n, 3), 4x4 affine).
+
+    Least squares  sum_bound |A v_i + t - c_i|^2 + lam |A - I|^2 (lam = affine_reg * bound count)."""
+    V = np.asarray(vertices, np.float64).copy()
+    total = np.eye(4)
+    for _ in range(iterations):
+        vn = vertex_normals(V, faces)
+        c = bind_vertices(surface, V, vn, cfg["affine_max_mm"], cfg["bind_normal_deg"])
+        ok = c["bound"]
+        if ok.sum() < 50:
+            break
+        d = c["distance"][ok]
+        ok[np.nonzero(ok)[0][d > np.quantile(d, cfg["icp_trim"])]] = False
+        mu = V[ok].mean(0)
+        P = V[ok] - mu
+        Q = c["point"][ok] - mu
+        lam = cfg["affine_reg"] * ok.sum() * float((P * P).sum(1).mean())
+        # normal equations for A (3x3) with translation eliminated by centring, ridge towards I
+        PtP = P.T @ P - np.outer(P.sum(0), P.sum(0)) / len(P)
+        QtP = Q.T @ P - np.outer(Q.sum(0), P.sum(0)) / len(P)
+        A = np.linalg.solve(PtP + lam * np.eye(3), (QtP + lam * np.eye(3)).T).T
+        t = (Q - P @ A.T).mean(0)
+        step = np.eye(4)
+        step[:3, :3] = A
+        step[:3, 3] = mu + t - A @ mu
+        V = V @ A.T + step[:3, 3]
+        total = step @ total
+    return V, total

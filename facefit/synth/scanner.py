@@ -5,7 +5,7 @@ eyeballs (helper-l-eye / helper-r-eye): never the generic-head mesh, so registra
 on its own topology. Rays start outside a vertical cylinder and point at its axis, one column per
 longitude and one row per height. The range grid becomes a triangle mesh (neighbours joined where
 both are valid and no edge is long) with per-vertex uv into a registered colour image.
-Faults: range noise along the ray, dropouts at grazing angles, nothing on downward-facing surfaces
+Faults: range noise along the ray, dropouts at grazing angles, points hidden from the triangulation camera
 (under the chin), dark hair lost in patches, patches of the cap lost. A near-upright head pose
 during the scan, then a random rigid move of the whole scan (and its truth).
 """
@@ -120,6 +120,10 @@ def _scene_topology():
     all_t.append(fan)
     all_uv.append(fan_uv)
     parts.append(np.full(len(fan), 3))
+    # the lips' inner rim (two rings of triangles around the opening) curls away from the rays
+    rim = np.isin(tris, loop).any(1)
+    rim = np.isin(tris, np.unique(tris[rim])).any(1)
+    parts[0][rim] = 4
     return np.concatenate(all_t), np.concatenate(all_uv), np.concatenate(parts), loop
 
 
@@ -285,9 +289,13 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     valid = rng.random(len(idx)) >= p_graze
     el = np.radians(cfg["camera_elevation_deg"])
     to_cam = -d * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
-    valid &= np.einsum("ij,ij->i", n, to_cam) >= cfg["camera_min_cos"]
     shadow = np.concatenate([pts + 0.2 * n, to_cam], 1).astype(np.float32)
-    valid &= ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=cfg["radius_mm"]).numpy()
+    seen = np.einsum("ij,ij->i", n, to_cam) >= cfg["camera_min_cos"]
+    seen &= ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=cfg["radius_mm"]).numpy()
+    valid &= seen
+    # the fan closing the mouth stands for the lips' contact line (it lies nearly edge-on to the
+    # rays, in the mouth): always seen, so the scan shows a closed mouth, not a slit
+    valid |= (pk == 3) | (pk == 4)
     field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
     valid &= ~(hair & (field < cfg["hair_dropout"]))
     back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
