@@ -334,6 +334,7 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
             f"{_fmt(a['dense_head']['mean'])} / {_fmt(a['dense_head']['p95'])} | "
             f"{_fmt(a['scan_to_fit']['median'])} / {_fmt(a['scan_to_fit']['p95'])} | "
             f"{a['fold_overs']:.0f} | {a['failures']}/{a['n']} | {_fmt(a['seconds'], 1)} |")
+    lines += reading_notes(agg, float(np.mean([r["truth_fold_overs"] for r in results])))
     lines += ["", "## Time per step (s, mean over scans)", "", "| method | steps | total |", "|---|---|---|"]
     for label, a in agg.items():
         if "timings" in a:
@@ -352,6 +353,22 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
         lines += ["", "## Errors", ""] + [f"* {lb}: {e}" for lb, e in errs]
     lines += ["", "![fits of each method, fold-over triangles in red](figures/fit_compare.png)", ""]
     return "\n".join(lines)
+
+
+def reading_notes(agg: dict, truth_folds: float) -> list[str]:
+    """Data-driven sentences under the table: the most accurate fit, and what the fold-overs say."""
+    done = {lb: a for lb, a in agg.items() if "landmarks" in a}
+    if not done:
+        return []
+    out = [""]
+    best = min(done, key=lambda lb: done[lb]["dense_face"]["mean"])
+    out.append(f"Lowest dense error over the face: **{best}** ({done[best]['dense_face']['mean']:.2f} mm mean, "
+               f"{done[best]['fold_overs']:.0f} fold-overs; the truth itself has {truth_folds:.0f} against the generic head).")
+    folds = max(done, key=lambda lb: done[lb]["fold_overs"])
+    close = min(done, key=lambda lb: done[lb]["scan_to_fit"]["median"])
+    out.append(f"Closest to the scan surface: **{close}** (median {done[close]['scan_to_fit']['median']:.2f} mm); "
+               f"most fold-overs: **{folds}** ({done[folds]['fold_overs']:.0f} a scan).")
+    return out
 
 
 def console_table(agg: dict) -> str:

@@ -6,6 +6,9 @@ catalog (stage "register"); a bad scan is recorded with its error and never stop
 whose artifact key (scan file digests + landmarks + configuration + facefit version) is already
 complete is skipped, so an interrupted run resumes.
 
+Workers write the fit and its catalog row themselves (the catalog is safe for several processes),
+so on a Dask cluster every worker must see the database folder at the same path (a shared disk).
+
 Only DB/scans/<id>/ is read: a landmarks file beside the scan (a user's own manual points) is used
 when present. DB/truth is ground truth for benchmarks and is never read here.
 """
@@ -21,8 +24,6 @@ from ..config import load_config
 from ..errors import FacefitError, check
 
 STAGE = "register"
-# sections that do not change what a fit computes (so they stay out of the artifact key)
-_KEY_EXCLUDED_SECTIONS = ("register_batch", "bench_register")
 
 
 # ------------------------------------------------------------------------------------------
@@ -46,8 +47,16 @@ def scan_input_files(scan_path: str | Path) -> list[Path]:
 
 
 def fit_config(cfg: dict) -> dict:
-    """The part of the configuration that determines a fit (for the artifact key)."""
-    return {k: v for k, v in cfg.items() if k not in _KEY_EXCLUDED_SECTIONS}
+    """The part of the configuration that determines a fit (for the artifact key): the sections
+    named in [register_batch] key_sections."""
+    return {k: cfg.get(k) for k in cfg["register_batch"]["key_sections"]}
+
+
+def annotation_files() -> list[Path]:
+    """The generic head's annotation files (facefit/data/*.json): they shape every fit too."""
+    from ..generic import DATA_DIR
+
+    return sorted(DATA_DIR.glob("*.json"))
 
 
 def fit_metrics(result) -> dict:
@@ -108,9 +117,21 @@ def fit_one(task: dict) -> dict:
         metrics = fit_metrics(result)
         metrics["landmarks"] = "file" if landmarks is not None else "automatic"
         metrics["units"] = info.get("units", "mm")
-        return {"status": "ok", "seconds": time.perf_counter() - t0, "error": None, "metrics": metrics}
+        out = {"status": "ok", "seconds": time.perf_counter() - t0, "error": None, "metrics": metrics}
     except Exception as exc:  # one bad scan must not stop the batch
-        return {"status": "failed", "seconds": time.perf_counter() - t0, "error": error_message(exc), "metrics": None}
+        out = {"status": "failed", "seconds": time.perf_counter() - t0, "error": error_message(exc), "metrics": None}
+    record_outcome(task, out)  # at once, so the catalog shows progress and an interrupted batch loses nothing
+    return out
+
+
+def record_outcome(task: dict, out: dict) -> None:
+    """Log one fit's outcome in the catalog of task["db"] (stage "register")."""
+    from ..pipeline.catalog import Catalog
+
+    ok = out["status"] == "ok"
+    Catalog(task["db"]).record(STAGE, task["scan_id"], out["status"], key=task["key"] if ok else None,
+                               seconds=out["seconds"], error=out["error"], artifact=task["artifact"] if ok else None,
+                               metrics=out["metrics"])
 
 
 def plan_tasks(db_dir: str | Path, cfg: dict, method: str = "facefit", force: bool = False,
@@ -132,17 +153,18 @@ def plan_tasks(db_dir: str | Path, cfg: dict, method: str = "facefit", force: bo
         check(not missing, f"scan ids {missing[:5]} are not in the catalog of {db_dir}: give ids from it")
         scans = [s for s in scans if s["scan_id"] in set(scan_ids)]
     key_config = {"fit": fit_config(cfg), "method": method, "units": units}
+    annotations = annotation_files()
     todo, done = [], []
     for s in scans:
         scan_path = db_dir / s["path"]
         out_dir = db_dir / bcfg["fits_folder"] / s["scan_id"]
-        task = {"scan_id": s["scan_id"], "scan_path": str(scan_path), "out_dir": str(out_dir),
+        task = {"db": str(db_dir), "scan_id": s["scan_id"], "scan_path": str(scan_path), "out_dir": str(out_dir),
                 "artifact": str(out_dir.relative_to(db_dir)), "method": method, "units": units, "cfg": cfg,
                 "landmarks_path": None, "key": None}
         if scan_path.is_file():
             lm = scan_landmarks_file(scan_path, bcfg["landmark_files"])
             task["landmarks_path"] = str(lm) if lm else None
-            inputs = [*scan_input_files(scan_path), lm if lm else "no-landmarks"]
+            inputs = [*scan_input_files(scan_path), lm if lm else "no-landmarks", *annotations]
             task["key"] = artifact_key(STAGE, inputs, key_config)
             if not force and is_complete(out_dir, task["key"]):
                 done.append(task)
@@ -180,11 +202,9 @@ def register_database(db_dir: str | Path, workers: int | None = None, dask_sched
     if todo:
         results = run_batch(fit_one, todo, workers=workers, dask_scheduler=dask_scheduler, desc="register")
         for task, out, err in results:
-            if out is None:  # the worker itself died (or the executor lost the item)
+            if out is None:  # the worker itself died (or the executor lost the item): fit_one recorded nothing
                 out = {"status": "failed", "seconds": None, "error": err or "unknown failure", "metrics": None}
-            catalog.record(STAGE, task["scan_id"], out["status"], key=task["key"] if out["status"] == "ok" else None,
-                           seconds=out["seconds"], error=out["error"],
-                           artifact=task["artifact"] if out["status"] == "ok" else None, metrics=out["metrics"])
+                record_outcome(task, out)
             rows.append({"scan_id": task["scan_id"], **out,
                          "artifact": task["artifact"] if out["status"] == "ok" else None})
     order = {t["scan_id"]: i for i, t in enumerate(sorted(todo + done, key=lambda t: t["scan_id"]))}

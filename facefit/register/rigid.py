@@ -99,6 +99,21 @@ def face_template(head, cfg: dict, n: int) -> PointSet:
     return sample_surface(sub, n, seed=1)
 
 
+def inner_face_template(head, n: int) -> PointSet | None:
+    """Points and normals of the generic head's inner face (regions eyes, nose, mouth, chin), or None
+    when the head has no region annotations."""
+    try:
+        idx = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
+    except FacefitError:
+        return None
+    mask = np.zeros(len(head.vertices), bool)
+    mask[idx] = True
+    keep = mask[head.faces].all(1)
+    if keep.sum() < 50:
+        return None
+    return sample_surface(Mesh(head.vertices, head.faces[keep]), n, seed=3)
+
+
 def _align_step(p, pn, q, qn, w):
     """One linearised point-to-plane step with uniform scale about the centroid of p (m, 3).
 
@@ -257,17 +272,40 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
         T = _fpfh_hypothesis(tmpl, scan_ps, cfg, 1.0)
         if T is not None:
             hyps.append(T)
+    inner = inner_face_template(head, cfg["rigid_template_points"])
     refined = []
     for T0 in hyps:
         T = icp_similarity(coarse, scan_coarse, T0, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
         T = icp_similarity(coarse, scan_coarse, T, cfg["rigid_coarse_iterations"], cfg, with_scale=True)
-        refined.append((pose_score(coarse, scan_ps, T, cfg), T))
+        refined.append((pose_score(coarse if inner is None else inner, scan_ps, T, cfg), T))
     refined.sort(key=lambda st: -st[0])
     finals = []
     for _, T in refined[: cfg["rigid_keep_best"]]:
-        T = icp_similarity(tmpl, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
-        finals.append((pose_score(tmpl, scan_ps, T, cfg), T))
+        if inner is None:
+            T = icp_similarity(tmpl, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
+            finals.append((pose_score(tmpl, scan_ps, T, cfg), T))
+        else:
+            # the inner face decides: caps, hair, shoulders and neck do not pull it, and a wrong pose
+            # cannot put nose, eyes and mouth onto matching geometry
+            T = icp_similarity(inner, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
+            finals.append((pose_score(inner, scan_ps, T, cfg), T))
     finals.sort(key=lambda st: -st[0])
+    if inner is not None:
+        # the symmetric mistakes (face upside down, or back to front) as explicit last hypotheses:
+        # the winner turned 180 degrees about the head's forward and up axes
+        # the pivot is the nose tip: the strongest feature, which a flipped face still lines up
+        try:
+            c = head.vertices[head.points("landmarks")["prn"]]
+        except (FacefitError, KeyError):
+            c = inner.points.mean(0)
+        for axis in ([0.0, 0.0, np.pi], [0.0, np.pi, 0.0]):
+            F = np.eye(4)
+            F[:3, :3] = rodrigues(np.array(axis))
+            F[:3, 3] = c - F[:3, :3] @ c
+            T = icp_similarity(inner, scan_ps, finals[0][1] @ F, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
+            T = icp_similarity(inner, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
+            finals.append((pose_score(inner, scan_ps, T, cfg), T))
+        finals.sort(key=lambda st: -st[0])
     best_score, best = finals[0]
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
     runner = 0.0

@@ -65,13 +65,36 @@ def uv_raster(size: int):
     return prim, bary
 
 
-def texel_positions(base_vertices: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The subject's 3D point under each texel: (positions (size*size, 3) mm, covered (size*size,) bool)."""
+@lru_cache(maxsize=4)
+def texel_samples(size: int):
+    """What the albedo of a (size, size) image needs that does not depend on the subject (once per process).
+
+    Returns (texels (k,) int: the covered texels' flat indices, row 0 is v = 1; weights: (k, 19158) scipy
+    CSR matrix of barycentric weights, so positions = weights @ base_vertices; uv (k, 2) float the
+    texel centres; lips (k,), eyelids (k,) float: MakeHuman's UV masks sampled there).
+    """
+    from scipy.sparse import csr_matrix
+
     prim, bary = uv_raster(size)
     tris, _ = body_triangles()
-    ok = prim >= 0
-    pos = np.zeros((len(prim), 3))
-    pos[ok] = np.einsum("ij,ijk->ik", bary[ok], base_vertices[tris[prim[ok]]])
+    n_base = len(mh.load_base_mesh()["vertices"])
+    texels = np.flatnonzero(prim >= 0)
+    k = len(texels)
+    weights = csr_matrix((bary[texels].ravel(), (np.repeat(np.arange(k), 3), tris[prim[texels]].ravel())),
+                         shape=(k, n_base))
+    c = (np.arange(size) + 0.5) / size
+    row, col = np.divmod(texels, size)
+    uv = np.stack([c[col], 1.0 - c[row]], 1)
+    return texels, weights, uv, sample_mask("lips", uv), sample_mask("eyelids", uv)
+
+
+def texel_positions(base_vertices: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The subject's 3D point under each texel: (positions (size*size, 3) mm, covered (size*size,) bool)."""
+    texels, weights, _, _, _ = texel_samples(size)
+    pos = np.zeros((size * size, 3))
+    pos[texels] = weights @ np.asarray(base_vertices, np.float64)
+    ok = np.zeros(size * size, bool)
+    ok[texels] = True
     return pos, ok
 
 
@@ -132,30 +155,34 @@ def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: dict, phase: float = 0.
     """(n,) eyebrow density in [0, 1] for 3D points (n, 3) on the face, from the eyeball centres (2, 3).
 
     Each brow is an arch above its eye, thicker at the inner end, with hair-like strokes.
+    Only points within a brow's width and in front of the eye are evaluated (elsewhere it is exactly 0).
     """
     out = np.zeros(len(points))
     for eye in eyes:
         side = np.sign(eye[0]) or 1.0
-        dx = (points[:, 0] - eye[0]) * side  # > 0 towards the temple
-        t = dx / cfg["brow_half_width_mm"]
+        t_all = (points[:, 0] - eye[0]) * (side / cfg["brow_half_width_mm"])  # > 0 towards the temple
+        sel = np.flatnonzero((np.abs(t_all) < 1.0) & (points[:, 2] > eye[2] - 5.0))
+        t, y = t_all[sel], points[sel, 1]
         arch = eye[1] + cfg["brow_height_mm"] + 3.0 * (1 - t**2) - 2.0 * np.clip(t, 0, 1)
         thick = cfg["brow_thickness_mm"] * (1.15 - 0.45 * np.clip((t + 1) / 2, 0, 1))
         along = np.clip(1 - np.abs(t) ** 4, 0, 1)
-        across = np.exp(-(((points[:, 1] - arch) / thick) ** 4))
-        front = points[:, 2] > eye[2] - 5.0
-        out = np.maximum(out, along * across * front)
+        across = np.exp(-(((y - arch) / thick) ** 4))
+        out[sel] = np.maximum(out[sel], along * across)
     # strokes: fine stripes slanting up and out, jittered
-    stripes = 0.5 + 0.5 * np.sin(2.2 * (np.abs(points[:, 0]) * 0.5 + points[:, 1]) + phase
-                                 + 1.5 * np.sin(0.9 * points[:, 0]))
-    return out * (0.55 + 0.45 * stripes)
+    on = np.flatnonzero(out > 0)
+    x, y = points[on, 0], points[on, 1]
+    stripes = 0.5 + 0.5 * np.sin(2.2 * (np.abs(x) * 0.5 + y) + phase + 1.5 * np.sin(0.9 * x))
+    out[on] *= 0.55 + 0.45 * stripes
+    return out
 
 
 def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict, cfg: dict | None = None,
-              brow_height_mm: float | None = None) -> np.ndarray:
+              brow_height_mm: float | None = None, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(n, 3) RGB albedo in [0, 1] of skin points: subject-frame positions (n, 3) mm with MakeHuman uv (n, 2).
 
     eyes (2, 3): the eyeball centres. The same function paints the UV-space albedo and colours scan hits,
-    so the scan image and the truth albedo agree.
+    so the scan image and the truth albedo agree. masks: the lips and eyelids masks (sample_mask) at uv,
+    (n,) each, when the caller has them already.
     """
     cfg = cfg if cfg is not None else load_config()["synth"]
     rng = np.random.default_rng(int(params["albedo_seed"]))
@@ -163,8 +190,9 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     var = 1.0 + cfg["skin_variation"] * np.clip(smooth_field(points, rng), -1.5, 1.5)
     img = skin[None, :] * var[:, None]
     lo, hi = cfg["lip_mask_edges"]
-    lips = np.clip((sample_mask("lips", uv) - lo) / (hi - lo), 0, 1)[:, None]  # a crisp vermilion border
-    lids = sample_mask("eyelids", uv)[:, None]
+    lips_raw, lids_raw = masks if masks is not None else (sample_mask("lips", uv), sample_mask("eyelids", uv))
+    lips = np.clip((lips_raw - lo) / (hi - lo), 0, 1)[:, None]  # a crisp vermilion border
+    lids = np.asarray(lids_raw)[:, None]
     img *= (1 - lips) + lips * np.asarray(cfg["lip_tint"])
     img *= (1 - lids) + lids * np.asarray(cfg["eyelid_tint"])
     bcfg = dict(cfg)
@@ -200,15 +228,13 @@ def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = Non
     size = int(size or cfg["albedo_size"])
     if size < 16:
         raise FacefitError(f"albedo size {size} is too small: give at least 16 texels")
-    pos, ok = texel_positions(base_vertices, size)
-    c = (np.arange(size) + 0.5) / size
-    U, V = np.meshgrid(c, 1.0 - c)
-    uv = np.stack([U.ravel(), V.ravel()], 1)
+    texels, weights, uv, lips, lids = texel_samples(size)  # per process: raster, uv and masks
+    pos = weights @ np.asarray(base_vertices, np.float64)
     img = np.broadcast_to(skin_color(float(params["skin_tone"]), cfg), (size * size, 3)).copy()
     eyes = eye_centers(base_vertices)
     # only the head and neck are painted in detail (the scanner sees nothing else); the body is plain skin
-    head = ok & (pos[:, 1] > eyes[:, 1].mean() - cfg["albedo_below_eyes_mm"])
-    img[head] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm)
+    head = np.flatnonzero(pos[:, 1] > eyes[:, 1].mean() - cfg["albedo_below_eyes_mm"])
+    img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, (lips[head], lids[head]))
     return (img.reshape(size, size, 3) * 255 + 0.5).astype(np.uint8)
 
 

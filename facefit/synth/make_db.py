@@ -13,7 +13,9 @@ A scan whose folders carry the current cache key (same subject, configuration, c
 from __future__ import annotations
 
 import json
+import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,13 @@ def _encode_png(image: np.ndarray) -> bytes:
     if not ok:
         raise FacefitError("could not encode a PNG image")
     return buf.tobytes()
+
+
+def _max_rss_mb() -> float:
+    """This process's peak resident memory in MB (Linux reports KB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def scan_key(params: dict, resolution: str, cfg: dict) -> str:
@@ -109,14 +118,16 @@ def make_one(job: dict) -> dict:
     timings["albedo"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    scan, _ = scan_subject(base, params, job["resolution"], cfg["scanner"], cfg["synth"], brow_h)
-    timings["ray_casting"] = time.perf_counter() - t
+    scan, scan_times = scan_subject(base, params, job["resolution"], cfg["scanner"], cfg["synth"], brow_h)
+    timings["scan"] = time.perf_counter() - t
 
     t = time.perf_counter()
     scan_dir.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
     T = scan.scan_from_subject
     write_mesh(scan_dir / "scan.obj", scan.mesh)
+    timings["write_scan"] = time.perf_counter() - t
+    t = time.perf_counter()
     write_mesh(truth_dir / "head.ply", Mesh(apply_transform(T, head_v), head.faces))
     points, groups = truth_landmarks(apply_transform(T, head_v))
     atomic_write_json(truth_dir / "landmarks.json", {"units": "mm", "landmarks": points, "groups": groups})
@@ -129,8 +140,28 @@ def make_one(job: dict) -> dict:
     # the key files go last: a folder is complete only once everything in it is written
     mark_complete(truth_dir, key)
     mark_complete(scan_dir, key)
-    timings["writing"] = time.perf_counter() - t
-    return {"id": sid, "skipped": False, "key": key, "timings": timings, "meta": meta}
+    timings["write_truth"] = time.perf_counter() - t
+    worker = {"pid": os.getpid(), "cpu_s": time.process_time(), "max_rss_mb": _max_rss_mb(),
+              "scan_parts": scan_times}
+    return {"id": sid, "skipped": False, "key": key, "timings": timings, "meta": meta, "worker": worker}
+
+
+@contextmanager
+def single_threaded_blas(active: bool = True):
+    """While active, processes started here get one BLAS thread each (unless the user set a count).
+
+    The synth products are tall-thin ((n, 3) @ (3, k)): a multi-threaded BLAS spins its threads for
+    ~10x the CPU time of one thread, and the workers already fill the cores.
+    """
+    names = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS") if active else ()
+    added = [k for k in names if k not in os.environ]
+    for k in added:
+        os.environ[k] = "1"
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
 
 
 def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, resolution: str = "full",
@@ -151,7 +182,10 @@ def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, reso
         raise FacefitError(f"{out} is a file: give a folder for the database")
     out.mkdir(parents=True, exist_ok=True)
     jobs = [{"index": i, "seed": int(seed), "out": str(out), "resolution": resolution} for i in range(first, first + n)]
-    results = run_batch(make_one, jobs, workers=workers, dask_scheduler=dask_scheduler, desc="make-db")
+    with single_threaded_blas(workers > 1 and dask_scheduler is None):
+        # worker processes are reused across scans: the per-process caches (stacked targets, UV raster,
+        # scene topology) are made once per worker
+        results = run_batch(make_one, jobs, workers=workers, dask_scheduler=dask_scheduler, desc="make-db")
     catalog = Catalog(out)
     report = []
     for job, res, err in results:

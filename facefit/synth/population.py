@@ -169,13 +169,96 @@ def local_weights(params: dict, cfg: dict | None = None) -> dict[str, float]:
     return out
 
 
-def apply_targets(base_vertices: np.ndarray, weights: dict[str, float]) -> np.ndarray:
-    """base (n, 3) mm plus sum of weight * target deltas: (n, 3)."""
-    v = np.array(base_vertices, np.float64, copy=True)
-    for name, w in weights.items():
+def macro_target_names() -> tuple[str, ...]:
+    """Every macrodetails target macro_weights can use (race-gender-age and universal ones)."""
+    genders, ages = ("female", "male"), ("young", "old")
+    names = [f"macrodetails/{r}-{g}-{a}" for r in RACES for g in genders for a in ages]
+    names += [f"macrodetails/universal-{g}-{a}-{m}-{w}" for g in genders for a in ages
+              for m in ("minmuscle", "averagemuscle", "maxmuscle") for w in ("minweight", "averageweight", "maxweight")]
+    return tuple(names)
+
+
+def population_target_names(cfg: dict | None = None) -> tuple[str, ...]:
+    """Every target a sampled subject can use: the macro targets, then the local sliders' targets."""
+    cfg = _cfg(cfg)
+    local = sorted({t for s in local_sliders(tuple(cfg["folders"]), tuple(cfg["exclude"])) for t in s["neg"] + s["pos"]})
+    return macro_target_names() + tuple(local)
+
+
+def _stack_targets(names: tuple[str, ...], n_vertices: int):
+    """(3 n_vertices, len(names)) CSR matrix: column j holds target j's deltas (mm), x y z interleaved."""
+    from scipy.sparse import csr_matrix
+
+    rows, cols, vals = [], [], []
+    for j, name in enumerate(names):
         idx, d = mh.load_target(name)
-        np.add.at(v, idx, w * d)
-    return v
+        rows.append((3 * idx[:, None] + np.arange(3)).ravel())
+        cols.append(np.full(3 * len(idx), j))
+        vals.append(d.ravel())
+    rows, cols, vals = (np.concatenate(a) if a else np.zeros(0) for a in (rows, cols, vals))
+    # a target listing a vertex twice adds both deltas (as MakeHuman does): csr sums duplicates
+    return csr_matrix((vals, (rows.astype(np.int64), cols.astype(np.int64))), shape=(3 * n_vertices, len(names)))
+
+
+@lru_cache(maxsize=2)
+def target_matrix(names: tuple[str, ...], on_disk: bool = False):
+    """All `names` targets stacked as one sparse matrix, made once per process.
+
+    Returns ({name: column}, (3 * 19158, len(names)) scipy CSR matrix of deltas in mm). With on_disk
+    (the population's stack: parsing ~300 text targets takes seconds) a copy in $FACEFIT_HOME/cache,
+    keyed by the names and the unit, is read instead and remade when a target file is newer.
+    """
+    import hashlib
+    import os
+
+    from scipy.sparse import csr_matrix
+
+    from ..assets import asset_path, facefit_home
+
+    n = len(mh.load_base_mesh()["vertices"])
+    if not on_disk:
+        return {name: j for j, name in enumerate(names)}, _stack_targets(names, n)
+    unit = float(load_config()["assets"]["makehuman_unit_mm"])
+    digest = hashlib.sha256(("\n".join(names) + f"\n{unit!r}\n{n}").encode()).hexdigest()[:16]
+    cache = facefit_home() / "cache" / f"synth_targets_{digest}.npz"
+    root = asset_path("targets")
+    newest = max((os.stat(root / f"{t}.target.gz").st_mtime for t in names), default=0.0)
+    M = None
+    if cache.is_file() and cache.stat().st_mtime >= newest:
+        try:
+            z = np.load(cache, allow_pickle=False)
+            M = csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+        except (OSError, ValueError, KeyError):
+            M = None  # a damaged cache is remade
+    if M is None:
+        M = _stack_targets(names, n)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(f"{cache.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, data=M.data, indices=M.indices, indptr=M.indptr, shape=np.array(M.shape))
+        os.replace(tmp, cache)
+    return {name: j for j, name in enumerate(names)}, M
+
+
+def apply_targets(base_vertices: np.ndarray, weights: dict[str, float],
+                  names: tuple[str, ...] | None = None) -> np.ndarray:
+    """base (n, 3) mm plus sum of weight * target deltas: (n, 3).
+
+    One sparse matrix-vector product over the stacked targets `names` (kept per process and on disk:
+    give the same tuple for every subject), or, without names, over the weights' own targets.
+    """
+    v = np.asarray(base_vertices, np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise FacefitError(f"base vertices must be (n, 3), got {v.shape}: pass the base mesh's vertices")
+    col, M = target_matrix(tuple(sorted(weights)), False) if names is None else target_matrix(tuple(names), True)
+    if M.shape[0] != v.size:
+        raise FacefitError(f"targets are for {M.shape[0] // 3} vertices, got {len(v)}: pass the base mesh's vertices")
+    missing = [t for t in weights if t not in col]
+    if missing:
+        raise FacefitError(f"target {missing[0]} is not among the stacked targets: pass names that include it")
+    w = np.zeros(M.shape[1])
+    for name, x in weights.items():
+        w[col[name]] += x
+    return v + (M @ w).reshape(-1, 3)
 
 
 def rigid_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -211,9 +294,10 @@ def subject_base_vertices(params: dict, cfg: dict | None = None) -> np.ndarray:
         if key not in params:
             raise FacefitError(f"subject parameters lack '{key}': make them with sample_subjects")
     base = mh.load_base_mesh()["vertices"]
-    v = apply_targets(base, macro_weights(params))
+    names = population_target_names(cfg)  # one stacked matrix per process for every subject
+    v = apply_targets(base, macro_weights(params), names)
     head = _head_base_indices()
     T = rigid_procrustes(v[head], base[head])
     v = v @ T[:3, :3].T + T[:3, 3]
     # local targets are defined on the aligned head
-    return apply_targets(v, local_weights(params, cfg))
+    return apply_targets(v, local_weights(params, cfg), names)

@@ -202,18 +202,30 @@ def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | floa
     # extended grid: column `cols` is a copy of column 0
     P = np.concatenate([points, points[:, :1]], 1)
     V = np.concatenate([valid, valid[:, :1]], 1)
+    limit = np.broadcast_to(np.asarray(max_edge, np.float64), valid.shape)
+    L = np.concatenate([limit, limit[:, :1]], 1)
     idx = np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
     a, b = idx[:-1, :-1], idx[:-1, 1:]
     c, d = idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
-    Pf, Vf = P.reshape(-1, 3), V.ravel()
-    ok = Vf[tris].all(1)
-    tris = tris[ok]
-    e = np.stack([Pf[tris[:, 0]] - Pf[tris[:, 1]], Pf[tris[:, 1]] - Pf[tris[:, 2]], Pf[tris[:, 2]] - Pf[tris[:, 0]]])
-    limit = np.broadcast_to(np.asarray(max_edge, np.float64), valid.shape)
-    limit = np.concatenate([limit, limit[:, :1]], 1).ravel()[tris].max(1)
-    tris = tris[(np.linalg.norm(e, axis=2) <= limit).all(0)]
-    used = np.unique(tris)
+
+    # each grid edge's length once (not once per triangle): horizontal, vertical and the b-c diagonal
+    def length(e: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.add.reduce(e * e, axis=-1))
+
+    horiz = length(P[:, :-1] - P[:, 1:])  # (rows, cols)
+    vert = length(P[:-1] - P[1:])  # (rows - 1, cols + 1)
+    diag = length(P[:-1, 1:] - P[1:, :-1])  # (rows - 1, cols)
+    la, lb, lc, ld = L[:-1, :-1], L[:-1, 1:], L[1:, :-1], L[1:, 1:]
+    va, vb, vc, vd = V[:-1, :-1], V[:-1, 1:], V[1:, :-1], V[1:, 1:]
+    lim1 = np.maximum(np.maximum(la, lc), lb)  # triangle (a, c, b)
+    ok1 = va & vc & vb & (vert[:, :-1] <= lim1) & (diag <= lim1) & (horiz[:-1] <= lim1)
+    lim2 = np.maximum(np.maximum(lb, lc), ld)  # triangle (b, c, d)
+    ok2 = vb & vc & vd & (diag <= lim2) & (horiz[1:] <= lim2) & (vert[:, 1:] <= lim2)
+    tris = np.concatenate([np.stack([a[ok1], c[ok1], b[ok1]], 1), np.stack([b[ok2], c[ok2], d[ok2]], 1)])
+    Pf = P.reshape(-1, 3)
+    is_used = np.zeros(len(Pf), bool)
+    is_used[tris.ravel()] = True
+    used = np.flatnonzero(is_used)
     remap = np.full(len(Pf), -1, np.int64)
     remap[used] = np.arange(len(used))
     jj, ii = np.divmod(used, cols + 1)
@@ -250,10 +262,13 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
     y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
     y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
-    near = (sv[tris][:, :, 1].max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
-    near &= sv[tris][:, :, 1].min(1) < y_top + 1.0
-    tris, tri_uv, part = tris[near], tri_uv[near], part[near]
-    head_pts = sv[np.unique(tris[part == 0])]
+    tri_y = sv[:, 1][tris]  # (t, 3) corner heights
+    near = (tri_y.max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
+    near &= tri_y.min(1) < y_top + 1.0
+    tris, tri_uv, part, tri_y = tris[near], tri_uv[near], part[near], tri_y[near]
+    on_skin = np.zeros(len(sv), bool)
+    on_skin[tris[part == 0].ravel()] = True
+    head_pts = sv[on_skin]
     head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
     center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
                        (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
@@ -263,7 +278,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"]).reshape(-1, 6)
     # only rows within the scene's height can hit: the rest are misses without casting
     ys = rays[:, 1]
-    cast = np.nonzero((ys <= sv[tris][:, :, 1].max() + 1.0) & (ys >= sv[tris][:, :, 1].min() - 1.0))[0]
+    cast = np.nonzero((ys <= tri_y.max() + 1.0) & (ys >= tri_y.min() - 1.0))[0]
     ans = scene.cast_rays(o3d.core.Tensor(rays[cast]))
     t_c = ans["t_hit"].numpy()
     ok = np.isfinite(t_c)
@@ -304,6 +319,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     sigma = rng.uniform(*cfg["depth_noise_mm"])
     pts = pts + (sigma * rng.standard_normal(len(pts)))[:, None] * d
 
+    t_faults = time.perf_counter()
     # colours: albedo under mild light from the scanner head, cap and hair painted over
     col = np.zeros((len(pts), 3))
     skin = valid & ~is_eye
@@ -328,6 +344,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     grid_pts[idx] = pts
     pts, valid = grid_pts, grid_valid
 
+    t_color = time.perf_counter()
     # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
     rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
     spacing = np.maximum((y_top - y_bot) / rows, 2 * np.pi / cols * rho)
@@ -339,4 +356,5 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     t2 = time.perf_counter()
     info = {"rows": rows, "columns": cols, "depth_noise_mm": float(sigma), "n_valid": int(valid.sum()),
             "resolution": resolution}
-    return Scan(mesh, T, valid.reshape(rows, cols), grid_index, info), {"ray_casting": t1 - t0, "faults_color_mesh": t2 - t1}
+    times = {"ray_casting": t1 - t0, "faults": t_faults - t1, "colors": t_color - t_faults, "grid_mesh": t2 - t_color}
+    return Scan(mesh, T, valid.reshape(rows, cols), grid_index, info), times
