@@ -15,28 +15,86 @@ import numpy as np
 
 from .config import load_config
 from .errors import FacefitError
-from .mesh import Mesh, connected_components, edges_unique, triangle_areas
+from .mesh import Mesh, connected_components, triangle_areas
 
 # -------------------------------------------------------------------------------------------
-# fast helpers (np.unique(axis=0) sorts rows as objects: ~2 s per call on a 270k-face scan)
+# fast helpers: numpy 2's np.unique is hash based and slow on large int arrays (0.8 s for the
+# 900k edge keys of a 300k-face scan), and np.unique(axis=0) sorts rows as objects; a stable
+# argsort of one 64-bit key per row (radix sort) is 20-40x faster.
+
+
+def _row_hash(a: np.ndarray) -> np.ndarray:
+    """(n,) uint64 hash of each row of a (n, k) int or float array (equal rows, equal hashes)."""
+    if a.dtype.kind == "f":
+        a = a.astype(np.float64) + 0.0  # -0.0 and 0.0 are the same value: give them the same bits
+        bits = a.view(np.uint64)
+    else:
+        bits = a.astype(np.int64).view(np.uint64)
+    h = np.full(len(a), np.uint64(0x9E3779B97F4A7C15))
+    with np.errstate(over="ignore"):
+        for k in range(a.shape[1]):  # a few columns: vectorised over the rows
+            x = bits[:, k] ^ (bits[:, k] >> np.uint64(31))
+            h = (h ^ x) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+    return h
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(first, inverse) for the rows of a (n, k) array: first (u,) the index of each distinct row's
-    first occurrence, inverse (n,) the distinct-row number of each row."""
+    """(first, inverse) for the rows of a (n, k) int or float array: first (u,) int the index of each
+    distinct row's first occurrence, inverse (n,) int the distinct-row number of each row (so
+    first[inverse] maps every row to its first copy)."""
     a = np.ascontiguousarray(a)
     if len(a) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    order = np.lexsort(a.T[::-1])
-    s = a[order]
+    h = _row_hash(a)
+    order = np.argsort(h, kind="stable")
+    hs = h[order]
     new = np.ones(len(a), bool)
-    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    new[1:] = hs[1:] != hs[:-1]
+    same_hash = ~new[1:]
+    if same_hash.any():
+        rows = a[order]
+        differs = (rows[1:][same_hash] != rows[:-1][same_hash]).any(axis=1)
+        if differs.any():  # a 64-bit hash collision (practically never): sort the rows themselves
+            order = np.lexsort(a.T[::-1])
+            rows = a[order]
+            new[1:] = (rows[1:] != rows[:-1]).any(axis=1)
     group = np.cumsum(new) - 1
     inverse = np.empty(len(a), np.int64)
     inverse[order] = group
-    first = np.full(int(group[-1]) + 1, len(a), np.int64)
-    np.minimum.at(first, group, order)
+    # both sorts are stable, so each group's rows stay in file order: its first row is the first occurrence
+    first = order[new]
     return first, inverse
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) int64 sorted unique undirected edges of faces (m, 3) (as facefit.mesh.edges_unique)."""
+    if len(faces) == 0:
+        return np.zeros((0, 2), np.int64)
+    f = faces.astype(np.int64, copy=False)
+    n = int(f.max()) + 1
+    a = f.ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    key = np.sort(np.minimum(a, b) * n + np.maximum(a, b))
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
+    return np.stack([key // n, key % n], axis=1)
+
+
+def triangle_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(edge lengths (m, 3) float of the edges 0-1, 1-2, 2-0; areas (m,) float) of triangles faces (m, 3)."""
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    e0, e1, e2 = b - a, c - b, a - c
+    L = np.sqrt(np.stack([np.einsum("ij,ij->i", e, e) for e in (e0, e1, e2)], axis=1))
+    # |e0 x e2| / 2 written out: np.cross is several times slower on (m, 3) arrays
+    cx = e0[:, 1] * e2[:, 2] - e0[:, 2] * e2[:, 1]
+    cy = e0[:, 2] * e2[:, 0] - e0[:, 0] * e2[:, 2]
+    cz = e0[:, 0] * e2[:, 1] - e0[:, 1] * e2[:, 0]
+    return L, 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+
+
+def face_edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) float: lengths of the edges (0-1, 1-2, 2-0) of each triangle."""
+    return triangle_geometry(vertices, faces)[0]
 
 
 # -------------------------------------------------------------------------------------------
@@ -57,10 +115,12 @@ def duplicate_vertex_map(vertices: np.ndarray, attributes: list[np.ndarray], tol
     return first[inverse]
 
 
-def degenerate_triangles(vertices: np.ndarray, faces: np.ndarray, min_area: float) -> np.ndarray:
-    """(m,) bool: triangles with a repeated corner or area below min_area. faces (m, 3) int."""
+def degenerate_triangles(vertices: np.ndarray, faces: np.ndarray, min_area: float,
+                         areas: np.ndarray | None = None) -> np.ndarray:
+    """(m,) bool: triangles with a repeated corner or area below min_area. faces (m, 3) int;
+    areas (m,) float if known."""
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    return repeated | (triangle_areas(vertices, faces) <= min_area)
+    return repeated | ((triangle_areas(vertices, faces) if areas is None else areas) <= min_area)
 
 
 def duplicate_triangles(faces: np.ndarray) -> np.ndarray:
@@ -73,39 +133,43 @@ def duplicate_triangles(faces: np.ndarray) -> np.ndarray:
     return dup
 
 
-def triangle_max_edge(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) float: the longest edge of each triangle."""
-    t = vertices[faces]
-    e = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
-    return np.linalg.norm(e, axis=2).max(axis=1)
+def triangle_max_edge(vertices: np.ndarray, faces: np.ndarray, edge_lengths: np.ndarray | None = None) -> np.ndarray:
+    """(m,) float: the longest edge of each triangle. edge_lengths: (m, 3) face_edge_lengths if known."""
+    L = face_edge_lengths(vertices, faces) if edge_lengths is None else edge_lengths
+    return L.max(axis=1) if len(L) else np.zeros(0)
 
 
 def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
-    e = edges_unique(faces)
+    """The median length of the unique edges of faces (m, 3) over vertices (n, 3); 0 without faces."""
+    e = unique_edges(faces)
     if len(e) == 0:
         return 0.0
     return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))
 
 
-def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge: float) -> np.ndarray:
+def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge: float,
+                      edge_lengths: np.ndarray | None = None) -> np.ndarray:
     """(n,) bool: vertices whose SHORTEST edge is longer than max_shortest_edge (a lone point
-    pulled away from the surface: every edge to it is long)."""
-    e = edges_unique(faces)
-    length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    pulled away from the surface: every edge to it is long). edge_lengths: (m, 3) if known."""
+    L = face_edge_lengths(vertices, faces) if edge_lengths is None else edge_lengths
     shortest = np.full(len(vertices), np.inf)
-    np.minimum.at(shortest, e[:, 0], length)
-    np.minimum.at(shortest, e[:, 1], length)
+    if len(faces):
+        # corner k touches edges k (k -> k+1) and k-1 (k-1 -> k); a shared edge repeats the same
+        # length, so the minimum needs no unique edges
+        corner_min = np.minimum(L, L[:, [2, 0, 1]])
+        np.minimum.at(shortest, faces.ravel(), corner_min.ravel())
     return np.isfinite(shortest) & (shortest > max_shortest_edge)
 
 
-def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int]:
+def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction: float,
+                          areas: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """((m,) bool, pieces): triangles of connected pieces whose area is below min_fraction x the
-    largest piece's, and how many such pieces."""
+    largest piece's, and how many such pieces. areas (m,) float if known."""
     if len(faces) == 0:
         return np.zeros(0, bool), 0
     label = connected_components(len(vertices), faces)[faces[:, 0]]
-    area = np.bincount(label, weights=triangle_areas(vertices, faces))
-    used = np.unique(label)
+    area = np.bincount(label, weights=triangle_areas(vertices, faces) if areas is None else areas)
+    used = np.bincount(label) > 0  # labels that own a face (isolated vertices have labels too)
     small = area < min_fraction * area.max()
     return small[label], int(small[used].sum())
 
@@ -168,7 +232,9 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
     is_cloud = mesh.is_point_cloud
 
     bad = nonfinite_vertices(mesh.vertices)
-    mesh, nf = keep_vertices(mesh, ~bad)
+    nf = 0
+    if bad.any():
+        mesh, nf = keep_vertices(mesh, ~bad)
     removed["nonfinite_vertices"] = int(bad.sum())
     removed["nonfinite_faces"] = nf
     if mesh.n_vertices == 0:
@@ -190,35 +256,49 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         mesh, _ = keep_vertices(mesh, ~out)
         removed["outlier_vertices"] = int(out.sum())
     else:
+        # per-triangle edge lengths and areas, computed once and filtered with the faces: every
+        # test below reads them
+        L, area = triangle_geometry(mesh.vertices, mesh.faces)
         med = median_edge_length(mesh.vertices, mesh.faces)
         report["median_edge_mm"] = med
-        deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.get("degenerate_area_rel", 1e-12)) * med**2)
-        mesh = keep_faces(mesh, ~deg)
+        deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.get("degenerate_area_rel", 1e-12)) * med**2, area)
+        if deg.any():
+            mesh, L, area = keep_faces(mesh, ~deg), L[~deg], area[~deg]
         removed["degenerate_triangles"] = int(deg.sum())
 
         dt = duplicate_triangles(mesh.faces)
-        mesh = keep_faces(mesh, ~dt)
+        if dt.any():
+            mesh, L, area = keep_faces(mesh, ~dt), L[~dt], area[~dt]
         removed["duplicate_triangles"] = int(dt.sum())
 
-        med = median_edge_length(mesh.vertices, mesh.faces)
+        if deg.any() or dt.any():  # the edge set changed
+            med = median_edge_length(mesh.vertices, mesh.faces)
         report["median_edge_mm"] = med
-        iso = isolated_vertices(mesh.vertices, mesh.faces, float(cfg.get("outlier_edge_factor", 6.0)) * med)
-        mesh, nf = keep_vertices(mesh, ~iso)
+        iso = isolated_vertices(mesh.vertices, mesh.faces, float(cfg.get("outlier_edge_factor", 6.0)) * med, L)
+        nf = 0
+        if iso.any():
+            face_ok = ~iso[mesh.faces].any(axis=1)
+            mesh, nf = keep_vertices(mesh, ~iso)
+            L, area = L[face_ok], area[face_ok]  # keep_vertices keeps the surviving faces in order
         removed["outlier_vertices"] = int(iso.sum())
         removed["outlier_faces"] = nf
 
-        spike = triangle_max_edge(mesh.vertices, mesh.faces) > float(cfg.get("spike_edge_factor", 8.0)) * med
-        mesh = keep_faces(mesh, ~spike)
+        spike = triangle_max_edge(mesh.vertices, mesh.faces, L) > float(cfg.get("spike_edge_factor", 8.0)) * med
+        if spike.any():
+            mesh, L, area = keep_faces(mesh, ~spike), L[~spike], area[~spike]
         removed["spike_triangles"] = int(spike.sum())
 
-        small, pieces = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg.get("min_piece_area_fraction", 0.05)))
-        mesh = keep_faces(mesh, ~small)
+        small, pieces = small_piece_triangles(mesh.vertices, mesh.faces,
+                                              float(cfg.get("min_piece_area_fraction", 0.05)), area)
+        if small.any():
+            mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())
         removed["small_pieces"] = pieces
 
         used = np.zeros(mesh.n_vertices, bool)
         used[mesh.faces.ravel()] = True
-        mesh, _ = keep_vertices(mesh, used)
+        if not used.all():
+            mesh, _ = keep_vertices(mesh, used)
         # vertices emptied by the steps above, duplicates included
         removed["unreferenced_vertices"] = int((~used).sum())
     if mesh.n_vertices == 0 or (not is_cloud and len(mesh.faces) == 0):

@@ -257,3 +257,103 @@ def test_mouth_closed_in_scan(db):
         assert np.abs(z[0] - sto[2]) < 3.0, (z[0], sto[2])
         # at the fixtures' low resolution (5 mm columns) a depth jump near the corners may still cut a triangle
         assert (z > sto[2] - 10.0).mean() >= 0.75, z - sto[2]
+
+
+# --- the fast paths give what the plain computations give -------------------------------------
+
+
+def test_obj_number_text_equals_percent_formatting():
+    from facefit.io.meshes import _format_rows, _format_rows_pairs
+
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.normal(0, 200, (3000, 3)), rng.random((300, 3)) * 1e-3 - 5e-4,
+                        [[0.0, -0.0, -1e-9], [0.5, 1.5, 2.5], [999.9999996, -0.0000005, 12345678.9]]])
+    for d in (0, 2, 4, 6, 7):
+        row = "v " + " ".join([f"%.{d}f"] * 3) + "\n"
+        assert _format_rows("v ", x, f"%.{d}f") == (row * len(x)) % tuple(x.ravel().tolist())
+    f = np.concatenate([rng.integers(0, 200000, (2000, 3)), [[1, 9, 10], [99, 100, 1000]]])
+    assert _format_rows("f ", f, "%d") == ("f %d %d %d\n" * len(f)) % tuple(f.ravel().tolist())
+    pairs = ("f %d/%d %d/%d %d/%d\n" * len(f)) % tuple(np.repeat(f, 2, axis=1).ravel().tolist())
+    assert _format_rows_pairs(f).decode("ascii") == pairs
+    # values the digit tables cannot write fall back to %-formatting
+    assert _format_rows("v ", np.array([[np.nan, np.inf, 1e300]]), "%.2f") == "v nan inf %.2f\n" % 1e300
+
+
+def test_stacked_targets_match_adding_each_target(facefit_home):
+    from facefit import makehuman as mh
+    from facefit.synth.population import (apply_targets, local_weights, macro_weights, population_target_names,
+                                          sample_subject)
+
+    params = sample_subject(4, seed=2)
+    base = mh.load_base_mesh()["vertices"]
+    for weights in (macro_weights(params), local_weights(params)):
+        expect = np.array(base, copy=True)
+        for name, w in weights.items():
+            idx, d = mh.load_target(name)
+            np.add.at(expect, idx, w * d)
+        assert np.abs(expect - base).max() > 0.5  # the targets do move the mesh
+        np.testing.assert_allclose(apply_targets(base, weights, population_target_names()), expect, atol=1e-9)
+        np.testing.assert_allclose(apply_targets(base, weights), expect, atol=1e-9)
+    with pytest.raises(FacefitError, match="not among the stacked targets"):
+        apply_targets(base, {"nose/not-a-target": 1.0}, population_target_names())
+
+
+def test_grid_mesh_matches_per_triangle_test():
+    from facefit.synth.scanner import grid_mesh
+
+    rng = np.random.default_rng(5)
+    rows, cols = 9, 12
+    th = 2 * np.pi * (np.arange(cols) + 0.5) / cols
+    r = 100 + rng.normal(0, 0.5, (rows, cols))
+    r[4:6, 3:5] += 30.0  # a depth jump
+    pts = np.stack([r * np.sin(th), np.broadcast_to(np.arange(rows)[:, None] * 5.0, (rows, cols)), r * np.cos(th)], -1)
+    valid = rng.random((rows, cols)) > 0.15
+    limit = np.full((rows, cols), 3.0 * 2 * np.pi * 100 / cols)
+    v, f, uv, gi = grid_mesh(pts, valid, limit)
+    # the plain way: every candidate triangle of the wrapped grid, tested on its own edges
+    P = np.concatenate([pts, pts[:, :1]], 1).reshape(-1, 3)
+    V = np.concatenate([valid, valid[:, :1]], 1).ravel()
+    L = np.concatenate([limit, limit[:, :1]], 1).ravel()
+    idx = np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    cand = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    keep = [t for t in cand if V[t].all() and all(np.linalg.norm(P[t[i]] - P[t[(i + 1) % 3]]) <= L[t].max()
+                                                 for i in range(3))]
+    expect = np.array(keep)
+    used = np.unique(expect)
+    np.testing.assert_array_equal(v, P[used])
+    np.testing.assert_array_equal(used[f], expect)
+    assert 0 < len(f) < len(cand)
+    assert (gi[valid] >= 0).mean() > 0.9 and (gi[~valid] < 0).all()
+
+
+def test_albedo_texels_and_brows(facefit_home):
+    from facefit import makehuman as mh
+    from facefit.synth import albedo as alb
+
+    base = mh.load_base_mesh()["vertices"]
+    prim, bary = alb.uv_raster(64)
+    tris, _ = alb.body_triangles()
+    pos, ok = alb.texel_positions(base, 64)
+    np.testing.assert_array_equal(ok, prim >= 0)
+    np.testing.assert_allclose(pos[ok], np.einsum("ij,ijk->ik", bary[ok], base[tris[prim[ok]]]), atol=1e-9)
+    # the brows: dark above the eyes, exactly nothing beside or behind them
+    cfg = load_config()["synth"]
+    eyes = alb.eye_centers(base)
+    above = eyes + [0.0, cfg["brow_height_mm"] + 2.0, 8.0]
+    far = np.array([[0.0, eyes[0, 1] - 60.0, eyes[0, 2]], eyes[0] + [cfg["brow_half_width_mm"] + 1, 18.0, 5.0],
+                    eyes[0] + [0.0, 18.0, -20.0]])
+    m = alb.brow_mask(np.concatenate([above, far]), eyes, cfg)
+    assert (m[:2] > 0.4).all() and (m[2:] == 0).all()
+
+
+def test_head_frame_covers_the_head():
+    from facefit.synth.figures import head_frame
+
+    rng = np.random.default_rng(0)
+    v = rng.uniform([-80, -160, -90], [80, 150, 110], (5000, 3))
+    c, ext = head_frame(v)
+    np.testing.assert_allclose(c, [0, -5, 10], atol=3)
+    assert 310 < ext < 340
+    with pytest.raises(FacefitError):
+        head_frame(np.zeros((2, 3)))

@@ -243,7 +243,9 @@ def bench_scan(task: dict) -> dict:
         except Exception as exc:  # a method's failure is a result
             run["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"
             out["runs"][label] = run
+            print(f"bench: {task['scan_id']} {label}: {run['error']}", file=sys.stderr, flush=True)
             continue
+        print(f"bench: {task['scan_id']} {label}: {total:.1f} s", file=sys.stderr, flush=True)
         lerr = landmark_errors({n: verts[i] for n, i in zip(lm_names, lm_idx)}, truth["landmarks"], lm_names)
         dense = correspondence_errors(verts, truth["head"])
         s2f = surface_distance(scan.vertices[scanned_head], verts, faces)

@@ -550,7 +550,9 @@ def _digit_block(x: np.ndarray, decimals: int | None) -> np.ndarray | None:
     for k in range(d + 1, n_dig):
         n_sig += q >= 10**k
     digits = digits * (np.arange(n_dig, dtype=np.int64)[None, :] >= (n_dig - n_sig)[:, None])
-    parts = [np.where(neg, ord("-"), 0).astype(np.uint8)[:, None], digits[:, : n_dig - d]]
+    # a sign column only when some value needs it (uv and face indices never do)
+    parts = [np.where(neg, ord("-"), 0).astype(np.uint8)[:, None]] if neg.any() else []
+    parts.append(digits[:, : n_dig - d])
     if d > 0:
         parts += [np.full((n, 1), ord("."), np.uint8), digits[:, n_dig - d:]]
     return np.concatenate(parts, 1)

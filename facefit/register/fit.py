@@ -152,9 +152,13 @@ def _confidence(rc: dict, rigid_rep: dict, face_bound: float, face_resid: float,
 
 
 def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
-             head=None) -> FitResult:
+             head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
     """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
-    model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit."""
+    model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit.
+
+    initial_similarity: an optional 4x4 similarity scan_from_head (generic head frame -> scan frame, mm)
+    that replaces the rigid normalisation (step 2). A debugging / benchmark hook (start from the true
+    pose to measure the later steps alone), also useful for scans that are already aligned."""
     from ..generic import load_generic_head
 
     times = {}
@@ -198,7 +202,19 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         names = [n for n, k in zip(names, keep) if k]
         report["landmarks_used"] = names
         given = (names, idx[keep], pos[keep])
-    if given is not None and len(given[0]) >= 3:
+    if initial_similarity is not None:
+        S = np.asarray(initial_similarity, np.float64)
+        if S.shape != (4, 4) or not np.isfinite(S).all() or not np.allclose(S[3], [0, 0, 0, 1]):
+            raise FacefitError("initial_similarity must be a finite 4x4 similarity matrix (last row 0 0 0 1)")
+        s = decompose_similarity(S)[0]
+        if not (rc["scale_min"] <= s <= rc["scale_max"]):
+            raise FacefitError(f"initial_similarity scales the generic head by {s:.3g}: give it in mm "
+                               f"(expected {rc['scale_min']}-{rc['scale_max']})")
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward)
+        tmpl = face_template(head, rc, rc["rigid_template_points"])
+        rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0, "scale": s,
+                     "from_initial_similarity": True}
+    elif given is not None and len(given[0]) >= 3:
         S = similarity_from_points(head.vertices[given[1]], given[2])
         s = decompose_similarity(S)[0]
         if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):

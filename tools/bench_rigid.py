@@ -1,0 +1,225 @@
+#!/usr/bin/env python
+"""Benchmark the automatic rigid normalisation (facefit.register.rigid.rigid_align) against ground truth.
+
+    python tools/bench_rigid.py [--db DB] [--n 60] [--seed 101] [--variants full,frontal,half] [--limit K]
+
+Without --db a database of --n low-resolution make-db scans (seed --seed, not the tests' seed) is made
+in a temporary folder. For each scan (cleaned as `facefit fit` does) and each variant:
+  full     the make-db scan as it is (random uniform rotation, cap, neck and shoulders, holes);
+  frontal  only the part a structured-light camera in front of the face sees (within 25 degrees of
+           the face's forward direction);
+  half     one side: the part a camera 55-75 degrees to the subject's left or right sees;
+the similarity is compared with the truth similarity: Procrustes (with scale) of the generic head's
+inner-face vertices onto the subject's (DB/truth/<id>/head.ply, in the scan's frame). Reported per
+scan: rotation error (degrees), translation error (mm, where the two similarities put the generic
+head's inner face), scale error (%), wall and CPU seconds; then a summary per variant with the
+failures (rotation error > --fail-deg).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def similarity_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 least-squares similarity (Umeyama) taking source (n, 3) onto target (n, 3)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    a, b = source - mu_s, target - mu_t
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    s = float((S * np.diag(D)).sum() / (a * a).sum())
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = mu_t - s * R @ mu_s
+    return T
+
+
+def inner_face_indices(head) -> np.ndarray:
+    """Generic-head vertex indices (k,) of the eyes, nose, mouth and chin regions."""
+    return np.unique(np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")]))
+
+
+def view_cut(scan, direction: np.ndarray, min_cos: float):
+    """The part of scan (Mesh) a camera looking along -direction (3,) sees: triangles facing it
+    (normal . direction > min_cos) and not hidden behind other triangles (Open3D ray casting)."""
+    import open3d as o3d
+
+    from facefit.mesh import face_normals, submesh
+
+    v, f = scan.vertices, scan.faces
+    n = face_normals(v, f)
+    # orient the normals outward once: a scan's faces may wind either way
+    if ((v[f].mean(1) - v.mean(0)) * n).sum() < 0:
+        n = -n
+    c = v[f].mean(1)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+    origin = c + direction * 1000.0
+    rays = np.concatenate([origin, np.broadcast_to(-direction, origin.shape)], 1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
+    keep = ((n @ direction) > min_cos) & (hit == np.arange(len(f)))
+    return submesh(scan, keep)[0]
+
+
+def rotate_about(axis: np.ndarray, deg: float) -> np.ndarray:
+    from facefit.register.rigid import rodrigues
+
+    a = np.asarray(axis, float)
+    return rodrigues(a / np.linalg.norm(a) * np.radians(deg))
+
+
+def variant_scan(scan, truth_T: np.ndarray, variant: str, rng: np.random.Generator):
+    """The scan (Mesh) cut as `variant` ('full', 'frontal', 'half'); truth_T the 4x4 truth similarity
+    head -> scan (its rotation gives the face's forward and up directions in the scan frame)."""
+    if variant == "full":
+        return scan
+    R = truth_T[:3, :3] / np.cbrt(np.linalg.det(truth_T[:3, :3]))
+    fwd, up = R @ [0.0, 0.0, 1.0], R @ [0.0, 1.0, 0.0]
+    if variant == "frontal":
+        tilt = rng.normal(size=3)
+        tilt -= (tilt @ fwd) * fwd
+        d = rotate_about(tilt, rng.uniform(0, 25)) @ fwd
+        return view_cut(scan, d, 0.1)
+    if variant == "half":
+        side = rng.choice([-1.0, 1.0])
+        d = rotate_about(up, side * rng.uniform(55, 75)) @ fwd
+        return view_cut(scan, d, 0.1)
+    raise ValueError(f"unknown variant {variant}")
+
+
+def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle (degrees) between the rotations of two 4x4 similarities."""
+    Ra = A[:3, :3] / np.cbrt(np.linalg.det(A[:3, :3]))
+    Rb = B[:3, :3] / np.cbrt(np.linalg.det(B[:3, :3]))
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+def _cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int) -> list[dict]:
+    from facefit.cleanup import clean_scan
+    from facefit.errors import FacefitError
+    from facefit.io import read_mesh, read_scan
+    from facefit.mesh import apply_transform
+    from facefit.register.rigid import decompose_similarity, rigid_align
+
+    scan, _ = read_scan(db / "scans" / sid / "scan.obj", units="mm")
+    scan, _ = clean_scan(scan, cfg.get("cleanup"))
+    tv = read_mesh(db / "truth" / sid / "head.ply").vertices
+    idx = inner_face_indices(head)
+    T_true = similarity_procrustes(head.vertices[idx], tv[idx])
+    s_true = decompose_similarity(T_true)[0]
+    rng = np.random.default_rng([seed, int(sid.lstrip("s") or 0)])
+    rows = []
+    for var in variants:
+        cut = variant_scan(scan, T_true, var, rng)
+        row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}
+        w0, c0 = time.perf_counter(), _cpu()
+        try:
+            S, rep = rigid_align(cut, head, cfg["register"])
+        except FacefitError as e:
+            row.update(error=str(e), wall_s=time.perf_counter() - w0, cpu_s=_cpu() - c0)
+            rows.append(row)
+            continue
+        row["wall_s"], row["cpu_s"] = time.perf_counter() - w0, _cpu() - c0
+        p = head.vertices[idx]
+        row["rot_deg"] = rotation_error_deg(S, T_true)
+        row["trans_mm"] = float(np.linalg.norm(apply_transform(S, p) - apply_transform(T_true, p), axis=1).mean())
+        row["scale_pct"] = 100.0 * (decompose_similarity(S)[0] / s_true - 1.0)
+        row["score"] = float(rep.get("score", np.nan))
+        row["runner_up"] = float(rep.get("runner_up_score", np.nan))
+        rows.append(row)
+    return rows
+
+
+def summarise(rows: list[dict], fail_deg: float) -> str:
+    lines = []
+    for var in dict.fromkeys(r["variant"] for r in rows):
+        rs = [r for r in rows if r["variant"] == var]
+        ok = [r for r in rs if "rot_deg" in r]
+        rot = np.array([r["rot_deg"] for r in ok])
+        tr = np.array([r["trans_mm"] for r in ok])
+        sc = np.abs([r["scale_pct"] for r in ok])
+        wall = np.array([r["wall_s"] for r in rs])
+        cpu = np.array([r["cpu_s"] for r in rs])
+        fails = int((rot > fail_deg).sum()) + (len(rs) - len(ok))
+        lines.append(
+            f"{var:8s} n={len(rs):3d}  failures(>{fail_deg:g} deg or error)={fails}  "
+            f"rot median {np.median(rot):.2f} p95 {np.percentile(rot, 95):.2f} max {rot.max():.2f} deg  "
+            f"trans median {np.median(tr):.2f} max {tr.max():.2f} mm  |scale| median {np.median(sc):.2f} max {sc.max():.2f} %  "
+            f"wall median {np.median(wall):.3f} max {wall.max():.3f} s  cpu median {np.median(cpu):.3f} s")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from facefit.config import load_config
+    from facefit.generic import load_generic_head
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--db", default=None, help="a make-db database (default: make one in a temporary folder)")
+    p.add_argument("--n", type=int, default=60, help="scans of the database made without --db")
+    p.add_argument("--seed", type=int, default=101, help="seed of that database and of the variant cuts")
+    p.add_argument("--resolution", default="low", choices=["low", "full"])
+    p.add_argument("--variants", default="full", help="comma list of full, frontal, half")
+    p.add_argument("--limit", type=int, default=0, help="only the first K scans (0: all)")
+    p.add_argument("--fail-deg", type=float, default=10.0)
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    tmp = None
+    if args.db is None:
+        from facefit.synth.make_db import make_db
+
+        tmp = tempfile.mkdtemp(prefix="facefit_bench_rigid_")
+        db = Path(tmp) / "db"
+        print(f"making {args.n} {args.resolution}-resolution scans (seed {args.seed}) in {db}", file=sys.stderr)
+        make_db(db, args.n, args.seed, 1, args.resolution)
+    else:
+        db = Path(args.db)
+    try:
+        cfg = load_config()
+        head = load_generic_head()
+        import open3d  # noqa: F401  (the one-off import is not the alignment's time)
+
+        ids = sorted(d.name for d in (db / "scans").iterdir() if (d / "scan.obj").is_file())
+        if args.limit:
+            ids = ids[: args.limit]
+        from tqdm import tqdm
+
+        rows = []
+        print(f"{'scan':8s} {'variant':8s} {'points':>7s} {'rot_deg':>8s} {'trans_mm':>9s} {'scale_%':>8s} "
+              f"{'score':>6s} {'runner':>6s} {'wall_s':>7s} {'cpu_s':>6s}")
+        for sid in tqdm(ids, desc="bench-rigid", file=sys.stderr):
+            for r in bench_one(db, sid, variants, head, cfg, args.seed):
+                rows.append(r)
+                if "rot_deg" in r:
+                    tqdm.write(f"{r['scan']:8s} {r['variant']:8s} {r['points']:7d} {r['rot_deg']:8.2f} {r['trans_mm']:9.2f} "
+                               f"{r['scale_pct']:8.2f} {r['score']:6.3f} {r['runner_up']:6.3f} {r['wall_s']:7.3f} "
+                               f"{r['cpu_s']:6.2f}", file=sys.stdout)
+                else:
+                    tqdm.write(f"{r['scan']:8s} {r['variant']:8s} {r['points']:7d} ERROR {r['error']}", file=sys.stdout)
+        print(summarise(rows, args.fail_deg))
+        if args.json:
+            from facefit.pipeline.cache import atomic_write_json
+
+            atomic_write_json(args.json, rows)
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
