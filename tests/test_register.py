@@ -252,3 +252,85 @@ def test_nan_scan_is_an_error():
     v[5] = np.nan
     with pytest.raises(FacefitError, match="NaN"):
         fit_scan(Mesh(v))
+
+
+# --- make-db scans (caps, shoulders, random pose), the shape prior and the initial-similarity hook ---
+# measured on the 3-scan low-resolution small_db (inner face 0.46-1.72, mean 0.96 mm; landmarks mean 1.16 mm)
+INNER_FACE_BOUND_MM = 1.6
+LANDMARK_BOUND_MM = 1.8
+def _read_truth(db, sid):
+    import open3d as o3d
+
+    truth = np.asarray(o3d.io.read_triangle_mesh(str(db / "truth" / sid / "head.ply")).vertices, np.float64)
+    tl = json.loads((db / "truth" / sid / "landmarks.json").read_text())
+    return truth, tl
+
+
+def _face_mask(head):
+    m = np.zeros(head.n_vertices, bool)
+    m[np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])] = True
+    return m
+
+
+def test_shape_prior_spans_a_makehuman_subject(head):
+    from facefit.config import load_config
+    from facefit.register.shape_prior import load_shape_prior
+
+    prior = load_shape_prior(head, load_config()["register"])
+    assert prior.basis.shape[0] == 3 * head.n_vertices and prior.n_components > 100
+    truth = make_subject(5)  # base + random face targets, in the generic head's frame
+    c = np.linalg.lstsq(prior.basis, (truth - prior.mean).ravel(), rcond=None)[0]
+    # the targets are in the span: least squares recovers the subject (far below the generic-head gap)
+    assert np.linalg.norm(prior.shape(c) - truth, axis=1).mean() < 0.05
+    assert np.linalg.norm(prior.mean - truth, axis=1).mean() > 0.5
+
+
+def test_make_db_fit_from_true_pose_with_feature_points(small_db, head):
+    from facefit.io import read_scan
+    from facefit.register.features import similarity_from_points
+    from facefit.register.fit import fit_scan
+
+    fm = _face_mask(head)
+    errs, lm_errs = [], []
+    for sid in sorted(p.name for p in (small_db / "scans").iterdir()):
+        scan, _ = read_scan(small_db / "scans" / sid / "scan.obj")
+        truth, tl = _read_truth(small_db, sid)
+        S = similarity_from_points(head.vertices[fm], truth[fm])
+        fps = {n: np.array(tl["landmarks"][n]) for n in tl["groups"]["feature_points"]}
+        r = fit_scan(scan, fps, initial_similarity=S)
+        assert r.report["rigid"].get("from_initial_similarity") and "shape_prior" in r.report
+        assert r.report["foldovers"] == 0
+        errs.append(np.linalg.norm(r.vertices - truth, axis=1)[fm].mean())
+        lm_errs.append(np.mean([np.linalg.norm(r.landmarks[n] - np.array(tl["landmarks"][n]))
+                                for n in tl["groups"]["landmarks"]]))
+    # measured on this fixture: see docs/registration.md; bounds with margin
+    assert np.mean(errs) < INNER_FACE_BOUND_MM, errs
+    assert np.mean(lm_errs) < LANDMARK_BOUND_MM, lm_errs
+
+
+def test_initial_similarity_is_checked(case):
+    from facefit.errors import FacefitError
+    from facefit.register.fit import fit_scan
+
+    scan, _, _ = case
+    with pytest.raises(FacefitError, match="4x4"):
+        fit_scan(scan, initial_similarity=np.eye(3))
+    with pytest.raises(FacefitError, match="scales"):
+        fit_scan(scan, initial_similarity=np.diag([1e-3, 1e-3, 1e-3, 1.0]))
+
+
+def test_half_face_scan_is_low_confidence(case, head):
+    from facefit.register.fit import fit_scan
+
+    scan, truth, T = case
+    # drop the subject's right half (x < 0 in the subject's frame): a documented best effort
+    local = apply_transform(np.linalg.inv(T), scan.vertices)
+    keep_v = local[:, 0] > local[:, 0].mean() + 5.0
+    keep_f = keep_v[scan.faces].all(1)
+    from facefit.mesh import submesh
+
+    half, _ = submesh(scan, keep_f)
+    lms = {n: truth[i] for n, i in head.points("landmarks").items()}
+    r = fit_scan(half, lms)
+    assert r.report["confidence"]["level"] != "high"
+    assert any("bound" in s for s in r.report["confidence"]["reasons"])

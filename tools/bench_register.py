@@ -41,7 +41,7 @@ from facefit.errors import FacefitError, check  # noqa: E402
 from facefit.mesh import Mesh, apply_transform, face_normals  # noqa: E402
 
 METHODS = ("facefit", "paper", "nricp")
-MODES = ("given", "auto")
+MODES = ("given", "auto")  # report order
 PAPER_TIMINGS = "RBF + warp 2 s, local deformation 14 s (140k points), on a 2.4 GHz Pentium 4"
 
 
@@ -277,10 +277,13 @@ def aggregate(results: list[dict]) -> dict:
         for label in r["runs"]:
             if label not in labels:
                 labels.append(label)
+    rank = {f"{m} ({mode})": (MODES.index(mode), METHODS.index(m)) for m in METHODS for mode in MODES}
+    labels.sort(key=lambda lb: rank.get(lb, (9, 9)))
     agg = {}
     for label in labels:
         runs = [r["runs"][label] for r in results if label in r["runs"]]
-        good = [u for u in runs if u["error"] is None]
+        # accuracy is averaged over the fits that did not fail; the failures are counted apart
+        good = [u for u in runs if u["error"] is None and not u.get("failed")]
         a = {"n": len(runs), "errors": [u["error"] for u in runs if u["error"]],
              "failures": sum(1 for u in runs if u["error"] or u.get("failed"))}
         if good:
@@ -306,7 +309,7 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
              f"Database: {meta['n_scans']} simulated scans ({meta['db']}), "
              f"{meta['scan_vertices']:.0f} scan vertices on average; the generic head has {meta['head_vertices']} vertices "
              f"and {meta['head_faces']} triangles. All distances in mm, averaged over scans "
-             "(landmark max: the worst over all scans).", "",
+             "(landmark max: the worst over all scans), over the fits that did not fail (see *failed*).", "",
              f"* **given**: the ground-truth feature points that lie on the scan (within {meta['given_mm']} mm of its "
              f"surface; {meta['given_points']:.0f} of 83 on average, the scanner misses some) are passed to the fit; "
              "**auto**: no points are given "
@@ -388,8 +391,8 @@ def console_table(agg: dict) -> str:
 
 
 def compare_figure(result: dict, scan: Mesh, faces: np.ndarray, size: int = 320) -> np.ndarray:
-    """A montage: the scan, then each method's fit shaded with fold-over triangles in red, front and
-    three-quarter views, all turned from the scan's pose into the head frame."""
+    """A montage: the scan, then each method's fit shaded with fold-over triangles in red; front,
+    three-quarter and back views (rows), all turned from the scan's pose into the head frame."""
     from facefit.render import montage, render
 
     to_head = np.linalg.inv(np.asarray(result["scan_from_subject"], np.float64))
@@ -397,7 +400,7 @@ def compare_figure(result: dict, scan: Mesh, faces: np.ndarray, size: int = 320)
     center = scan_h.vertices.mean(0)
     extent = 1.05 * float(np.ptp(scan_h.vertices[:, 1]))
     tiles, titles = [], []
-    for view in ("front", "three_quarter"):
+    for view in ("front", "three_quarter", "back"):
         tiles.append(render(scan_h, view, (size, size), center=center, extent=extent))
         titles.append(f"scan {result['scan_id']}")
         for label, run in result["runs"].items():
@@ -408,7 +411,7 @@ def compare_figure(result: dict, scan: Mesh, faces: np.ndarray, size: int = 320)
             colors[run["folded"]] = [0.9, 0.1, 0.1]
             tiles.append(render(fit, view, (size, size), center=center, extent=extent, face_colors=colors))
             titles.append(f"{label}: {len(run['folded'])} folds")
-    return montage(tiles, columns=len(tiles) // 2, titles=titles)
+    return montage(tiles, columns=len(tiles) // 3, titles=titles)
 
 
 # ------------------------------------------------------------------------------------------
@@ -434,6 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "docs" / "registration_benchmark.md")
     p.add_argument("--figure", type=Path, default=REPO / "docs" / "figures" / "fit_compare.png")
     p.add_argument("--json", type=Path, help="also write every per-scan measure as JSON")
+    p.add_argument("--from-json", type=Path, help="re-render the report and figure from a --json file (no fitting)")
     args = p.parse_args(argv)
     command = "python tools/bench_register.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
@@ -443,6 +447,20 @@ def main(argv: list[str] | None = None) -> int:
     from facefit.pipeline.catalog import Catalog
     from facefit.pipeline.executors import run_batch
     from facefit.render import save_png
+
+    if args.from_json:
+        saved = json.loads(args.from_json.read_text())
+        results, meta = saved["scans"], saved["meta"]
+        agg = aggregate(results)
+        print(console_table(agg))
+        atomic_write_text(args.out, markdown_report(agg, results, saved["command"], meta))
+        head = load_generic_head()
+        first = results[0]
+        if any("vertices" in r for r in first["runs"].values()):
+            scan0, _ = read_scan(saved["figure_scan"], units="mm")
+            save_png(args.figure, compare_figure(first, scan0, head.faces, int(cfg["figure_size"])))
+        print(f"bench: wrote {args.out} from {args.from_json}")
+        return 0
 
     tmp = None
     db = args.db
@@ -459,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         scans = scans[: args.limit]
     tasks = [{"db": str(db), "scan_id": s["scan_id"], "scan_path": str(db / s["path"]), "methods": args.methods,
               "modes": args.modes, "keep_vertices": i == 0} for i, s in enumerate(scans)]
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     batch = run_batch(bench_scan, tasks, workers=args.workers, desc="bench")
     wall = time.perf_counter() - t0
@@ -471,7 +490,9 @@ def main(argv: list[str] | None = None) -> int:
     check(results, "no scan could be benchmarked: see the messages above")
     agg = aggregate(results)
     head = load_generic_head()
-    meta = {"when": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores, workers={args.workers}",
+    # other jobs on the machine slow every timing: say how busy it was
+    load = f"load average {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+    meta = {"when": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores, workers={args.workers}, {load}",
             "n_scans": len(results), "db": "made by make-db, " + args.resolution if args.db is None else str(args.db),
             "scan_vertices": float(np.mean([r["n_scan_vertices"] for r in results])),
             "head_vertices": head.n_vertices, "head_faces": len(head.faces), "coverage_mm": cfg["coverage_mm"],
@@ -488,10 +509,16 @@ def main(argv: list[str] | None = None) -> int:
         save_png(args.figure, compare_figure(first, scan0, head.faces, int(cfg["figure_size"])))
         print(f"bench: wrote {args.figure}")
     if args.json:
-        for r in results:
-            for run in r["runs"].values():
-                run.pop("vertices", None)
-        atomic_write_json(args.json, {"command": command, "meta": meta, "aggregate": agg, "scans": results})
+        # the first scan keeps its fitted vertices, so that --from-json can redraw the figure
+        if tmp is None:
+            figure_scan = tasks[0]["scan_path"]
+        else:
+            figure_scan = str(args.json.with_suffix(".scan.obj"))
+            from facefit.io import write_mesh
+
+            write_mesh(figure_scan, scan0)
+        atomic_write_json(args.json, {"command": command, "meta": meta, "aggregate": agg, "scans": results,
+                                      "figure_scan": figure_scan})
     if tmp is not None:
         tmp.cleanup()
     return 0

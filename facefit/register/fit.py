@@ -3,9 +3,12 @@ local deformation. `fit_scan` is the Python API, `FitResult` its saved form (fit
 report.json, fit.npz).
 
 method="paper": RBF warp from the feature points (Eq. 1-4), then every vertex to its closest scan point.
-method="facefit" (default): the same RBF warp, then a Laplacian-regularised non-rigid refinement with
-many automatic correspondences, then the local deformation with binding (holes, distance, normals) and
-a harmonic fill of the unbound vertices' displacements.
+method="facefit" (default): a fit of the shape prior (register/shape_prior.py: the generic head plus the
+span of MakeHuman's morph targets, with the similarity) to the scan and the given feature points; the
+automatic feature points are read off it; the RBF warp (Eq. 1-4) from the prior fit's feature points to
+the feature points; then the local deformation with binding (holes, distance, normals) and a harmonic
+fill of the unbound vertices' displacements. With prior_enabled = false: the RBF warp from the
+similarity, a Laplacian-regularised non-rigid refinement, then the local deformation.
 """
 from __future__ import annotations
 
@@ -227,7 +230,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
         S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward)
-    if rigid_rep["score"] < rc["rigid_min_score"]:
+    if initial_similarity is None and given is None and rigid_rep["score"] < rc["rigid_min_score"]:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * rigid_rep['score']:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
     report["rigid"] = rigid_rep
@@ -238,13 +241,33 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     # 3. feature points ---------------------------------------------------------------
     t0 = time.perf_counter()
-    scan_samples = sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward)
+    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward)
+                    if rc["symmetric_weight"] > 0 else None)  # only the scan -> model term needs them
     anchors = None
+    use_prior = method == "facefit" and rc["prior_enabled"]
+    base = G  # the shape the RBF warp starts from
     if given is not None:
         fp_names, fp_idx, fp_pos = given
         anchors = dict(zip(fp_idx.tolist(), fp_pos))
         auto_fit = None
-    else:
+    if use_prior:
+        # a fit inside the span of MakeHuman's targets: right along the surface, not only near it
+        from .shape_prior import fit_shape_prior, load_shape_prior
+
+        t1 = time.perf_counter()
+        prior = load_shape_prior(head, rc)
+        times["shape_prior_load"] = time.perf_counter() - t1
+        base, _, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors)
+        report["shape_prior"] = prior_rep
+        auto_fit = None
+        if given is None:
+            auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
+            pts = model_points(head)
+            _, first = np.unique([pts[n] for n in auto], return_index=True)
+            fp_names = [list(auto)[i] for i in np.sort(first)]
+            fp_idx = np.array([pts[n] for n in fp_names])
+            fp_pos = np.array([auto[n] for n in fp_names])
+    elif given is None:
         G0 = G
         if rc["affine_iterations"] > 0:
             G0, A = affine_refine(G, head.faces, surface, rc, rc["affine_iterations"])
@@ -265,7 +288,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
     t0 = time.perf_counter()
     if len(fp_names) >= 4:
-        src = G[fp_idx]
+        src = base[fp_idx]
         sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
         overrides = {}
         if sv[-1] < rc["affine_min_spread"] * sv[0]:
@@ -273,9 +296,9 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             # similarity already aligned the head, so the radial part alone carries the warp
             overrides["affine"] = False
             report["rbf_affine"] = "off: the feature points are (nearly) coplanar"
-        W, _ = rbf_warp(G, src, fp_pos, rbf_cfg, names=fp_names, **overrides)
+        W, _ = rbf_warp(base, src, fp_pos, rbf_cfg, names=fp_names, **overrides)
     else:
-        W = G.copy()  # too few points for an affine RBF: the similarity is the warp
+        W = base.copy()  # too few points for an affine RBF: the similarity is the warp
         report["rbf_skipped"] = f"only {len(fp_names)} feature points"
     times["rbf_warp"] = time.perf_counter() - t0
 
@@ -289,7 +312,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         distance = c["distance"]
     else:
         start = W if auto_fit is None else auto_fit
-        if auto_fit is None or rc["refine_after_rbf"]:
+        if (not use_prior and (auto_fit is None or rc["refine_after_rbf"])) or (use_prior and rc["prior_refine"]):
             start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n,
                                             scan_samples=scan_samples)
             report["refinement"] = nr_rep

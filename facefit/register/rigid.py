@@ -1,11 +1,17 @@
 """Rigid normalisation (registration step 2): a similarity (rotation, uniform scale, translation)
 taking the generic head onto a scan in ANY pose.
 
-Several pose hypotheses (the 24 axis matchings of the scan's and the template's principal axes, at
-two translations, plus FPFH + RANSAC global registration) are each refined by a few iterations of
-trimmed point-to-plane ICP with uniform scale; the best few by a robust score (fraction of template
-points with a scan point near them whose normal agrees) are refined to convergence and the best wins.
-The template is the generic head's FACE part: scans miss the top, back and under-chin.
+What a wrong pose cannot fake is the nose: the generic head's nose tip (pronasale) goes onto one of
+the scan's most PROMINENT points (the most outstanding along their own normal against their
+neighbourhood; `point_prominence`), with the template's tip normal along the scan's and a roll
+about it. Those candidates x rolls (a few hundred hypotheses, independent of the scan's pose, of
+caps, shoulders, and of how much of the head was scanned) are refined all at once by a batched rigid
+point-to-plane ICP on a few hundred face-template points and scored by the fraction of template
+points with a nearby scan point whose normal agrees. The best few distinct poses are refined with
+uniform scale by trimmed ICP on the inner face (eyes, nose, mouth, chin: caps, hair, neck and
+shoulders do not pull it) and the best score wins. When even that scores low, the older
+principal-axes and FPFH + RANSAC hypotheses are tried as well (`use_fpfh`). A best score under
+`rigid_min_score` means the scan is not a face: FacefitError.
 """
 from __future__ import annotations
 
@@ -114,8 +120,9 @@ def inner_face_template(head, n: int) -> PointSet | None:
     return sample_surface(Mesh(head.vertices, head.faces[keep]), n, seed=3)
 
 
-def _align_step(p, pn, q, qn, w):
-    """One linearised point-to-plane step with uniform scale about the centroid of p (m, 3).
+def _align_step(p, pn, q, qn, w, with_scale: bool = True):
+    """One linearised point-to-plane step (with uniform scale unless with_scale is False) about the
+    centroid of p (m, 3).
 
     Returns a 4x4 similarity A (applied after the current transform)."""
     c = (p * w[:, None]).sum(0) / w.sum()
@@ -124,7 +131,13 @@ def _align_step(p, pn, q, qn, w):
     J = np.hstack([(qn * d).sum(1, keepdims=True), np.cross(d, qn), qn])
     r = ((p - q) * qn).sum(1)
     sw = np.sqrt(w)[:, None]
-    x, *_ = np.linalg.lstsq(J * sw, -r * sw[:, 0], rcond=None)
+    if with_scale:
+        x, *_ = np.linalg.lstsq(J * sw, -r * sw[:, 0], rcond=None)
+    else:
+        # rigid: the scale column left out of the solve (dropping sigma afterwards would leave
+        # its share of the translation, c sigma, in the step)
+        x = np.zeros(7)
+        x[1:], *_ = np.linalg.lstsq(J[:, 1:] * sw, -r * sw[:, 0], rcond=None)
     # a linearised step is only trusted near zero: limit it (the next iteration continues)
     sigma = float(np.clip(x[0], -0.1, 0.1))
     omega, tau = x[1:4], x[4:7]
@@ -156,10 +169,7 @@ def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iteration
         dk = dist[ok]
         cut = np.partition(dk, int(cfg["icp_trim"] * (len(dk) - 1)))[int(cfg["icp_trim"] * (len(dk) - 1))]
         ok &= dist <= cut
-        A = _align_step(p[ok], pn[ok], q[ok], qn[ok], np.ones(ok.sum()))
-        if not with_scale:
-            sa, Ra, ta = decompose_similarity(A)
-            A = similarity_matrix(1.0, Ra, ta)
+        A = _align_step(p[ok], pn[ok], q[ok], qn[ok], np.ones(ok.sum()), with_scale)
         T = A @ T
         s_new = decompose_similarity(T)[0]
         if not (s_lo <= s_new <= s_hi):  # keep the head size plausible
@@ -249,70 +259,285 @@ def check_scan_size(scan: Mesh, cfg: dict) -> float:
     return ext
 
 
-def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
-    """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict
-    (score of the winner, the runner-up's score and pose distance, hypotheses tried)."""
-    check_scan_size(scan, cfg)
-    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward)
-    tmpl = face_template(head, cfg, cfg["rigid_template_points"])
-    step_t = max(1, len(tmpl.points) // cfg["rigid_coarse_points"])
-    coarse = PointSet(tmpl.points[::step_t], tmpl.normals[::step_t])
-    step_s = max(1, len(scan_ps.points) // cfg["rigid_coarse_scan_points"])
-    scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
+# -------------------------------------------------------------------------------------------
+# nose-tip anchored hypotheses, refined in a batch
+
+
+def point_prominence(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(n,) float: how far each point stands out along its own normal from the centroid of its
+    neighbours. points, normals (n, 3); neighbours (n, k) int indices (k nearest, itself included).
+    The nose tip is the most prominent point of a face at a ~20 mm scale."""
+    return ((points - points[neighbours].mean(1)) * normals).sum(1)
+
+
+def pick_peaks(points: np.ndarray, value: np.ndarray, n: int, min_separation: float) -> np.ndarray:
+    """(<= n,) int: indices of the largest values, each at least min_separation from the ones
+    picked before (greedy non-maximum suppression). points (m, 3), value (m,)."""
+    order = np.argsort(-value)
+    chosen: list[int] = []
+    for i in order[: 50 * n]:  # at most n picks: a short loop over candidates, not over points
+        if len(chosen) >= n:
+            break
+        if chosen and (np.linalg.norm(points[chosen] - points[i], axis=1) < min_separation).any():
+            continue
+        chosen.append(int(i))
+    return np.array(chosen, np.int64)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3x3 rotation taking the direction a (3,) onto b (3,) by the shortest arc."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    sv = float(np.linalg.norm(v))
+    if sv < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return rodrigues(np.pi * p / np.linalg.norm(p))
+    return rodrigues(v / sv * np.arctan2(sv, c))
+
+
+def batch_rodrigues(W: np.ndarray) -> np.ndarray:
+    """(h, 3, 3) rotations of the rotation vectors W (h, 3)."""
+    th = np.linalg.norm(W, axis=1)
+    k = W / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(W), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    return np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+
+
+def _batch_matches(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, max_mm: float,
+                   scales: np.ndarray | None = None):
+    """Template points (h, n, 3) and normals under each pose x -> s R x + t, their nearest scan
+    points' indices (h, n) and distances (h, n) (inf beyond max_mm)."""
+    sR = Rs if scales is None else Rs * scales[:, None, None]
+    P = np.einsum("hij,nj->hni", sR, template.points) + ts[:, None]
+    N = np.einsum("hij,nj->hni", Rs, template.normals)
+    d, j = scan.tree.query(P.reshape(-1, 3), distance_upper_bound=max_mm)
+    # a miss returns index len(points): clip it (its distance stays inf, so it never counts)
+    return P, N, np.minimum(j, len(scan.points) - 1).reshape(P.shape[:2]), d.reshape(P.shape[:2])
+
+
+def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
+              max_mm: float, normal_deg: float, scales: np.ndarray | None = None,
+              scale_range: tuple[float, float] = (0.7, 1.45)) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Point-to-plane ICP of h poses x -> s R x + t at once (template -> scan): Rs (h, 3, 3), ts (h, 3),
+    scales (h,) or None (rigid) in; refined (Rs, ts, scales) out. Correspondences farther than max_mm
+    or with normals differing more than normal_deg are dropped; one batched small solve per iteration."""
+    cos_min = np.cos(np.radians(normal_deg))
+    for _ in range(iterations):
+        P, N, j, d = _batch_matches(template, scan, Rs, ts, max_mm, scales)
+        Q, QN = scan.points[j], scan.normals[j]
+        w = (np.isfinite(d) & ((N * QN).sum(-1) > cos_min)).astype(np.float64)
+        c = (P * w[..., None]).sum(1) / np.maximum(w.sum(1), 1.0)[:, None]
+        D = P - c[:, None]
+        cols = [np.cross(D, QN), QN] + ([] if scales is None else [(D * QN).sum(-1, keepdims=True)])
+        J = np.concatenate(cols, -1)  # (h, n, 6 or 7): rotation, translation (, scale)
+        r = np.where(w > 0, ((P - Q) * QN).sum(-1), 0.0)
+        Jw = (J * w[..., None]).transpose(0, 2, 1)
+        x = np.linalg.solve(Jw @ J + 1e-6 * np.eye(J.shape[-1]), -(Jw @ r[..., None]))[..., 0]
+        om = x[:, :3]
+        th = np.linalg.norm(om, axis=1, keepdims=True)
+        om = np.where(th > 0.3, om * (0.3 / np.maximum(th, 1e-12)), om)  # a linearised step is trusted near 0
+        dR = batch_rodrigues(om)
+        f = np.ones(len(Rs)) if scales is None else 1.0 + np.clip(x[:, 6], -0.1, 0.1)
+        if scales is not None:
+            f = np.clip(scales * f, *scale_range) / scales  # keep the head size plausible
+            scales = scales * f
+        Rs = dR @ Rs
+        ts = f[:, None] * np.einsum("hij,hj->hi", dR, ts - c) + c + x[:, 3:6]
+    return Rs, ts, scales
+
+
+def batch_icp_rigid(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
+                    max_mm: float, normal_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid batch_icp: refined (Rs (h, 3, 3), ts (h, 3))."""
+    Rs, ts, _ = batch_icp(template, scan, Rs, ts, iterations, max_mm, normal_deg)
+    return Rs, ts
+
+
+def batch_pose_score(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, inlier_mm: float,
+                     normal_deg: float, scales: np.ndarray | None = None) -> np.ndarray:
+    """(h,) fraction of template points with a scan point within inlier_mm whose normal agrees
+    within normal_deg, for each pose x -> s R x + t (Rs (h, 3, 3), ts (h, 3), scales (h,) or None)."""
+    P, N, j, d = _batch_matches(template, scan, Rs, ts, inlier_mm, scales)
+    agree = (N * scan.normals[j]).sum(-1) > np.cos(np.radians(normal_deg))
+    return (np.isfinite(d) & agree).mean(1)
+
+
+def nose_tip_hypotheses(scan: PointSet, neighbours: np.ndarray, tip: np.ndarray, tip_normal: np.ndarray,
+                        n_candidates: int, n_rolls: int, min_separation: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (Rs (h, 3, 3), ts (h, 3)) putting the template's nose tip tip (3,) with normal tip_normal
+    (3,) onto each of the scan's n_candidates most prominent points (at least min_separation apart),
+    its normal along the candidate's neighbourhood normal, at n_rolls rolls about it."""
+    prom = point_prominence(scan.points, scan.normals, neighbours)
+    cand = pick_peaks(scan.points, prom, n_candidates, min_separation)
+    ns = scan.normals[neighbours[cand]].mean(1)  # the neighbourhood's normal: steadier than one sample's
+    ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
+    A = np.stack([rotation_between(tip_normal, n) for n in ns])  # (c, 3, 3)
+    roll = np.linspace(0.0, 2 * np.pi, n_rolls, endpoint=False)
+    W = (ns[:, None, :] * roll[None, :, None]).reshape(-1, 3)
+    Rs = batch_rodrigues(W) @ np.repeat(A, n_rolls, axis=0)
+    ts = np.repeat(scan.points[cand], n_rolls, axis=0) - np.einsum("hij,j->hi", Rs, tip)
+    return Rs, ts
+
+
+def distinct_poses(Rs: np.ndarray, ts: np.ndarray, order: np.ndarray, n: int, min_deg: float,
+                   min_mm: float) -> list[int]:
+    """Up to n indices in `order` whose poses differ pairwise by more than min_deg or min_mm."""
+    cos_lim = 1 + 2 * np.cos(np.radians(min_deg))
+    picked: list[int] = []
+    for h in order:
+        if len(picked) >= n:
+            break
+        if any(np.linalg.norm(ts[h] - ts[g]) < min_mm and np.trace(Rs[h].T @ Rs[g]) > cos_lim for g in picked):
+            continue
+        picked.append(int(h))
+    return picked
+
+
+@dataclass
+class RigidTemplates:
+    """The generic head's point sets for the alignment (made once per head and configuration)."""
+
+    face: PointSet            # the face part (rigid_template_points)
+    coarse: PointSet          # every k-th face point (rigid_coarse_points) for the batched ICP
+    inner: PointSet | None    # the inner face (regions), or None without region annotations
+    inner_coarse: PointSet | None  # every k-th inner-face point (rigid_coarse_points), to rank hypotheses
+    tip: np.ndarray           # (3,) the nose tip (pronasale), or the face's most forward point
+    tip_normal: np.ndarray    # (3,) the mean face normal within rigid_tip_radius_mm of it
+
+
+_TEMPLATES: dict = {}
+
+
+def rigid_templates(head, cfg: dict) -> RigidTemplates:
+    """The RigidTemplates of head under cfg (cached: the sampling is the same every call)."""
+    key = (id(head), cfg["rigid_template_points"], cfg["rigid_coarse_points"], cfg["face_min_z_frac"],
+           cfg["face_min_y_frac"], cfg.get("rigid_tip_radius_mm", 20.0))
+    if key in _TEMPLATES and _TEMPLATES[key][0] is head:
+        return _TEMPLATES[key][1]
+    face = face_template(head, cfg, cfg["rigid_template_points"])
+    step = max(1, len(face.points) // cfg["rigid_coarse_points"])
+    coarse = PointSet(face.points[::step], face.normals[::step])
+    inner = inner_face_template(head, cfg["rigid_template_points"])
+    try:
+        tip = head.vertices[head.points("landmarks")["prn"]]
+    except (FacefitError, KeyError, AttributeError):
+        tip = face.points[np.argmax(face.points[:, 2])]  # MakeHuman frame: z forward
+    near = np.linalg.norm(face.points - tip, axis=1) < cfg.get("rigid_tip_radius_mm", 20.0)
+    n = face.normals[near].mean(0) if near.any() else np.array([0.0, 0.0, 1.0])
+    inner_coarse = None
+    if inner is not None:
+        k = max(1, len(inner.points) // cfg["rigid_coarse_points"])
+        inner_coarse = PointSet(inner.points[::k], inner.normals[::k])
+    out = RigidTemplates(face, coarse, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n))
+    _TEMPLATES.clear()  # one head at a time: keep the cache small
+    _TEMPLATES[key] = (head, out)
+    return out
+
+
+def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: dict) -> list[np.ndarray]:
+    """The fallback hypotheses (4x4): the 24 matchings of principal axes at two anchors, and FPFH + RANSAC."""
     E_s = _principal_axes(scan_ps.points)
     E_t = _principal_axes(head.vertices)
     c_scan = scan_ps.points.mean(0)
-    anchors = [tmpl.points.mean(0), head.vertices.mean(0)]  # face-only or full-head scans
     hyps = []
     for P in _proper_signed_permutations():
         R = E_s @ P @ E_t.T
-        for a in anchors:
+        for a in (tmpl.points.mean(0), head.vertices.mean(0)):  # face-only or full-head scans
             hyps.append(similarity_matrix(1.0, R, c_scan - R @ a))
-    if cfg["use_fpfh"]:
+    if cfg.get("use_fpfh", False):
         T = _fpfh_hypothesis(tmpl, scan_ps, cfg, 1.0)
         if T is not None:
             hyps.append(T)
-    inner = inner_face_template(head, cfg["rigid_template_points"])
-    refined = []
-    for T0 in hyps:
-        T = icp_similarity(coarse, scan_coarse, T0, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
-        T = icp_similarity(coarse, scan_coarse, T, cfg["rigid_coarse_iterations"], cfg, with_scale=True)
-        refined.append((pose_score(coarse if inner is None else inner, scan_ps, T, cfg), T))
-    refined.sort(key=lambda st: -st[0])
-    finals = []
-    for _, T in refined[: cfg["rigid_keep_best"]]:
-        if inner is None:
-            T = icp_similarity(tmpl, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
-            finals.append((pose_score(tmpl, scan_ps, T, cfg), T))
-        else:
-            # the inner face decides: caps, hair, shoulders and neck do not pull it, and a wrong pose
-            # cannot put nose, eyes and mouth onto matching geometry
-            T = icp_similarity(inner, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
-            finals.append((pose_score(inner, scan_ps, T, cfg), T))
-    finals.sort(key=lambda st: -st[0])
-    if inner is not None:
-        # the symmetric mistakes (face upside down, or back to front) as explicit last hypotheses:
-        # the winner turned 180 degrees about the head's forward and up axes
-        # the pivot is the nose tip: the strongest feature, which a flipped face still lines up
-        try:
-            c = head.vertices[head.points("landmarks")["prn"]]
-        except (FacefitError, KeyError):
-            c = inner.points.mean(0)
-        for axis in ([0.0, 0.0, np.pi], [0.0, np.pi, 0.0]):
-            F = np.eye(4)
-            F[:3, :3] = rodrigues(np.array(axis))
-            F[:3, 3] = c - F[:3, :3] @ c
-            T = icp_similarity(inner, scan_ps, finals[0][1] @ F, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
-            T = icp_similarity(inner, scan_ps, T, cfg["rigid_fine_iterations"], cfg, with_scale=True)
-            finals.append((pose_score(inner, scan_ps, T, cfg), T))
-        finals.sort(key=lambda st: -st[0])
-    best_score, best = finals[0]
+    return hyps
+
+
+def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
+    """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict
+    (score of the winner, the runner-up's score, scale, hypotheses tried, whether the fallback ran).
+
+    scan: a Mesh or point cloud in mm, any pose; head: the GenericHead; cfg: the [register] section.
+    FacefitError when the scan cannot be a head (size) or nothing scores like a face."""
+    check_scan_size(scan, cfg)
+    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward)
+    T = rigid_templates(head, cfg)
+    step_s = max(1, len(scan_ps.points) // cfg["rigid_coarse_scan_points"])
+    scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
+    fine = T.inner if T.inner is not None else T.face
+    fine_cfg = {**cfg, "icp_trim": cfg.get("rigid_fine_trim", cfg["icp_trim"])}
+    k = min(int(cfg.get("rigid_tip_neighbours", 40)), len(scan_ps.points))
+    _, nbr = scan_ps.tree.query(scan_ps.points, k)
+
+    # 1. hypotheses: nose tip onto prominent scan points x rolls; a short batched ICP on half the
+    # coarse template, keep the best, a longer one on the whole coarse template
+    Rs, ts = nose_tip_hypotheses(scan_ps, nbr, T.tip, T.tip_normal, int(cfg.get("rigid_tip_candidates", 16)),
+                                 int(cfg.get("rigid_rolls", 18)), float(cfg.get("rigid_tip_separation_mm", 25.0)))
+    n_hyp = len(Rs)
+    half = PointSet(T.coarse.points[::2], T.coarse.normals[::2])
+    far = float(cfg.get("rigid_batch_max_mm", 20.0))
+    Rs, ts = batch_icp_rigid(half, scan_coarse, Rs, ts, int(cfg.get("rigid_batch_iterations", [3, 5])[0]), far,
+                             cfg["icp_normal_deg"])
+    sc = batch_pose_score(half, scan_coarse, Rs, ts, far / 4, cfg["score_normal_deg"] + 15.0)
+    top = np.argsort(-sc)[: int(cfg.get("rigid_batch_keep", 48))]
+    # the second batch with uniform scale: an unscaled generic face misfits a small or large subject
+    # so much that the inner-face score below would not tell the right pose from an upside-down one
+    Rs, ts, ss = batch_icp(T.coarse, scan_coarse, Rs[top], ts[top], int(cfg.get("rigid_batch_iterations", [3, 5])[1]),
+                           0.75 * far, cfg["icp_normal_deg"], np.ones(len(top)), (cfg["scale_min"], cfg["scale_max"]))
+    # the pick by the inner face's score: an upside-down face template still matches a capped scan's
+    # forehead and neck, but a wrong pose cannot put nose, eyes and mouth onto matching geometry
+    sel = T.inner_coarse if T.inner_coarse is not None else T.coarse
+    sc = batch_pose_score(sel, scan_ps, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], ss)
+    # ... but before the fine fit the inner face can also prefer a wrong pose whose scale collapsed:
+    # the starts alternate between the best by the inner face and the best by the whole face
+    sc_face = batch_pose_score(T.coarse, scan_coarse, Rs, ts, far / 5, cfg["score_normal_deg"] + 15.0, ss)
+    order = np.stack([np.argsort(-sc), np.argsort(-sc_face)], 1).ravel()
+    n_starts = cfg["rigid_keep_best"] + int(cfg.get("rigid_extra_starts", 2))
+    starts = [similarity_matrix(ss[h], Rs[h], ts[h]) for h in distinct_poses(Rs, ts, order, n_starts, 15.0, 10.0)]
+
+    # 2. the best few: trimmed ICP with scale on (a subset of) the inner face, then the winner to convergence
+    sub = PointSet(fine.points[::2], fine.normals[::2])
+
+    # rigid, at the scale the face template found: on the inner face alone scale and depth trade off
+    # (a smaller face further forward fits about as well) and a free scale drifts
+    def refine(starts_: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:
+        out = []
+        for T0 in starts_:
+            S = icp_similarity(sub, scan_ps, T0, cfg["rigid_coarse_iterations"], fine_cfg, with_scale=False)
+            out.append((pose_score(fine, scan_ps, S, cfg), S))
+        return sorted(out, key=lambda st: -st[0])
+
+    finals = refine(starts)
+    fallback = False
+    if not finals or finals[0][0] < cfg.get("rigid_fallback_score", 0.15):
+        # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
+        fallback = True
+        extra = []
+        for T0 in _axes_and_fpfh_hypotheses(T.face, head, scan_ps, cfg):
+            S = icp_similarity(T.coarse, scan_coarse, T0, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
+            extra.append((pose_score(T.coarse, scan_coarse, S, cfg), S))
+        extra.sort(key=lambda st: -st[0])
+        n_hyp += len(extra)
+        finals = sorted(finals + refine([S for _, S in extra[: cfg["rigid_keep_best"]]]), key=lambda st: -st[0])
+    best = icp_similarity(fine, scan_ps, finals[0][1], cfg["rigid_fine_iterations"], fine_cfg, with_scale=False)
+    best_score = pose_score(fine, scan_ps, best, cfg)
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
     runner = 0.0
-    for sc, T in finals[1:]:
-        dR = best[:3, :3].T @ T[:3, :3] / (decompose_similarity(best)[0] * decompose_similarity(T)[0])
-        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-        if ang > 20 or np.linalg.norm(best[:3, 3] - T[:3, 3]) > 20:
-            runner = max(runner, sc)
+    for sc_, S in finals[1:]:
+        if rotation_angle_deg(best, S) > 20 or np.linalg.norm(best[:3, 3] - S[:3, 3]) > 20:
+            runner = max(runner, sc_)
     s = decompose_similarity(best)[0]
-    return best, {"score": best_score, "runner_up_score": runner, "scale": s, "hypotheses": len(hyps)}
+    report = {"score": best_score, "runner_up_score": runner, "scale": s, "hypotheses": n_hyp, "fallback": fallback}
+    if best_score < cfg["rigid_min_score"]:
+        raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
+                           "of the face template): give a face scan, or landmarks with --landmarks")
+    return best, report
+
+
+def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle in degrees between the rotations of the 4x4 similarities A and B."""
+    dR = A[:3, :3].T @ B[:3, :3] / (decompose_similarity(A)[0] * decompose_similarity(B)[0])
+    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))

@@ -138,6 +138,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     k = prior.n_components
     c = np.zeros(k)
     vw = np.ones(n) if vertex_weight is None else np.asarray(vertex_weight, np.float64)
+    if cfg["prior_vertices"] and cfg["prior_vertices"] < n:
+        # a fixed random subset carries the data term: k coefficients need a few thousand rows, not all
+        keep = np.zeros(n, bool)
+        keep[np.random.default_rng(0).choice(n, cfg["prior_vertices"], replace=False)] = True
+        vw = np.where(keep, vw, 0.0)
+    sel = np.nonzero(vw > 0)[0]
+    Bs = B[sel]
     anchors = anchors or {}
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
@@ -146,8 +153,8 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
         for _ in range(cfg["prior_inner"]):
             X = prior.shape(c)
             V = apply_transform(S, X)
-            c_ = bind_vertices(surface, V, vertex_normals(V, faces), dmax, cfg["bind_normal_deg"])
-            ok = c_["bound"] & (vw > 0)
+            c_ = bind_vertices(surface, V[sel], vertex_normals(V, faces)[sel], dmax, cfg["bind_normal_deg"])
+            ok = c_["bound"]
             if ok.sum() < 50 and not len(a_idx):
                 raise FacefitError(f"only {int(ok.sum())} generic-head vertices are near the scan: "
                                    "the alignment is wrong or the scan is not a face")
@@ -157,10 +164,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             # work in the head frame: targets and normals taken back through S (distances / s)
             P = apply_transform(Sinv, c_["point"][ok])
             Nn = c_["normal"][ok] @ R
-            w = vw[ok]
-            Bi = B[ok]                                    # (m, 3, k)
-            r0 = X[ok] - P                                # (m, 3) residual at c = 0 offset
-            r0 = r0 - (Bi @ c)                            # residual of the mean shape
+            w = vw[sel][ok]
+            Bi = Bs[ok]                                   # (m, 3, k)
+            r0 = prior.mean[sel][ok] - P                  # (m, 3) residual of the mean shape
             An = np.einsum("mj,mjk->mk", Nn, Bi)          # point-to-plane rows (m, k)
             bn = -(Nn * r0).sum(1)
             sw = np.sqrt(w)
@@ -183,7 +189,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             c = np.linalg.solve(M + lam * np.eye(k), rhs)
             # then the similarity onto the same correspondences (the prior's shape moved the face)
             X = prior.shape(c)
-            src = np.concatenate([X[ok], X[a_idx]]) if len(a_idx) else X[ok]
+            src = np.concatenate([X[sel][ok], X[a_idx]]) if len(a_idx) else X[sel][ok]
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
             ww = np.concatenate([w, np.full(len(a_idx), cfg["anchor_weight"])]) if len(a_idx) else w
             S = _umeyama(src, dst, ww)

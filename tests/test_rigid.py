@@ -1,0 +1,175 @@
+"""Automatic rigid normalisation (facefit.register.rigid.rigid_align): make-db scans (cap, neck and
+shoulders, holes, random pose) in extra forced poses (upside down, profile, rolled), a face-only
+frontal cut, all within a few degrees of the truth similarity; non-faces are rejected.
+
+The truth similarity is the Procrustes fit (with scale) of the generic head's inner-face vertices
+onto the subject's, which make-db writes in the scan's frame (DB/truth/<id>/head.ply)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facefit.errors import FacefitError
+from facefit.mesh import Mesh, apply_transform, face_normals, submesh
+
+
+@pytest.fixture(scope="module")
+def head():
+    from facefit.generic import load_generic_head
+
+    return load_generic_head()
+
+
+@pytest.fixture(scope="module")
+def rc():
+    from facefit.config import load_config
+
+    return load_config()["register"]
+
+
+def similarity_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 least-squares similarity (Umeyama) taking source (n, 3) onto target (n, 3)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    a, b = source - mu_s, target - mu_t
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    T = np.eye(4)
+    T[:3, :3] = float((S * np.diag(D)).sum() / (a * a).sum()) * R
+    T[:3, 3] = mu_t - T[:3, :3] @ mu_s
+    return T
+
+
+def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
+    Ra = A[:3, :3] / np.cbrt(np.linalg.det(A[:3, :3]))
+    Rb = B[:3, :3] / np.cbrt(np.linalg.det(B[:3, :3]))
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+def rotation(axis, deg: float) -> np.ndarray:
+    from facefit.register.rigid import rodrigues
+
+    a = np.asarray(axis, float)
+    return rodrigues(a / np.linalg.norm(a) * np.radians(deg))
+
+
+@pytest.fixture(scope="module")
+def cases(small_db, head):
+    """[(scan Mesh, truth similarity 4x4)] for the small database's scans, cleaned as `fit` does."""
+    from facefit.cleanup import clean_scan
+    from facefit.io import read_mesh, read_scan
+
+    idx = np.unique(np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")]))
+    out = []
+    for d in sorted((small_db / "scans").iterdir()):
+        scan, _ = read_scan(d / "scan.obj", units="mm")
+        scan, _ = clean_scan(scan)
+        truth = read_mesh(small_db / "truth" / d.name / "head.ply").vertices
+        out.append((scan, similarity_procrustes(head.vertices[idx], truth[idx])))
+    return out
+
+
+def forced_pose(scan: Mesh, T_true: np.ndarray, kind: str) -> tuple[Mesh, np.ndarray]:
+    """The scan and its truth turned by an extra rotation about the face's own axes, about the scan's centroid."""
+    R = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
+    fwd, up = R @ [0.0, 0.0, 1.0], R @ [0.0, 1.0, 0.0]
+    E = {"upside_down": rotation(fwd, 180.0), "profile": rotation(up, 90.0), "roll90": rotation(fwd, 90.0),
+         "nodded": rotation(np.cross(up, fwd), 70.0)}[kind]
+    c = scan.vertices.mean(0)
+    M = np.eye(4)
+    M[:3, :3] = E
+    M[:3, 3] = c - E @ c
+    return scan.copy(vertices=apply_transform(M, scan.vertices)), M @ T_true
+
+
+def frontal_cut(scan: Mesh, T_true: np.ndarray) -> Mesh:
+    """Only the triangles facing the face's forward direction (a structured-light frontal scan)."""
+    R = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
+    n = face_normals(scan.vertices, scan.faces)
+    if ((scan.vertices[scan.faces].mean(1) - scan.vertices.mean(0)) * n).sum() < 0:
+        n = -n
+    return submesh(scan, n @ (R @ [0.0, 0.0, 1.0]) > 0.3)[0]
+
+
+@pytest.mark.parametrize("kind", ["upside_down", "profile", "roll90", "nodded"])
+def test_forced_poses_align_to_truth(cases, head, rc, kind):
+    from facefit.register.rigid import decompose_similarity, rigid_align
+
+    for scan, T_true in cases:
+        s2, T2 = forced_pose(scan, T_true, kind)
+        S, rep = rigid_align(s2, head, rc)
+        err = rotation_error_deg(S, T2)
+        assert err < 6.0, (kind, err, rep)
+        assert abs(decompose_similarity(S)[0] / decompose_similarity(T2)[0] - 1) < 0.12, rep
+        # where the two similarities put the nose tip
+        tip = head.vertices[head.points("landmarks")["prn"]][None]
+        assert np.linalg.norm(apply_transform(S, tip) - apply_transform(T2, tip)) < 8.0, rep
+
+
+def test_frontal_face_only_scan(cases, head, rc):
+    from facefit.register.rigid import rigid_align
+
+    for scan, T_true in cases[:2]:
+        cut = frontal_cut(scan, T_true)
+        assert cut.n_vertices < 0.8 * scan.n_vertices  # the cut really removed the sides, neck and back
+        S, rep = rigid_align(cut, head, rc)
+        assert rotation_error_deg(S, T_true) < 6.0, rep
+
+
+def test_point_cloud_scan(cases, head, rc):
+    from facefit.register.rigid import rigid_align
+
+    scan, T_true = cases[0]
+    s2, T2 = forced_pose(scan, T_true, "upside_down")
+    S, rep = rigid_align(Mesh(s2.vertices), head, rc)
+    assert rotation_error_deg(S, T2) < 6.0, rep
+
+
+def _o3d_mesh(geom, scale: float) -> Mesh:
+    v = np.asarray(geom.vertices) * scale
+    return Mesh(v, np.asarray(geom.triangles))
+
+
+@pytest.mark.parametrize("shape", ["sphere", "box", "plane_points"])
+def test_non_faces_are_rejected(head, rc, shape):
+    import open3d as o3d
+
+    from facefit.register.rigid import rigid_align
+
+    rng = np.random.default_rng(3)
+    if shape == "sphere":
+        m = _o3d_mesh(o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=60), 95.0)
+    elif shape == "box":
+        box = o3d.geometry.TriangleMesh.create_box(200.0, 250.0, 180.0).subdivide_midpoint(4)
+        m = _o3d_mesh(box, 1.0)
+    else:
+        p = rng.uniform([-120, -150, 0], [120, 150, 0], size=(20000, 3))
+        p[:, 2] = rng.normal(0, 0.2, len(p))
+        m = Mesh(p)
+    with pytest.raises(FacefitError, match="does not look like a face"):
+        rigid_align(m, head, rc)
+
+
+def test_wrong_units_are_rejected(cases, head, rc):
+    from facefit.register.rigid import rigid_align
+
+    scan, _ = cases[0]
+    with pytest.raises(FacefitError, match="too small|too large"):
+        rigid_align(scan.copy(vertices=scan.vertices / 1000.0), head, rc)
+
+
+def test_batch_icp_recovers_a_small_offset(head, rc):
+    """The batched ICP moves each of several perturbed poses of the face template back onto itself."""
+    from facefit.register.rigid import batch_icp_rigid, batch_rodrigues, rigid_templates
+
+    T = rigid_templates(head, rc)
+    rng = np.random.default_rng(0)
+    W = rng.normal(size=(5, 3))
+    W *= np.radians(8.0) / np.linalg.norm(W, axis=1, keepdims=True)
+    Rs = batch_rodrigues(W)
+    c = T.face.points.mean(0)  # turned about the face (the MakeHuman origin is at the feet)
+    ts = c - Rs @ c + rng.normal(0, 4.0, size=(5, 3))
+    R2, t2 = batch_icp_rigid(T.coarse, T.face, Rs, ts, 12, 20.0, 60.0)
+    for R, t in zip(R2, t2):
+        assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 1.0
+        assert np.linalg.norm(R @ c + t - c) < 1.5
