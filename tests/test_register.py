@@ -330,7 +330,15 @@ def test_half_face_scan_is_low_confidence(case, head):
     from facefit.mesh import submesh
 
     half, _ = submesh(scan, keep_f)
+    from facefit.register.local import ScanSurface
+
     lms = {n: truth[i] for n, i in head.points("landmarks").items()}
-    r = fit_scan(half, lms)
+    # landmarks off the scan (the missing half) are an error, a clear one
+    from facefit.errors import FacefitError
+
+    with pytest.raises(FacefitError, match="far off the scan surface"):
+        fit_scan(half, lms)
+    d = ScanSurface.build(half).closest(np.array(list(lms.values())))["distance"]
+    r = fit_scan(half, {n: p for (n, p), di in zip(lms.items(), d) if di < 2.0})
     assert r.report["confidence"]["level"] != "high"
     assert any("bound" in s for s in r.report["confidence"]["reasons"])

@@ -357,3 +357,24 @@ def test_head_frame_covers_the_head():
     assert 310 < ext < 340
     with pytest.raises(FacefitError):
         head_frame(np.zeros((2, 3)))
+
+
+def test_free_form_variation_is_smooth_and_outside_the_targets():
+    """Subjects carry a smooth displacement beyond MakeHuman's targets (so a target-based prior does not
+    meet its own model in the test data): a few mm at most, varying slowly between neighbours."""
+    from facefit.generic import load_generic_head
+    from facefit.mesh import edges_unique
+    from facefit.synth.population import sample_subject, subject_base_vertices
+
+    head = load_generic_head()
+    p = sample_subject(5, seed=11)
+    assert len(p["free_form"]) > 0
+    plain = dict(p, free_form=[])
+    d = head.from_base(subject_base_vertices(p)) - head.from_base(subject_base_vertices(plain))
+    mag = np.linalg.norm(d, axis=1)
+    assert 0.3 < mag.max() < 8.0
+    e = edges_unique(head.faces)
+    jump = np.linalg.norm(d[e[:, 0]] - d[e[:, 1]], axis=1)
+    length = np.linalg.norm(head.vertices[e[:, 0]] - head.vertices[e[:, 1]], axis=1)
+    assert (jump / length).max() < 0.3  # neighbours move together (small strain): a smooth field, no noise
+    assert sample_subject(5, seed=11)["free_form"] == p["free_form"]

@@ -408,6 +408,8 @@ class RigidTemplates:
     inner_coarse: PointSet | None  # every k-th inner-face point (rigid_coarse_points), to rank hypotheses
     tip: np.ndarray           # (3,) the nose tip (pronasale), or the face's most forward point
     tip_normal: np.ndarray    # (3,) the mean face normal within rigid_tip_radius_mm of it
+    head_surface: PointSet    # the whole generic head (scan -> head distances)
+    neck_y: float             # scan points below this height (head frame) are neck and shoulders
 
 
 _TEMPLATES: dict = {}
@@ -433,7 +435,10 @@ def rigid_templates(head, cfg: dict) -> RigidTemplates:
     if inner is not None:
         k = max(1, len(inner.points) // cfg["rigid_coarse_points"])
         inner_coarse = PointSet(inner.points[::k], inner.normals[::k])
-    out = RigidTemplates(face, coarse, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n))
+    lo, hi = head.vertices.min(0), head.vertices.max(0)
+    out = RigidTemplates(face, coarse, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n),
+                         sample_surface(Mesh(head.vertices, head.faces), int(cfg.get("rigid_head_points", 6000)), seed=4),
+                         float(lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1])))
     _TEMPLATES.clear()  # one head at a time: keep the cache small
     _TEMPLATES[key] = (head, out)
     return out
@@ -454,6 +459,20 @@ def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: dict
         if T is not None:
             hyps.append(T)
     return hyps
+
+
+def scan_coverage(head_surface: PointSet, neck_y: float, scan: PointSet, T: np.ndarray, inlier_mm: float) -> float:
+    """Fraction of the scan's points above the neck (head-frame height neck_y) that lie within
+    inlier_mm of the generic head under the 4x4 similarity T (head -> scan). The scan is a subset of
+    a head: under the right pose nearly all of it is near the head, whatever part was scanned; a
+    wrong pose leaves much of it in the air (a half-face scan cannot fake this as the face score can)."""
+    s, R, t = decompose_similarity(T)
+    p = (scan.points - t) @ R / s
+    above = p[:, 1] > neck_y
+    if above.sum() < 20:
+        return 0.0
+    d, _ = head_surface.tree.query(p[above], distance_upper_bound=inlier_mm)
+    return float(np.isfinite(d).mean())
 
 
 def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
@@ -503,16 +522,22 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
 
     # rigid, at the scale the face template found: on the inner face alone scale and depth trade off
     # (a smaller face further forward fits about as well) and a free scale drifts
-    def refine(starts_: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:
+    cov_w = float(cfg.get("rigid_coverage_weight", 0.5))
+
+    def refine(starts_: list[np.ndarray]) -> list[tuple[float, np.ndarray, float]]:
+        """(pick value, pose, inner-face score) per start, best first: the face score times how
+        much of the scan lies on the head."""
         out = []
         for T0 in starts_:
             S = icp_similarity(sub, scan_ps, T0, cfg["rigid_coarse_iterations"], fine_cfg, with_scale=False)
-            out.append((pose_score(fine, scan_ps, S, cfg), S))
+            face_score = pose_score(fine, scan_ps, S, cfg)
+            cov = scan_coverage(T.head_surface, T.neck_y, scan_coarse, S, cfg.get("rigid_coverage_mm", 6.0))
+            out.append((face_score * (1 - cov_w + cov_w * cov), S, face_score))
         return sorted(out, key=lambda st: -st[0])
 
     finals = refine(starts)
     fallback = False
-    if not finals or finals[0][0] < cfg.get("rigid_fallback_score", 0.15):
+    if not finals or finals[0][2] < cfg.get("rigid_fallback_score", 0.15):
         # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
         fallback = True
         extra = []
@@ -526,11 +551,13 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     best_score = pose_score(fine, scan_ps, best, cfg)
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
     runner = 0.0
-    for sc_, S in finals[1:]:
+    for _, S, sc_ in finals[1:]:
         if rotation_angle_deg(best, S) > 20 or np.linalg.norm(best[:3, 3] - S[:3, 3]) > 20:
             runner = max(runner, sc_)
     s = decompose_similarity(best)[0]
-    report = {"score": best_score, "runner_up_score": runner, "scale": s, "hypotheses": n_hyp, "fallback": fallback}
+    coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg.get("rigid_coverage_mm", 6.0))
+    report = {"score": best_score, "runner_up_score": runner, "scale": s, "scan_on_head": coverage,
+              "hypotheses": n_hyp, "fallback": fallback}
     if best_score < cfg["rigid_min_score"]:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")

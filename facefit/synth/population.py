@@ -110,7 +110,36 @@ def sample_subject(index: int, seed: int = 0, cfg: dict | None = None) -> dict:
         "iris_color": [round(float(c), 4) for c in rng.choice([[0.25, 0.15, 0.08], [0.3, 0.4, 0.55], [0.3, 0.35, 0.2]])],
         "albedo_seed": int(rng.integers(2**31)),
         "scan_seed": int(rng.integers(2**31)),
+        "free_form": free_form_bumps(index, seed, cfg),
     }
+
+
+def free_form_bumps(index: int, seed: int, cfg: dict) -> list[list[float]]:
+    """Smooth individual variation outside the span of MakeHuman's targets, so that a registration
+    method that knows those targets does not meet its own model in the test data.
+
+    Returns rows [cx, cy, cz, dx, dy, dz, sigma] (mm): Gaussian bumps centred on head vertices of
+    the base mesh, displacing by d * exp(-|v - c|^2 / (2 sigma^2)). Own random stream: adding this
+    changed no other parameter.
+    """
+    n = int(cfg.get("free_form_bumps", 0))
+    if n <= 0:
+        return []
+    rng = np.random.default_rng([int(seed), int(index), 7002])
+    head = _head_base_indices()
+    centres = mh.load_base_mesh()["vertices"][rng.choice(head, n, replace=False)]
+    disp = rng.normal(0.0, cfg["free_form_sd_mm"], (n, 3))
+    sigma = rng.uniform(*cfg["free_form_sigma_mm"], n)
+    return np.round(np.column_stack([centres, disp, sigma]), 3).tolist()
+
+
+def apply_free_form(vertices: np.ndarray, bumps: list) -> np.ndarray:
+    """vertices (n, 3) mm moved by the Gaussian bumps of free_form_bumps: (n, 3)."""
+    if not bumps:
+        return vertices
+    b = np.asarray(bumps, np.float64)
+    d2 = ((vertices[:, None, :] - b[None, :, :3]) ** 2).sum(-1)  # (n, k), k ~ 12
+    return vertices + np.exp(-d2 / (2.0 * b[:, 6] ** 2)) @ b[:, 3:6]
 
 
 def sample_subjects(n: int, seed: int = 0, cfg: dict | None = None) -> list[dict]:
@@ -300,4 +329,5 @@ def subject_base_vertices(params: dict, cfg: dict | None = None) -> np.ndarray:
     T = rigid_procrustes(v[head], base[head])
     v = v @ T[:3, :3].T + T[:3, 3]
     # local targets are defined on the aligned head
-    return apply_targets(v, local_weights(params, cfg), names)
+    v = apply_targets(v, local_weights(params, cfg), names)
+    return apply_free_form(v, params.get("free_form", []))
