@@ -356,7 +356,11 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
     errs = [(lb, e) for lb, a in agg.items() for e in a["errors"]]
     if errs:
         lines += ["", "## Errors", ""] + [f"* {lb}: {e}" for lb, e in errs]
-    lines += ["", "![fits of each method, fold-over triangles in red](figures/fit_compare.png)", ""]
+    lines += ["", "![fits of each method, fold-over triangles in red](figures/fit_compare.png)", "",
+              "The first scan and each method's fit (rows: front, three-quarter, back), fold-over triangles in red. "
+              "Most of the closest-point step's fold-overs are triangles collapsed onto the scan (several vertices "
+              "taking the same closest point, at the scan's borders and holes): they have no area left to show, "
+              "so count them in the table rather than in the picture.", ""]
     return "\n".join(lines)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, face_normals, triangle_areas
+from ..mesh import Mesh, apply_transform, face_normals
 
 
 @dataclass
@@ -68,7 +68,7 @@ def oriented_outward(mesh: Mesh) -> bool:
 
 def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None) -> PointSet:
     """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals.
-    outward: whether the mesh's faces already point outward (None: find out with oriented_outward)."""
+    outward: whether the mesh's faces already point outward (None: find out, as oriented_outward does)."""
     rng = np.random.default_rng(seed)
     if mesh.is_point_cloud:
         import open3d as o3d
@@ -79,7 +79,9 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
         # a face scan is an open shell around its centroid: orient normals away from it
         pc.orient_normals_towards_camera_location(mesh.vertices[idx].mean(0))
         return PointSet(mesh.vertices[idx], -np.asarray(pc.normals))
-    area = triangle_areas(mesh.vertices, mesh.faces)
+    # one cross product over all faces serves the areas and the orientation test
+    fn = face_normals(mesh.vertices, mesh.faces, unit=False)
+    area = 0.5 * np.linalg.norm(fn, axis=1)
     if not (area.sum() > 0):
         raise FacefitError("scan has no surface area (all triangles degenerate): give a real mesh or point cloud")
     f = rng.choice(len(area), n, p=area / area.sum())
@@ -89,7 +91,9 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
     tri = mesh.vertices[mesh.faces[f]]
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    if not (oriented_outward(mesh) if outward is None else outward):
+    if outward is None:
+        outward = float(((mesh.vertices[mesh.faces].mean(1) - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
+    if not outward:
         nrm = -nrm
     return PointSet(pts, nrm)
 
