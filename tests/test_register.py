@@ -254,6 +254,24 @@ def test_nan_scan_is_an_error():
         fit_scan(Mesh(v))
 
 
+def test_given_points_are_honoured(case, head):
+    """The user's points are manual: the fit passes through every given point (the RBF interpolates them,
+    Eq. 1-3, and the local deformation pins them), also when they are a little off the truth."""
+    from facefit.register.fit import fit_scan
+
+    scan, truth, _ = case
+    lm = head.points("landmarks")
+    names = ["prn", "en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "sn", "al_l", "al_r", "pg", "n"]
+    rng = np.random.default_rng(1)
+    given = {n: truth[lm[n]] + rng.normal(0, 0.3, 3) for n in names}  # a user's click is not exact
+    r = fit_scan(scan, given)
+    for n in names:
+        assert np.linalg.norm(r.vertices[lm[n]] - given[n]) < 1e-6, n
+        assert np.linalg.norm(r.landmarks[n] - given[n]) < 1e-6, n
+    assert r.bound[[lm[n] for n in names]].all()
+    assert r.report["foldovers"] == 0
+
+
 # --- make-db scans (caps, shoulders, random pose), the shape prior and the initial-similarity hook ---
 # measured on the 3-scan low-resolution small_db (inner face 0.46-1.72, mean 0.96 mm; landmarks mean 1.16 mm)
 INNER_FACE_BOUND_MM = 1.6

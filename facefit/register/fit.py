@@ -316,16 +316,26 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n,
                                             scan_samples=scan_samples)
             report["refinement"] = nr_rep
-        out = local_deform(start, head.faces, surface, rc, reference_normals=ref_n)
+        # fold-overs are judged against the prior fit where there is one: MakeHuman's targets themselves
+        # turn a few small triangles (eyelids) against the generic head, and "unfolding" those would
+        # re-interpolate a large patch of a correct fit
+        fold_ref = base if use_prior else G
+        out = local_deform(start, head.faces, surface, rc, reference_normals=face_normals(fold_ref, head.faces),
+                           anchors=anchors)
         V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
-        V, touched = repair_foldovers(V, G, head.faces, rc["foldover_ring"], rc["foldover_passes"])
+        V, touched = repair_foldovers(V, fold_ref, head.faces, rc["foldover_ring"], rc["foldover_passes"],
+                                      fixed=None if anchors is None else np.fromiter(anchors, np.int64))
         bound &= ~touched
         uv[touched] = np.nan
         report["foldover_repaired_vertices"] = int(touched.sum())
     times["local_deformation"] = time.perf_counter() - t0
 
     # quality ---------------------------------------------------------------------------
-    folds = count_foldovers(V, head.faces, ref_n)
+    # against the shape the fit started from (the prior fit: its eyelid folds are the subject's own, the
+    # truth of a MakeHuman subject has them too), and against the generic head for the raw count
+    folds_generic = count_foldovers(V, head.faces, ref_n)
+    folds = folds_generic if method == "paper" or not use_prior else \
+        count_foldovers(V, head.faces, face_normals(base, head.faces))
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
@@ -336,7 +346,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
         "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,
                         "p95_bound": float(np.quantile(distance[bound], 0.95)) if bound.any() else None},
-        "foldovers": folds, "scale": s,
+        "foldovers": folds, "foldovers_vs_generic": folds_generic, "scale": s,
         "confidence": _confidence(rc, rigid_rep, face_bound, resid, folds),
     })
     times["total"] = time.perf_counter() - t_all

@@ -116,21 +116,32 @@ def harmonic_fill(n_vertices: int, faces: np.ndarray, values: np.ndarray, known:
 
 
 def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                 smooth_unbound: bool = True, reference_normals: np.ndarray | None = None) -> dict:
+                 smooth_unbound: bool = True, reference_normals: np.ndarray | None = None,
+                 anchors: dict[int, np.ndarray] | None = None) -> dict:
     """Move every vertex (n, 3) to its closest scan point where it binds (paper section 4).
 
     Unbound vertices get the harmonic interpolation of the bound displacements (smooth_unbound) or keep
     their position. Triangles whose normal turns against reference_normals (m, 3) (default: the input
-    shape's) unbind their corners, for a few passes: no fold-overs. Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
+    shape's) unbind their corners, for a few passes: no fold-overs. anchors {vertex: (3,) position}
+    (the user's given points) are pinned: those vertices end exactly there and are never unbound.
+    Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
     distance (n,) from the input position to its closest scan point)."""
     vn = vertex_normals(vertices, faces)
     c = bind_vertices(surface, vertices, vn, cfg["bind_max_mm"], cfg["bind_normal_deg"])
     bound = c["bound"].copy()
+    target = c["point"].copy()
+    pinned = np.zeros(len(vertices), bool)
+    if anchors:
+        a_idx = np.fromiter(anchors, np.int64, len(anchors))
+        # a given point is the user's: the vertex goes there, not to the closest point of its neighbourhood
+        target[a_idx] = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
+        pinned[a_idx] = True
     ref = face_normals(vertices, faces) if reference_normals is None else reference_normals
     for _ in range(cfg["foldover_passes"] + 1):
-        disp = np.where(bound[:, None], c["point"] - vertices, 0.0)
+        known = bound | pinned
+        disp = np.where(known[:, None], target - vertices, 0.0)
         if smooth_unbound:
-            disp = harmonic_fill(len(vertices), faces, disp, bound)
+            disp = harmonic_fill(len(vertices), faces, disp, known)
         # dense small triangles projected onto a coarser scan can flip: unbind their corners, refill
         flipped = (face_normals(vertices + disp, faces) * ref).sum(1) < 0
         if not flipped.any() or not smooth_unbound:
@@ -139,7 +150,11 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
     uv = np.full((len(vertices), 2), np.nan)
     if c["uv"] is not None:
         uv[bound] = c["uv"][bound]
-    return {"vertices": vertices + disp, "uv": uv, "bound": bound, "distance": c["distance"]}
+        if pinned.any():  # a pinned vertex takes the texture coordinates under its given point
+            cp = surface.closest(target[pinned])
+            if cp["uv"] is not None:
+                uv[pinned] = cp["uv"]
+    return {"vertices": vertices + disp, "uv": uv, "bound": bound | pinned, "distance": c["distance"]}
 
 
 def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
@@ -209,12 +224,13 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
 
 
 def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, rings: int = 2,
-                     passes: int = 6) -> tuple[np.ndarray, np.ndarray]:
+                     passes: int = 6, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Unfold flipped triangles: where a triangle of vertices (n, 3) points against the same triangle
     of reference (n, 3) (the generic head after the similarity), its corners and `rings` rings around
     them take the harmonic interpolation of the surrounding displacement (vertices - reference).
 
-    Returns (repaired vertices (n, 3), touched (n,) bool: the vertices that were re-interpolated)."""
+    fixed (k,) int: vertices that keep their position (given points). Returns (repaired vertices (n, 3),
+    touched (n,) bool: the vertices that were re-interpolated)."""
     ref_n = face_normals(reference, faces)
     adj = vertex_adjacency(len(vertices), faces)
     V = np.asarray(vertices, np.float64).copy()
@@ -229,6 +245,8 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         # a fold that survives a fill needs a wider patch (a gentler displacement gradient): grow it
         for _ in range(rings):
             touched |= (adj @ touched.astype(np.float64)) > 0
+        if fixed is not None:
+            touched[fixed] = False
         V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
     return V, touched
 

@@ -7,9 +7,12 @@ neighbourhood; `point_prominence`), with the template's tip normal along the sca
 about it. Those candidates x rolls (a few hundred hypotheses, independent of the scan's pose, of
 caps, shoulders, and of how much of the head was scanned) are refined all at once by a batched rigid
 point-to-plane ICP on a few hundred face-template points and scored by the fraction of template
-points with a nearby scan point whose normal agrees. The best few distinct poses are refined with
-uniform scale by trimmed ICP on the inner face (eyes, nose, mouth, chin: caps, hair, neck and
-shoulders do not pull it) and the best score wins. When even that scores low, the older
+points with a nearby scan point whose normal agrees; a second batched pass adds uniform scale. The
+best few distinct poses (by the inner face's score and by the whole face's, alternating) are refined
+by rigid trimmed ICP on the inner face (eyes, nose, mouth, chin: caps, hair, neck and shoulders do
+not pull it) and ranked by that face score times the fraction of the scan (above the neck) lying on
+the generic head (`scan_coverage`: a wrong pose leaves much of the scan in the air, which a
+half-face scan's face score alone does not show). When even that scores low, the older
 principal-axes and FPFH + RANSAC hypotheses are tried as well (`use_fpfh`). A best score under
 `rigid_min_score` means the scan is not a face: FacefitError.
 """
@@ -375,16 +378,20 @@ def nose_tip_hypotheses(scan: PointSet, neighbours: np.ndarray, tip: np.ndarray,
                         n_candidates: int, n_rolls: int, min_separation: float) -> tuple[np.ndarray, np.ndarray]:
     """Poses (Rs (h, 3, 3), ts (h, 3)) putting the template's nose tip tip (3,) with normal tip_normal
     (3,) onto each of the scan's n_candidates most prominent points (at least min_separation apart),
-    its normal along the candidate's neighbourhood normal, at n_rolls rolls about it."""
+    its normal along the candidate's neighbourhood normal and along its own, at n_rolls rolls about it."""
     prom = point_prominence(scan.points, scan.normals, neighbours)
     cand = pick_peaks(scan.points, prom, n_candidates, min_separation)
-    ns = scan.normals[neighbours[cand]].mean(1)  # the neighbourhood's normal: steadier than one sample's
+    # the neighbourhood's normal is steadier than one sample's, but one-sided where the scan ends
+    # beside the nose (a profile scan): there the point's own normal is nearer the truth, so both
+    ns = scan.normals[neighbours[cand]].mean(1)
     ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
-    A = np.stack([rotation_between(tip_normal, n) for n in ns])  # (c, 3, 3)
+    ns = np.concatenate([ns, scan.normals[cand]])
+    at = np.concatenate([scan.points[cand]] * 2)
+    A = np.stack([rotation_between(tip_normal, n) for n in ns])  # (2c, 3, 3)
     roll = np.linspace(0.0, 2 * np.pi, n_rolls, endpoint=False)
     W = (ns[:, None, :] * roll[None, :, None]).reshape(-1, 3)
     Rs = batch_rodrigues(W) @ np.repeat(A, n_rolls, axis=0)
-    ts = np.repeat(scan.points[cand], n_rolls, axis=0) - np.einsum("hij,j->hi", Rs, tip)
+    ts = np.repeat(at, n_rolls, axis=0) - np.einsum("hij,j->hi", Rs, tip)
     return Rs, ts
 
 
@@ -498,7 +505,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     # 1. hypotheses: nose tip onto prominent scan points x rolls; a short batched ICP on half the
     # coarse template, keep the best, a longer one on the whole coarse template
     Rs, ts = nose_tip_hypotheses(scan_ps, nbr, T.tip, T.tip_normal, int(cfg.get("rigid_tip_candidates", 16)),
-                                 int(cfg.get("rigid_rolls", 18)), float(cfg.get("rigid_tip_separation_mm", 25.0)))
+                                 int(cfg.get("rigid_rolls", 12)), float(cfg.get("rigid_tip_separation_mm", 25.0)))
     n_hyp = len(Rs)
     half = PointSet(T.coarse.points[::2], T.coarse.normals[::2])
     far = float(cfg.get("rigid_batch_max_mm", 20.0))
@@ -521,11 +528,10 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     n_starts = cfg["rigid_keep_best"] + int(cfg.get("rigid_extra_starts", 2))
     starts = [similarity_matrix(ss[h], Rs[h], ts[h]) for h in distinct_poses(Rs, ts, order, n_starts, 15.0, 10.0)]
 
-    # 2. the best few: trimmed ICP with scale on (a subset of) the inner face, then the winner to convergence
-    sub = PointSet(fine.points[::2], fine.normals[::2])
-
+    # 2. the best few: trimmed ICP on (a subset of) the inner face, then the winner to convergence;
     # rigid, at the scale the face template found: on the inner face alone scale and depth trade off
     # (a smaller face further forward fits about as well) and a free scale drifts
+    sub = PointSet(fine.points[::2], fine.normals[::2])
     cov_w = float(cfg.get("rigid_coverage_weight", 0.5))
 
     def refine(starts_: list[np.ndarray]) -> list[tuple[float, np.ndarray, float]]:

@@ -127,7 +127,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     Rounds (prior_lambdas, prior_max_mm): closest points of the current model (bound: not on a border,
     near, normals agreeing), then the coefficients c minimising
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
-        + anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
+        + prior_anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
     (point-to-plane: the model slides along the surface as its span dictates), then S by Umeyama.
     anchors {head vertex: (3,) scan position}; vertex_weight (n,) down-weights vertices (neck).
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
@@ -146,6 +146,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     sel = np.nonzero(vw > 0)[0]
     Bs = B[sel]
     anchors = anchors or {}
+    # the given points are the user's: much heavier than one closest-point row, so the span places the
+    # face around them (the RBF warp and the pinning then make them exact)
+    aw = cfg.get("prior_anchor_weight", cfg["anchor_weight"])
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
     rounds = []
@@ -182,7 +185,6 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 Pa = apply_transform(Sinv, a_pos)
                 Ba = B[a_idx].reshape(-1, k)
                 ra = (prior.mean[a_idx] - Pa).ravel()
-                aw = cfg["anchor_weight"]
                 M += aw * Ba.T @ Ba
                 rhs += aw * Ba.T @ (-ra)
             m = float(w.sum())
@@ -191,7 +193,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             X = prior.shape(c)
             src = np.concatenate([X[sel][ok], X[a_idx]]) if len(a_idx) else X[sel][ok]
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
-            ww = np.concatenate([w, np.full(len(a_idx), cfg["anchor_weight"])]) if len(a_idx) else w
+            ww = np.concatenate([w, np.full(len(a_idx), aw)]) if len(a_idx) else w
             S = _umeyama(src, dst, ww)
         rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)),
                        "mean_mm": float(c_["distance"][ok].mean())})
