@@ -133,10 +133,11 @@ def test_fit_with_true_landmarks(case, head):
     r = fit_scan(scan, lms)
     err = np.linalg.norm(r.vertices - truth, axis=1)
     cov = _covered(scan, truth)
-    # measured 0.9-1.4 mm on such scans (see docs/registration.md); bound with margin
-    assert err[cov].mean() < 2.0
+    # measured 0.63 mm for this case (see docs/registration.md); bound with margin
+    assert err[cov].mean() < 1.0
     assert r.report["foldovers"] == 0
-    assert _landmark_errors(r, truth, head).mean() < 1.5
+    # every landmark was given: the fit passes through them (pinned), measured 0.000 mm
+    assert _landmark_errors(r, truth, head).mean() < 0.05
     assert r.bound.sum() > 1000 and np.isnan(r.uv[~r.bound]).all() and np.isfinite(r.uv[r.bound]).all()
 
 
@@ -147,8 +148,8 @@ def test_automatic_fit_and_holes(case, head):
     r = fit_scan(scan)
     cov = _covered(scan, truth)
     err = np.linalg.norm(r.vertices - truth, axis=1)
-    assert err[cov].mean() < 3.0  # measured 1.6 mm for this case
-    assert _landmark_errors(r, truth, head).mean() < 2.5  # measured 1.3 mm
+    assert err[cov].mean() < 1.3  # measured 0.83 mm for this case
+    assert _landmark_errors(r, truth, head).mean() < 1.0  # measured 0.58 mm
     assert r.report["foldovers"] == 0
     # the cheek hole (subject's left, forward, mid height): truth vertices there are not scanned,
     # and the fit must leave them unbound and smooth (no spike into the hole)
@@ -273,9 +274,9 @@ def test_given_points_are_honoured(case, head):
 
 
 # --- make-db scans (caps, shoulders, random pose), the shape prior and the initial-similarity hook ---
-# measured on the 3-scan low-resolution small_db (inner face 0.46-1.72, mean 0.96 mm; landmarks mean 1.16 mm)
-INNER_FACE_BOUND_MM = 1.6
-LANDMARK_BOUND_MM = 1.8
+# measured on the 3-scan low-resolution small_db (inner face 0.48-0.64, mean 0.55 mm; landmarks mean 0.62 mm)
+INNER_FACE_BOUND_MM = 0.9
+LANDMARK_BOUND_MM = 1.0
 def _read_truth(db, sid):
     import open3d as o3d
 
