@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import load_config
 from .errors import FacefitError
-from .mesh import Mesh, connected_components, triangle_areas
+from .mesh import Mesh, connected_components, edges_unique, triangle_areas
 
 # -------------------------------------------------------------------------------------------
 # fast helpers: numpy 2's np.unique is hash based and slow on large int arrays (0.8 s for the
@@ -65,19 +65,6 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # both sorts are stable, so each group's rows stay in file order: its first row is the first occurrence
     first = order[new]
     return first, inverse
-
-
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(e, 2) int64 sorted unique undirected edges of faces (m, 3) (as facefit.mesh.edges_unique)."""
-    if len(faces) == 0:
-        return np.zeros((0, 2), np.int64)
-    f = faces.astype(np.int64, copy=False)
-    n = int(f.max()) + 1
-    a = f.ravel()
-    b = f[:, [1, 2, 0]].ravel()
-    key = np.sort(np.minimum(a, b) * n + np.maximum(a, b))
-    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
-    return np.stack([key // n, key % n], axis=1)
 
 
 def triangle_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +128,7 @@ def triangle_max_edge(vertices: np.ndarray, faces: np.ndarray, edge_lengths: np.
 
 def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
     """The median length of the unique edges of faces (m, 3) over vertices (n, 3); 0 without faces."""
-    e = unique_edges(faces)
+    e = edges_unique(faces)
     if len(e) == 0:
         return 0.0
     return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))

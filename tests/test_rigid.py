@@ -7,6 +7,7 @@ onto the subject's, which make-db writes in the scan's frame (DB/truth/<id>/head
 from __future__ import annotations
 
 import numpy as np
+from facefit.mesh import procrustes
 import pytest
 
 from facefit.errors import FacefitError
@@ -25,19 +26,6 @@ def rc():
     from facefit.config import load_config
 
     return load_config()["register"]
-
-
-def similarity_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 least-squares similarity (Umeyama) taking source (n, 3) onto target (n, 3)."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    a, b = source - mu_s, target - mu_t
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ D @ Vt
-    T = np.eye(4)
-    T[:3, :3] = float((S * np.diag(D)).sum() / (a * a).sum()) * R
-    T[:3, 3] = mu_t - T[:3, :3] @ mu_s
-    return T
 
 
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
@@ -65,7 +53,7 @@ def cases(small_db, head):
         scan, _ = read_scan(d / "scan.obj", units="mm")
         scan, _ = clean_scan(scan)
         truth = read_mesh(small_db / "truth" / d.name / "head.ply").vertices
-        out.append((scan, similarity_procrustes(head.vertices[idx], truth[idx])))
+        out.append((scan, procrustes(head.vertices[idx], truth[idx], scale=True)))
     return out
 
 

@@ -27,20 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-
-def similarity_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 least-squares similarity (Umeyama) taking source (n, 3) onto target (n, 3)."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    a, b = source - mu_s, target - mu_t
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / (a * a).sum())
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = mu_t - s * R @ mu_s
-    return T
+from facefit.mesh import procrustes
 
 
 def inner_face_indices(head) -> np.ndarray:
@@ -119,7 +106,7 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     scan, _ = clean_scan(scan, cfg.get("cleanup"))
     tv = read_mesh(db / "truth" / sid / "head.ply").vertices
     idx = inner_face_indices(head)
-    T_true = similarity_procrustes(head.vertices[idx], tv[idx])
+    T_true = procrustes(head.vertices[idx], tv[idx], scale=True)
     s_true = decompose_similarity(T_true)[0]
     rng = np.random.default_rng([seed, int(sid.lstrip("s") or 0)])
     rows = []

@@ -16,6 +16,7 @@ import numpy as np
 from .. import makehuman as mh
 from ..config import load_config
 from ..errors import FacefitError
+from ..mesh import procrustes
 
 RACES = ("african", "asian", "caucasian")
 
@@ -290,21 +291,6 @@ def apply_targets(base_vertices: np.ndarray, weights: dict[str, float],
     return v + (M @ w).reshape(-1, 3)
 
 
-def rigid_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 rotation+translation (no scale) taking source (k, 3) onto target (k, 3) in least squares."""
-    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3 or len(source) < 3:
-        raise FacefitError("Procrustes needs two (k, 3) point sets with k >= 3: check the inputs")
-    cs, ct = source.mean(0), target.mean(0)
-    H = (source - cs).T @ (target - ct)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = ct - R @ cs
-    return T
-
-
 @lru_cache(maxsize=1)
 def _head_base_indices() -> np.ndarray:
     from ..generic import load_generic_head
@@ -326,7 +312,7 @@ def subject_base_vertices(params: dict, cfg: dict | None = None) -> np.ndarray:
     names = population_target_names(cfg)  # one stacked matrix per process for every subject
     v = apply_targets(base, macro_weights(params), names)
     head = _head_base_indices()
-    T = rigid_procrustes(v[head], base[head])
+    T = procrustes(v[head], base[head])
     v = v @ T[:3, :3].T + T[:3, 3]
     # local targets are defined on the aligned head
     v = apply_targets(v, local_weights(params, cfg), names)
