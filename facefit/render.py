@@ -101,7 +101,8 @@ def render(
             base = np.asarray(face_colors, np.float64)[fid[hit]]
         elif mesh.uv is not None and mesh.texture is not None:
             uv = np.einsum("ij,ijk->ik", bary, mesh.uv[tri])
-            base = _sample_texture(mesh.texture, uv)
+            known = np.isfinite(uv).all(axis=1)  # NaN uv: an unbound vertex, drawn in the plain colour
+            base[known] = _sample_texture(mesh.texture, uv[known])
         elif mesh.vertex_colors is not None:
             base = np.einsum("ij,ijk->ik", bary, mesh.vertex_colors[tri])
         light = 0.55 + 0.45 * np.clip(light, 0, 1)

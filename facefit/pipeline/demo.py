@@ -91,7 +91,8 @@ def _subject_view_transform(db: Path, scan_id: str, fit_npz: Path | None) -> np.
 
 
 def picture_scans_and_fits(db: Path, out: Path, scan_ids: list[str], size: int) -> Path | None:
-    """OUT/scans_and_fits.png: per scan, the textured scan and its fitted generic head (same view)."""
+    """OUT/scans_and_fits.png: per scan, the textured scan, its fitted generic head and the fit textured
+    from the scan image through its per-vertex binding (grey: unbound), all in one view."""
     io = _module("facefit.io")
     if io is None or not hasattr(io, "read_scan"):
         _note("facefit.io is not in this build: no scan pictures")
@@ -115,15 +116,21 @@ def picture_scans_and_fits(db: Path, out: Path, scan_ids: list[str], size: int) 
         titles.append(f"{sid} scan")
         if (fit_dir / "fit.ply").is_file():
             fit, _ = io.read_scan(fit_dir / "fit.ply", units="mm")
-            images.append(render(fit.transformed(T).copy(vertex_colors=None, uv=None, texture=None), "three_quarter",
-                                 size=(size, size), center=center, extent=extent))
+            fit_h = fit.transformed(T).copy(vertex_colors=None, uv=None, texture=None)
+            images.append(render(fit_h, "three_quarter", size=(size, size), center=center, extent=extent))
             titles.append(f"{sid} fit")
+            # the fit resampled in the generic topology, textured from the scan's image through its binding
+            uv = np.load(fit_dir / "fit.npz")["uv"] if (fit_dir / "fit.npz").is_file() else None
+            textured = fit_h.copy(uv=uv, texture=scan.texture) if uv is not None and scan.texture is not None else fit_h
+            images.append(render(textured, "three_quarter", size=(size, size), center=center, extent=extent,
+                                 color=(0.6, 0.6, 0.6)))
+            titles.append(f"{sid} fit, scan texture")
         else:
-            images.append(np.full((size, size, 3), 255, np.uint8))
-            titles.append(f"{sid}: no fit")
+            images += [np.full((size, size, 3), 255, np.uint8)] * 2
+            titles += [f"{sid}: no fit", ""]
     if not images:
         return None
-    return save_png(out / "scans_and_fits.png", montage(images, columns=4, titles=titles))
+    return save_png(out / "scans_and_fits.png", montage(images, columns=6, titles=titles))
 
 
 def stage_summary(db: Path) -> dict:
