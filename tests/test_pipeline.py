@@ -296,7 +296,7 @@ def test_demo_summary_and_pictures(small_db, tmp_path):
     import cv2
 
     img = cv2.imread(str(png))
-    assert img.shape == (96, 96 * 4, 3)
+    assert img.shape == (96, 96 * 6, 3)  # two scans, three tiles each (scan, fit, fit with the scan texture)
     scan_tile = img[:, :96]
     # the scan is drawn (not a blank tile), and in colour (textured: channels differ)
     assert (scan_tile < 250).any(axis=2).mean() > 0.1
