@@ -238,6 +238,8 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float
 
     src, fs = prep(template, scale)
     dst, fd = prep(scan, 1.0)
+    level = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its "too few correspondences" is noise here
     try:
         res = reg.registration_ransac_based_on_feature_matching(
             src, dst, fs, fd, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
@@ -245,6 +247,8 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float
             reg.RANSACConvergenceCriteria(cfg["fpfh_ransac_iterations"], 0.999))
     except RuntimeError:
         return None
+    finally:
+        o3d.utility.set_verbosity_level(level)
     T = np.asarray(res.transformation).copy()
     if not np.isfinite(T).all():
         return None
