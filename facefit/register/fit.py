@@ -7,7 +7,8 @@ method="facefit" (default): a fit of the shape prior (register/shape_prior.py: t
 span of MakeHuman's morph targets, with the similarity) to the scan and the given feature points; the
 automatic feature points are read off it; the RBF warp (Eq. 1-4) from the prior fit's feature points to
 the feature points; then the local deformation with binding (holes, distance, normals) and a harmonic
-fill of the unbound vertices' displacements. With prior_enabled = false: the RBF warp from the
+fill of the unbound vertices' displacements. Given points are pinned: the fit passes through them
+(the RBF interpolates them, the local deformation and the fold-over repair keep them). With prior_enabled = false: the RBF warp from the
 similarity, a Laplacian-regularised non-rigid refinement, then the local deformation.
 """
 from __future__ import annotations
