@@ -8,9 +8,10 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
-# system packages: Open3D needs libusb, libGL/EGL and OpenMP even headless
+# system packages: Open3D needs libusb, libGL/EGL and OpenMP even headless; xvfb and xdotool run the
+# picking window (`facefit landmarks edit`) on a virtual screen in the tests
 missing=()
-for pkg in libusb-1.0-0 libgl1 libegl1 libgomp1; do
+for pkg in libusb-1.0-0 libgl1 libegl1 libgomp1 xvfb xdotool; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "ok installed" || missing+=("$pkg")
 done
 command -v python3 >/dev/null 2>&1 || missing+=(python3)

@@ -115,21 +115,25 @@ def pick_vertices(mesh, names: list[str]) -> list[int]:
     print("pick, in this order:")
     for k, name in enumerate(names, start=1):
         print(f"  {k:2d}. {name}")
-    geom = mesh.to_o3d()
+    # picking works on a point cloud (on a TriangleMesh shift+click picks nothing): the scan's vertices,
+    # coloured from its texture or vertex colours and lit by its normals
+    geom = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
+    colors = mesh.vertex_colors
+    if colors is None and mesh.uv is not None and mesh.texture is not None:
+        h, w = mesh.texture.shape[:2]
+        px = np.clip((mesh.uv[:, 0] * (w - 1)).round().astype(int), 0, w - 1)
+        py = np.clip(((1.0 - mesh.uv[:, 1]) * (h - 1)).round().astype(int), 0, h - 1)
+        colors = mesh.texture[py, px, :3] / 255.0
+    if colors is not None:
+        geom.colors = o3d.utility.Vector3dVector(colors)
     if not mesh.is_point_cloud:
-        geom.compute_vertex_normals()
+        geom.normals = o3d.utility.Vector3dVector(mesh.vertex_normals())
     vis = o3d.visualization.VisualizerWithEditing()
     if not vis.create_window(window_name=f"facefit landmarks: pick {', '.join(names[:4])}...", width=1280, height=900):
         raise FacefitError("could not open an Open3D window: run on a desktop or under xvfb-run")
     vis.add_geometry(geom)
-    shown = 0
-    while vis.poll_events():
-        vis.update_renderer()
-        got = vis.get_picked_points()
-        if len(got) != shown:
-            shown = len(got)
-            nxt = names[shown] if shown < len(names) else "(all picked: press q)"
-            print(f"picked {shown}/{len(names)}; next: {nxt}", flush=True)
+    # the blocking run(): polling VisualizerWithEditing in our own loop segfaults (Open3D issue 4378)
+    vis.run()
     picked = list(vis.get_picked_points())
     vis.destroy_window()
     if len(picked) > len(names):

@@ -119,6 +119,40 @@ def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
     return T
 
 
+def similarity_jacobian(X: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(m, 3, 7) derivative of mu + (1 + ds) Rot(w) (X - mu) + t at zero w.r.t. (t (3), w (3), ds):
+    X (m, 3) head-frame points, center (3,) mu. A small similarity about mu, for a joint linear step."""
+    a = X - center
+    J = np.zeros((len(X), 3, 7))
+    J[:, :, :3] = np.eye(3)
+    # w x a = -[a]x w
+    J[:, 0, 4], J[:, 0, 5] = a[:, 2], -a[:, 1]
+    J[:, 1, 3], J[:, 1, 5] = -a[:, 2], a[:, 0]
+    J[:, 2, 3], J[:, 2, 4] = a[:, 1], -a[:, 0]
+    J[:, :, 6] = a
+    return J
+
+
+def similarity_step(params: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """4x4 similarity X -> mu + (1 + ds) Rot(w) (X - mu) + t for params (7,) = (t, w, ds), center (3,) mu."""
+    t, w, ds = params[:3], params[3:6], float(params[6])
+    th = float(np.linalg.norm(w))
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    R = np.eye(3) if th < 1e-12 else np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
+    T = np.eye(4)
+    T[:3, :3] = (1.0 + ds) * R
+    T[:3, 3] = center + t - (1.0 + ds) * R @ center
+    return T
+
+
+def remove_similarity_directions(basis: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """basis (3n, k) with the 7 infinitesimal similarity motions of mean (n, 3) projected out: the
+    coefficients then cannot take up a uniform scale, a turn or a shift, which the similarity S holds
+    (MakeHuman's macro targets grow the whole head: without this, S and c trade scale)."""
+    Q, _ = np.linalg.qr(similarity_jacobian(mean, mean.mean(0)).reshape(-1, 7))
+    return basis - Q @ (Q.T @ basis)
+
+
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -134,7 +168,10 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     from .local import bind_vertices
 
     n = len(prior.mean)
-    B = prior.basis.reshape(n, 3, -1)
+    basis = prior.basis
+    if cfg.get("prior_remove_similarity", False):
+        basis = remove_similarity_directions(basis, prior.mean)
+    B = basis.reshape(n, 3, -1)
     k = prior.n_components
     c = np.zeros(k)
     vw = np.ones(n) if vertex_weight is None else np.asarray(vertex_weight, np.float64)
@@ -151,10 +188,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     aw = cfg.get("prior_anchor_weight", cfg["anchor_weight"])
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
+    joint = bool(cfg.get("prior_joint_similarity", False))
+    max_ds = float(cfg.get("prior_scale_step_max", 0.05))
+    max_dw = np.deg2rad(float(cfg.get("prior_rotation_step_max_deg", 3.0)))
     rounds = []
     for lam, dmax in zip(cfg["prior_lambdas"], cfg["prior_max_mm"]):
         for _ in range(cfg["prior_inner"]):
-            X = prior.shape(c)
+            X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
             V = apply_transform(S, X)
             c_ = bind_vertices(surface, V[sel], vertex_normals(V, faces)[sel], dmax, cfg["bind_normal_deg"])
             ok = c_["bound"]
@@ -171,6 +211,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             Bi = Bs[ok]                                   # (m, 3, k)
             r0 = prior.mean[sel][ok] - P                  # (m, 3) residual of the mean shape
             An = np.einsum("mj,mjk->mk", Nn, Bi)          # point-to-plane rows (m, k)
+            if joint:
+                # the similarity's 7 parameters are solved with c, unpenalised: a uniform scale that the
+                # rigid stage got wrong is taken up by S, not paid for by the ridge on c, and the
+                # point-to-plane step determines it in a few rounds (Umeyama on closest points creeps)
+                mu = X[sel][ok].mean(0)
+                Js = similarity_jacobian(X[sel][ok], mu)
+                An = np.concatenate([An, np.einsum("mj,mjk->mk", Nn, Js)], 1)
             bn = -(Nn * r0).sum(1)
             sw = np.sqrt(w)
             M = (An * (sw * sw)[:, None]).T @ An
@@ -178,26 +225,42 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             pw = cfg["prior_point_weight"]
             if pw > 0:
                 Bf = Bi.reshape(-1, k)
+                if joint:
+                    Bf = np.concatenate([Bf, Js.reshape(-1, 7)], 1)
                 wf = np.repeat(w, 3) * pw
                 M += (Bf * wf[:, None]).T @ Bf
                 rhs += (Bf * wf[:, None]).T @ (-r0.ravel())
             if len(a_idx):
                 Pa = apply_transform(Sinv, a_pos)
                 Ba = B[a_idx].reshape(-1, k)
+                if joint:
+                    Ba = np.concatenate([Ba, similarity_jacobian(X[a_idx], mu).reshape(-1, 7)], 1)
                 ra = (prior.mean[a_idx] - Pa).ravel()
                 M += aw * Ba.T @ Ba
                 rhs += aw * Ba.T @ (-ra)
             m = float(w.sum())
+            if joint:
+                ridge = np.full(k + 7, lam)
+                ridge[k:] = 1e-9 * np.trace(M[k:, k:])  # the similarity is free (a guard only)
+                sol = np.linalg.solve(M + np.diag(ridge), rhs)
+                c, d = sol[:k], sol[k:]
+                # the linear step is exact only for small moves: cap it, the next update goes on
+                d[6] = np.clip(d[6], -max_ds, max_ds)
+                nw = float(np.linalg.norm(d[3:6]))
+                if nw > max_dw:
+                    d[3:6] *= max_dw / nw
+                S = S @ similarity_step(d, mu)
+                continue
             c = np.linalg.solve(M + lam * np.eye(k), rhs)
             # then the similarity onto the same correspondences (the prior's shape moved the face)
-            X = prior.shape(c)
+            X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
             src = np.concatenate([X[sel][ok], X[a_idx]]) if len(a_idx) else X[sel][ok]
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
             ww = np.concatenate([w, np.full(len(a_idx), aw)]) if len(a_idx) else w
             S = _umeyama(src, dst, ww)
         rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)),
                        "mean_mm": float(c_["distance"][ok].mean())})
-    V = apply_transform(S, prior.shape(c))
+    V = apply_transform(S, prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3))
     if not np.isfinite(V).all():
         raise FacefitError("the shape-prior fit diverged (NaN): check the scan for degenerate geometry")
     return V, c, S, {"rounds": rounds, "components": k}
