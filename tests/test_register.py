@@ -361,3 +361,44 @@ def test_half_face_scan_is_low_confidence(case, head):
     r = fit_scan(half, {n: p for (n, p), di in zip(lms.items(), d) if di < 2.0})
     assert r.report["confidence"]["level"] != "high"
     assert any("bound" in s for s in r.report["confidence"]["reasons"])
+
+
+def test_similarity_step_matches_its_jacobian_and_is_projected_out(head):
+    from facefit.register.shape_prior import remove_similarity_directions, similarity_jacobian, similarity_step
+
+    rng = np.random.default_rng(3)
+    X = head.vertices[::50]
+    mu = X.mean(0)
+    d = 1e-4 * rng.normal(size=7)
+    moved = apply_transform(similarity_step(d, mu), X)
+    lin = X + np.einsum("mjk,k->mj", similarity_jacobian(X, mu), d)
+    # first order: the difference is O(|d|^2 |X - mu|), far below the O(|d| |X - mu|) step itself
+    assert np.abs(moved - lin).max() < 1e-3 * np.abs(moved - X).max()
+    J = similarity_jacobian(head.vertices, head.vertices.mean(0)).reshape(-1, 7)
+    Bp = remove_similarity_directions(rng.normal(size=(J.shape[0], 5)), head.vertices)
+    assert np.abs(J.T @ Bp).max() < 1e-8 * np.abs(J).max() * np.abs(Bp).max() * J.shape[0]
+
+
+def test_shape_prior_fit_recovers_a_wrong_scale(head):
+    """The rigid stage's uniform scale 8% off: the joint similarity step takes it up (S), the
+    alternation with Umeyama traded it against the coefficients (about 15 mm off, measured)."""
+    from facefit.config import load_config
+    from facefit.register.local import ScanSurface
+    from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
+
+    truth = make_subject(5)
+    a = np.deg2rad(4.0)
+    T = np.eye(4)
+    T[:3, :3] = 1.08 * np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    T[:3, 3] = [3.0, -2.0, 5.0]
+    scan = Mesh(apply_transform(T, truth), head.faces)
+    S0 = T.copy()
+    S0[:3, :3] /= 1.08
+    rc = load_config()["register"]
+    assert rc["prior_joint_similarity"] and rc["prior_remove_similarity"]
+    V, _, S, _ = fit_shape_prior(load_shape_prior(head, rc), head.faces, S0, ScanSurface.build(scan), rc)
+    fm = _face_mask(head)
+    # measured 0.33 mm inner face, 0.51 mm whole head; S scale 1.073 (the subject's own size is in S now)
+    assert np.linalg.norm(V - scan.vertices, axis=1)[fm].mean() < 1.0
+    assert np.linalg.norm(V - scan.vertices, axis=1).mean() < 1.5
+    assert abs(np.cbrt(np.linalg.det(S[:3, :3])) - 1.08) < 0.03

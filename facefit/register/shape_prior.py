@@ -163,6 +163,10 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
         + prior_anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
     (point-to-plane: the model slides along the surface as its span dictates), then S by Umeyama.
+    With prior_joint_similarity, a small similarity step of S (shift, turn, uniform scale; capped by
+    prior_scale_step_max / prior_rotation_step_max_deg) is solved with c in the same linear system,
+    unpenalised, and (prior_remove_similarity) the basis has the mean's similarity motions projected
+    out, so a scale the rigid stage got wrong goes to S instead of being traded against c.
     anchors {head vertex: (3,) scan position}; vertex_weight (n,) down-weights vertices (neck).
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
     from .local import bind_vertices
