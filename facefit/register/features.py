@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FacefitError
+from ..mesh import procrustes
 
 
 def model_points(head) -> dict[str, int]:
@@ -66,17 +67,7 @@ def check_on_surface(names: list[str], positions: np.ndarray, surface, max_mm: f
 
 def similarity_from_points(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """4x4 least-squares similarity (Umeyama) taking source (k, 3) onto target (k, 3), k >= 3."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    a, b = source - mu_s, target - mu_t
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / max((a * a).sum(), 1e-300))
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = mu_t - s * R @ mu_s
-    return T
+    return procrustes(source, target, scale=True)
 
 
 def refine_prominence(point: np.ndarray, scan_points: np.ndarray, tree, forward: np.ndarray,

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals
+from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
 from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers
@@ -100,14 +100,7 @@ class FitResult:
 
 def _rigid_onto(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """4x4 least-squares rigid transform (no scale) taking source (n, 3) onto target (n, 3)."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    U, _, Vt = np.linalg.svd((target - mu_t).T @ (source - mu_s))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ D @ Vt
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = mu_t - R @ mu_s
-    return T
+    return procrustes(source, target)
 
 
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
