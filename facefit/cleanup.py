@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import load_config
 from .errors import FacefitError
-from .mesh import Mesh, connected_components, edges_unique, triangle_areas
+from .mesh import Mesh, connected_components, edges_unique, take_vertices, triangle_areas
 
 # -------------------------------------------------------------------------------------------
 # fast helpers: numpy 2's np.unique is hash based and slow on large int arrays (0.8 s for the
@@ -187,14 +187,7 @@ def keep_vertices(mesh: Mesh, keep: np.ndarray) -> tuple[Mesh, int]:
     remap[keep] = np.arange(int(keep.sum()))
     faces = remap[mesh.faces] if len(mesh.faces) else mesh.faces
     ok = (faces >= 0).all(axis=1) if len(faces) else np.zeros(0, bool)
-    out = Mesh(
-        mesh.vertices[keep],
-        faces[ok],
-        uv=None if mesh.uv is None else mesh.uv[keep],
-        vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[keep],
-        texture=mesh.texture,
-    )
-    return out, int((~ok).sum())
+    return take_vertices(mesh, keep, faces[ok]), int((~ok).sum())
 
 
 def keep_faces(mesh: Mesh, keep: np.ndarray) -> Mesh:

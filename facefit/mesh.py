@@ -226,14 +226,19 @@ def submesh(mesh: Mesh, face_mask: np.ndarray) -> tuple[Mesh, np.ndarray]:
     kept = np.unique(faces)
     remap = np.full(mesh.n_vertices, -1, np.int64)
     remap[kept] = np.arange(len(kept))
-    out = Mesh(
+    return take_vertices(mesh, kept, remap[faces]), kept
+
+
+def take_vertices(mesh: Mesh, kept: np.ndarray, faces: np.ndarray) -> Mesh:
+    """The mesh's vertices `kept` (index array or bool mask) with their uv and colours, and `faces`
+    (m, 3) already numbered in the kept vertices; the texture is shared."""
+    return Mesh(
         mesh.vertices[kept],
-        remap[faces],
+        faces,
         uv=None if mesh.uv is None else mesh.uv[kept],
         vertex_colors=None if mesh.vertex_colors is None else mesh.vertex_colors[kept],
         texture=mesh.texture,
     )
-    return out, kept
 
 
 def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

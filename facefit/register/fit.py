@@ -103,6 +103,16 @@ def _rigid_onto(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return procrustes(source, target)
 
 
+def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(names, head vertex indices (k,), positions (k, 3)) of named points, keeping the first name of
+    each vertex: two names may share a vertex, and the RBF needs distinct centres."""
+    pts = model_points(head)
+    names = list(points)
+    _, first = np.unique([pts[n] for n in names], return_index=True)
+    names = [names[i] for i in np.sort(first)]
+    return names, np.array([pts[n] for n in names]), np.array([points[n] for n in names])
+
+
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
     """Triangles (m,) of vertices (n, 3) whose normal points against reference_normals (m, 3)."""
     fn = face_normals(vertices, faces)
@@ -256,11 +266,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         auto_fit = None
         if given is None:
             auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
-            pts = model_points(head)
-            _, first = np.unique([pts[n] for n in auto], return_index=True)
-            fp_names = [list(auto)[i] for i in np.sort(first)]
-            fp_idx = np.array([pts[n] for n in fp_names])
-            fp_pos = np.array([auto[n] for n in fp_names])
+            fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
     elif given is None:
         G0 = G
         if rc["affine_iterations"] > 0:
@@ -270,12 +276,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
                                            scan_samples=scan_samples)
         report["automatic_fit"] = nr_rep
         auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
-        pts = model_points(head)
-        # one centre per vertex (two names may share a vertex)
-        _, first = np.unique([pts[n] for n in auto], return_index=True)
-        fp_names = [list(auto)[i] for i in np.sort(first)]
-        fp_idx = np.array([pts[n] for n in fp_names])
-        fp_pos = np.array([auto[n] for n in fp_names])
+        fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
     report["feature_points"] = {"source": "file" if given is not None else "automatic", "count": len(fp_names)}
     times["feature_points"] = time.perf_counter() - t0
 
