@@ -48,6 +48,10 @@ def write_artifact(job):
     return {"length": len(job.scan_id)}
 
 
+def blas_threads(_):
+    return os.environ.get("OPENBLAS_NUM_THREADS"), os.environ.get("OMP_NUM_THREADS")
+
+
 def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if ".tmp." in p.name)
 
@@ -227,6 +231,19 @@ def test_run_batch_survives_a_dying_worker():
     assert [o[1] for o in out] == [0, 1, 4, 9, None, 25, 36, 49]
     assert "worker process died" in out[4][2]
     assert all(o[2] is None for i, o in enumerate(out) if i != 4)
+
+
+def test_pool_workers_share_the_cores(monkeypatch):
+    """Each of n spawned workers runs BLAS / OpenMP on cores // n threads; a user's setting wins."""
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(k, raising=False)
+    per = str(max(1, (os.cpu_count() or 1) // 2))
+    out = run_batch(blas_threads, [0, 1], workers=2)
+    assert [o[1] for o in out] == [(per, per)] * 2
+    assert "OPENBLAS_NUM_THREADS" not in os.environ  # the parent's environment is left as it was
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    out = run_batch(blas_threads, [0, 1], workers=2)
+    assert [o[1][0] for o in out] == ["3", "3"]
 
 
 def test_run_batch_rejects_bad_arguments():

@@ -209,11 +209,12 @@ def bench_scan(task: dict) -> dict:
     face = covered_vertices(truth["head"], scan, float(cfg["coverage_mm"]))
     # the scan points on the head (not the shoulders below the generic head's neck cut)
     scanned_head = surface_distance(scan.vertices, truth["head"], faces) <= float(cfg["coverage_mm"])
+    truth_folded = fold_over_faces(truth["head"], head.vertices, faces)
     out = {"scan_id": task["scan_id"], "n_scan_vertices": int(scan.n_vertices), "face_vertices": int(face.sum()),
            "given_points": len(given),
            "scan_from_subject": truth["scan_from_subject"].tolist(), "runs": {},
            # the truth itself against the generic head: the floor for fold-overs (targets fold a few)
-           "truth_fold_overs": int(fold_over_faces(truth["head"], head.vertices, faces).sum())}
+           "truth_fold_overs": int(truth_folded.sum())}
 
     auto_feature_points = None
     order = [(m, mode) for mode in ("auto", "given") for m in ("facefit", "paper", "nricp")]
@@ -255,6 +256,8 @@ def bench_scan(task: dict) -> dict:
             "landmark_mean": float(np.mean(list(lerr.values()))),
             "dense_face": summarize(dense[face]), "dense_head": summarize(dense),
             "scan_to_fit": summarize(s2f), "fold_overs": int(folded.sum()),
+            # the fit's own folds: flipped triangles the subject does not have (its eyelid folds excluded)
+            "new_fold_overs": int((folded & ~truth_folded).sum()),
         })
         run["failed"] = bool(run["landmark_mean"] > float(cfg["failure_landmark_mm"]))
         if task.get("keep_vertices"):
@@ -295,6 +298,7 @@ def aggregate(results: list[dict]) -> dict:
             for key in ("dense_face", "dense_head", "scan_to_fit"):
                 a[key] = {s: float(np.mean([u[key][s] for u in good])) for s in ("mean", "median", "p95")}
             a["fold_overs"] = float(np.mean([u["fold_overs"] for u in good]))
+            a["new_fold_overs"] = float(np.mean([u.get("new_fold_overs", np.nan) for u in good]))
             a["seconds"] = float(np.mean([u["seconds"] for u in good]))
             steps = sorted({k for u in good for k in u["timings"]})
             a["timings"] = {k: float(np.mean([u["timings"].get(k, 0.0) for u in good])) for k in steps}
@@ -322,23 +326,25 @@ def markdown_report(agg: dict, results: list[dict], command: str, meta: dict) ->
              f"{meta['coverage_mm']} mm of the truth head, so not the shoulders) to the fitted surface.",
              "* **fold-overs**: triangles whose normal flips against the generic head's after the best similarity "
              "(or collapse to nothing). Read the distances together with them: a method that drags every vertex "
-             "to its closest scan point gets small surface distances and a folded, unusable mesh.",
+             "to its closest scan point gets small surface distances and a folded, unusable mesh. "
+             "**not in truth**: of those, the triangles the subject itself does not have flipped "
+             "(MakeHuman's eyelid targets fold a few triangles of every subject).",
              f"* **failed**: an exception, a broken mesh, or a mean landmark error over {meta['failure_mm']} mm.",
              f"* Paper's own timings: {PAPER_TIMINGS}.", "",
              "| method | landmarks mean / max | dense face mean / p95 | dense head mean / p95 | "
-             "scan-to-fit median / p95 | fold-overs | failed | s / scan |",
-             "|---|---|---|---|---|---|---|---|",
-             f"| truth | 0 | 0 | 0 | – | {np.mean([r['truth_fold_overs'] for r in results]):.0f} | – | – |"]
+             "scan-to-fit median / p95 | fold-overs | not in truth | failed | s / scan |",
+             "|---|---|---|---|---|---|---|---|---|",
+             f"| truth | 0 | 0 | 0 | – | {np.mean([r['truth_fold_overs'] for r in results]):.0f} | 0 | – | – |"]
     for label, a in agg.items():
         if "landmarks" not in a:
-            lines.append(f"| {label} | – | – | – | – | – | {a['failures']}/{a['n']} | – |")
+            lines.append(f"| {label} | – | – | – | – | – | – | {a['failures']}/{a['n']} | – |")
             continue
         lines.append(
             f"| {label} | {_fmt(a['landmark_mean'])} / {_fmt(a['landmark_max'])} | "
             f"{_fmt(a['dense_face']['mean'])} / {_fmt(a['dense_face']['p95'])} | "
             f"{_fmt(a['dense_head']['mean'])} / {_fmt(a['dense_head']['p95'])} | "
             f"{_fmt(a['scan_to_fit']['median'])} / {_fmt(a['scan_to_fit']['p95'])} | "
-            f"{a['fold_overs']:.0f} | {a['failures']}/{a['n']} | {_fmt(a['seconds'], 1)} |")
+            f"{a['fold_overs']:.0f} | {_fmt(a['new_fold_overs'], 1)} | {a['failures']}/{a['n']} | {_fmt(a['seconds'], 1)} |")
     lines += reading_notes(agg, float(np.mean([r["truth_fold_overs"] for r in results])))
     lines += ["", "## Time per step (s, mean over scans)", "", "| method | steps | total |", "|---|---|---|"]
     for label, a in agg.items():
@@ -382,14 +388,14 @@ def reading_notes(agg: dict, truth_folds: float) -> list[str]:
 
 def console_table(agg: dict) -> str:
     rows = [f"{'method':18s} {'lm mean':>8s} {'lm max':>7s} {'face':>6s} {'f p95':>6s} {'head':>6s} {'s2f med':>8s} "
-            f"{'s2f p95':>8s} {'folds':>6s} {'fail':>5s} {'s/scan':>7s}"]
+            f"{'s2f p95':>8s} {'folds':>6s} {'new':>5s} {'fail':>5s} {'s/scan':>7s}"]
     for label, a in agg.items():
         if "landmarks" not in a:
             rows.append(f"{label:18s} {'failed':>8s} {a['failures']}/{a['n']}")
             continue
         rows.append(f"{label:18s} {a['landmark_mean']:8.2f} {a['landmark_max']:7.2f} {a['dense_face']['mean']:6.2f} "
                     f"{a['dense_face']['p95']:6.2f} {a['dense_head']['mean']:6.2f} {a['scan_to_fit']['median']:8.2f} "
-                    f"{a['scan_to_fit']['p95']:8.2f} {a['fold_overs']:6.0f} {a['failures']:>3d}/{a['n']:<1d} "
+                    f"{a['scan_to_fit']['p95']:8.2f} {a['fold_overs']:6.0f} {a['new_fold_overs']:5.1f} {a['failures']:>3d}/{a['n']:<1d} "
                     f"{a['seconds']:7.1f}")
     return "\n".join(rows)
 

@@ -12,6 +12,7 @@ import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from functools import partial
 from typing import Any, Callable
 
@@ -58,6 +59,28 @@ def _run_serial(fn, items, desc):
     return out
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def worker_thread_limits(n_workers: int):
+    """Spawned workers share the cores: each gets cores // n_workers BLAS / OpenMP threads (unless the
+    user set them). A pool of processes each running all-core BLAS thrashes: a 350 x 350 solve took
+    0.24 s instead of 3 ms in a 2-worker batch on 2 cores."""
+    per = str(max(1, (os.cpu_count() or 1) // max(1, n_workers)))
+    saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
+    for k in THREAD_VARIABLES:
+        os.environ.setdefault(k, per)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _pool_round(task, items, todo, n_workers, out, bar) -> list[int]:
     """Run items[todo] on a fresh spawn pool; fill `out`; return the indices lost to a dead worker."""
     import multiprocessing as mp
@@ -65,7 +88,8 @@ def _pool_round(task, items, todo, n_workers, out, bar) -> list[int]:
     # spawn, not fork: Open3D/Embree threads and a forked copy of them do not mix
     ctx = mp.get_context("spawn")
     broken = []
-    with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), mp_context=ctx) as pool:
+    with worker_thread_limits(min(n_workers, len(todo))), \
+            ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), mp_context=ctx) as pool:
         futures = {pool.submit(task, items[i]): i for i in todo}
         pending = set(futures)
         while pending:

@@ -70,11 +70,10 @@ def similarity_from_points(source: np.ndarray, target: np.ndarray) -> np.ndarray
     return procrustes(source, target, scale=True)
 
 
-def refine_prominence(point: np.ndarray, scan_points: np.ndarray, tree, forward: np.ndarray,
-                      radius: float) -> np.ndarray:
+def refine_prominence(point: np.ndarray, scan_points: np.ndarray, forward: np.ndarray, radius: float) -> np.ndarray:
     """The scan point within radius of point (3,) that sticks out farthest along forward (3,) (nose tip)."""
-    near = tree.query_ball_point(point, radius)
-    if not near:
+    near = np.einsum("ij,ij->i", scan_points - point, scan_points - point) <= radius * radius
+    if not near.any():
         return point
     cand = scan_points[near]
     return cand[int(np.argmax(cand @ forward))]
@@ -96,6 +95,5 @@ def automatic_feature_points(fitted: np.ndarray, head, surface, forward: np.ndar
         snap[np.unique(pairs)] = P[np.unique(pairs)]
     out = dict(zip(names, snap))
     if "prn" in out and cfg["prn_refine_mm"] > 0:
-        tree = cKDTree(surface.mesh.vertices)
-        out["prn"] = refine_prominence(out["prn"], surface.mesh.vertices, tree, forward, cfg["prn_refine_mm"])
+        out["prn"] = refine_prominence(out["prn"], surface.mesh.vertices, forward, cfg["prn_refine_mm"])
     return out

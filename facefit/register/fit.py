@@ -113,6 +113,39 @@ def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np
     return names, np.array([pts[n] for n in names]), np.array([points[n] for n in names])
 
 
+def _profile_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
+                   residual_mm: float, rc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The prior fit checked against the scan's midline profile (register/profile.py): where the nose tip
+    or the lips' line found on the scan lies more than profile_refit_mm from the fit's, the prior is
+    fitted again from there with those points as anchors, and that fit replaces the first when its mean
+    closest-point distance is not above the first's (residual_mm) by more than profile_accept_worse.
+    Returns (base, coefficients, S, report; report["refit"] names the anchors of a kept re-fit)."""
+    from .profile import scan_profile_landmarks
+    from .shape_prior import fit_shape_prior
+
+    lm = head.points("landmarks")
+    Sinv = np.linalg.inv(S)
+    model = {n: apply_transform(Sinv, base[lm[n]][None])[0] for n in ("n", "gn", "prn", "sto") if n in lm}
+    found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
+    off = {n: float(np.linalg.norm(found[n] - model[n])) for n in found if n in model}
+    rep = {"found": sorted(found), "fit_offset_mm": {n: round(v, 2) for n, v in off.items()}, "refit": []}
+    wrong = [n for n, d in off.items() if d > rc["profile_refit_mm"]]
+    if not wrong:
+        return base, coefficients, S, rep
+    anchors = {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}
+    base2, coef2, S2, prior_rep = fit_shape_prior(
+        prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
+        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"])
+    after = prior_rep["rounds"][-1]["mean_mm"]
+    rep.update(tried=wrong, mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
+    # a point found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
+    # kept only when it fits the scan about as well or better
+    if after > residual_mm * (1.0 + rc["profile_accept_worse"]):
+        return base, coefficients, S, rep
+    rep["refit"] = wrong
+    return base2, coef2, S2, rep
+
+
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
     """Triangles (m,) of vertices (n, 3) whose normal points against reference_normals (m, 3)."""
     fn = face_normals(vertices, faces)
@@ -261,10 +294,18 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         t1 = time.perf_counter()
         prior = load_shape_prior(head, rc)
         times["shape_prior_load"] = time.perf_counter() - t1
-        base, _, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors)
+        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors)
         report["shape_prior"] = prior_rep
         auto_fit = None
         if given is None:
+            report["profile"] = []
+            resid = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
+            for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
+                base, coef, S, prof_rep = _profile_refit(prior, head, scan, surface, base, coef, S, resid, rc)
+                report["profile"].append(prof_rep)
+                if not prof_rep["refit"]:
+                    break  # the fit agrees with the profile (or the re-fit was no better)
+                resid = prof_rep["mean_mm_after"]
             auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
             fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
     elif given is None:

@@ -30,6 +30,14 @@ class ShapePrior:
     mean: np.ndarray
     basis: np.ndarray
     folders: tuple
+    _free_basis: np.ndarray | None = None
+
+    def similarity_free_basis(self) -> np.ndarray:
+        """The basis with the mean's similarity motions projected out (remove_similarity_directions),
+        computed once per prior (a QR of (3n, 7) and a (3n, k) product: 0.1 s a fit otherwise)."""
+        if self._free_basis is None:
+            self._free_basis = remove_similarity_directions(self.basis, self.mean)
+        return self._free_basis
 
     @property
     def n_components(self) -> int:
@@ -44,12 +52,14 @@ class ShapePrior:
 
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, mean=self.mean, basis=self.basis.astype(np.float32), folders=np.array(self.folders))
+                np.savez(fh, mean=self.mean, basis=self.basis.astype(np.float32), folders=np.array(self.folders),
+                         free_basis=self.similarity_free_basis().astype(np.float32))
 
     @classmethod
     def load(cls, path) -> "ShapePrior":
         z = np.load(path, allow_pickle=False)
-        return cls(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]))
+        free = z["free_basis"].astype(np.float64) if "free_basis" in z.files else None
+        return cls(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]), free)
 
     @classmethod
     def build(cls, head, folders: list[str], components: int, energy: float) -> "ShapePrior":
@@ -81,7 +91,10 @@ class ShapePrior:
         return cls(head.vertices.copy(), U[:, :keep] * s[:keep], tuple(folders))
 
 
-_PRIOR_FORMAT = 3  # bump when ShapePrior.build changes: old cache files are then ignored
+_PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are then ignored
+
+
+_LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
 
 
 def load_shape_prior(head, cfg: dict) -> ShapePrior:
@@ -92,12 +105,18 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, cfg["prior_folders"], cfg["prior_components"], cfg["prior_energy"],
                                      head.n_vertices, float(head.vertices.sum()), facefit.__version__]).encode())
     path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}.npz"
+    if path in _LOADED:
+        return _LOADED[path]  # a batch worker fits many scans with one prior
     if path.is_file():
         try:
-            return ShapePrior.load(path)
+            _LOADED.clear()
+            _LOADED[path] = ShapePrior.load(path)
+            return _LOADED[path]
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is rebuilt
     prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"])
+    _LOADED.clear()
+    _LOADED[path] = prior
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
     return prior
@@ -154,8 +173,9 @@ def remove_similarity_directions(basis: np.ndarray, mean: np.ndarray) -> np.ndar
 
 
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
-                    anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
+                    coefficients: np.ndarray | None = None, first_round: int = 0,
+                    anchor_weight: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
     Rounds (prior_lambdas, prior_max_mm): closest points of the current model (bound: not on a border,
@@ -168,16 +188,16 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     unpenalised, and (prior_remove_similarity) the basis has the mean's similarity motions projected
     out, so a scale the rigid stage got wrong goes to S instead of being traded against c.
     anchors {head vertex: (3,) scan position}; vertex_weight (n,) down-weights vertices (neck).
+    coefficients (k,) and first_round continue an earlier fit (its coefficients, from that round of
+    prior_lambdas on); anchor_weight overrides prior_anchor_weight (points found on the scan, not given).
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
     from .local import bind_vertices
 
     n = len(prior.mean)
-    basis = prior.basis
-    if cfg.get("prior_remove_similarity", False):
-        basis = remove_similarity_directions(basis, prior.mean)
+    basis = prior.similarity_free_basis() if cfg.get("prior_remove_similarity", False) else prior.basis
     B = basis.reshape(n, 3, -1)
     k = prior.n_components
-    c = np.zeros(k)
+    c = np.zeros(k) if coefficients is None else np.asarray(coefficients, np.float64).copy()
     vw = np.ones(n) if vertex_weight is None else np.asarray(vertex_weight, np.float64)
     if cfg["prior_vertices"] and cfg["prior_vertices"] < n:
         # a fixed random subset carries the data term: k coefficients need a few thousand rows, not all
@@ -189,14 +209,14 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     anchors = anchors or {}
     # the given points are the user's: much heavier than one closest-point row, so the span places the
     # face around them (the RBF warp and the pinning then make them exact)
-    aw = cfg.get("prior_anchor_weight", cfg["anchor_weight"])
+    aw = cfg.get("prior_anchor_weight", cfg["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
     joint = bool(cfg.get("prior_joint_similarity", False))
     max_ds = float(cfg.get("prior_scale_step_max", 0.05))
     max_dw = np.deg2rad(float(cfg.get("prior_rotation_step_max_deg", 3.0)))
     rounds = []
-    for lam, dmax in zip(cfg["prior_lambdas"], cfg["prior_max_mm"]):
+    for lam, dmax in list(zip(cfg["prior_lambdas"], cfg["prior_max_mm"]))[first_round:]:
         for _ in range(cfg["prior_inner"]):
             X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
             V = apply_transform(S, X)

@@ -1,0 +1,121 @@
+"""The face's midline profile (beyond the paper): the scan cut by the fitted head's mid-sagittal plane,
+and the profile landmarks found on it directly (the pronasale, the stomion).
+
+A closest-point fit of a template, even inside a shape prior, can settle with a feature one step off
+along the surface (the model's mouth on the scan's chin-lip fold, its nose tip on the upper lip): the
+surface distance is small either way. On the profile the nose tip is the front-most point and the
+closed lips' line the sharpest crease below it: both are found on the scan whatever the model's error,
+and `fit_scan` re-fits the prior to them when the model disagrees by more than a few millimetres.
+
+Frames: "head frame" is the generic head's (MakeHuman: x to the subject's left, y up, z forward)
+under the current similarity; the functions take scan geometry already mapped into it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+def plane_section(vertices: np.ndarray, faces: np.ndarray, normal: np.ndarray, offset: float = 0.0) -> np.ndarray:
+    """(k, 3) points where the triangle mesh (vertices (n, 3), faces (m, 3)) crosses the plane
+    normal . x = offset: one point per crossing edge of each crossing triangle (shared edges twice)."""
+    d = vertices @ np.asarray(normal, np.float64) - offset
+    side = d[faces] > 0
+    cross = faces[side.any(1) & ~side.all(1)]
+    if not len(cross):
+        return np.zeros((0, 3))
+    a = cross.reshape(-1)
+    b = np.roll(cross, -1, axis=1).reshape(-1)
+    da, db = d[a], d[b]
+    e = (da > 0) != (db > 0)
+    a, b, da, db = a[e], b[e], da[e], db[e]
+    t = da / (da - db)
+    return vertices[a] + t[:, None] * (vertices[b] - vertices[a])
+
+
+def midline_profile(points: np.ndarray, y_range: tuple[float, float], bin_mm: float, max_gap_mm: float,
+                    smooth_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The front-most depth per height of points (k, 2) = (y, z) on the midline: (y (b,) bin centres,
+    top to bottom; z (b,) smoothed depth; valid (b,) bool: a bin with data or a gap up to max_gap_mm
+    filled linearly). Bins with nothing near stay invalid (z NaN)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    y0, y1 = float(min(y_range)), float(max(y_range))
+    n = max(int(np.ceil((y1 - y0) / bin_mm)), 1)
+    y = y1 - (np.arange(n) + 0.5) * bin_mm  # top to bottom
+    z = np.full(n, -np.inf)
+    ins = (points[:, 0] >= y0) & (points[:, 0] < y1)
+    idx = np.clip(((y1 - points[ins, 0]) / bin_mm).astype(np.int64), 0, n - 1)
+    np.maximum.at(z, idx, points[ins, 1])  # the front-most surface (not a nostril's inside)
+    has = np.isfinite(z)
+    valid = has.copy()
+    if has.sum() < 2:
+        return y, np.full(n, np.nan), np.zeros(n, bool)
+    k = np.nonzero(has)[0]
+    filled = np.interp(np.arange(n), k, z[k])
+    # a gap (under the nose, where the scanner's camera does not see) is bridged only when short
+    gap = np.diff(k) - 1
+    for start, g in zip(k[:-1][gap > 0], gap[gap > 0]):
+        if g * bin_mm <= max_gap_mm:
+            valid[start + 1:start + 1 + g] = True
+    valid[: k[0]] = valid[k[-1] + 1:] = False
+    zs = gaussian_filter1d(filled, smooth_mm / bin_mm, mode="nearest")
+    return y, np.where(valid, zs, np.nan), valid
+
+
+def notch_depth(z: np.ndarray, valid: np.ndarray, halfwidth: int) -> np.ndarray:
+    """(b,) how far each profile bin lies behind both of its neighbours halfwidth bins above and below
+    (the smaller of the two rises): a crease such as the closed lips' line is deep at a small
+    halfwidth; a broad hollow (the chin-lip fold) is not, nor a one-sided corner (where the columella
+    meets the upper lip). 0 where a neighbour is missing."""
+    d = np.zeros(len(z))
+    if len(z) <= 2 * halfwidth:
+        return d
+    mid = slice(halfwidth, len(z) - halfwidth)
+    up, down = z[: len(z) - 2 * halfwidth], z[2 * halfwidth:]
+    ok = valid[: len(z) - 2 * halfwidth] & valid[2 * halfwidth:] & valid[mid]
+    d[mid] = np.where(ok, np.minimum(up, down) - z[mid], 0.0)
+    return d
+
+
+def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess_y: float, cfg: dict) -> dict:
+    """{name: (y, z)} found on the profile (y (b,) top to bottom, z (b,), valid (b,)): prn, the
+    front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease
+    (notch_depth at profile_notch_mm) from profile_sto_below_prn_mm[0] to [1] below the nose tip, when
+    it is at least profile_notch_min_mm deep (an open mouth or a hole there gives none)."""
+    if valid.sum() < 10:
+        return {}
+    win = valid & (np.abs(y - prn_guess_y) <= cfg["profile_prn_window_mm"])
+    if not win.any():
+        return {}
+    i_prn = int(np.argmax(np.where(win, z, -np.inf)))
+    out = {"prn": (float(y[i_prn]), float(z[i_prn]))}
+    bin_mm = float(abs(y[1] - y[0])) if len(y) > 1 else 1.0
+    d = notch_depth(z, valid, max(1, int(round(cfg["profile_notch_mm"] / bin_mm))))
+    lo, hi = cfg["profile_sto_below_prn_mm"]
+    below = y[i_prn] - y
+    cand = np.where((below >= lo) & (below <= hi), d, 0.0)
+    i_sto = int(np.argmax(cand))
+    if cand[i_sto] >= cfg["profile_notch_min_mm"]:
+        out["sto"] = (float(y[i_sto]), float(z[i_sto]))
+    return out
+
+
+def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | None, head_from_scan: np.ndarray,
+                           model_landmarks: dict, cfg: dict) -> dict:
+    """{name: (3,) head-frame position} of the profile landmarks of a scan (vertices (n, 3) and faces
+    (m, 3), or None for a point cloud) mapped into the head frame by head_from_scan (4x4); the profile
+    spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin."""
+    V = scan_vertices @ head_from_scan[:3, :3].T + head_from_scan[:3, 3]
+    if scan_faces is not None and len(scan_faces):
+        P = plane_section(V, scan_faces, np.array([1.0, 0.0, 0.0]))
+    else:
+        P = V[np.abs(V[:, 0]) < cfg["profile_cloud_halfwidth_mm"]]
+    if len(P) < 10 or not {"n", "gn", "prn"} <= set(model_landmarks):
+        return {}
+    m = cfg["profile_margin_mm"]
+    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - m
+    # only the face's front: behind the nasion-gnathion depth the cut runs through the cheeks' shadow
+    front = P[:, 2] > min(model_landmarks["n"][2], model_landmarks["gn"][2]) - cfg["profile_depth_mm"]
+    y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg["profile_bin_mm"],
+                                  cfg["profile_max_gap_mm"], cfg["profile_smooth_mm"])
+    found = profile_landmarks(y, z, valid, float(model_landmarks["prn"][1]), cfg)
+    return {n: np.array([0.0, yy, zz]) for n, (yy, zz) in found.items()}
