@@ -1,4 +1,4 @@
-"""The midline profile check of automatic fits (facefit.register.profile and fit._profile_refit):
+"""The midline profile check of automatic fits (facefit.register.profile and fit._feature_refit):
 the plane cut, the nose tip and lips' line found on a profile, and a prior fit that slid down the face
 pulled back by the re-fit."""
 from __future__ import annotations
@@ -97,8 +97,8 @@ def test_scan_profile_landmarks_match_the_truth(full_scan, rc):
     assert np.linalg.norm(found["sto"] - t["sto"]) < 4.0
 
 
-def test_profile_refit_pulls_a_slid_fit_back(full_scan, rc):
-    from facefit.register.fit import _profile_refit
+def test_feature_refit_pulls_a_slid_fit_back(full_scan, rc):
+    from facefit.register.fit import _feature_refit
     from facefit.register.local import ScanSurface
     from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
 
@@ -113,13 +113,13 @@ def test_profile_refit_pulls_a_slid_fit_back(full_scan, rc):
     slid = apply_transform(down, base)
     before = np.linalg.norm(slid[lm["sto"]] - truth["sto"])
     assert before > 8.0
-    new, _, _, rep = _profile_refit(prior, head, scan, surface, slid, coef, down @ S1, np.inf, rc)
+    new, _, _, rep = _feature_refit(prior, head, scan, surface, slid, coef, down @ S1, np.inf, rc)
     assert rep["refit"], rep
     assert np.linalg.norm(new[lm["sto"]] - truth["sto"]) < 3.0
     assert np.linalg.norm(new[lm["prn"]] - truth["prn"]) < 3.0
     # a re-fit that fits the scan worse than the fit it would replace is not kept
-    kept, _, _, rep = _profile_refit(prior, head, scan, surface, slid, coef, down @ S1, 0.0, rc)
+    kept, _, _, rep = _feature_refit(prior, head, scan, surface, slid, coef, down @ S1, 0.0, rc)
     assert rep["tried"] and not rep["refit"] and np.array_equal(kept, slid)
     # a fit that agrees with the profile is left alone
-    same, _, _, rep = _profile_refit(prior, head, scan, surface, base, coef, S1, np.inf, rc)
+    same, _, _, rep = _feature_refit(prior, head, scan, surface, base, coef, S1, np.inf, rc)
     assert not rep["refit"] and np.array_equal(same, base)

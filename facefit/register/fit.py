@@ -113,36 +113,50 @@ def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np
     return names, np.array([pts[n] for n in names]), np.array([points[n] for n in names])
 
 
-def _profile_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
-                   residual_mm: float, rc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """The prior fit checked against the scan's midline profile (register/profile.py): where the nose tip
-    or the lips' line found on the scan lies more than profile_refit_mm from the fit's, the prior is
-    fitted again from there with those points as anchors, and that fit replaces the first when its mean
-    closest-point distance is not above the first's (residual_mm) by more than profile_accept_worse.
-    Returns (base, coefficients, S, report; report["refit"] names the anchors of a kept re-fit)."""
+def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict) -> tuple[dict, dict]:
+    """Features found on the scan against the prior fit base (n, 3) (scan frame, S head -> scan): the
+    nose tip and lips' line on the midline profile (register/profile.py). Returns (anchors {head
+    vertex: (3,) scan-frame position} for the features off by more than profile_refit_mm, report)."""
     from .profile import scan_profile_landmarks
-    from .shape_prior import fit_shape_prior
 
     lm = head.points("landmarks")
     Sinv = np.linalg.inv(S)
-    model = {n: apply_transform(Sinv, base[lm[n]][None])[0] for n in ("n", "gn", "prn", "sto") if n in lm}
+    B = apply_transform(Sinv, base)
+    anchors_head, rep = {}, {}
+    model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto") if n in lm}
     found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
     off = {n: float(np.linalg.norm(found[n] - model[n])) for n in found if n in model}
-    rep = {"found": sorted(found), "fit_offset_mm": {n: round(v, 2) for n, v in off.items()}, "refit": []}
-    wrong = [n for n, d in off.items() if d > rc["profile_refit_mm"]]
-    if not wrong:
+    rep["profile_offset_mm"] = {n: round(v, 2) for n, v in off.items()}
+    for n, d in off.items():
+        if d > rc["profile_refit_mm"]:
+            anchors_head[lm[n]] = found[n]
+    rep["off"] = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
+    return {i: apply_transform(S, p[None])[0] for i, p in anchors_head.items()}, rep
+
+
+def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
+                   residual_mm: float, rc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The prior fit checked against features found on the scan (_feature_checks): where one is off, the
+    prior is fitted again from there with those points as anchors, and that fit replaces the first
+    when its mean closest-point distance is not above the first's (residual_mm) by more than
+    profile_accept_worse. Returns (base, coefficients, S, report; report["refit"] names the features
+    of a kept re-fit)."""
+    from .shape_prior import fit_shape_prior
+
+    anchors, rep = _feature_checks(head, scan, base, S, rc)
+    rep["refit"] = []
+    if not anchors:
         return base, coefficients, S, rep
-    anchors = {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}
     base2, coef2, S2, prior_rep = fit_shape_prior(
         prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
         first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"])
     after = prior_rep["rounds"][-1]["mean_mm"]
-    rep.update(tried=wrong, mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
-    # a point found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
+    rep.update(tried=rep["off"], mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
+    # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
     # kept only when it fits the scan about as well or better
     if after > residual_mm * (1.0 + rc["profile_accept_worse"]):
         return base, coefficients, S, rep
-    rep["refit"] = wrong
+    rep["refit"] = rep["off"]
     return base2, coef2, S2, rep
 
 
@@ -298,11 +312,11 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         report["shape_prior"] = prior_rep
         auto_fit = None
         if given is None:
-            report["profile"] = []
+            report["feature_checks"] = []
             resid = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
-                base, coef, S, prof_rep = _profile_refit(prior, head, scan, surface, base, coef, S, resid, rc)
-                report["profile"].append(prof_rep)
+                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, resid, rc)
+                report["feature_checks"].append(prof_rep)
                 if not prof_rep["refit"]:
                     break  # the fit agrees with the profile (or the re-fit was no better)
                 resid = prof_rep["mean_mm_after"]

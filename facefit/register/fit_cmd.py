@@ -41,6 +41,9 @@ def run(args) -> int:
     result.save(args.out, units=info["units"])
     result.report["seconds"]["write"] = round(time.perf_counter() - t1, 4)
     result.report["seconds"]["command"] = round(time.perf_counter() - t0, 4)
+    import resource
+
+    result.report["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     from ..pipeline.cache import atomic_write_json
     from pathlib import Path
 
