@@ -7,7 +7,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# before numpy loads: the fits solve many small (~350 x 350) systems, which multi-threaded BLAS only
+# slows down, badly so on a busy machine (one prior fit: 0.47 s on one thread, 3.6 s on two threads
+# at load 3 on 2 cores); Open3D's own threads are not affected. A user's setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 from . import __version__
 from .errors import FacefitError

@@ -12,7 +12,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
+# as the `facefit` command does (facefit/cli.py): one BLAS thread for the fits' small solves
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
 
 # the test database: few subjects, coarse scans, so the whole suite stays fast on 2 cores
 SMALL_DB_SUBJECTS = 3

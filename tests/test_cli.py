@@ -138,3 +138,18 @@ def test_module_entry_point_exit_status():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("facefit status: error:")
+
+
+def test_command_runs_blas_on_one_thread_unless_told():
+    """The fits' small solves are slower on multi-threaded BLAS: the command sets one thread before
+    numpy loads, and a user's own setting wins."""
+    import os
+
+    code = ("import facefit.cli, numpy, os; "
+            "print(os.environ['OPENBLAS_NUM_THREADS'], numpy.__config__ is not None)")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "1"
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "2"
