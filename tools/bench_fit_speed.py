@@ -4,8 +4,9 @@
     python tools/bench_fit_speed.py --db DB [--limit 6] [--repeat 1] [--out docs/fit_speed.md]
 
 For each scan: the command's wall time (a fresh process: interpreter start and imports included),
-the fit's own time from reading to writing (`report.json` seconds, plus reading and writing, which the
-command times around fit_scan), each step, and the child's peak memory. Prints a table and writes it
+the fit's own time from reading to writing (`report.json` seconds.command: the command times reading
+and writing around fit_scan; the library imports, ~0.5 s of Open3D, are timed apart as `imports`),
+each step, and the command's peak memory. Prints a table and writes it
 as markdown. Run it on an otherwise idle machine: the figures are what it measures there.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-STEPS = ["read", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points", "rbf_warp",
+STEPS = ["imports", "read", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points", "rbf_warp",
          "local_deformation", "write"]
 
 

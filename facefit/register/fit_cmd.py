@@ -18,11 +18,15 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    t_imports = time.perf_counter()
     from ..config import load_config
     from ..io import read_scan
     from .fit import fit_scan
+    import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
+    import scipy.sparse.linalg  # noqa: F401
 
     t0 = time.perf_counter()
+    t_imports = t0 - t_imports
     scan, info = read_scan(args.scan, units=args.units)
     t_read = time.perf_counter() - t0
     landmarks = None
@@ -40,7 +44,8 @@ def run(args) -> int:
     result.report["seconds"]["write"] = 0.0
     result.save(args.out, units=info["units"])
     result.report["seconds"]["write"] = round(time.perf_counter() - t1, 4)
-    result.report["seconds"]["command"] = round(time.perf_counter() - t0, 4)
+    result.report["seconds"]["command"] = round(time.perf_counter() - t0, 4)  # read .. write
+    result.report["seconds"]["imports"] = round(t_imports, 4)
     import resource
 
     result.report["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
