@@ -161,3 +161,60 @@ def test_batch_icp_recovers_a_small_offset(head, rc):
     for R, t in zip(R2, t2):
         assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 1.0
         assert np.linalg.norm(R @ c + t - c) < 1.5
+
+
+def side_cut(scan: Mesh, T_true: np.ndarray, deg: float) -> Mesh:
+    """What a camera `deg` degrees to one side of the face (about its up axis) sees: triangles facing
+    it and not hidden behind others (Open3D ray casting), as tools/bench_rigid.py's half variant."""
+    import open3d as o3d
+
+    R = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
+    d = rotation(R @ [0.0, 1.0, 0.0], deg) @ (R @ [0.0, 0.0, 1.0])
+    v, f = scan.vertices, scan.faces
+    n = face_normals(v, f)
+    if ((v[f].mean(1) - v.mean(0)) * n).sum() < 0:
+        n = -n
+    c = v[f].mean(1)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+    rays = np.concatenate([c + d * 1000.0, np.broadcast_to(-d, c.shape)], 1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
+    return submesh(scan, ((n @ d) > 0.1) & (hit == np.arange(len(f))))[0]
+
+
+def test_half_face_scans_align(cases, head, rc):
+    """One-sided scans (a camera 60-70 degrees to either side) align within the benchmark's failure
+    bound; measured 1.9-7.2 degrees on these 12 cuts (the code before the one-sided handling: 159 and
+    10.8 degrees on two of them)."""
+    from facefit.register.rigid import rigid_align
+
+    for scan, T_true in cases:
+        for deg in (-70.0, -60.0, 60.0, 70.0):
+            cut = side_cut(scan, T_true, deg)
+            assert cut.n_vertices < 0.6 * scan.n_vertices  # the far side of the face is gone
+            S, rep = rigid_align(cut, head, rc)
+            assert rotation_error_deg(S, T_true) < 10.0, (deg, rotation_error_deg(S, T_true), rep)
+            assert rep["one_sided"], rep
+    S, rep = rigid_align(cases[0][0], head, rc)
+    assert not rep["one_sided"], rep  # a whole head scan
+
+
+def test_nearest_grid_lookup(rc):
+    """The grid's point for a query is at most a cell diagonal farther than the true nearest one, and
+    there is none beyond reach."""
+    from facefit.register.rigid import PointSet, nearest_grid
+
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(2000, 3))
+    p = 100.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # a sphere's surface, radius 100 mm
+    ps = PointSet(p, p / 100.0)
+    cell, reach = float(rc["rigid_grid_mm"]), 20.0
+    g = nearest_grid(ps, cell, reach)
+    q = rng.uniform(-150.0, 150.0, size=(20000, 3))
+    d_true, _ = ps.tree.query(q)
+    j = g.lookup(q)
+    found = j >= 0
+    d = np.linalg.norm(q[found] - p[j[found]], axis=1)
+    assert (d <= d_true[found] + np.sqrt(3) * cell + 1e-9).all()
+    assert found[d_true < reach - np.sqrt(3) * cell].all()  # well within reach: always an answer
+    assert not found[d_true > reach + 2 * np.sqrt(3) * cell].any()  # far outside: none

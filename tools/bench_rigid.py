@@ -10,10 +10,12 @@ in a temporary folder. For each scan (cleaned as `facefit fit` does) and each va
            the face's forward direction);
   half     one side: the part a camera 55-75 degrees to the subject's left or right sees;
 the similarity is compared with the truth similarity: Procrustes (with scale) of the generic head's
-inner-face vertices onto the subject's (DB/truth/<id>/head.ply, in the scan's frame). Reported per
-scan: rotation error (degrees), translation error (mm, where the two similarities put the generic
-head's inner face), scale error (%), wall and CPU seconds; then a summary per variant with the
-failures (rotation error > --fail-deg).
+inner-face vertices onto the subject's (DB/truth/<id>/head.ply, in the scan's frame). Each variant's
+cut draws from its own generator (seed, scan), so it does not depend on which variants are listed.
+Reported per scan: rotation error (degrees), translation error (mm, where the two similarities put
+the generic head's inner face), scale error (%), wall and CPU seconds; then a summary per variant
+with the failures (rotation error > --fail-deg) and how often the cascade's wide stage, the fallback
+and the one-sided fit ran.
 """
 from __future__ import annotations
 
@@ -108,10 +110,10 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     idx = inner_face_indices(head)
     T_true = procrustes(head.vertices[idx], tv[idx], scale=True)
     s_true = decompose_similarity(T_true)[0]
-    rng = np.random.default_rng([seed, int(sid.lstrip("s") or 0)])
     rows = []
     for var in variants:
-        cut = variant_scan(scan, T_true, var, rng)
+        # a fresh generator per variant: a variant's cut does not depend on which others are listed
+        cut = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]))
         row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}
         w0, c0 = time.perf_counter(), _cpu()
         try:
@@ -127,6 +129,7 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
         row["scale_pct"] = 100.0 * (decompose_similarity(S)[0] / s_true - 1.0)
         row["score"] = float(rep.get("score", np.nan))
         row["runner_up"] = float(rep.get("runner_up_score", np.nan))
+        row.update({k: bool(rep[k]) for k in ("fallback", "wide", "one_sided") if k in rep})
         rows.append(row)
     return rows
 
@@ -142,11 +145,14 @@ def summarise(rows: list[dict], fail_deg: float) -> str:
         wall = np.array([r["wall_s"] for r in rs])
         cpu = np.array([r["cpu_s"] for r in rs])
         fails = int((rot > fail_deg).sum()) + (len(rs) - len(ok))
+        stages = "  ".join(f"{k} {sum(r.get(k, False) for r in rs)}" for k in ("wide", "fallback", "one_sided")
+                           if any(k in r for r in rs))
         lines.append(
             f"{var:8s} n={len(rs):3d}  failures(>{fail_deg:g} deg or error)={fails}  "
             f"rot median {np.median(rot):.2f} p95 {np.percentile(rot, 95):.2f} max {rot.max():.2f} deg  "
             f"trans median {np.median(tr):.2f} max {tr.max():.2f} mm  |scale| median {np.median(sc):.2f} max {sc.max():.2f} %  "
-            f"wall median {np.median(wall):.3f} max {wall.max():.3f} s  cpu median {np.median(cpu):.3f} s")
+            f"wall median {np.median(wall):.3f} max {wall.max():.3f} s  cpu median {np.median(cpu):.3f} max {cpu.max():.3f} s"
+            + (f"  ({stages})" if stages else ""))
     return "\n".join(lines)
 
 

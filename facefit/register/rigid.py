@@ -6,18 +6,24 @@ the scan's most PROMINENT points (the most outstanding along their own normal ag
 neighbourhood; `point_prominence`), with the template's tip normal along the scan's and a roll
 about it. Those candidates x rolls (a few hundred hypotheses, independent of the scan's pose, of
 caps, shoulders, and of how much of the head was scanned) are refined all at once by a batched rigid
-point-to-plane ICP on a few hundred face-template points and scored by the fraction of template
-points with a nearby scan point whose normal agrees; a second batched pass adds uniform scale. The
-best few distinct poses (by the inner face's score and by the whole face's, alternating) are refined
-by rigid trimmed ICP on the inner face (eyes, nose, mouth, chin: caps, hair, neck and shoulders do
-not pull it) and ranked by that face score times the fraction of the scan (above the neck) lying on
-the generic head (`scan_coverage`: a wrong pose leaves much of the scan in the air, which a
-half-face scan's face score alone does not show). When even that scores low, the older
-principal-axes and FPFH + RANSAC hypotheses are tried as well (`use_fpfh`). A best score under
-`rigid_min_score` means the scan is not a face: FacefitError.
+point-to-plane ICP on a few face-template points, whose nearest scan points come from a lookup grid
+(`nearest_grid`), and scored by the fraction of template points with a nearby scan point whose
+normal agrees; a second batched pass on the best adds uniform scale. The best few distinct poses (by
+the inner face's score and by the whole face's, alternating) get a short batched, trimmed ICP on the
+inner face (eyes, nose, mouth, chin: caps, hair, neck and shoulders do not pull it) that drops
+correspondences beyond `rigid_fine_max_mm` (on a one-sided scan the template's unscanned half would
+pull towards the scan's edge), and are ranked by the face score times the fraction of the scan
+(above the neck) lying on the generic head (`scan_coverage`: a wrong pose leaves much of the scan in
+the air). The face score is the whole inner face's or, when larger, `rigid_side_weight` times its
+better half's (`side_face_score`): a one-sided scan shows only half a face. A cascade keeps the
+common case cheap: only when the best inner-face score is weak or another pose scores nearly as
+well are more starts refined and the wider set of candidates and rolls tried (`rigid_wide_*`). When
+even that scores low, principal-axes and FPFH + RANSAC hypotheses are tried as well (`use_fpfh`). A
+best score under `rigid_min_score` means the scan is not a face: FacefitError.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,20 +88,21 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
         # a face scan is an open shell around its centroid: orient normals away from it
         pc.orient_normals_towards_camera_location(mesh.vertices[idx].mean(0))
         return PointSet(mesh.vertices[idx], -np.asarray(pc.normals))
-    # one cross product over all faces serves the areas and the orientation test
-    fn = face_normals(mesh.vertices, mesh.faces, unit=False)
+    # one gather and one cross product over all faces serve the areas, the sampled normals and the
+    # orientation test
+    tri = mesh.vertices[mesh.faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = 0.5 * np.linalg.norm(fn, axis=1)
     if not (area.sum() > 0):
         raise FacefitError("scan has no surface area (all triangles degenerate): give a real mesh or point cloud")
     f = rng.choice(len(area), n, p=area / area.sum())
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     b = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
-    pts = np.einsum("ij,ijk->ik", b, mesh.vertices[mesh.faces[f]])
-    tri = mesh.vertices[mesh.faces[f]]
-    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    pts = np.einsum("ij,ijk->ik", b, tri[f])
+    nrm = fn[f] / np.maximum(2 * area[f], 1e-300)[:, None]
     if outward is None:
-        outward = float(((mesh.vertices[mesh.faces].mean(1) - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
+        # sum over faces of (centroid - c) . n: every corner of a face has the same n . x as its centroid
+        outward = float((tri[:, 0] * fn).sum() - mesh.vertices.mean(0) @ fn.sum(0)) >= 0.0
     if not outward:
         nrm = -nrm
     return PointSet(pts, nrm)
@@ -159,8 +166,10 @@ def _align_step(p, pn, q, qn, w, with_scale: bool = True):
 
 
 def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iterations: int, cfg: dict,
-                   with_scale: bool = True) -> np.ndarray:
-    """Trimmed point-to-plane ICP (template -> scan) with uniform scale, from the 4x4 T0. Returns 4x4."""
+                   with_scale: bool = True, max_mm: float | None = None) -> np.ndarray:
+    """Trimmed point-to-plane ICP (template -> scan) with uniform scale, from the 4x4 T0. Returns 4x4.
+    max_mm: correspondences farther than this are dropped before the trim (a partial scan: the
+    template's unscanned part would otherwise pull towards the scan's edge)."""
     T = T0.copy()
     cos_min = np.cos(np.radians(cfg["icp_normal_deg"]))
     s_lo, s_hi = cfg["scale_min"], cfg["scale_max"]
@@ -171,6 +180,8 @@ def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iteration
         dist, j = scan.tree.query(p)
         q, qn = scan.points[j], scan.normals[j]
         ok = (pn * qn).sum(1) > cos_min
+        if max_mm is not None:
+            ok &= dist <= max_mm
         if ok.sum() < 20:
             ok = np.ones(len(p), bool)
         dk = dist[ok]
@@ -189,14 +200,18 @@ def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iteration
     return T
 
 
-def pose_score(template: PointSet, scan: PointSet, T: np.ndarray, cfg: dict) -> float:
-    """Fraction of template points with a scan point within the inlier distance and an agreeing normal."""
+def pose_inliers(template: PointSet, scan: PointSet, T: np.ndarray, cfg: dict) -> np.ndarray:
+    """(n,) bool: template points with a scan point within the inlier distance and an agreeing normal."""
     s, R, _ = decompose_similarity(T)
     p = apply_transform(T, template.points)
     pn = template.normals @ R.T
     dist, j = scan.tree.query(p)
-    ok = (dist < cfg["inlier_mm"] * s) & ((pn * scan.normals[j]).sum(1) > np.cos(np.radians(cfg["score_normal_deg"])))
-    return float(ok.mean())
+    return (dist < cfg["inlier_mm"] * s) & ((pn * scan.normals[j]).sum(1) > np.cos(np.radians(cfg["score_normal_deg"])))
+
+
+def pose_score(template: PointSet, scan: PointSet, T: np.ndarray, cfg: dict) -> float:
+    """Fraction of template points with a scan point within the inlier distance and an agreeing normal."""
+    return float(pose_inliers(template, scan, T, cfg).mean())
 
 
 def _proper_signed_permutations() -> list[np.ndarray]:
@@ -222,6 +237,9 @@ def _principal_axes(points: np.ndarray) -> np.ndarray:
     return E
 
 
+_FPFH_TEMPLATE: dict = {}
+
+
 def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float) -> np.ndarray | None:
     """Open3D FPFH + RANSAC global registration (rigid, at the given template scale), or None."""
     import open3d as o3d
@@ -236,7 +254,11 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float
         f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
         return pc, f
 
-    src, fs = prep(template, scale)
+    # the template's features are the same every call: made once (a third of the cost)
+    key = (id(template), scale, voxel)
+    if _FPFH_TEMPLATE.get("key") != key or _FPFH_TEMPLATE.get("points") is not template.points:
+        _FPFH_TEMPLATE.update(key=key, points=template.points, features=prep(template, scale))
+    src, fs = _FPFH_TEMPLATE["features"]
     dst, fd = prep(scan, 1.0)
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its "too few correspondences" is noise here
@@ -319,32 +341,88 @@ def batch_rodrigues(W: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
 
 
+@dataclass
+class NearestGrid:
+    """A lookup table of nearest points: for each cell of a regular grid (cell size `cell`, corner
+    `origin`, `shape` cells) within reach of a point set, the index of the point nearest its centre
+    (-1 elsewhere, and on the outermost layer of cells, which takes every point outside the grid).
+    A lookup is an array index instead of a KD-tree descent: the batched ICP asks hundreds of
+    thousands of coarse questions, and a point's true nearest neighbour is at most a cell diagonal
+    nearer than the one returned."""
+
+    origin: np.ndarray
+    cell: float
+    shape: np.ndarray
+    index: np.ndarray
+
+    def lookup(self, p: np.ndarray) -> np.ndarray:
+        """(m,) int: the table's point for each of p (m, 3), -1 beyond its reach."""
+        c = np.clip(np.floor((p - self.origin) / self.cell), 0, self.shape - 1).astype(np.int64)
+        return self.index[(c[:, 0] * self.shape[1] + c[:, 1]) * self.shape[2] + c[:, 2]]
+
+
+def nearest_grid(points: PointSet, cell: float, reach: float, workers: int = 1) -> NearestGrid:
+    """The NearestGrid of points (a PointSet: its tree answers for the cell centres) with cells of
+    `cell` mm, filled within `reach` mm of a point: only the cells near the surface are asked."""
+    from scipy.ndimage import maximum_filter1d
+
+    p = points.points
+    origin = p.min(0) - reach - cell
+    shape = tuple(np.floor((p.max(0) + reach + cell - origin) / cell).astype(np.int64) + 1)
+    near = np.zeros(shape, np.uint8)
+    near[tuple(np.floor((p - origin) / cell).astype(np.int64).T)] = 1
+    # the cells within reach of an occupied one (a cube: three running maxima, one per axis)
+    for axis in range(3):
+        near = maximum_filter1d(near, 2 * int(np.ceil(reach / cell)) + 1, axis=axis)
+    near[[0, -1]] = near[:, [0, -1]] = near[:, :, [0, -1]] = 0
+    cells = np.flatnonzero(near)
+    centres = origin + (np.stack(np.unravel_index(cells, shape), 1) + 0.5) * cell
+    _, j = points.tree.query(centres, distance_upper_bound=reach + cell, workers=workers)
+    index = np.full(near.size, -1, np.int64)
+    index[cells] = np.where(j < len(p), j, -1)
+    return NearestGrid(origin, float(cell), np.array(shape), index)
+
+
 def _batch_matches(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, max_mm: float,
-                   scales: np.ndarray | None = None):
+                   scales: np.ndarray | None = None, workers: int = 1, grid: NearestGrid | None = None):
     """Template points (h, n, 3) and normals under each pose x -> s R x + t, their nearest scan
-    points' indices (h, n) and distances (h, n) (inf beyond max_mm)."""
+    points' indices (h, n) and distances (h, n) (inf beyond max_mm). workers: threads of the query;
+    grid: a NearestGrid of scan to look the (approximate) nearest points up in instead of its tree."""
     sR = Rs if scales is None else Rs * scales[:, None, None]
-    P = np.einsum("hij,nj->hni", sR, template.points) + ts[:, None]
-    N = np.einsum("hij,nj->hni", Rs, template.normals)
-    d, j = scan.tree.query(P.reshape(-1, 3), distance_upper_bound=max_mm)
-    # a miss returns index len(points): clip it (its distance stays inf, so it never counts)
-    return P, N, np.minimum(j, len(scan.points) - 1).reshape(P.shape[:2]), d.reshape(P.shape[:2])
+    P = template.points @ sR.transpose(0, 2, 1) + ts[:, None]
+    N = template.normals @ Rs.transpose(0, 2, 1)
+    if grid is None:
+        d, j = scan.tree.query(P.reshape(-1, 3), distance_upper_bound=max_mm, workers=workers)
+        # a miss returns index len(points): clip it (its distance stays inf, so it never counts)
+        return P, N, np.minimum(j, len(scan.points) - 1).reshape(P.shape[:2]), d.reshape(P.shape[:2])
+    j = grid.lookup(P.reshape(-1, 3)).reshape(P.shape[:2])
+    d = np.linalg.norm(P - scan.points[j], axis=-1)
+    return P, N, np.maximum(j, 0), np.where((j >= 0) & (d <= max_mm), d, np.inf)
 
 
 def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
               max_mm: float, normal_deg: float, scales: np.ndarray | None = None,
-              scale_range: tuple[float, float] = (0.7, 1.45)) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+              scale_range: tuple[float, float] = (0.7, 1.45), workers: int = 1,
+              grid: NearestGrid | None = None, trim: float = 1.0, fit_scale: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Point-to-plane ICP of h poses x -> s R x + t at once (template -> scan): Rs (h, 3, 3), ts (h, 3),
-    scales (h,) or None (rigid) in; refined (Rs, ts, scales) out. Correspondences farther than max_mm
-    or with normals differing more than normal_deg are dropped; one batched small solve per iteration."""
+    scales (h,) or None (rigid) in; refined (Rs, ts, scales) out (fit_scale False: the scales stay).
+    Correspondences farther than max_mm or with normals differing more than normal_deg are dropped,
+    and with trim < 1 all but that fraction of each pose's closest ones; one batched small solve per
+    iteration."""
     cos_min = np.cos(np.radians(normal_deg))
     for _ in range(iterations):
-        P, N, j, d = _batch_matches(template, scan, Rs, ts, max_mm, scales)
+        P, N, j, d = _batch_matches(template, scan, Rs, ts, max_mm, scales, workers, grid)
         Q, QN = scan.points[j], scan.normals[j]
         w = (np.isfinite(d) & ((N * QN).sum(-1) > cos_min)).astype(np.float64)
+        if trim < 1.0:
+            dd = np.sort(np.where(w > 0, d, np.inf), axis=1)
+            k = (trim * np.maximum(w.sum(1) - 1, 0)).astype(np.int64)
+            w *= d <= dd[np.arange(len(dd)), k][:, None]
         c = (P * w[..., None]).sum(1) / np.maximum(w.sum(1), 1.0)[:, None]
         D = P - c[:, None]
-        cols = [np.cross(D, QN), QN] + ([] if scales is None else [(D * QN).sum(-1, keepdims=True)])
+        with_scale = scales is not None and fit_scale
+        cols = [np.cross(D, QN), QN] + ([(D * QN).sum(-1, keepdims=True)] if with_scale else [])
         J = np.concatenate(cols, -1)  # (h, n, 6 or 7): rotation, translation (, scale)
         r = np.where(w > 0, ((P - Q) * QN).sum(-1), 0.0)
         Jw = (J * w[..., None]).transpose(0, 2, 1)
@@ -353,8 +431,8 @@ def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray
         th = np.linalg.norm(om, axis=1, keepdims=True)
         om = np.where(th > 0.3, om * (0.3 / np.maximum(th, 1e-12)), om)  # a linearised step is trusted near 0
         dR = batch_rodrigues(om)
-        f = np.ones(len(Rs)) if scales is None else 1.0 + np.clip(x[:, 6], -0.1, 0.1)
-        if scales is not None:
+        f = 1.0 + np.clip(x[:, 6], -0.1, 0.1) if with_scale else np.ones(len(Rs))
+        if with_scale:
             f = np.clip(scales * f, *scale_range) / scales  # keep the head size plausible
             scales = scales * f
         Rs = dR @ Rs
@@ -363,17 +441,20 @@ def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray
 
 
 def batch_icp_rigid(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
-                    max_mm: float, normal_deg: float) -> tuple[np.ndarray, np.ndarray]:
+                    max_mm: float, normal_deg: float, workers: int = 1, grid: NearestGrid | None = None,
+                    trim: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Rigid batch_icp: refined (Rs (h, 3, 3), ts (h, 3))."""
-    Rs, ts, _ = batch_icp(template, scan, Rs, ts, iterations, max_mm, normal_deg)
+    Rs, ts, _ = batch_icp(template, scan, Rs, ts, iterations, max_mm, normal_deg, workers=workers, grid=grid,
+                          trim=trim)
     return Rs, ts
 
 
 def batch_pose_score(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, inlier_mm: float,
-                     normal_deg: float, scales: np.ndarray | None = None) -> np.ndarray:
+                     normal_deg: float, scales: np.ndarray | None = None, workers: int = 1,
+                     grid: NearestGrid | None = None) -> np.ndarray:
     """(h,) fraction of template points with a scan point within inlier_mm whose normal agrees
     within normal_deg, for each pose x -> s R x + t (Rs (h, 3, 3), ts (h, 3), scales (h,) or None)."""
-    P, N, j, d = _batch_matches(template, scan, Rs, ts, inlier_mm, scales)
+    P, N, j, d = _batch_matches(template, scan, Rs, ts, inlier_mm, scales, workers, grid)
     agree = (N * scan.normals[j]).sum(-1) > np.cos(np.radians(normal_deg))
     return (np.isfinite(d) & agree).mean(1)
 
@@ -419,6 +500,7 @@ class RigidTemplates:
 
     face: PointSet            # the face part (rigid_template_points)
     coarse: PointSet          # every k-th face point (rigid_coarse_points) for the batched ICP
+    first: PointSet           # every k-th coarse point (rigid_first_points) for its first pass on all hypotheses
     inner: PointSet | None    # the inner face (regions), or None without region annotations
     inner_coarse: PointSet | None  # every k-th inner-face point (rigid_coarse_points), to rank hypotheses
     tip: np.ndarray           # (3,) the nose tip (pronasale), or the face's most forward point
@@ -432,13 +514,15 @@ _TEMPLATES: dict = {}
 
 def rigid_templates(head, cfg: dict) -> RigidTemplates:
     """The RigidTemplates of head under cfg (cached: the sampling is the same every call)."""
-    key = (id(head), cfg["rigid_template_points"], cfg["rigid_coarse_points"], cfg["face_min_z_frac"],
-           cfg["face_min_y_frac"], cfg.get("rigid_tip_radius_mm", 20.0))
+    key = (id(head), cfg["rigid_template_points"], cfg["rigid_coarse_points"], cfg["rigid_first_points"],
+           cfg["face_min_z_frac"], cfg["face_min_y_frac"], cfg["rigid_tip_radius_mm"], cfg["rigid_head_points"])
     if key in _TEMPLATES and _TEMPLATES[key][0] is head:
         return _TEMPLATES[key][1]
     face = face_template(head, cfg, cfg["rigid_template_points"])
     step = max(1, len(face.points) // cfg["rigid_coarse_points"])
     coarse = PointSet(face.points[::step], face.normals[::step])
+    step = max(1, len(coarse.points) // cfg["rigid_first_points"])
+    first = PointSet(coarse.points[::step], coarse.normals[::step])
     inner = inner_face_template(head, cfg["rigid_template_points"])
     try:
         tip = head.vertices[head.points("landmarks")["prn"]]
@@ -451,8 +535,8 @@ def rigid_templates(head, cfg: dict) -> RigidTemplates:
         k = max(1, len(inner.points) // cfg["rigid_coarse_points"])
         inner_coarse = PointSet(inner.points[::k], inner.normals[::k])
     lo, hi = head.vertices.min(0), head.vertices.max(0)
-    out = RigidTemplates(face, coarse, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n),
-                         sample_surface(Mesh(head.vertices, head.faces), int(cfg.get("rigid_head_points", 6000)), seed=4),
+    out = RigidTemplates(face, coarse, first, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n),
+                         sample_surface(Mesh(head.vertices, head.faces), int(cfg["rigid_head_points"]), seed=4),
                          float(lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1])))
     _TEMPLATES.clear()  # one head at a time: keep the cache small
     _TEMPLATES[key] = (head, out)
@@ -490,12 +574,118 @@ def scan_coverage(head_surface: PointSet, neck_y: float, scan: PointSet, T: np.n
     return float(np.isfinite(d).mean())
 
 
+def tip_pose_candidates(scan_ps: PointSet, scan_coarse: PointSet, neighbours: np.ndarray, T: RigidTemplates,
+                        cfg: dict, n_candidates: int, n_rolls: int, workers: int = 1,
+                        grid: NearestGrid | None = None):
+    """The nose-tip hypotheses (n_candidates prominent points x 2 normals x n_rolls) after the batched
+    ICP: a short rigid pass on all of them with a few template points, then, on the best
+    rigid_batch_keep, a longer pass with uniform scale. Returns (Rs, ts, scales, hypotheses tried)."""
+    Rs, ts = nose_tip_hypotheses(scan_ps, neighbours, T.tip, T.tip_normal, n_candidates, n_rolls,
+                                 float(cfg["rigid_tip_separation_mm"]))
+    n_hyp = len(Rs)
+    first = T.first
+    far = float(cfg["rigid_batch_max_mm"])
+    it = cfg["rigid_batch_iterations"]
+    Rs, ts = batch_icp_rigid(first, scan_coarse, Rs, ts, int(it[0]), far, cfg["icp_normal_deg"], workers, grid)
+    sc = batch_pose_score(first, scan_coarse, Rs, ts, far / 4, cfg["score_normal_deg"] + 15.0, workers=workers,
+                          grid=grid)
+    top = np.argsort(-sc)[: int(cfg["rigid_batch_keep"])]
+    # the second batch with uniform scale: an unscaled generic face misfits a small or large subject
+    # so much that the inner-face score below would not tell the right pose from an upside-down one
+    Rs, ts, ss = batch_icp(T.coarse, scan_coarse, Rs[top], ts[top], int(it[1]), 0.75 * far, cfg["icp_normal_deg"],
+                           np.ones(len(top)), (cfg["scale_min"], cfg["scale_max"]), workers, grid)
+    return Rs, ts, ss, n_hyp
+
+
+def pick_starts(Rs: np.ndarray, ts: np.ndarray, ss: np.ndarray, T: RigidTemplates, scan_ps: PointSet,
+                scan_coarse: PointSet, cfg: dict, n_starts: int, workers: int = 1) -> list[np.ndarray]:
+    """Up to n_starts distinct poses (4x4) of the batched hypotheses, for the fine fit."""
+    # the pick by the inner face's score: an upside-down face template still matches a capped scan's
+    # forehead and neck, but a wrong pose cannot put nose, eyes and mouth onto matching geometry
+    sel = T.inner_coarse if T.inner_coarse is not None else T.coarse
+    sc = batch_pose_score(sel, scan_ps, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], ss, workers)
+    # ... but before the fine fit the inner face can also prefer a wrong pose whose scale collapsed:
+    # the starts alternate between the best by the inner face and the best by the whole face
+    far = float(cfg["rigid_batch_max_mm"])
+    sc_face = batch_pose_score(T.coarse, scan_coarse, Rs, ts, far / 5, cfg["score_normal_deg"] + 15.0, ss, workers)
+    order = np.stack([np.argsort(-sc), np.argsort(-sc_face)], 1).ravel()
+    return [similarity_matrix(ss[h], Rs[h], ts[h]) for h in distinct_poses(Rs, ts, order, n_starts, 15.0, 10.0)]
+
+
+def refine_starts(starts: list[np.ndarray], T: RigidTemplates, scan_ps: PointSet, scan_coarse: PointSet,
+                  cfg: dict, origin: str = "") -> list[tuple[float, np.ndarray, float, str]]:
+    """(pick value, pose 4x4, inner-face score, origin) per start after a short trimmed ICP on (a
+    subset of) the inner face, all starts in one batch, without correspondences beyond
+    rigid_fine_max_mm; best first by the pick value: the face score (side_face_score) times how much
+    of the scan lies on the head. Rigid, at the scale the face template found: on the inner face
+    alone scale and depth trade off (a smaller face further forward fits about as well) and a free
+    scale drifts."""
+    fine = T.inner if T.inner is not None else T.face
+    step = max(1, len(fine.points) // int(cfg["rigid_refine_points"]))
+    sub = PointSet(fine.points[::step], fine.normals[::step])
+    cov_w = float(cfg.get("rigid_coverage_weight", 0.5))
+    cap = cfg["rigid_fine_max_mm"] or None
+    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
+    sw = float(cfg["rigid_side_weight"])
+    out = []
+    if not starts:
+        return out
+    ss = np.array([decompose_similarity(T0)[0] for T0 in starts])
+    Rs = np.stack([T0[:3, :3] for T0 in starts]) / ss[:, None, None]
+    ts = np.stack([T0[:3, 3] for T0 in starts])
+    Rs, ts, _ = batch_icp(sub, scan_ps, Rs, ts, cfg["rigid_coarse_iterations"], cap or np.inf, cfg["icp_normal_deg"],
+                          ss, trim=cfg["rigid_fine_trim"], fit_scale=False)
+    for R, t, sc in zip(Rs, ts, ss):
+        S = similarity_matrix(sc, R, t)
+        face = pose_inliers(fine, scan_ps, S, cfg)
+        face_score = float(face.mean())
+        cov = scan_coverage(T.head_surface, T.neck_y, scan_coarse, S, cfg["rigid_coverage_mm"])
+        out.append((side_face_score(face, sides, sw) * (1 - cov_w + cov_w * cov), S, face_score, origin))
+    return sorted(out, key=lambda st: -st[0])
+
+
+def face_sides(template: PointSet, T: RigidTemplates, band: float) -> np.ndarray:
+    """(2, n) bool: the template points (head frame) left and right of the nose tip, each half with
+    the midline band `band` mm wide either side."""
+    x = template.points[:, 0] - T.tip[0]  # MakeHuman frame: x across the face
+    return np.stack([x <= band, x >= -band])
+
+
+def side_face_score(inliers: np.ndarray, sides: np.ndarray, weight: float) -> float:
+    """The face score of a pose from its template inliers (n,) bool: the whole face's fraction, or
+    `weight` times the better half's (sides (2, n) bool), whichever is larger. A one-sided scan
+    shows half the face: at the right pose that half matches much better than the other, while a
+    wrong pose smears the template over cheek and ear and matches parts of both."""
+    return max(float(inliers.mean()), weight * max(float(inliers[m].mean()) for m in sides))
+
+
+def best_other(finals: list[tuple], best: np.ndarray, index: int) -> float:
+    """The largest entry `index` of finals (value, pose, score, origin) whose pose differs clearly (over 20
+    degrees or 20 mm) from the 4x4 best; 0 when there is none."""
+    out = 0.0
+    for f in finals:
+        if rotation_angle_deg(best, f[1]) > 20 or np.linalg.norm(best[:3, 3] - f[1][:3, 3]) > 20:
+            out = max(out, f[index])
+    return out
+
+
 def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
-    """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict
-    (score of the winner, the runner-up's score, scale, hypotheses tried, whether the fallback ran).
+    """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict: score (the
+    winner's inner-face score), runner_up_score (a clearly different pose's), scale, scan_on_head,
+    hypotheses (tried), fallback (the principal-axes / FPFH hypotheses ran), wide (the cascade's
+    second stage ran), one_sided (the winner's better half outscored its whole face), winner (which
+    stage found it: tip, wide, fallback) and seconds (per stage).
 
     scan: a Mesh or point cloud in mm, any pose; head: the GenericHead; cfg: the [register] section.
     FacefitError when the scan cannot be a head (size) or nothing scores like a face."""
+    clock = [time.perf_counter()]
+    seconds: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        seconds[name] = seconds.get(name, 0.0) + now - clock[0]
+        clock[0] = now
+
     check_scan_size(scan, cfg)
     scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward)
     T = rigid_templates(head, cfg)
@@ -503,75 +693,68 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
     fine = T.inner if T.inner is not None else T.face
     fine_cfg = {**cfg, "icp_trim": cfg.get("rigid_fine_trim", cfg["icp_trim"])}
-    k = min(int(cfg.get("rigid_tip_neighbours", 40)), len(scan_ps.points))
-    _, nbr = scan_ps.tree.query(scan_ps.points, k)
+    workers = int(cfg["rigid_query_workers"])
+    k = min(int(cfg["rigid_tip_neighbours"]), len(scan_ps.points))
+    _, nbr = scan_ps.tree.query(scan_ps.points, k, workers=workers)
+    grid = None
+    if cfg["rigid_grid_mm"] > 0:
+        grid = nearest_grid(scan_coarse, float(cfg["rigid_grid_mm"]), float(cfg["rigid_batch_max_mm"]), workers)
+    lap("sample")
 
-    # 1. hypotheses: nose tip onto prominent scan points x rolls; a short batched ICP on half the
-    # coarse template, keep the best, a longer one on the whole coarse template
-    Rs, ts = nose_tip_hypotheses(scan_ps, nbr, T.tip, T.tip_normal, int(cfg.get("rigid_tip_candidates", 16)),
-                                 int(cfg.get("rigid_rolls", 12)), float(cfg.get("rigid_tip_separation_mm", 25.0)))
-    n_hyp = len(Rs)
-    half = PointSet(T.coarse.points[::2], T.coarse.normals[::2])
-    far = float(cfg.get("rigid_batch_max_mm", 20.0))
-    Rs, ts = batch_icp_rigid(half, scan_coarse, Rs, ts, int(cfg.get("rigid_batch_iterations", [3, 5])[0]), far,
-                             cfg["icp_normal_deg"])
-    sc = batch_pose_score(half, scan_coarse, Rs, ts, far / 4, cfg["score_normal_deg"] + 15.0)
-    top = np.argsort(-sc)[: int(cfg.get("rigid_batch_keep", 48))]
-    # the second batch with uniform scale: an unscaled generic face misfits a small or large subject
-    # so much that the inner-face score below would not tell the right pose from an upside-down one
-    Rs, ts, ss = batch_icp(T.coarse, scan_coarse, Rs[top], ts[top], int(cfg.get("rigid_batch_iterations", [3, 5])[1]),
-                           0.75 * far, cfg["icp_normal_deg"], np.ones(len(top)), (cfg["scale_min"], cfg["scale_max"]))
-    # the pick by the inner face's score: an upside-down face template still matches a capped scan's
-    # forehead and neck, but a wrong pose cannot put nose, eyes and mouth onto matching geometry
-    sel = T.inner_coarse if T.inner_coarse is not None else T.coarse
-    sc = batch_pose_score(sel, scan_ps, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], ss)
-    # ... but before the fine fit the inner face can also prefer a wrong pose whose scale collapsed:
-    # the starts alternate between the best by the inner face and the best by the whole face
-    sc_face = batch_pose_score(T.coarse, scan_coarse, Rs, ts, far / 5, cfg["score_normal_deg"] + 15.0, ss)
-    order = np.stack([np.argsort(-sc), np.argsort(-sc_face)], 1).ravel()
-    n_starts = cfg["rigid_keep_best"] + int(cfg.get("rigid_extra_starts", 2))
-    starts = [similarity_matrix(ss[h], Rs[h], ts[h]) for h in distinct_poses(Rs, ts, order, n_starts, 15.0, 10.0)]
-
-    # 2. the best few: trimmed ICP on (a subset of) the inner face, then the winner to convergence;
-    # rigid, at the scale the face template found: on the inner face alone scale and depth trade off
-    # (a smaller face further forward fits about as well) and a free scale drifts
-    sub = PointSet(fine.points[::2], fine.normals[::2])
-    cov_w = float(cfg.get("rigid_coverage_weight", 0.5))
-
-    def refine(starts_: list[np.ndarray]) -> list[tuple[float, np.ndarray, float]]:
-        """(pick value, pose, inner-face score) per start, best first: the face score times how
-        much of the scan lies on the head."""
-        out = []
-        for T0 in starts_:
-            S = icp_similarity(sub, scan_ps, T0, cfg["rigid_coarse_iterations"], fine_cfg, with_scale=False)
-            face_score = pose_score(fine, scan_ps, S, cfg)
-            cov = scan_coverage(T.head_surface, T.neck_y, scan_coarse, S, cfg.get("rigid_coverage_mm", 6.0))
-            out.append((face_score * (1 - cov_w + cov_w * cov), S, face_score))
-        return sorted(out, key=lambda st: -st[0])
-
-    finals = refine(starts)
+    # 1. nose-tip hypotheses, batched ICP, the best few distinct poses refined on the inner face
+    n_first, n_wide = int(cfg["rigid_keep_best"]) + int(cfg["rigid_extra_starts"]), int(cfg["rigid_wide_starts"])
+    Rs, ts, ss, n_hyp = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg["rigid_tip_candidates"]),
+                                            int(cfg["rigid_rolls"]), workers, grid)
+    lap("batch")
+    starts = pick_starts(Rs, ts, ss, T, scan_ps, scan_coarse, cfg, max(n_first, n_wide), workers)
+    finals = refine_starts(starts[:n_first], T, scan_ps, scan_coarse, cfg, "tip")
+    lap("refine")
+    # a cascade: a weak or ambiguous pick refines more of these starts, and the wider set of
+    # candidates and rolls (on a one-sided scan the right pose is often not among the first few)
+    top = finals[0][2] if finals else 0.0
+    wide = int(cfg["rigid_wide_candidates"]) > 0 and (
+        top < cfg["rigid_cascade_score"] or best_other(finals, finals[0][1], 2) >= cfg["rigid_cascade_ambiguity"] * top)
+    if wide:
+        finals += refine_starts(starts[n_first:], T, scan_ps, scan_coarse, cfg, "tip")
+        Rs, ts, ss, n = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg["rigid_wide_candidates"]),
+                                            int(cfg["rigid_wide_rolls"]), workers, grid)
+        n_hyp += n
+        lap("batch")
+        finals += refine_starts(pick_starts(Rs, ts, ss, T, scan_ps, scan_coarse, cfg, n_wide, workers), T, scan_ps,
+                                scan_coarse, cfg, "wide")
+        finals.sort(key=lambda st: -st[0])
+        lap("refine")
     fallback = False
     if not finals or finals[0][2] < cfg.get("rigid_fallback_score", 0.15):
         # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
         fallback = True
-        extra = []
-        for T0 in _axes_and_fpfh_hypotheses(T.face, head, scan_ps, cfg):
-            S = icp_similarity(T.coarse, scan_coarse, T0, cfg["rigid_coarse_iterations"], cfg, with_scale=False)
-            extra.append((pose_score(T.coarse, scan_coarse, S, cfg), S))
-        extra.sort(key=lambda st: -st[0])
-        n_hyp += len(extra)
-        finals = sorted(finals + refine([S for _, S in extra[: cfg["rigid_keep_best"]]]), key=lambda st: -st[0])
-    best = icp_similarity(fine, scan_ps, finals[0][1], cfg["rigid_fine_iterations"], fine_cfg, with_scale=False)
+        hyps = np.stack(_axes_and_fpfh_hypotheses(T.face, head, scan_coarse, cfg))
+        n_hyp += len(hyps)
+        # far starts (the centroids of different parts): trimmed, without a distance cap, on the tree,
+        # with the first batch's few template points
+        Rs, ts = batch_icp_rigid(T.first, scan_coarse, hyps[:, :3, :3], hyps[:, :3, 3], cfg["rigid_coarse_iterations"],
+                                 np.inf, cfg["icp_normal_deg"], workers, trim=cfg["icp_trim"])
+        sc = batch_pose_score(T.coarse, scan_coarse, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], workers=workers)
+        extra = [similarity_matrix(1.0, Rs[h], ts[h]) for h in np.argsort(-sc)[: cfg["rigid_keep_best"]]]
+        finals = sorted(finals + refine_starts(extra, T, scan_ps, scan_coarse, cfg, "fallback"), key=lambda st: -st[0])
+        lap("fallback")
+    # the winner to convergence; with the distance cap only when it looks one-sided (its better half
+    # scores over the whole face): a whole face needs no cap, and a capped fit locks onto any
+    # face-sized curved patch (a ball) well enough to pass for a face
+    inl = pose_inliers(fine, scan_ps, finals[0][1], cfg)
+    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
+    one_sided = side_face_score(inl, sides, float(cfg["rigid_side_weight"])) > inl.mean()
+    best = icp_similarity(fine, scan_ps, finals[0][1], cfg["rigid_fine_iterations"], fine_cfg, with_scale=False,
+                          max_mm=(cfg["rigid_fine_max_mm"] or None) if one_sided else None)
     best_score = pose_score(fine, scan_ps, best, cfg)
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
-    runner = 0.0
-    for _, S, sc_ in finals[1:]:
-        if rotation_angle_deg(best, S) > 20 or np.linalg.norm(best[:3, 3] - S[:3, 3]) > 20:
-            runner = max(runner, sc_)
+    runner = best_other(finals[1:], best, 2)
     s = decompose_similarity(best)[0]
     coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg.get("rigid_coverage_mm", 6.0))
+    lap("final")
     report = {"score": best_score, "runner_up_score": runner, "scale": s, "scan_on_head": coverage,
-              "hypotheses": n_hyp, "fallback": fallback}
+              "hypotheses": n_hyp, "fallback": fallback, "wide": wide, "one_sided": bool(one_sided),
+              "winner": finals[0][3], "seconds": seconds}
     if best_score < cfg["rigid_min_score"]:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
