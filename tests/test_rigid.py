@@ -164,22 +164,12 @@ def test_batch_icp_recovers_a_small_offset(head, rc):
 
 
 def side_cut(scan: Mesh, T_true: np.ndarray, deg: float) -> Mesh:
-    """What a camera `deg` degrees to one side of the face (about its up axis) sees: triangles facing
-    it and not hidden behind others (Open3D ray casting), as tools/bench_rigid.py's half variant."""
-    import open3d as o3d
+    """What a camera `deg` degrees to one side of the face (about its up axis) sees, as
+    tools/bench_rigid.py's half variant."""
+    from facefit.synth.scanner import visible_part
 
     R = T_true[:3, :3] / np.cbrt(np.linalg.det(T_true[:3, :3]))
-    d = rotation(R @ [0.0, 1.0, 0.0], deg) @ (R @ [0.0, 0.0, 1.0])
-    v, f = scan.vertices, scan.faces
-    n = face_normals(v, f)
-    if ((v[f].mean(1) - v.mean(0)) * n).sum() < 0:
-        n = -n
-    c = v[f].mean(1)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
-    rays = np.concatenate([c + d * 1000.0, np.broadcast_to(-d, c.shape)], 1).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
-    return submesh(scan, ((n @ d) > 0.1) & (hit == np.arange(len(f))))[0]
+    return visible_part(scan, rotation(R @ [0.0, 1.0, 0.0], deg) @ (R @ [0.0, 0.0, 1.0]), 0.1)
 
 
 def test_half_face_scans_align(cases, head, rc):

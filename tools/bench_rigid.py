@@ -30,33 +30,12 @@ from pathlib import Path
 
 import numpy as np
 from facefit.mesh import procrustes
+from facefit.synth.scanner import visible_part
 
 
 def inner_face_indices(head) -> np.ndarray:
     """Generic-head vertex indices (k,) of the eyes, nose, mouth and chin regions."""
     return np.unique(np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")]))
-
-
-def view_cut(scan, direction: np.ndarray, min_cos: float):
-    """The part of scan (Mesh) a camera looking along -direction (3,) sees: triangles facing it
-    (normal . direction > min_cos) and not hidden behind other triangles (Open3D ray casting)."""
-    import open3d as o3d
-
-    from facefit.mesh import face_normals, submesh
-
-    v, f = scan.vertices, scan.faces
-    n = face_normals(v, f)
-    # orient the normals outward once: a scan's faces may wind either way
-    if ((v[f].mean(1) - v.mean(0)) * n).sum() < 0:
-        n = -n
-    c = v[f].mean(1)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
-    origin = c + direction * 1000.0
-    rays = np.concatenate([origin, np.broadcast_to(-direction, origin.shape)], 1).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
-    keep = ((n @ direction) > min_cos) & (hit == np.arange(len(f)))
-    return submesh(scan, keep)[0]
 
 
 def rotate_about(axis: np.ndarray, deg: float) -> np.ndarray:
@@ -77,11 +56,11 @@ def variant_scan(scan, truth_T: np.ndarray, variant: str, rng: np.random.Generat
         tilt = rng.normal(size=3)
         tilt -= (tilt @ fwd) * fwd
         d = rotate_about(tilt, rng.uniform(0, 25)) @ fwd
-        return view_cut(scan, d, 0.1)
+        return visible_part(scan, d, 0.1)
     if variant == "half":
         side = rng.choice([-1.0, 1.0])
         d = rotate_about(up, side * rng.uniform(55, 75)) @ fwd
-        return view_cut(scan, d, 0.1)
+        return visible_part(scan, d, 0.1)
     raise ValueError(f"unknown variant {variant}")
 
 

@@ -358,3 +358,25 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
             "resolution": resolution}
     times = {"ray_casting": t1 - t0, "faults": t_faults - t1, "colors": t_color - t_faults, "grid_mesh": t2 - t_color}
     return Scan(mesh, T, valid.reshape(rows, cols), grid_index, info), times
+
+
+def visible_part(scan, direction: np.ndarray, min_cos: float):
+    """The part of scan (Mesh) that one camera looking along -direction (3,) sees (a structured-light
+    or one-sided view of a full scan): triangles facing it (outward normal . direction > min_cos) and
+    not hidden behind other triangles (Open3D ray casting from far along direction)."""
+    import open3d as o3d
+
+    from ..mesh import face_normals, submesh
+
+    v, f = scan.vertices, scan.faces
+    n = face_normals(v, f)
+    # orient the normals outward once: a scan's faces may wind either way
+    if ((v[f].mean(1) - v.mean(0)) * n).sum() < 0:
+        n = -n
+    c = v[f].mean(1)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+    origin = c + direction * 1000.0
+    rays = np.concatenate([origin, np.broadcast_to(-direction, origin.shape)], 1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
+    return submesh(scan, ((n @ direction) > min_cos) & (hit == np.arange(len(f))))[0]
