@@ -245,7 +245,6 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         # test below reads them
         L, area = triangle_geometry(mesh.vertices, mesh.faces)
         med = median_edge_length(mesh.vertices, mesh.faces, L)
-        report["median_edge_mm"] = med
         deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.get("degenerate_area_rel", 1e-12)) * med**2, area)
         if deg.any():
             mesh, L, area = keep_faces(mesh, ~deg), L[~deg], area[~deg]

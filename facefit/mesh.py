@@ -256,18 +256,21 @@ def check_finite(points: np.ndarray, what: str) -> None:
         raise FacefitError(f"{what} has NaN or infinite coordinates: clean the file or run facefit's cleanup")
 
 
-def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False) -> np.ndarray:
+def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,
+               weights: np.ndarray | None = None) -> np.ndarray:
     """4x4 least-squares transform taking source (k, 3) onto target (k, 3), k >= 3 (Umeyama):
-    rotation + translation, and a uniform scale when scale=True. Never a reflection."""
+    rotation + translation, and a uniform scale when scale=True; weights (k,) >= 0 weigh the pairs.
+    Never a reflection."""
     source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
     if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3 or len(source) < 3:
         raise FacefitError("Procrustes needs two (k, 3) point sets with k >= 3: check the inputs")
-    mu_s, mu_t = source.mean(0), target.mean(0)
+    w = np.full(len(source), 1.0 / len(source)) if weights is None else np.asarray(weights, np.float64) / np.sum(weights)
+    mu_s, mu_t = w @ source, w @ target
     a, b = source - mu_s, target - mu_t
-    U, S, Vt = np.linalg.svd(b.T @ a)
+    U, S, Vt = np.linalg.svd((b * w[:, None]).T @ a)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
     R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / max((a * a).sum(), 1e-300)) if scale else 1.0
+    s = float((S * np.diag(D)).sum() / max(float(w @ (a * a).sum(1)), 1e-300)) if scale else 1.0
     T = np.eye(4)
     T[:3, :3] = s * R
     T[:3, 3] = mu_t - s * R @ mu_s

@@ -37,12 +37,18 @@ def random_similarity(rng, scale=1.3) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 # bench measures (fast, no database)
 def test_similarity_transform_recovers_a_similarity():
-    bench = load_bench()
+    """The benchmark's similarity is facefit.mesh.procrustes with scale; weights leave out bad pairs."""
+    from facefit.mesh import procrustes
+
     rng = np.random.default_rng(1)
     src = rng.normal(size=(50, 3)) * 40
     T = random_similarity(rng)
-    got = bench.similarity_transform(src, apply_transform(T, src))
+    got = procrustes(src, apply_transform(T, src), scale=True)
     assert np.allclose(got, T, atol=1e-8)
+    dst = apply_transform(T, src)
+    dst[:5] += 30.0  # five wrong pairs, weighted out
+    w = np.r_[np.zeros(5), np.ones(45)]
+    assert np.allclose(procrustes(src, dst, scale=True, weights=w), T, atol=1e-8)
 
 
 def test_fold_overs_flag_swapped_triangles_only():

@@ -38,7 +38,7 @@ if str(REPO) not in sys.path:
 
 from facefit.config import load_config  # noqa: E402
 from facefit.errors import FacefitError, check  # noqa: E402
-from facefit.mesh import Mesh, apply_transform, face_normals  # noqa: E402
+from facefit.mesh import Mesh, apply_transform, face_normals, procrustes  # noqa: E402
 
 METHODS = ("facefit", "paper", "nricp")
 MODES = ("given", "auto")  # report order
@@ -47,25 +47,6 @@ PAPER_TIMINGS = "RBF + warp 2 s, local deformation 14 s (140k points), on a 2.4 
 
 # ------------------------------------------------------------------------------------------
 # measures (arrays in, arrays out)
-def similarity_transform(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 least-squares similarity (Umeyama: rotation, uniform scale, translation) taking
-    source (n, 3) onto target (n, 3); no reflection."""
-    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
-    check(source.shape == target.shape and source.ndim == 2 and source.shape[1] == 3 and len(source) >= 3,
-          f"similarity needs two (n, 3) arrays with n >= 3, got {source.shape} and {target.shape}: pass matching points")
-    ms, mt = source.mean(0), target.mean(0)
-    S, T = source - ms, target - mt
-    U, sig, Vt = np.linalg.svd(T.T @ S / len(S))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ D @ Vt
-    var = (S ** 2).sum() / len(S)
-    scale = float((sig * np.diag(D)).sum() / var) if var > 0 else 1.0
-    M = np.eye(4)
-    M[:3, :3] = scale * R
-    M[:3, 3] = mt - scale * R @ ms
-    return M
-
-
 def landmark_errors(predicted: dict, truth: dict, names: list[str]) -> dict[str, float]:
     """{name: Euclidean distance (mm)} between predicted[name] (3,) and truth[name] (3,)."""
     missing = [n for n in names if n not in truth]
@@ -103,7 +84,7 @@ def covered_vertices(truth_vertices: np.ndarray, scan: Mesh, max_distance: float
 def fold_over_faces(fit_vertices: np.ndarray, generic_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: triangles of the fit whose normal points against the generic head's normal once the
     generic head is brought onto the fit by the best similarity (collapsed triangles count too)."""
-    T = similarity_transform(generic_vertices, fit_vertices)
+    T = procrustes(generic_vertices, fit_vertices, scale=True)
     ref = face_normals(apply_transform(T, generic_vertices), faces)
     got = face_normals(fit_vertices, faces, unit=False)
     area2 = np.linalg.norm(got, axis=1)
@@ -141,7 +122,7 @@ def nricp_peer(template: Mesh, scan: Mesh, landmark_vertices: np.ndarray, landma
     check(len(landmark_vertices) == len(landmark_positions) and len(landmark_vertices) >= 3,
           "the peer needs at least 3 landmarks with positions: give the feature points")
     t0 = time.perf_counter()
-    T = similarity_transform(template.vertices[landmark_vertices], landmark_positions)
+    T = procrustes(template.vertices[landmark_vertices], landmark_positions, scale=True)
     aligned = trimesh.Trimesh(apply_transform(T, template.vertices), template.faces, process=False)
     target = (trimesh.PointCloud(scan.vertices) if scan.is_point_cloud
               else trimesh.Trimesh(scan.vertices, scan.faces, process=False))

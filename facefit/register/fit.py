@@ -122,16 +122,12 @@ def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict)
     lm = head.points("landmarks")
     Sinv = np.linalg.inv(S)
     B = apply_transform(Sinv, base)
-    anchors_head, rep = {}, {}
     model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto") if n in lm}
     found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
     off = {n: float(np.linalg.norm(found[n] - model[n])) for n in found if n in model}
-    rep["profile_offset_mm"] = {n: round(v, 2) for n, v in off.items()}
-    for n, d in off.items():
-        if d > rc["profile_refit_mm"]:
-            anchors_head[lm[n]] = found[n]
-    rep["off"] = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
-    return {i: apply_transform(S, p[None])[0] for i, p in anchors_head.items()}, rep
+    wrong = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
+    rep = {"profile_offset_mm": {n: round(v, 2) for n, v in off.items()}, "tried": wrong}
+    return {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}, rep
 
 
 def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
@@ -151,12 +147,12 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
         prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
         first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"])
     after = prior_rep["rounds"][-1]["mean_mm"]
-    rep.update(tried=rep["off"], mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
+    rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
     # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
     # kept only when it fits the scan about as well or better
     if after > residual_mm * (1.0 + rc["profile_accept_worse"]):
         return base, coefficients, S, rep
-    rep["refit"] = rep["off"]
+    rep["refit"] = rep["tried"]
     return base2, coef2, S2, rep
 
 
@@ -281,9 +277,6 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
         S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward)
-    if initial_similarity is None and given is None and rigid_rep["score"] < rc["rigid_min_score"]:
-        raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * rigid_rep['score']:.0f}% "
-                           "of the face template): give a face scan, or landmarks with --landmarks")
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
@@ -313,13 +306,13 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         auto_fit = None
         if given is None:
             report["feature_checks"] = []
-            resid = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
+            prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
-                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, resid, rc)
+                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, rc)
                 report["feature_checks"].append(prof_rep)
                 if not prof_rep["refit"]:
                     break  # the fit agrees with the profile (or the re-fit was no better)
-                resid = prof_rep["mean_mm_after"]
+                prior_mm = prof_rep["mean_mm_after"]
             auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
             fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
     elif given is None:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..mesh import apply_transform
+
 def plane_section(vertices: np.ndarray, faces: np.ndarray, normal: np.ndarray, offset: float = 0.0) -> np.ndarray:
     """(k, 3) points where the triangle mesh (vertices (n, 3), faces (m, 3)) crosses the plane
     normal . x = offset: one point per crossing edge of each crossing triangle (shared edges twice)."""
@@ -46,17 +48,16 @@ def midline_profile(points: np.ndarray, y_range: tuple[float, float], bin_mm: fl
     idx = np.clip(((y1 - points[ins, 0]) / bin_mm).astype(np.int64), 0, n - 1)
     np.maximum.at(z, idx, points[ins, 1])  # the front-most surface (not a nostril's inside)
     has = np.isfinite(z)
-    valid = has.copy()
     if has.sum() < 2:
         return y, np.full(n, np.nan), np.zeros(n, bool)
+    i = np.arange(n)
     k = np.nonzero(has)[0]
-    filled = np.interp(np.arange(n), k, z[k])
-    # a gap (under the nose, where the scanner's camera does not see) is bridged only when short
-    gap = np.diff(k) - 1
-    for start, g in zip(k[:-1][gap > 0], gap[gap > 0]):
-        if g * bin_mm <= max_gap_mm:
-            valid[start + 1:start + 1 + g] = True
-    valid[: k[0]] = valid[k[-1] + 1:] = False
+    filled = np.interp(i, k, z[k])
+    # a gap (under the nose, where the scanner's camera does not see) is bridged only when short:
+    # each bin's nearest data bins above and below, and the stretch between them
+    above = np.maximum.accumulate(np.where(has, i, -1))
+    below = np.minimum.accumulate(np.where(has, i, n)[::-1])[::-1]
+    valid = has | ((above >= 0) & (below < n) & ((below - above - 1) * bin_mm <= max_gap_mm))
     zs = gaussian_filter1d(filled, smooth_mm / bin_mm, mode="nearest")
     return y, np.where(valid, zs, np.nan), valid
 
@@ -104,7 +105,7 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     """{name: (3,) head-frame position} of the profile landmarks of a scan (vertices (n, 3) and faces
     (m, 3), or None for a point cloud) mapped into the head frame by head_from_scan (4x4); the profile
     spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin."""
-    V = scan_vertices @ head_from_scan[:3, :3].T + head_from_scan[:3, 3]
+    V = apply_transform(head_from_scan, scan_vertices)
     if scan_faces is not None and len(scan_faces):
         P = plane_section(V, scan_faces, np.array([1.0, 0.0, 0.0]))
     else:

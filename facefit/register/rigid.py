@@ -528,7 +528,7 @@ def rigid_templates(head, cfg: dict) -> RigidTemplates:
         tip = head.vertices[head.points("landmarks")["prn"]]
     except (FacefitError, KeyError, AttributeError):
         tip = face.points[np.argmax(face.points[:, 2])]  # MakeHuman frame: z forward
-    near = np.linalg.norm(face.points - tip, axis=1) < cfg.get("rigid_tip_radius_mm", 20.0)
+    near = np.linalg.norm(face.points - tip, axis=1) < cfg["rigid_tip_radius_mm"]
     n = face.normals[near].mean(0) if near.any() else np.array([0.0, 0.0, 1.0])
     inner_coarse = None
     if inner is not None:
@@ -553,7 +553,7 @@ def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: dict
         R = E_s @ P @ E_t.T
         for a in (tmpl.points.mean(0), head.vertices.mean(0)):  # face-only or full-head scans
             hyps.append(similarity_matrix(1.0, R, c_scan - R @ a))
-    if cfg.get("use_fpfh", False):
+    if cfg["use_fpfh"]:
         T = _fpfh_hypothesis(tmpl, scan_ps, cfg, 1.0)
         if T is not None:
             hyps.append(T)
@@ -623,7 +623,7 @@ def refine_starts(starts: list[np.ndarray], T: RigidTemplates, scan_ps: PointSet
     fine = T.inner if T.inner is not None else T.face
     step = max(1, len(fine.points) // int(cfg["rigid_refine_points"]))
     sub = PointSet(fine.points[::step], fine.normals[::step])
-    cov_w = float(cfg.get("rigid_coverage_weight", 0.5))
+    cov_w = float(cfg["rigid_coverage_weight"])
     cap = cfg["rigid_fine_max_mm"] or None
     sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
     sw = float(cfg["rigid_side_weight"])
@@ -692,7 +692,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     step_s = max(1, len(scan_ps.points) // cfg["rigid_coarse_scan_points"])
     scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
     fine = T.inner if T.inner is not None else T.face
-    fine_cfg = {**cfg, "icp_trim": cfg.get("rigid_fine_trim", cfg["icp_trim"])}
+    fine_cfg = {**cfg, "icp_trim": cfg["rigid_fine_trim"]}
     workers = int(cfg["rigid_query_workers"])
     k = min(int(cfg["rigid_tip_neighbours"]), len(scan_ps.points))
     _, nbr = scan_ps.tree.query(scan_ps.points, k, workers=workers)
@@ -725,7 +725,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
         finals.sort(key=lambda st: -st[0])
         lap("refine")
     fallback = False
-    if not finals or finals[0][2] < cfg.get("rigid_fallback_score", 0.15):
+    if not finals or finals[0][2] < cfg["rigid_fallback_score"]:
         # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
         fallback = True
         hyps = np.stack(_axes_and_fpfh_hypotheses(T.face, head, scan_coarse, cfg))
@@ -750,7 +750,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
     runner = best_other(finals[1:], best, 2)
     s = decompose_similarity(best)[0]
-    coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg.get("rigid_coverage_mm", 6.0))
+    coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg["rigid_coverage_mm"])
     lap("final")
     report = {"score": best_score, "runner_up_score": runner, "scale": s, "scan_on_head": coverage,
               "hypotheses": n_hyp, "fallback": fallback, "wide": wide, "one_sided": bool(one_sided),

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FacefitError
-from ..mesh import apply_transform, vertex_normals
+from ..mesh import apply_transform, procrustes, vertex_normals
 
 
 @dataclass
@@ -105,37 +105,22 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, cfg["prior_folders"], cfg["prior_components"], cfg["prior_energy"],
                                      head.n_vertices, float(head.vertices.sum()), facefit.__version__]).encode())
     path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}.npz"
-    if path in _LOADED:
-        return _LOADED[path]  # a batch worker fits many scans with one prior
+    if path not in _LOADED:  # a batch worker fits many scans with one prior
+        _LOADED.clear()
+        _LOADED[path] = _read_or_build(path, head, cfg)
+    return _LOADED[path]
+
+
+def _read_or_build(path, head, cfg: dict) -> ShapePrior:
     if path.is_file():
         try:
-            _LOADED.clear()
-            _LOADED[path] = ShapePrior.load(path)
-            return _LOADED[path]
+            return ShapePrior.load(path)
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is rebuilt
     prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"])
-    _LOADED.clear()
-    _LOADED[path] = prior
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
     return prior
-
-
-def _umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """4x4 weighted least-squares similarity taking src (m, 3) onto dst (m, 3), weights w (m,)."""
-    w = w / w.sum()
-    mu_s, mu_d = w @ src, w @ dst
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd((b * w[:, None]).T @ a)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / max(float(w @ (a * a).sum(1)), 1e-300))
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = mu_d - s * R @ mu_s
-    return T
 
 
 def similarity_jacobian(X: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -194,7 +179,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     from .local import bind_vertices
 
     n = len(prior.mean)
-    basis = prior.similarity_free_basis() if cfg.get("prior_remove_similarity", False) else prior.basis
+    basis = prior.similarity_free_basis() if cfg["prior_remove_similarity"] else prior.basis
     B = basis.reshape(n, 3, -1)
     k = prior.n_components
     c = np.zeros(k) if coefficients is None else np.asarray(coefficients, np.float64).copy()
@@ -209,12 +194,12 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     anchors = anchors or {}
     # the given points are the user's: much heavier than one closest-point row, so the span places the
     # face around them (the RBF warp and the pinning then make them exact)
-    aw = cfg.get("prior_anchor_weight", cfg["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
+    aw = cfg["prior_anchor_weight"] if anchor_weight is None else float(anchor_weight)
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
-    joint = bool(cfg.get("prior_joint_similarity", False))
-    max_ds = float(cfg.get("prior_scale_step_max", 0.05))
-    max_dw = np.deg2rad(float(cfg.get("prior_rotation_step_max_deg", 3.0)))
+    joint = bool(cfg["prior_joint_similarity"])
+    max_ds = float(cfg["prior_scale_step_max"])
+    max_dw = np.deg2rad(float(cfg["prior_rotation_step_max_deg"]))
     rounds = []
     for lam, dmax in list(zip(cfg["prior_lambdas"], cfg["prior_max_mm"]))[first_round:]:
         for _ in range(cfg["prior_inner"]):
@@ -262,7 +247,6 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 ra = (prior.mean[a_idx] - Pa).ravel()
                 M += aw * Ba.T @ Ba
                 rhs += aw * Ba.T @ (-ra)
-            m = float(w.sum())
             if joint:
                 ridge = np.full(k + 7, lam)
                 ridge[k:] = 1e-9 * np.trace(M[k:, k:])  # the similarity is free (a guard only)
@@ -281,7 +265,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             src = np.concatenate([X[sel][ok], X[a_idx]]) if len(a_idx) else X[sel][ok]
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
             ww = np.concatenate([w, np.full(len(a_idx), aw)]) if len(a_idx) else w
-            S = _umeyama(src, dst, ww)
+            S = procrustes(src, dst, scale=True, weights=ww)
         rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)),
                        "mean_mm": float(c_["distance"][ok].mean())})
     V = apply_transform(S, prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3))
