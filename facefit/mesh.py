@@ -275,3 +275,62 @@ def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,
     T[:3, :3] = s * R
     T[:3, 3] = mu_t - s * R @ mu_s
     return T
+
+
+def hull_facets(points: np.ndarray, max_points: int = 20000,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The convex hull of points (n, 3) (a random subset of at most max_points): its facets' centres
+    (h, 3), outward unit normals (h, 3), areas (h,) and corners (h, 3) (indices into points). Whatever was scanned and from wherever, the hull is the surface seen
+    from outside: the nose tip, forehead and shoulders lie on it, facing out."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(seed)
+    idx = np.arange(len(points)) if len(points) <= max_points else rng.choice(len(points), max_points, replace=False)
+    try:
+        hull = ConvexHull(points[idx], qhull_options="QJ")  # joggled: always triangles, never a flat error
+    except Exception as e:  # qhull raises its own error type (flat or too few points)
+        raise FacefitError(f"the scan's points span no volume ({e.__class__.__name__}): give a 3D scan") from None
+    tri = points[idx][hull.simplices]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(n, axis=1)
+    n = n / np.maximum(2 * area, 1e-300)[:, None]
+    n *= np.sign(np.einsum("ij,ij->i", n, hull.equations[:, :3]))[:, None]  # qhull's outward normals
+    return tri.mean(1), n, area, idx[hull.simplices]
+
+
+def winding_points_outward(vertices: np.ndarray, faces: np.ndarray, max_points: int = 20000) -> bool:
+    """Whether a mesh's faces (by their winding) point outward: at the faces on its convex hull the
+    hull's outward normal and the face normal agree, area-weighted. An open face scan's centroid can
+    lie in front of much of its surface (a bust's shoulders), so the centroid is no reference."""
+    fn = face_normals(vertices, faces)
+    centres = vertices[faces].mean(1)
+    _, hn, area, corners = hull_facets(centres, max_points)
+    # faces along the scan's rim span the hull's back with normals across it: they weigh little
+    return float((area * np.einsum("hkj,hj->h", fn[corners], hn)).sum()) >= 0.0
+
+
+def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: int = 5000, seed: int = 0) -> np.ndarray:
+    """Unit normals (n, 3) of an unordered point cloud (points (n, 3)) flipped to point outward. A cloud has
+    no winding, and pointing them away from the centroid fails on a bust (the shoulders lie behind it):
+    a subset of at most max_points is oriented consistently (Open3D's tangent-plane propagation), its
+    sign set by the convex hull (as winding_points_outward), and every point follows its nearest
+    oriented neighbour."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    idx = np.arange(len(points)) if len(points) <= max_points else rng.choice(len(points), max_points, replace=False)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[idx]))
+    pc.normals = o3d.utility.Vector3dVector(normals[idx])
+    try:
+        pc.orient_normals_consistent_tangent_plane(10)
+        ns = np.asarray(pc.normals)
+    except RuntimeError:  # its Delaunay step fails on an exactly flat cloud: one direction then
+        ns = normals[idx] * np.where(normals[idx] @ np.linalg.svd(normals[idx], full_matrices=False)[2][0] < 0,
+                                     -1.0, 1.0)[:, None]
+    _, hn, area, corners = hull_facets(points[idx], len(idx))
+    if float((area * np.einsum("hkj,hj->h", ns[corners], hn)).sum()) < 0.0:
+        ns = -ns
+    _, j = cKDTree(points[idx]).query(points)
+    return np.where((np.einsum("ij,ij->i", normals, ns[j]) < 0)[:, None], -normals, normals)
+

@@ -131,7 +131,7 @@ def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict)
 
 
 def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
-                   residual_mm: float, rc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                   residual_mm: float, rc: dict, scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The prior fit checked against features found on the scan (_feature_checks): where one is off, the
     prior is fitted again from there with those points as anchors, and that fit replaces the first
     when its mean closest-point distance is not above the first's (residual_mm) by more than
@@ -145,7 +145,7 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
         return base, coefficients, S, rep
     base2, coef2, S2, prior_rep = fit_shape_prior(
         prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
-        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"])
+        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"], scan_points=scan_points)
     after = prior_rep["rounds"][-1]["mean_mm"]
     rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
     # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
@@ -237,7 +237,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["cleanup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    surface = ScanSurface.build(scan)
+    surface = ScanSurface.build(scan, rc["bind_rim_spacings"])
     times["surface"] = time.perf_counter() - t0
 
     # 2. rigid normalisation ----------------------------------------------------------
@@ -301,14 +301,18 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         t1 = time.perf_counter()
         prior = load_shape_prior(head, rc)
         times["shape_prior_load"] = time.perf_counter() - t1
-        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors)
+        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward)
+                        if max(rc["prior_symmetric_weights"]) > 0 else None)
+        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors,
+                                                   scan_points=prior_points)
         report["shape_prior"] = prior_rep
         auto_fit = None
         if given is None:
             report["feature_checks"] = []
             prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
-                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, rc)
+                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, rc,
+                                                         prior_points)
                 report["feature_checks"].append(prof_rep)
                 if not prof_rep["refit"]:
                     break  # the fit agrees with the profile (or the re-fit was no better)

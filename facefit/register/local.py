@@ -16,7 +16,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
-from ..mesh import Mesh, boundary_vertex_mask, face_normals, vertex_adjacency, vertex_normals
+from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, \
+    vertex_adjacency, vertex_normals, winding_points_outward
 
 
 @dataclass
@@ -24,7 +25,8 @@ class ScanSurface:
     """A scan prepared for closest-point queries.
 
     mesh: the scan (mm). border_face (m,) bool: triangles with a vertex on a boundary (hole/edge).
-    face_normal (m, 3) outward unit normals. For a point cloud the closest point is the nearest vertex.
+    face_normal (m, 3) outward unit normals. For a point cloud the closest point is the nearest vertex,
+    vertex_normal (n, 3) its outward normal and spacing (n,) its sample spacing.
     """
 
     mesh: Mesh
@@ -33,29 +35,39 @@ class ScanSurface:
     border_face: np.ndarray | None = None
     face_normal: np.ndarray | None = None
     vertex_normal: np.ndarray | None = None
+    # sample spacing: a mesh's median edge (float), a cloud's mean distance from each point to its 4
+    # nearest (n,); a closest point this many spacings aside (in the surface's tangent plane) is beyond a rim
+    spacing: np.ndarray | float = 1.0
+    rim_spacings: float = 1.5
     outward: bool | None = None  # the mesh's own face orientation points outward
 
     @classmethod
-    def build(cls, mesh: Mesh) -> "ScanSurface":
+    def build(cls, mesh: Mesh, rim_spacings: float | None = None) -> "ScanSurface":
+        """rim_spacings: default [register] bind_rim_spacings."""
+        if rim_spacings is None:
+            from ..config import load_config
+
+            rim_spacings = float(load_config()["register"]["bind_rim_spacings"])
         if mesh.is_point_cloud:
             import open3d as o3d
             from scipy.spatial import cKDTree
 
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
             pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
-            pc.orient_normals_towards_camera_location(mesh.vertices.mean(0))
-            return cls(mesh, tree=cKDTree(mesh.vertices), vertex_normal=-np.asarray(pc.normals))
+            vn = orient_normals_outward(mesh.vertices, np.asarray(pc.normals))
+            tree = cKDTree(mesh.vertices)
+            d, _ = tree.query(mesh.vertices, 5)
+            return cls(mesh, tree=tree, vertex_normal=vn, spacing=d[:, 1:].mean(1), rim_spacings=rim_spacings)
         import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
-        fn = face_normals(mesh.vertices, mesh.faces, unit=False)
-        # outward when the normals point away from the centroid on (area-weighted) average
-        outward = float(((mesh.vertices[mesh.faces].mean(1) - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
-        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        fn = face_normals(mesh.vertices, mesh.faces)
+        outward = winding_points_outward(mesh.vertices, mesh.faces)
+        e = mesh.vertices[mesh.faces[::10, 0]] - mesh.vertices[mesh.faces[::10, 1]]  # every 10th: a median
         return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn if outward else -fn,
-                   outward=outward)
+                   outward=outward, spacing=float(np.median(np.linalg.norm(e, axis=1))), rim_spacings=rim_spacings)
 
     def closest(self, points: np.ndarray) -> dict:
         """Closest scan points of points (n, 3): dict(point (n, 3), distance (n,), normal (n, 3),
@@ -63,8 +75,14 @@ class ScanSurface:
         m = self.mesh
         if self.scene is None:
             d, j = self.tree.query(points)
-            return {"point": m.vertices[j], "distance": d, "normal": self.vertex_normal[j],
-                    "border": np.zeros(len(points), bool), "uv": None if m.uv is None else m.uv[j]}
+            # as a mesh's border triangles: a point whose nearest sample lies beside it, not below it, is
+            # beyond the cloud's rim or over a hole (on a frontal scan the model's cheeks and temples
+            # would otherwise all bind to its edge)
+            off = points - m.vertices[j]
+            n = self.vertex_normal[j]
+            side = np.linalg.norm(off - np.einsum("ij,ij->i", off, n)[:, None] * n, axis=1)
+            return {"point": m.vertices[j], "distance": d, "normal": n,
+                    "border": side > self.rim_spacings * self.spacing[j], "uv": None if m.uv is None else m.uv[j]}
         import open3d as o3d
 
         ans = self.scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
@@ -75,8 +93,13 @@ class ScanSurface:
         # recompute the point in float64 from the barycentrics (the scene works in float32)
         p = np.einsum("ij,ijk->ik", bary, m.vertices[tri])
         uv = None if m.uv is None else np.einsum("ij,ijk->ik", bary, m.uv[tri])
+        # on a border triangle, a point right above it binds; one beside the rim (or a hole's) does not
+        off = points - p
+        n = self.face_normal[fid]
+        side = np.linalg.norm(off - np.einsum("ij,ij->i", off, n)[:, None] * n, axis=1)
+        border = self.border_face[fid] & (side > self.rim_spacings * self.spacing)
         return {"point": p, "distance": np.linalg.norm(p - points, axis=1), "normal": self.face_normal[fid],
-                "border": self.border_face[fid], "uv": uv}
+                "border": border, "uv": uv}
 
 
 def bind_vertices(surface: ScanSurface, vertices: np.ndarray, normals: np.ndarray, max_distance: float,

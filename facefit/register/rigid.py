@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, face_normals
+from ..mesh import Mesh, apply_transform, face_normals, orient_normals_outward, winding_points_outward
 
 
 @dataclass
@@ -68,16 +68,9 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def oriented_outward(mesh: Mesh) -> bool:
-    """True when the mesh's face normals point away from its centroid on (area-weighted) average."""
-    fn = face_normals(mesh.vertices, mesh.faces, unit=False)
-    fc = mesh.vertices[mesh.faces].mean(1)
-    return float(((fc - mesh.vertices.mean(0)) * fn).sum()) >= 0.0
-
-
 def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None) -> PointSet:
     """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals.
-    outward: whether the mesh's faces already point outward (None: find out, as oriented_outward does)."""
+    outward: whether the mesh's faces already point outward (None: find out, mesh.winding_points_outward)."""
     rng = np.random.default_rng(seed)
     if mesh.is_point_cloud:
         import open3d as o3d
@@ -85,9 +78,7 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
         idx = rng.choice(mesh.n_vertices, min(n, mesh.n_vertices), replace=False)
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices[idx]))
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
-        # a face scan is an open shell around its centroid: orient normals away from it
-        pc.orient_normals_towards_camera_location(mesh.vertices[idx].mean(0))
-        return PointSet(mesh.vertices[idx], -np.asarray(pc.normals))
+        return PointSet(mesh.vertices[idx], orient_normals_outward(mesh.vertices[idx], np.asarray(pc.normals)))
     # one gather and one cross product over all faces serve the areas, the sampled normals and the
     # orientation test
     tri = mesh.vertices[mesh.faces]
@@ -101,8 +92,7 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
     pts = np.einsum("ij,ijk->ik", b, tri[f])
     nrm = fn[f] / np.maximum(2 * area[f], 1e-300)[:, None]
     if outward is None:
-        # sum over faces of (centroid - c) . n: every corner of a face has the same n . x as its centroid
-        outward = float((tri[:, 0] * fn).sum() - mesh.vertices.mean(0) @ fn.sum(0)) >= 0.0
+        outward = winding_points_outward(mesh.vertices, mesh.faces)
     if not outward:
         nrm = -nrm
     return PointSet(pts, nrm)

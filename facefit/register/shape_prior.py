@@ -160,13 +160,14 @@ def remove_similarity_directions(basis: np.ndarray, mean: np.ndarray) -> np.ndar
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
                     coefficients: np.ndarray | None = None, first_round: int = 0,
-                    anchor_weight: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    anchor_weight: float | None = None, scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
     Rounds (prior_lambdas, prior_max_mm): closest points of the current model (bound: not on a border,
     near, normals agreeing), then the coefficients c minimising
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
         + prior_anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
+        + prior_symmetric_weights sum_q (m_q . (S x_j(q)(c) - q))^2   (scan points q, nearest vertex j(q))
     (point-to-plane: the model slides along the surface as its span dictates), then S by Umeyama.
     With prior_joint_similarity, a small similarity step of S (shift, turn, uniform scale; capped by
     prior_scale_step_max / prior_rotation_step_max_deg) is solved with c in the same linear system,
@@ -175,7 +176,10 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     anchors {head vertex: (3,) scan position}; vertex_weight (n,) down-weights vertices (neck).
     coefficients (k,) and first_round continue an earlier fit (its coefficients, from that round of
     prior_lambdas on); anchor_weight overrides prior_anchor_weight (points found on the scan, not given).
+    scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
+    from scipy.spatial import cKDTree
+
     from .local import bind_vertices
 
     n = len(prior.mean)
@@ -201,11 +205,16 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     max_ds = float(cfg["prior_scale_step_max"])
     max_dw = np.deg2rad(float(cfg["prior_rotation_step_max_deg"]))
     rounds = []
-    for lam, dmax in list(zip(cfg["prior_lambdas"], cfg["prior_max_mm"]))[first_round:]:
-        for _ in range(cfg["prior_inner"]):
+    per_round = ("prior_lambdas", "prior_max_mm", "prior_symmetric_weights")
+    if len({len(cfg[key]) for key in per_round}) != 1:
+        raise FacefitError(f"{', '.join(per_round)} in [register] give one value per round: make them the same length")
+    schedule = list(zip(*(cfg[key] for key in per_round)))
+    for lam, dmax, sym_w in schedule[first_round:]:
+        for inner in range(cfg["prior_inner"]):
             X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
             V = apply_transform(S, X)
-            c_ = bind_vertices(surface, V[sel], vertex_normals(V, faces)[sel], dmax, cfg["bind_normal_deg"])
+            vn = vertex_normals(V, faces)
+            c_ = bind_vertices(surface, V[sel], vn[sel], dmax, cfg["bind_normal_deg"])
             ok = c_["bound"]
             if ok.sum() < 50 and not len(a_idx):
                 raise FacefitError(f"only {int(ok.sum())} generic-head vertices are near the scan: "
@@ -231,6 +240,30 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             sw = np.sqrt(w)
             M = (An * (sw * sw)[:, None]).T @ An
             rhs = (An * (sw * sw)[:, None]).T @ bn
+            if scan_points is not None and sym_w > 0:
+                # scan -> model: every scan point near the model pulls its nearest model vertex. On a
+                # partial (frontal) scan the model -> scan rows alone let the model shrink or slide
+                # (a smaller face further forward fits as well); the scan's own extent forbids it
+                Ps = apply_transform(Sinv, scan_points.points)
+                Ns = scan_points.normals @ R
+                dq, iq = cKDTree(X).query(Ps, distance_upper_bound=dmax / s)
+                near = np.isfinite(dq)
+                iq = iq[near]
+                agree = ((vn[iq] @ R) * Ns[near]).sum(1) > np.cos(np.radians(cfg["bind_normal_deg"]))
+                iq, Pq, Nq = iq[agree], Ps[near][agree], Ns[near][agree]
+                # one row per model vertex (the mean plane of its scan points, weighted by their count):
+                # a third of the rows for the same fit, the scan's normals barely vary within a vertex's cell
+                uq, inv, cnt = np.unique(iq, return_inverse=True, return_counts=True)
+                Nm = np.stack([np.bincount(inv, Nq[:, j], len(uq)) for j in range(3)], 1)
+                Nm /= np.maximum(np.linalg.norm(Nm, axis=1, keepdims=True), 1e-12)
+                Pm = np.stack([np.bincount(inv, Pq[:, j], len(uq)) for j in range(3)], 1) / cnt[:, None]
+                As = np.einsum("mj,mjk->mk", Nm, B[uq])
+                if joint:
+                    As = np.concatenate([As, np.einsum("mj,mjk->mk", Nm, similarity_jacobian(X[uq], mu))], 1)
+                bs = -(Nm * (prior.mean[uq] - Pm)).sum(1)
+                ws = cnt * (sym_w * len(bn) / max(len(iq), 1))  # the two directions weigh alike in all
+                M += (As * ws[:, None]).T @ As
+                rhs += (As * ws[:, None]).T @ bs
             pw = cfg["prior_point_weight"]
             if pw > 0:
                 Bf = Bi.reshape(-1, k)

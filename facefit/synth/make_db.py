@@ -35,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resolution", choices=["full", "low"], default="full",
                         help="full: 360 x 524 grid and 1024 albedo; low: a small grid for fast fixtures")
     parser.add_argument("--first", type=int, default=0, help="index of the first subject (default 0)")
+    parser.add_argument("--scanner", choices=["cylindrical", "structured-light"], default=None,
+                        help="cylindrical (Cyberware-like, 360 degrees) or structured-light (frontal camera and "
+                             "projector); default [scanner] kind")
 
 
 def _encode_png(image: np.ndarray) -> bytes:
@@ -53,12 +56,12 @@ def _max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def scan_key(params: dict, resolution: str, cfg: dict) -> str:
-    """The cache key of one scan: subject parameters, resolution, the synth/scanner/generic config, code version."""
+def scan_key(params: dict, resolution: str, cfg: dict, scanner: str) -> str:
+    """The cache key of one scan: subject parameters, resolution, scanner, the synth/scanner/generic config, code version."""
     from ..pipeline.cache import artifact_key
 
     section = {k: cfg.get(k) for k in ("synth", "scanner", "generic", "assets")}
-    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution], section)
+    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution, scanner], section)
 
 
 def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[str, list[str]]]:
@@ -82,7 +85,7 @@ def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[st
 
 
 def make_one(job: dict) -> dict:
-    """Simulate and write one subject's scan and truth. job: {index, seed, out, resolution}.
+    """Simulate and write one subject's scan and truth. job: {index, seed, out, resolution, scanner}.
 
     Returns {"id", "skipped", "key", "timings": {stage: s}, "meta"}. Runs in a worker process.
     """
@@ -100,8 +103,9 @@ def make_one(job: dict) -> dict:
     sid = params["id"]
     out = Path(job["out"])
     scan_dir, truth_dir = out / "scans" / sid, out / "truth" / sid
-    key = scan_key(params, job["resolution"], cfg)
-    meta = {"subject": sid, "seed": job["seed"], "index": job["index"], "resolution": job["resolution"]}
+    key = scan_key(params, job["resolution"], cfg, job["scanner"])
+    meta = {"subject": sid, "seed": job["seed"], "index": job["index"], "resolution": job["resolution"],
+            "scanner": job["scanner"]}
     if is_complete(scan_dir, key) and is_complete(truth_dir, key):
         return {"id": sid, "skipped": True, "key": key, "timings": {}, "meta": meta}
     timings = {}
@@ -118,7 +122,8 @@ def make_one(job: dict) -> dict:
     timings["albedo"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    scan, scan_times = scan_subject(base, params, job["resolution"], cfg["scanner"], cfg["synth"], brow_h)
+    scan, scan_times = scan_subject(base, params, job["resolution"], cfg["scanner"], cfg["synth"], brow_h,
+                                    job["scanner"])
     timings["scan"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -165,8 +170,10 @@ def single_threaded_blas(active: bool = True):
 
 
 def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, resolution: str = "full",
-            dask_scheduler: str | None = None, first: int = 0) -> list[dict]:
+            dask_scheduler: str | None = None, first: int = 0, scanner: str | None = None) -> list[dict]:
     """Simulate n subjects' scans into the database folder `out` and record them in its catalog.
+
+    scanner: "cylindrical" or "structured-light" (facefit.synth.scanner.SCANNERS); default [scanner] kind.
 
     Returns one dict per subject as make_one (or {"id", "error"} for a failed one).
     """
@@ -177,11 +184,17 @@ def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, reso
         raise FacefitError(f"--n {n}: give at least one subject")
     if resolution not in ("full", "low"):
         raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
+    from .scanner import SCANNERS
+
+    scanner = scanner or load_config()["scanner"]["kind"]
+    if scanner not in SCANNERS:
+        raise FacefitError(f"scanner '{scanner}' is unknown: use one of {', '.join(SCANNERS)}")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise FacefitError(f"{out} is a file: give a folder for the database")
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [{"index": i, "seed": int(seed), "out": str(out), "resolution": resolution} for i in range(first, first + n)]
+    jobs = [{"index": i, "seed": int(seed), "out": str(out), "resolution": resolution, "scanner": scanner}
+            for i in range(first, first + n)]
     with single_threaded_blas(workers > 1 and dask_scheduler is None):
         # worker processes are reused across scans: the per-process caches (stacked targets, UV raster,
         # scene topology) are made once per worker
@@ -211,7 +224,7 @@ def run(args) -> int:
 
     t = time.perf_counter()
     report = make_db(args.out, args.n, args.seed, default_workers(args.workers), args.resolution,
-                     args.dask_scheduler, args.first)
+                     args.dask_scheduler, args.first, args.scanner)
     failed = [r for r in report if "error" in r]
     made = sum(1 for r in report if not r.get("skipped") and "error" not in r)
     skipped = sum(1 for r in report if r.get("skipped"))

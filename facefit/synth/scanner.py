@@ -189,8 +189,8 @@ def cylinder_rays(center_xz: np.ndarray, y_top: float, y_bottom: float, rows: in
     return rays
 
 
-def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | float):
-    """Triangulate a (rows, columns, 3) range grid that wraps around in columns.
+def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | float, wrap: bool = True):
+    """Triangulate a (rows, columns, 3) range grid that wraps around in columns (a camera image: wrap False).
 
     Cells join their right and lower neighbours where all three corners of a triangle are valid
     and no edge is longer than max_edge (a float, or (rows, columns) per cell: the triangle uses
@@ -201,7 +201,7 @@ def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | floa
     rows, cols = valid.shape
     # extended grid: column `cols` is a copy of column 0
     P = np.concatenate([points, points[:, :1]], 1)
-    V = np.concatenate([valid, valid[:, :1]], 1)
+    V = np.concatenate([valid, valid[:, :1] & wrap], 1)
     limit = np.broadcast_to(np.asarray(max_edge, np.float64), valid.shape)
     L = np.concatenate([limit, limit[:, :1]], 1)
     idx = np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
@@ -238,79 +238,74 @@ def grid_mesh(points: np.ndarray, valid: np.ndarray, max_edge: np.ndarray | floa
     return Pf[used], remap[tris], np.stack([u, v], 1), grid_index
 
 
-def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "full",
-                 cfg: dict | None = None, synth_cfg: dict | None = None,
-                 brow_height_mm: float | None = None) -> tuple[Scan, dict]:
-    """Scan one subject. base_vertices (19158, 3) mm from subject_base_vertices.
+def camera_rays(position: np.ndarray, target: np.ndarray, rows: int, columns: int, field_mm: float) -> np.ndarray:
+    """(rows, columns, 6) float32 rays (origin, unit direction) of an upright pinhole camera at
+    position (3,) looking at target (3,); field_mm: the image's height at the target's distance.
+    Row 0 is the top; pixels are square."""
+    forward = target - position
+    dist = float(np.linalg.norm(forward))
+    forward = forward / dist
+    right = np.cross(forward, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    pixel = field_mm / dist / rows  # tan of a pixel's angle, at the image centre
+    x = (np.arange(columns) + 0.5 - columns / 2) * pixel
+    y = (rows / 2 - np.arange(rows) - 0.5) * pixel
+    d = forward + x[None, :, None] * right + y[:, None, None] * up
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    rays = np.zeros((rows, columns, 6), np.float32)
+    rays[..., :3] = position
+    rays[..., 3:] = d
+    return rays
 
-    brow_height_mm: the annotated brows' height above the eyes (albedo.brow_height), else the config's.
-    Deterministic per params["scan_seed"]. Returns (Scan, timings {stage: seconds}).
-    """
-    import time
 
+def _view_samples(scene, rays: np.ndarray, sv: np.ndarray, tris: np.ndarray, cast: np.ndarray | None = None) -> dict:
+    """Cast rays (k, 6) into the scene (only the indices `cast` when given). Returns the hits: idx
+    (ray indices), prim, buv (barycentric u, v), d (unit ray directions), pts, n (the normal facing
+    the ray), cos_inc and t (range)."""
     import open3d as o3d
 
-    cfg, scfg = _scfg(cfg), synth_cfg if synth_cfg is not None else load_config()["synth"]
-    if resolution not in ("full", "low"):
-        raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
-    rows, cols = (cfg["rows"], cfg["columns"]) if resolution == "full" else (cfg["rows_low"], cfg["columns_low"])
-    rng = np.random.default_rng(int(params["scan_seed"]))
-    t0 = time.perf_counter()
-    eyes = alb.eye_centers(base_vertices)
-    T0, T1 = scan_pose(eyes, rng, cfg)
-    tris, tri_uv, part, mouth = _scene_topology()
-    sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
-    y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
-    y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
-    tri_y = sv[:, 1][tris]  # (t, 3) corner heights
-    near = (tri_y.max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
-    near &= tri_y.min(1) < y_top + 1.0
-    tris, tri_uv, part, tri_y = tris[near], tri_uv[near], part[near], tri_y[near]
-    on_skin = np.zeros(len(sv), bool)
-    on_skin[tris[part == 0].ravel()] = True
-    head_pts = sv[on_skin]
-    head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
-    center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
-                       (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
-
-    scene = o3d.t.geometry.RaycastingScene()  # one scene per subject: the scan and the camera test
-    scene.add_triangles(sv.astype(np.float32), tris.astype(np.uint32))
-    rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"]).reshape(-1, 6)
-    # only rows within the scene's height can hit: the rest are misses without casting
-    ys = rays[:, 1]
-    cast = np.nonzero((ys <= tri_y.max() + 1.0) & (ys >= tri_y.min() - 1.0))[0]
+    cast = np.arange(len(rays)) if cast is None else cast
     ans = scene.cast_rays(o3d.core.Tensor(rays[cast]))
     t_c = ans["t_hit"].numpy()
     ok = np.isfinite(t_c)
-    idx = cast[ok]  # the grid cells with a hit
-    prim = ans["primitive_ids"].numpy()[ok].astype(np.int64)
-    buv = ans["primitive_uvs"].numpy()[ok].astype(np.float64)
+    idx = cast[ok]
     d = rays[idx, 3:].astype(np.float64)
-    pts = rays[idx, :3].astype(np.float64) + t_c[ok, None].astype(np.float64) * d
-    t1 = time.perf_counter()
-
+    t = t_c[ok].astype(np.float64)
+    pts = rays[idx, :3].astype(np.float64) + t[:, None] * d
+    prim = ans["primitive_ids"].numpy()[ok].astype(np.int64)
     n = face_normals(sv, tris)[prim]
     n = np.where((np.einsum("ij,ij->i", n, d) > 0)[:, None], -n, n)  # face the ray: the side seen
-    cos_inc = -np.einsum("ij,ij->i", n, d)
-    subj = apply_transform(np.linalg.inv(T0), pts)  # subject frame, for colours and the cap
+    return {"idx": idx, "prim": prim, "buv": ans["primitive_uvs"].numpy()[ok].astype(np.float64), "d": d,
+            "pts": pts, "n": n, "cos_inc": -np.einsum("ij,ij->i", n, d), "t": t}
+
+
+def _seen_from(scene, pts: np.ndarray, n: np.ndarray, to_sensor: np.ndarray, min_cos: float) -> np.ndarray:
+    """(k,) bool: which surface points (k, 3) with normals n the sensor sees. to_sensor (k, 3): the
+    vector from each point to the sensor (its length bounds the occlusion test): the point faces the
+    sensor by at least min_cos and nothing lies between."""
+    import open3d as o3d
+
+    unit = to_sensor / np.linalg.norm(to_sensor, axis=1, keepdims=True)
+    seen = np.einsum("ij,ij->i", n, unit) >= min_cos
+    shadow = np.concatenate([pts + 0.2 * n, to_sensor], 1).astype(np.float32)
+    return seen & ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=1.0).numpy()
+
+
+def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: dict, subj: np.ndarray,
+                part: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray, params: dict, scfg: dict,
+                brow_height_mm: float | None, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The faults common to both scanners (hair and cap dropouts, range noise) and the colour image of
+    one view. h: _view_samples' hits; valid: which hits survived the scanner's own faults; subj: the
+    hits in the subject frame. Returns (grid points (rows*cols, 3), grid valid (rows*cols,), image, the
+    range noise's sd in mm)."""
+    idx, prim, pts, d = h["idx"], h["prim"], h["pts"], h["d"]
     pk = part[prim]
     is_eye = (pk == 1) | (pk == 2)
     cap, hair = alb.cap_hair_masks(subj, eyes, params)
-
-    # faults. The triangulation camera sits above the laser: a point is seen when it faces the
-    # camera and nothing lies between (under the chin and the nose is lost, the eyelids are not)
-    lo, hi = cfg["grazing_cos"]
-    p_graze = np.clip((hi - cos_inc) / (hi - lo), 0, 1)
-    valid = rng.random(len(idx)) >= p_graze
-    el = np.radians(cfg["camera_elevation_deg"])
-    to_cam = -d * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
-    shadow = np.concatenate([pts + 0.2 * n, to_cam], 1).astype(np.float32)
-    seen = np.einsum("ij,ij->i", n, to_cam) >= cfg["camera_min_cos"]
-    seen &= ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=cfg["radius_mm"]).numpy()
-    valid &= seen
     # the fan closing the mouth stands for the lips' contact line (it lies nearly edge-on to the
     # rays, in the mouth): always seen, so the scan shows a closed mouth, not a slit
-    valid |= (pk == 3) | (pk == 4)
+    valid = valid | (pk == 3) | (pk == 4)
     field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
     valid &= ~(hair & (field < cfg["hair_dropout"]))
     back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
@@ -319,10 +314,10 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     sigma = rng.uniform(*cfg["depth_noise_mm"])
     pts = pts + (sigma * rng.standard_normal(len(pts)))[:, None] * d
 
-    t_faults = time.perf_counter()
     # colours: albedo under mild light from the scanner head, cap and hair painted over
     col = np.zeros((len(pts), 3))
     skin = valid & ~is_eye
+    buv = h["buv"]
     bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
     mh_uv = np.einsum("ij,ijk->ik", bary[skin], tri_uv[prim[skin]])
     col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm)
@@ -332,32 +327,136 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         col[m] = alb.eye_colors(subj[m], eye, params, scfg)
     col[valid & cap & ~is_eye] = params["cap_color"]
     col[valid & hair & ~is_eye] = params["hair_color"]
-    light = cfg["light_ambient"] + cfg["light_diffuse"] * np.clip(cos_inc, 0, 1)
+    light = cfg["light_ambient"] + cfg["light_diffuse"] * np.clip(h["cos_inc"], 0, 1)
     col = np.clip(col * light[:, None] + cfg["color_noise"] * rng.standard_normal(col.shape), 0, 1)
     col[~valid] = 0.0
     image = np.zeros((rows * cols, 3), np.uint8)
     image[idx] = (col * 255 + 0.5).astype(np.uint8)
-    image = image.reshape(rows, cols, 3)
     grid_valid = np.zeros(rows * cols, bool)
     grid_valid[idx] = valid
     grid_pts = np.zeros((rows * cols, 3))
     grid_pts[idx] = pts
-    pts, valid = grid_pts, grid_valid
+    return grid_pts, grid_valid, image.reshape(rows, cols, 3), float(sigma)
 
-    t_color = time.perf_counter()
-    # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
-    rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
-    spacing = np.maximum((y_top - y_bot) / rows, 2 * np.pi / cols * rho)
-    verts, faces, uv, grid_index = grid_mesh(pts.reshape(rows, cols, 3), valid.reshape(rows, cols),
-                                             cfg["max_edge_spacings"] * spacing.reshape(rows, cols))
+
+SCANNERS = ("cylindrical", "structured-light")
+
+
+def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "full",
+                 cfg: dict | None = None, synth_cfg: dict | None = None,
+                 brow_height_mm: float | None = None, kind: str | None = None) -> tuple[Scan, dict]:
+    """Scan one subject. base_vertices (19158, 3) mm from subject_base_vertices.
+
+    kind: "cylindrical" (a Cyberware-like 360-degree laser scan) or "structured-light" (one or more
+    pinhole cameras with an offset projector, [scanner.structured_light]); default [scanner] kind.
+    brow_height_mm: the annotated brows' height above the eyes (albedo.brow_height), else the config's.
+    Deterministic per params["scan_seed"]. Returns (Scan, timings {stage: seconds}).
+    """
+    import time
+
+    import open3d as o3d
+
+    cfg, scfg = _scfg(cfg), synth_cfg if synth_cfg is not None else load_config()["synth"]
+    kind = kind or cfg["kind"]
+    if kind not in SCANNERS:
+        raise FacefitError(f"scanner '{kind}' is unknown: use one of {', '.join(SCANNERS)}")
+    if resolution not in ("full", "low"):
+        raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
+    # the structured-light section overrides the shared fault and pose settings
+    kcfg = cfg if kind == "cylindrical" else {**cfg, **cfg["structured_light"]}
+    rows, cols = (kcfg["rows"], kcfg["columns"]) if resolution == "full" else (kcfg["rows_low"], kcfg["columns_low"])
+    rng = np.random.default_rng(int(params["scan_seed"]))
+    t0 = time.perf_counter()
+    eyes = alb.eye_centers(base_vertices)
+    T0, T1 = scan_pose(eyes, rng, kcfg)
+    tris, tri_uv, part, mouth = _scene_topology()
+    sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
+    y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
+    y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
+    tri_y = sv[:, 1][tris]  # (t, 3) corner heights
+    near = (tri_y.max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
+    near &= tri_y.min(1) < y_top + 1.0
+    tris, tri_uv, part, tri_y = tris[near], tri_uv[near], part[near], tri_y[near]
+    scene = o3d.t.geometry.RaycastingScene()  # one scene per subject: the scan and the camera test
+    scene.add_triangles(sv.astype(np.float32), tris.astype(np.uint32))
+    lo, hi = kcfg["grazing_cos"]
+    times = {"ray_casting": 0.0, "faults": 0.0, "colors": 0.0, "grid_mesh": 0.0}
+    views = []  # (grid points, grid valid, image, max edge per cell, wrap)
+
+    if kind == "cylindrical":
+        on_skin = np.zeros(len(sv), bool)
+        on_skin[tris[part == 0].ravel()] = True
+        head_pts = sv[on_skin]
+        head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
+        center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
+                           (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
+        rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"]).reshape(-1, 6)
+        # only rows within the scene's height can hit: the rest are misses without casting
+        ys = rays[:, 1]
+        h = _view_samples(scene, rays, sv, tris, np.nonzero((ys <= tri_y.max() + 1.0) & (ys >= tri_y.min() - 1.0))[0])
+        t1 = time.perf_counter()
+        times["ray_casting"] += t1 - t0
+        # the triangulation camera sits above the laser: a point is seen when it faces the camera and
+        # nothing lies between (under the chin and the nose is lost, the eyelids are not)
+        valid = rng.random(len(h["idx"])) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)
+        el = np.radians(cfg["camera_elevation_deg"])
+        to_cam = -h["d"] * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
+        valid &= _seen_from(scene, h["pts"], h["n"], to_cam * cfg["radius_mm"], cfg["camera_min_cos"])
+        t2 = time.perf_counter()
+        times["faults"] += t2 - t1
+        pts, ok, image, sigma = _view_image(h, rows, cols, rng, cfg, apply_transform(np.linalg.inv(T0), h["pts"]),
+                                            part, tri_uv, eyes, params, scfg, brow_height_mm, valid)
+        times["colors"] += time.perf_counter() - t2
+        # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
+        rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
+        spacing = np.maximum((y_top - y_bot) / rows, 2 * np.pi / cols * rho)
+        views.append((pts, ok, image, cfg["max_edge_spacings"] * spacing, True))
+    else:
+        # cameras on a circle around the face's centre (below the eyes), each with its projector
+        # beside it: a point is sampled when both see it
+        target = eyes.mean(0) - np.array([0.0, kcfg["aim_below_eyes_mm"], 0.0])
+        for yaw in kcfg["views_yaw_deg"]:
+            t1 = time.perf_counter()
+            R = euler_xyz(0.0, np.radians(yaw), 0.0)
+            cam = target + R @ np.array([0.0, 0.0, kcfg["distance_mm"]])
+            projector = cam + R @ np.array([kcfg["baseline_mm"], 0.0, 0.0])
+            rays = camera_rays(cam, target, rows, cols, kcfg["field_mm"]).reshape(-1, 6)
+            h = _view_samples(scene, rays, sv, tris)
+            t2 = time.perf_counter()
+            times["ray_casting"] += t2 - t1
+            valid = rng.random(len(h["idx"])) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)
+            valid &= _seen_from(scene, h["pts"], h["n"], projector - h["pts"], kcfg["camera_min_cos"])
+            t3 = time.perf_counter()
+            times["faults"] += t3 - t2
+            pts, ok, image, sigma = _view_image(h, rows, cols, rng, kcfg, apply_transform(np.linalg.inv(T0), h["pts"]),
+                                                part, tri_uv, eyes, params, scfg, brow_height_mm, valid)
+            times["colors"] += time.perf_counter() - t3
+            # a depth jump: an edge much longer than a pixel's footprint at that range
+            rng_mm = np.zeros(rows * cols)
+            rng_mm[h["idx"]] = h["t"]
+            spacing = rng_mm * kcfg["field_mm"] / kcfg["distance_mm"] / rows
+            views.append((pts, ok, image, kcfg["max_edge_spacings"] * spacing, False))
+
+    t3 = time.perf_counter()
+    parts_v, parts_f, parts_uv, grids = [], [], [], []
+    offset = 0
+    for k, (pts, ok, image, limit, wrap) in enumerate(views):
+        v, f, uv, gi = grid_mesh(pts.reshape(rows, cols, 3), ok.reshape(rows, cols), limit.reshape(rows, cols), wrap)
+        uv[:, 0] = (uv[:, 0] + k) / len(views)  # the views' images side by side in one texture
+        parts_v.append(v)
+        parts_f.append(f + offset)
+        parts_uv.append(uv)
+        grids.append(np.where(gi >= 0, gi + offset, -1))
+        offset += len(v)
     T = T1 @ T0
     # the grid's subject-frame geometry moves with the scan; vertices were in the scanner frame
-    mesh = Mesh(apply_transform(T1, verts), faces, uv=uv, texture=image)
-    t2 = time.perf_counter()
-    info = {"rows": rows, "columns": cols, "depth_noise_mm": float(sigma), "n_valid": int(valid.sum()),
-            "resolution": resolution}
-    times = {"ray_casting": t1 - t0, "faults": t_faults - t1, "colors": t_color - t_faults, "grid_mesh": t2 - t_color}
-    return Scan(mesh, T, valid.reshape(rows, cols), grid_index, info), times
+    mesh = Mesh(apply_transform(T1, np.concatenate(parts_v)), np.concatenate(parts_f), uv=np.concatenate(parts_uv),
+                texture=np.concatenate([v[2] for v in views], 1))
+    times["grid_mesh"] = time.perf_counter() - t3
+    valid = np.concatenate([v[1].reshape(rows, cols) for v in views], 1)
+    info = {"scanner": kind, "rows": rows, "columns": cols * len(views), "depth_noise_mm": sigma,
+            "n_valid": int(valid.sum()), "resolution": resolution}
+    return Scan(mesh, T, valid, np.concatenate(grids, 1), info), times
 
 
 def visible_part(scan, direction: np.ndarray, min_cos: float):

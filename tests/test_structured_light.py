@@ -1,0 +1,172 @@
+"""Structured-light scans (make-db --scanner structured-light): a frontal camera with a projector beside it.
+What the scanner sees, the orientation of open scans whose centroid lies in front of their surface
+(a bust: face and shoulders), and the shape-prior fit on such a partial face.
+
+Fixtures: two low-resolution structured-light scans (seed 21). At this seed both break the old
+orientation rule (normals away from the centroid), so the tests below fail with it.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from facefit.mesh import apply_transform, face_normals, vertex_normals
+
+
+@pytest.fixture(scope="module")
+def sl_db(facefit_home, tmp_path_factory):
+    from facefit.synth.make_db import make_db
+
+    out = tmp_path_factory.mktemp("sl") / "db"
+    report = make_db(out, n=2, seed=21, workers=1, resolution="low", scanner="structured-light")
+    assert all("error" not in r for r in report), report
+    return out
+
+
+def _scan(db, sid):
+    from facefit.io import read_scan
+
+    return read_scan(db / "scans" / sid / "scan.obj", units="mm")[0]
+
+
+def _truth(db, sid):
+    from facefit.io import read_mesh
+
+    head = read_mesh(db / "truth" / sid / "head.ply").vertices
+    T = np.array(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+    return head, T
+
+
+def test_scanner_sees_the_front_only(sl_db):
+    import open3d as o3d
+
+    from facefit.config import load_config
+    from facefit.generic import load_generic_head
+    from facefit.pipeline.catalog import Catalog
+
+    cfg = load_config()["scanner"]["structured_light"]
+    head = load_generic_head()
+    lm = head.points("landmarks")
+    for sid in ("s0000", "s0001"):
+        scan = _scan(sl_db, sid)
+        truth, T = _truth(sl_db, sid)
+        assert scan.texture.shape == (cfg["rows_low"], cfg["columns_low"] * len(cfg["views_yaw_deg"]), 3)
+        assert scan.uv.min() >= 0.0 and scan.uv.max() <= 1.0
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(scan.vertices.astype(np.float32), scan.faces.astype(np.uint32))
+        d = scene.compute_distance(o3d.core.Tensor(truth.astype(np.float32))).numpy()
+        # the face is there, the back of the head is not (the subject faces +z in its own frame)
+        subj = apply_transform(np.linalg.inv(T), truth)
+        assert d[lm["prn"]] < 2.0 and d[lm["n"]] < 2.0
+        seen = apply_transform(np.linalg.inv(T), scan.vertices)
+        back = (seen[:, 2] < subj[:, 2].min() + 40.0) & (seen[:, 1] > subj[lm["en_l"], 1])  # the skull's back
+        assert back.mean() < 0.005
+        # the range grid is not wrapped: no triangle joins the image's first and last columns
+        assert np.ptp(scan.uv[scan.faces][..., 0], axis=1).max() < 0.1
+    meta = {s["scan_id"]: s for s in Catalog(sl_db).scans()}
+    assert "structured-light" in json.dumps(meta["s0000"])
+
+
+def test_unknown_scanner_is_refused(tmp_path, facefit_home):
+    from facefit.errors import FacefitError
+    from facefit.synth.make_db import make_db
+
+    with pytest.raises(FacefitError, match="scanner 'laser' is unknown"):
+        make_db(tmp_path / "x", n=1, resolution="low", scanner="laser")
+    assert not (tmp_path / "x" / "scans").exists()
+
+
+def test_winding_outward_on_a_bust(sl_db):
+    from facefit.mesh import winding_points_outward
+
+    for sid in ("s0000", "s0001"):
+        scan = _scan(sl_db, sid)
+        # the scanner winds its triangles towards the camera (outward)
+        truth, T = _truth(sl_db, sid)
+        fn = face_normals(scan.vertices, scan.faces)
+        cam = T[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the subject's forward axis, roughly the camera's
+        assert (fn @ cam > 0).mean() > 0.7
+        assert winding_points_outward(scan.vertices, scan.faces)
+        assert not winding_points_outward(scan.vertices, scan.faces[:, ::-1])
+
+
+def test_cloud_normals_oriented_outward(sl_db):
+    from facefit.mesh import orient_normals_outward
+
+    scan = _scan(sl_db, "s0000")
+    vn = vertex_normals(scan.vertices, scan.faces)
+    flipped = np.where((np.random.default_rng(0).random(len(vn)) < 0.5)[:, None], -vn, vn)
+    out = orient_normals_outward(scan.vertices, flipped)
+    assert ((out * vn).sum(1) > 0).mean() > 0.95
+
+
+def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
+    """From the true pose, the prior fit of a frontal scan with and without the scan -> model rows: without
+    them the model slides and shrinks over the partial face (a smaller face further forward fits as well)."""
+    from facefit.cleanup import clean_scan
+    from facefit.config import load_config
+    from facefit.generic import load_generic_head
+    from facefit.mesh import procrustes
+    from facefit.register.local import ScanSurface
+    from facefit.register.rigid import sample_surface
+    from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
+
+    cfg = load_config()
+    rc = cfg["register"]
+    head = load_generic_head()
+    lm = np.array(list(head.points("landmarks").values()))
+    prior = load_shape_prior(head, rc)
+    scan, _ = clean_scan(_scan(sl_db, "s0001"), cfg)
+    surface = ScanSurface.build(scan)
+    truth, _ = _truth(sl_db, "s0001")
+    S = procrustes(head.vertices, truth, scale=True)
+    points = sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward)
+    errors = {}
+    for label, weights in (("with", rc["prior_symmetric_weights"]), ("without", [0.0] * len(rc["prior_lambdas"]))):
+        V, _, _, _ = fit_shape_prior(prior, head.faces, S, surface, {**rc, "prior_symmetric_weights": weights},
+                                     scan_points=points)
+        errors[label] = float(np.linalg.norm(V[lm] - truth[lm], axis=1).mean())
+    assert errors["with"] < 3.5, errors
+    assert errors["with"] < errors["without"] - 1.0, errors
+
+
+def test_round_lists_must_match(sl_db):
+    from facefit.config import load_config
+    from facefit.errors import FacefitError
+    from facefit.generic import load_generic_head
+    from facefit.register.local import ScanSurface
+    from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
+
+    rc = load_config()["register"]
+    head = load_generic_head()
+    scan = _scan(sl_db, "s0000")
+    with pytest.raises(FacefitError, match="one value per round"):
+        fit_shape_prior(load_shape_prior(head, rc), head.faces, np.eye(4), ScanSurface.build(scan),
+                        {**rc, "prior_symmetric_weights": [1.0]})
+
+
+
+@pytest.mark.parametrize("cloud", [False, True])
+def test_rim_points_do_not_bind(cloud):
+    """A flat square scan (a mesh, or its points): a point above its inside binds, one beside its rim,
+    at the same height, does not, and neither does one over a hole in it."""
+    from facefit.mesh import Mesh
+    from facefit.register.local import ScanSurface
+
+    g = np.stack(np.meshgrid(np.arange(41.0), np.arange(41.0)), -1).reshape(-1, 2)
+    hole = np.linalg.norm(g - [10.0, 10.0], axis=1) < 4.0
+    idx = np.arange(41 * 41).reshape(41, 41)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    faces = faces[~hole[faces].any(1)]
+    keep = np.unique(faces)
+    remap = np.full(len(g), -1)
+    remap[keep] = np.arange(len(keep))
+    verts = np.c_[g[keep], np.random.default_rng(0).normal(0, 0.02, len(keep))]  # scanner noise
+    mesh = Mesh(verts, remap[faces]) if not cloud else Mesh(verts, np.zeros((0, 3), np.int64))
+    surface = ScanSurface.build(mesh, rim_spacings=1.5)
+    q = np.array([[20.3, 20.6, 3.0], [0.4, 39.6, 3.0], [46.0, 20.0, 3.0], [-5.0, 30.0, 1.0], [10.0, 10.0, 1.0]])
+    border = surface.closest(q)["border"]
+    np.testing.assert_array_equal(border, [False, False, True, True, True])
