@@ -302,9 +302,10 @@ def winding_points_outward(vertices: np.ndarray, faces: np.ndarray, max_points: 
     """Whether a mesh's faces (by their winding) point outward: at the faces on its convex hull the
     hull's outward normal and the face normal agree, area-weighted. An open face scan's centroid can
     lie in front of much of its surface (a bust's shoulders), so the centroid is no reference."""
+    if len(faces) > max_points:  # a random subset of the faces: the hull of their centres is the same shape
+        faces = faces[np.random.default_rng(0).choice(len(faces), max_points, replace=False)]
     fn = face_normals(vertices, faces)
-    centres = vertices[faces].mean(1)
-    _, hn, area, corners = hull_facets(centres, max_points)
+    _, hn, area, corners = hull_facets(vertices[faces].mean(1), max_points)
     # faces along the scan's rim span the hull's back with normals across it: they weigh little
     return float((area * np.einsum("hkj,hj->h", fn[corners], hn)).sum()) >= 0.0
 

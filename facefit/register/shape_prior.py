@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,6 +31,7 @@ class ShapePrior:
     basis: np.ndarray
     folders: tuple
     _free_basis: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
 
     def similarity_free_basis(self) -> np.ndarray:
         """The basis with the mean's similarity motions projected out (remove_similarity_directions),
@@ -38,6 +39,13 @@ class ShapePrior:
         if self._free_basis is None:
             self._free_basis = remove_similarity_directions(self.basis, self.mean)
         return self._free_basis
+
+    def basis32(self, remove_similarity: bool = True) -> np.ndarray:
+        """The (free, or raw) basis as float32, made once per prior: what the fit computes with."""
+        key = "_free32" if remove_similarity else "_raw32"
+        if key not in self._cache:
+            self._cache[key] = (self.similarity_free_basis() if remove_similarity else self.basis).astype(np.float32)
+        return self._cache[key]
 
     @property
     def n_components(self) -> int:
@@ -157,6 +165,15 @@ def remove_similarity_directions(basis: np.ndarray, mean: np.ndarray) -> np.ndar
     return basis - Q @ (Q.T @ basis)
 
 
+def weighted_normal_equations(A: np.ndarray, w: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A^T W A, A^T W b) in float64 for rows A (m, k), weights w (m,) >= 0 and targets b (m,), the
+    products in float32: they are the prior fit's cost, float32 halves it, and the ridge keeps the
+    solve far from float32's round-off."""
+    sw = np.sqrt(w)
+    Aw = (A * sw[:, None]).astype(np.float32)
+    return (Aw.T @ Aw).astype(np.float64), (Aw.T @ (b * sw).astype(np.float32)).astype(np.float64)
+
+
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
                     coefficients: np.ndarray | None = None, first_round: int = 0,
@@ -183,8 +200,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     from .local import bind_vertices
 
     n = len(prior.mean)
-    basis = prior.similarity_free_basis() if cfg["prior_remove_similarity"] else prior.basis
-    B = basis.reshape(n, 3, -1)
+    # float32: the fit reads the (3n, k) basis a few times per update, and memory traffic is its cost
+    B = prior.basis32(cfg["prior_remove_similarity"]).reshape(n, 3, -1)
+    B2 = B.reshape(3 * n, -1)
+
+    def shape(coef: np.ndarray) -> np.ndarray:
+        return prior.mean + (B2 @ coef.astype(np.float32)).reshape(-1, 3)
+
     k = prior.n_components
     c = np.zeros(k) if coefficients is None else np.asarray(coefficients, np.float64).copy()
     vw = np.ones(n) if vertex_weight is None else np.asarray(vertex_weight, np.float64)
@@ -211,7 +233,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     schedule = list(zip(*(cfg[key] for key in per_round)))
     for lam, dmax, sym_w in schedule[first_round:]:
         for inner in range(cfg["prior_inner"]):
-            X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
+            X = shape(c)
             V = apply_transform(S, X)
             vn = vertex_normals(V, faces)
             c_ = bind_vertices(surface, V[sel], vn[sel], dmax, cfg["bind_normal_deg"])
@@ -237,9 +259,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 Js = similarity_jacobian(X[sel][ok], mu)
                 An = np.concatenate([An, np.einsum("mj,mjk->mk", Nn, Js)], 1)
             bn = -(Nn * r0).sum(1)
-            sw = np.sqrt(w)
-            M = (An * (sw * sw)[:, None]).T @ An
-            rhs = (An * (sw * sw)[:, None]).T @ bn
+            M, rhs = weighted_normal_equations(An, w, bn)
             if scan_points is not None and sym_w > 0:
                 # scan -> model: every scan point near the model pulls its nearest model vertex. On a
                 # partial (frontal) scan the model -> scan rows alone let the model shrink or slide
@@ -262,8 +282,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                     As = np.concatenate([As, np.einsum("mj,mjk->mk", Nm, similarity_jacobian(X[uq], mu))], 1)
                 bs = -(Nm * (prior.mean[uq] - Pm)).sum(1)
                 ws = cnt * (sym_w * len(bn) / max(len(iq), 1))  # the two directions weigh alike in all
-                M += (As * ws[:, None]).T @ As
-                rhs += (As * ws[:, None]).T @ bs
+                Ms, rs = weighted_normal_equations(As, ws, bs)
+                M += Ms
+                rhs += rs
             pw = cfg["prior_point_weight"]
             if pw > 0:
                 Bf = Bi.reshape(-1, k)
@@ -294,14 +315,14 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 continue
             c = np.linalg.solve(M + lam * np.eye(k), rhs)
             # then the similarity onto the same correspondences (the prior's shape moved the face)
-            X = prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3)
+            X = shape(c)
             src = np.concatenate([X[sel][ok], X[a_idx]]) if len(a_idx) else X[sel][ok]
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
             ww = np.concatenate([w, np.full(len(a_idx), aw)]) if len(a_idx) else w
             S = procrustes(src, dst, scale=True, weights=ww)
         rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)),
                        "mean_mm": float(c_["distance"][ok].mean())})
-    V = apply_transform(S, prior.mean + (B.reshape(-1, k) @ c).reshape(-1, 3))
+    V = apply_transform(S, shape(c))
     if not np.isfinite(V).all():
         raise FacefitError("the shape-prior fit diverged (NaN): check the scan for degenerate geometry")
     return V, c, S, {"rounds": rounds, "components": k}
