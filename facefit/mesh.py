@@ -280,8 +280,9 @@ def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,
 def hull_facets(points: np.ndarray, max_points: int = 20000,
                 seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The convex hull of points (n, 3) (a random subset of at most max_points): its facets' centres
-    (h, 3), outward unit normals (h, 3), areas (h,) and corners (h, 3) (indices into points). Whatever was scanned and from wherever, the hull is the surface seen
-    from outside: the nose tip, forehead and shoulders lie on it, facing out."""
+    (h, 3), outward unit normals (h, 3), areas (h,) and corners (h, 3) (indices into points). Whatever
+    was scanned and from wherever, the hull is the surface seen from outside: the nose tip, forehead
+    and shoulders lie on it, facing out."""
     from scipy.spatial import ConvexHull
 
     rng = np.random.default_rng(seed)
@@ -310,9 +311,10 @@ def winding_points_outward(vertices: np.ndarray, faces: np.ndarray, max_points: 
     return float((area * np.einsum("hkj,hj->h", fn[corners], hn)).sum()) >= 0.0
 
 
-def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: int = 5000, seed: int = 0) -> np.ndarray:
-    """Unit normals (n, 3) of an unordered point cloud (points (n, 3)) flipped to point outward. A cloud has
-    no winding, and pointing them away from the centroid fails on a bust (the shoulders lie behind it):
+def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: int = 5000,
+                           seed: int = 0) -> np.ndarray:
+    """Unit normals (n, 3) of an unordered point cloud (points (n, 3)) flipped to point outward. A cloud
+    has no winding, and pointing them away from the centroid fails on a bust (the shoulders lie behind it):
     a subset of at most max_points is oriented consistently (Open3D's tangent-plane propagation), its
     sign set by the convex hull (as winding_points_outward), and every point follows its nearest
     oriented neighbour."""

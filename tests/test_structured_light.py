@@ -170,3 +170,21 @@ def test_rim_points_do_not_bind(cloud):
     q = np.array([[20.3, 20.6, 3.0], [0.4, 39.6, 3.0], [46.0, 20.0, 3.0], [-5.0, 30.0, 1.0], [10.0, 10.0, 1.0]])
     border = surface.closest(q)["border"]
     np.testing.assert_array_equal(border, [False, False, True, True, True])
+
+
+def test_fit_command_on_a_structured_light_scan(sl_db, tmp_path):
+    """`facefit fit` without landmarks on a coarse frontal scan with shoulders: the inner face lands on
+    the subject's (the fourth round's code put it 184 mm off: the scan came out inside-out)."""
+    from facefit.cli import main
+    from facefit.generic import load_generic_head
+
+    out = tmp_path / "fit"
+    assert main(["fit", str(sl_db / "scans" / "s0001" / "scan.obj"), "--out", str(out)]) == 0
+    got = json.loads((out / "landmarks.json").read_text())
+    truth = json.loads((sl_db / "truth" / "s0001" / "landmarks.json").read_text())["landmarks"]
+    assert got["units"] == "mm" and set(load_generic_head().points("landmarks")) <= set(got["landmarks"])
+    inner = ["prn", "sn", "ls", "li", "sto", "n", "en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "al_l", "al_r"]
+    err = [np.linalg.norm(np.array(got["landmarks"][n]) - truth[n]) for n in inner]
+    assert np.mean(err) < 4.0, dict(zip(inner, np.round(err, 1)))
+    report = json.loads((out / "report.json").read_text())
+    assert 0.0 < report["confidence"]["value"] <= 1.0

@@ -177,7 +177,8 @@ def weighted_normal_equations(A: np.ndarray, w: np.ndarray, b: np.ndarray) -> tu
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
                     coefficients: np.ndarray | None = None, first_round: int = 0,
-                    anchor_weight: float | None = None, scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    anchor_weight: float | None = None,
+                    scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
     Rounds (prior_lambdas, prior_max_mm): closest points of the current model (bound: not on a border,

@@ -57,7 +57,8 @@ def _max_rss_mb() -> float:
 
 
 def scan_key(params: dict, resolution: str, cfg: dict, scanner: str) -> str:
-    """The cache key of one scan: subject parameters, resolution, scanner, the synth/scanner/generic config, code version."""
+    """The cache key of one scan: subject parameters, resolution, scanner, the synth / scanner / generic
+    config, code version."""
     from ..pipeline.cache import artifact_key
 
     section = {k: cfg.get(k) for k in ("synth", "scanner", "generic", "assets")}
