@@ -337,3 +337,27 @@ def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: 
     _, j = cKDTree(points[idx]).query(points)
     return np.where((np.einsum("ij,ij->i", normals, ns[j]) < 0)[:, None], -normals, normals)
 
+
+
+def smoothed_face_normals(vertices: np.ndarray, faces: np.ndarray, scale_mm: float,
+                          max_iterations: int = 25) -> np.ndarray:
+    """(m, 3) unit face normals (by the winding) averaged over about scale_mm of surface: on a dense,
+    noisy scan (0.3 mm samples, 0.3 mm range noise) a triangle's own normal is noise. Area-weighted
+    vertex normals are averaged vertex -> face -> vertex (scale / median edge)^2 times (a random
+    walk's reach grows with the square root), at most max_iterations; then each face takes its
+    corners' mean."""
+    import scipy.sparse as sp
+
+    fn = face_normals(vertices, faces, unit=False)
+    e = vertices[faces[::10, 0]] - vertices[faces[::10, 1]]  # every 10th: enough for a median
+    k = int(min(max_iterations, round((scale_mm / max(float(np.median(np.linalg.norm(e, axis=1))), 1e-9)) ** 2)))
+    if k == 0:
+        return fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    F = sp.csr_matrix((np.ones(faces.size), (np.repeat(np.arange(len(faces)), 3), faces.ravel())),
+                      shape=(len(faces), len(vertices)))
+    vn = F.T @ fn
+    for _ in range(k):
+        vn = F.T @ (F @ vn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    out = F @ vn
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)

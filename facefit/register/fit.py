@@ -237,7 +237,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["cleanup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    surface = ScanSurface.build(scan, rc["bind_rim_spacings"])
+    surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"])
     times["surface"] = time.perf_counter() - t0
 
     # 2. rigid normalisation ----------------------------------------------------------
@@ -260,7 +260,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         if not (rc["scale_min"] <= s <= rc["scale_max"]):
             raise FacefitError(f"initial_similarity scales the generic head by {s:.3g}: give it in mm "
                                f"(expected {rc['scale_min']}-{rc['scale_max']})")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward)
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward,
+                                 face_normal=surface.face_normal)
         tmpl = face_template(head, rc, rc["rigid_template_points"])
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0, "scale": s,
                      "from_initial_similarity": True}
@@ -270,13 +271,14 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):
             raise FacefitError(f"the landmarks imply a head {s:.2g} times the generic one: check their names, "
                                "sides (_l is the subject's left) and units")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward)
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward,
+                                 face_normal=surface.face_normal)
         tmpl = face_template(head, rc, rc["rigid_template_points"])
         S = icp_similarity(tmpl, scan_ps, S, rc["rigid_fine_iterations"] // 2, rc)
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
-        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward)
+        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward, face_normal=surface.face_normal)
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
@@ -285,7 +287,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     # 3. feature points ---------------------------------------------------------------
     t0 = time.perf_counter()
-    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward)
+    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward,
+                                   face_normal=surface.face_normal)
                     if rc["symmetric_weight"] > 0 else None)  # only the scan -> model term needs them
     anchors = None
     use_prior = method == "facefit" and rc["prior_enabled"]
@@ -301,7 +304,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         t1 = time.perf_counter()
         prior = load_shape_prior(head, rc)
         times["shape_prior_load"] = time.perf_counter() - t1
-        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward)
+        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward,
+                                       face_normal=surface.face_normal)
                         if max(rc["prior_symmetric_weights"]) > 0 else None)
         base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors,
                                                    scan_points=prior_points)

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
-from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, \
+from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, smoothed_face_normals, \
     vertex_adjacency, vertex_normals, winding_points_outward
 
 
@@ -42,12 +42,15 @@ class ScanSurface:
     outward: bool | None = None  # the mesh's own face orientation points outward
 
     @classmethod
-    def build(cls, mesh: Mesh, rim_spacings: float | None = None) -> "ScanSurface":
-        """rim_spacings: default [register] bind_rim_spacings."""
-        if rim_spacings is None:
+    def build(cls, mesh: Mesh, rim_spacings: float | None = None,
+              normal_scale_mm: float | None = None) -> "ScanSurface":
+        """rim_spacings, normal_scale_mm: default [register] bind_rim_spacings, normal_scale_mm."""
+        if rim_spacings is None or normal_scale_mm is None:
             from ..config import load_config
 
-            rim_spacings = float(load_config()["register"]["bind_rim_spacings"])
+            rc = load_config()["register"]
+            rim_spacings = float(rc["bind_rim_spacings"]) if rim_spacings is None else rim_spacings
+            normal_scale_mm = float(rc["normal_scale_mm"]) if normal_scale_mm is None else normal_scale_mm
         if mesh.is_point_cloud:
             import open3d as o3d
             from scipy.spatial import cKDTree
@@ -63,7 +66,7 @@ class ScanSurface:
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
-        fn = face_normals(mesh.vertices, mesh.faces)
+        fn = smoothed_face_normals(mesh.vertices, mesh.faces, normal_scale_mm)
         outward = winding_points_outward(mesh.vertices, mesh.faces)
         e = mesh.vertices[mesh.faces[::10, 0]] - mesh.vertices[mesh.faces[::10, 1]]  # every 10th: a median
         return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn if outward else -fn,

@@ -68,9 +68,12 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None) -> PointSet:
+def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None,
+                   face_normal: np.ndarray | None = None) -> PointSet:
     """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals.
-    outward: whether the mesh's faces already point outward (None: find out, mesh.winding_points_outward)."""
+    outward: whether the mesh's faces already point outward (None: find out, mesh.winding_points_outward);
+    face_normal (m, 3): outward unit normals to give the samples instead of their triangles' own
+    (ScanSurface.face_normal, smoothed over normal_scale_mm)."""
     rng = np.random.default_rng(seed)
     if mesh.is_point_cloud:
         import open3d as o3d
@@ -90,6 +93,8 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     b = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
     pts = np.einsum("ij,ijk->ik", b, tri[f])
+    if face_normal is not None:
+        return PointSet(pts, face_normal[f])
     nrm = fn[f] / np.maximum(2 * area[f], 1e-300)[:, None]
     if outward is None:
         outward = winding_points_outward(mesh.vertices, mesh.faces)
@@ -659,7 +664,8 @@ def best_other(finals: list[tuple], best: np.ndarray, index: int) -> float:
     return out
 
 
-def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tuple[np.ndarray, dict]:
+def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
+                face_normal: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict: score (the
     winner's inner-face score), runner_up_score (a clearly different pose's), scale, scan_on_head,
     hypotheses (tried), fallback (the principal-axes / FPFH hypotheses ran), wide (the cascade's
@@ -677,7 +683,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None) -> tup
         clock[0] = now
 
     check_scan_size(scan, cfg)
-    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward)
+    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward, face_normal=face_normal)
     T = rigid_templates(head, cfg)
     step_s = max(1, len(scan_ps.points) // cfg["rigid_coarse_scan_points"])
     scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
