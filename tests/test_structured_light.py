@@ -188,3 +188,29 @@ def test_fit_command_on_a_structured_light_scan(sl_db, tmp_path):
     assert np.mean(err) < 4.0, dict(zip(inner, np.round(err, 1)))
     report = json.loads((out / "report.json").read_text())
     assert 0.0 < report["confidence"]["value"] <= 1.0
+
+
+def test_smoothed_normals_see_through_noise():
+    """A dense noisy plane (0.3 mm samples, 0.2 mm noise, as a dense structured-light scan): its
+    triangles' own normals scatter by tens of degrees, the normals averaged over 1.5 mm do not; on a
+    sphere of 80 mm they stay radial."""
+    from facefit.mesh import smoothed_face_normals
+
+    rng = np.random.default_rng(2)
+    n = 120
+    g = np.stack(np.meshgrid(np.arange(n) * 0.3, np.arange(n) * 0.3), -1).reshape(-1, 2)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    verts = np.c_[g, rng.normal(0, 0.2, len(g))]
+    up = np.array([0.0, 0.0, 1.0])
+    raw = np.degrees(np.arccos(np.clip(np.abs(face_normals(verts, faces) @ up), 0, 1)))
+    smooth = np.degrees(np.arccos(np.clip(np.abs(smoothed_face_normals(verts, faces, 1.5) @ up), 0, 1)))
+    assert np.median(raw) > 30.0 and np.median(smooth) < 8.0
+    import open3d as o3d
+
+    sph = o3d.geometry.TriangleMesh.create_sphere(80.0, 200)
+    v, f = np.asarray(sph.vertices), np.asarray(sph.triangles)
+    nrm = smoothed_face_normals(v, f, 1.5)
+    radial = v[f].mean(1) / np.linalg.norm(v[f].mean(1), axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((nrm * radial).sum(1), -1, 1))).max() < 2.0

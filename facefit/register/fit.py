@@ -23,7 +23,7 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes
+from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, smoothed_face_normals
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
 from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers
@@ -278,7 +278,12 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
-        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward, face_normal=surface.face_normal)
+        # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
+        rigid_n = None
+        if not scan.is_point_cloud:
+            rigid_n = smoothed_face_normals(scan.vertices, scan.faces, rc["rigid_normal_scale_mm"])
+            rigid_n = rigid_n if surface.outward else -rigid_n
+        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward, face_normal=rigid_n)
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
@@ -307,8 +312,11 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward,
                                        face_normal=surface.face_normal)
                         if max(rc["prior_symmetric_weights"]) > 0 else None)
+        # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
+        vw = np.ones(head.n_vertices)
+        vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = rc["prior_ear_weight"]
         base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors,
-                                                   scan_points=prior_points)
+                                                   scan_points=prior_points, vertex_weight=vw)
         report["shape_prior"] = prior_rep
         auto_fit = None
         if given is None:
