@@ -277,12 +277,12 @@ def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,
     return T
 
 
-def hull_facets(points: np.ndarray, max_points: int = 20000,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The convex hull of points (n, 3) (a random subset of at most max_points): its facets' centres
-    (h, 3), outward unit normals (h, 3), areas (h,) and corners (h, 3) (indices into points). Whatever
-    was scanned and from wherever, the hull is the surface seen from outside: the nose tip, forehead
-    and shoulders lie on it, facing out."""
+def hull_agreement(points: np.ndarray, normals: np.ndarray, max_points: int = 20000, seed: int = 0) -> float:
+    """How far the unit normals (n, 3) at points (n, 3) agree with the outward normals of the convex
+    hull of the points (a random subset of at most max_points) at its corners, area-weighted: > 0 when
+    they point outward. Whatever was scanned and from wherever, the hull is the surface seen from
+    outside: the nose tip, forehead and shoulders lie on it, facing out; points along a scan's rim span
+    the hull's back with normals across it, and weigh little."""
     from scipy.spatial import ConvexHull
 
     rng = np.random.default_rng(seed)
@@ -296,7 +296,7 @@ def hull_facets(points: np.ndarray, max_points: int = 20000,
     area = 0.5 * np.linalg.norm(n, axis=1)
     n = n / np.maximum(2 * area, 1e-300)[:, None]
     n *= np.sign(np.einsum("ij,ij->i", n, hull.equations[:, :3]))[:, None]  # qhull's outward normals
-    return tri.mean(1), n, area, idx[hull.simplices]
+    return float((area * np.einsum("hkj,hj->h", normals[idx[hull.simplices]], n)).sum())
 
 
 def winding_points_outward(vertices: np.ndarray, faces: np.ndarray, max_points: int = 20000) -> bool:
@@ -305,10 +305,7 @@ def winding_points_outward(vertices: np.ndarray, faces: np.ndarray, max_points: 
     lie in front of much of its surface (a bust's shoulders), so the centroid is no reference."""
     if len(faces) > max_points:  # a random subset of the faces: the hull of their centres is the same shape
         faces = faces[np.random.default_rng(0).choice(len(faces), max_points, replace=False)]
-    fn = face_normals(vertices, faces)
-    _, hn, area, corners = hull_facets(vertices[faces].mean(1), max_points)
-    # faces along the scan's rim span the hull's back with normals across it: they weigh little
-    return float((area * np.einsum("hkj,hj->h", fn[corners], hn)).sum()) >= 0.0
+    return hull_agreement(vertices[faces].mean(1), face_normals(vertices, faces), max_points) >= 0.0
 
 
 def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: int = 5000,
@@ -331,26 +328,31 @@ def orient_normals_outward(points: np.ndarray, normals: np.ndarray, max_points: 
     except RuntimeError:  # its Delaunay step fails on an exactly flat cloud: one direction then
         ns = normals[idx] * np.where(normals[idx] @ np.linalg.svd(normals[idx], full_matrices=False)[2][0] < 0,
                                      -1.0, 1.0)[:, None]
-    _, hn, area, corners = hull_facets(points[idx], len(idx))
-    if float((area * np.einsum("hkj,hj->h", ns[corners], hn)).sum()) < 0.0:
+    if hull_agreement(points[idx], ns, len(idx)) < 0.0:
         ns = -ns
     _, j = cKDTree(points[idx]).query(points)
     return np.where((np.einsum("ij,ij->i", normals, ns[j]) < 0)[:, None], -normals, normals)
 
 
+def sampled_median_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The median length of one edge of every 10th triangle: a scan's sample spacing, without
+    measuring every edge (cleanup.median_edge_length does, for its report)."""
+    e = vertices[faces[::10, 0]] - vertices[faces[::10, 1]]
+    return float(np.median(np.linalg.norm(e, axis=1)))
+
 
 def smoothed_face_normals(vertices: np.ndarray, faces: np.ndarray, scale_mm: float,
-                          max_iterations: int = 25) -> np.ndarray:
+                          max_iterations: int = 25, edge_mm: float | None = None) -> np.ndarray:
     """(m, 3) unit face normals (by the winding) averaged over about scale_mm of surface: on a dense,
     noisy scan (0.3 mm samples, 0.3 mm range noise) a triangle's own normal is noise. Area-weighted
     vertex normals are averaged vertex -> face -> vertex (scale / median edge)^2 times (a random
     walk's reach grows with the square root), at most max_iterations; then each face takes its
-    corners' mean."""
+    corners' mean. edge_mm: the median edge, when the caller has it (sampled_median_edge)."""
     import scipy.sparse as sp
 
     fn = face_normals(vertices, faces, unit=False)
-    e = vertices[faces[::10, 0]] - vertices[faces[::10, 1]]  # every 10th: enough for a median
-    k = int(min(max_iterations, round((scale_mm / max(float(np.median(np.linalg.norm(e, axis=1))), 1e-9)) ** 2)))
+    edge_mm = sampled_median_edge(vertices, faces) if edge_mm is None else edge_mm
+    k = int(min(max_iterations, round((scale_mm / max(edge_mm, 1e-9)) ** 2)))
     if k == 0:
         return fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     F = sp.csr_matrix((np.ones(faces.size), (np.repeat(np.arange(len(faces)), 3), faces.ravel())),

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, smoothed_face_normals
+from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
 from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers
@@ -260,8 +260,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         if not (rc["scale_min"] <= s <= rc["scale_max"]):
             raise FacefitError(f"initial_similarity scales the generic head by {s:.3g}: give it in mm "
                                f"(expected {rc['scale_min']}-{rc['scale_max']})")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward,
-                                 face_normal=surface.face_normal)
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], face_normal=surface.face_normal)
         tmpl = face_template(head, rc, rc["rigid_template_points"])
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0, "scale": s,
                      "from_initial_similarity": True}
@@ -271,19 +270,15 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):
             raise FacefitError(f"the landmarks imply a head {s:.2g} times the generic one: check their names, "
                                "sides (_l is the subject's left) and units")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], outward=surface.outward,
-                                 face_normal=surface.face_normal)
+        scan_ps = sample_surface(scan, rc["rigid_scan_points"], face_normal=surface.face_normal)
         tmpl = face_template(head, rc, rc["rigid_template_points"])
         S = icp_similarity(tmpl, scan_ps, S, rc["rigid_fine_iterations"] // 2, rc)
         rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
                      "scale": decompose_similarity(S)[0], "from_landmarks": True}
     else:
         # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
-        rigid_n = None
-        if not scan.is_point_cloud:
-            rigid_n = smoothed_face_normals(scan.vertices, scan.faces, rc["rigid_normal_scale_mm"])
-            rigid_n = rigid_n if surface.outward else -rigid_n
-        S, rigid_rep = rigid_align(scan, head, rc, outward=surface.outward, face_normal=rigid_n)
+        rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(rc["rigid_normal_scale_mm"])
+        S, rigid_rep = rigid_align(scan, head, rc, face_normal=rigid_n)
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
@@ -292,8 +287,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     # 3. feature points ---------------------------------------------------------------
     t0 = time.perf_counter()
-    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, outward=surface.outward,
-                                   face_normal=surface.face_normal)
+    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, face_normal=surface.face_normal)
                     if rc["symmetric_weight"] > 0 else None)  # only the scan -> model term needs them
     anchors = None
     use_prior = method == "facefit" and rc["prior_enabled"]
@@ -309,8 +303,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         t1 = time.perf_counter()
         prior = load_shape_prior(head, rc)
         times["shape_prior_load"] = time.perf_counter() - t1
-        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward,
-                                       face_normal=surface.face_normal)
+        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, face_normal=surface.face_normal)
                         if max(rc["prior_symmetric_weights"]) > 0 else None)
         # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
         vw = np.ones(head.n_vertices)

@@ -16,8 +16,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
-from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, smoothed_face_normals, \
-    vertex_adjacency, vertex_normals, winding_points_outward
+from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, sampled_median_edge, \
+    smoothed_face_normals, vertex_adjacency, vertex_normals, winding_points_outward
 
 
 @dataclass
@@ -66,11 +66,18 @@ class ScanSurface:
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
-        fn = smoothed_face_normals(mesh.vertices, mesh.faces, normal_scale_mm)
+        edge = sampled_median_edge(mesh.vertices, mesh.faces)
         outward = winding_points_outward(mesh.vertices, mesh.faces)
-        e = mesh.vertices[mesh.faces[::10, 0]] - mesh.vertices[mesh.faces[::10, 1]]  # every 10th: a median
-        return cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), face_normal=fn if outward else -fn,
-                   outward=outward, spacing=float(np.median(np.linalg.norm(e, axis=1))), rim_spacings=rim_spacings)
+        surface = cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), outward=outward, spacing=edge,
+                      rim_spacings=rim_spacings)
+        surface.face_normal = surface.outward_face_normals(normal_scale_mm)
+        return surface
+
+    def outward_face_normals(self, scale_mm: float) -> np.ndarray:
+        """(m, 3) a mesh scan's outward unit face normals averaged over about scale_mm of surface
+        (mesh.smoothed_face_normals)."""
+        fn = smoothed_face_normals(self.mesh.vertices, self.mesh.faces, scale_mm, edge_mm=self.spacing)
+        return fn if self.outward else -fn
 
     def closest(self, points: np.ndarray) -> dict:
         """Closest scan points of points (n, 3): dict(point (n, 3), distance (n,), normal (n, 3),
@@ -81,11 +88,10 @@ class ScanSurface:
             # as a mesh's border triangles: a point whose nearest sample lies beside it, not below it, is
             # beyond the cloud's rim or over a hole (on a frontal scan the model's cheeks and temples
             # would otherwise all bind to its edge)
-            off = points - m.vertices[j]
             n = self.vertex_normal[j]
-            side = np.linalg.norm(off - np.einsum("ij,ij->i", off, n)[:, None] * n, axis=1)
-            return {"point": m.vertices[j], "distance": d, "normal": n,
-                    "border": side > self.rim_spacings * self.spacing[j], "uv": None if m.uv is None else m.uv[j]}
+            beside = tangential_offset(points - m.vertices[j], n) > self.rim_spacings * self.spacing[j]
+            return {"point": m.vertices[j], "distance": d, "normal": n, "border": beside,
+                    "uv": None if m.uv is None else m.uv[j]}
         import open3d as o3d
 
         ans = self.scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
@@ -97,12 +103,15 @@ class ScanSurface:
         p = np.einsum("ij,ijk->ik", bary, m.vertices[tri])
         uv = None if m.uv is None else np.einsum("ij,ijk->ik", bary, m.uv[tri])
         # on a border triangle, a point right above it binds; one beside the rim (or a hole's) does not
-        off = points - p
         n = self.face_normal[fid]
-        side = np.linalg.norm(off - np.einsum("ij,ij->i", off, n)[:, None] * n, axis=1)
-        border = self.border_face[fid] & (side > self.rim_spacings * self.spacing)
-        return {"point": p, "distance": np.linalg.norm(p - points, axis=1), "normal": self.face_normal[fid],
-                "border": border, "uv": uv}
+        border = self.border_face[fid] & (tangential_offset(points - p, n) > self.rim_spacings * self.spacing)
+        return {"point": p, "distance": np.linalg.norm(p - points, axis=1), "normal": n, "border": border, "uv": uv}
+
+
+def tangential_offset(offsets: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(n,) length of offsets (n, 3) within the planes of unit normals (n, 3): how far a point lies beside
+    its closest surface point rather than above it."""
+    return np.linalg.norm(offsets - np.einsum("ij,ij->i", offsets, normals)[:, None] * normals, axis=1)
 
 
 def bind_vertices(surface: ScanSurface, vertices: np.ndarray, normals: np.ndarray, max_distance: float,

@@ -174,6 +174,26 @@ def weighted_normal_equations(A: np.ndarray, w: np.ndarray, b: np.ndarray) -> tu
     return (Aw.T @ Aw).astype(np.float64), (Aw.T @ (b * sw).astype(np.float32)).astype(np.float64)
 
 
+def nearest_vertex_planes(vertices: np.ndarray, vertex_normal: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                          max_distance: float, max_normal_deg: float):
+    """The scan points (k, 3) with unit normals (k, 3) gathered at their nearest model vertex (vertices
+    (n, 3), unit normals (n, 3)) within max_distance and max_normal_deg: one mean plane per vertex (the
+    scan's normals barely vary within a vertex's cell; a third of the rows of one per point). Returns
+    (vertex indices (u,), plane normals (u, 3), plane points (u, 3), scan points per vertex (u,))."""
+    from scipy.spatial import cKDTree
+
+    dq, iq = cKDTree(vertices).query(points, distance_upper_bound=max_distance)
+    near = np.isfinite(dq)
+    iq, points, normals = iq[near], points[near], normals[near]
+    agree = (vertex_normal[iq] * normals).sum(1) > np.cos(np.radians(max_normal_deg))
+    iq, points, normals = iq[agree], points[agree], normals[agree]
+    uq, inv, cnt = np.unique(iq, return_inverse=True, return_counts=True)
+    Nm = np.stack([np.bincount(inv, normals[:, j], len(uq)) for j in range(3)], 1)
+    Nm /= np.maximum(np.linalg.norm(Nm, axis=1, keepdims=True), 1e-12)
+    Pm = np.stack([np.bincount(inv, points[:, j], len(uq)) for j in range(3)], 1) / cnt[:, None]
+    return uq, Nm, Pm, cnt
+
+
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
                     anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
                     coefficients: np.ndarray | None = None, first_round: int = 0,
@@ -196,8 +216,6 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     prior_lambdas on); anchor_weight overrides prior_anchor_weight (points found on the scan, not given).
     scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
-    from scipy.spatial import cKDTree
-
     from .local import bind_vertices
 
     n = len(prior.mean)
@@ -265,24 +283,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 # scan -> model: every scan point near the model pulls its nearest model vertex. On a
                 # partial (frontal) scan the model -> scan rows alone let the model shrink or slide
                 # (a smaller face further forward fits as well); the scan's own extent forbids it
-                Ps = apply_transform(Sinv, scan_points.points)
-                Ns = scan_points.normals @ R
-                dq, iq = cKDTree(X).query(Ps, distance_upper_bound=dmax / s)
-                near = np.isfinite(dq)
-                iq = iq[near]
-                agree = ((vn[iq] @ R) * Ns[near]).sum(1) > np.cos(np.radians(cfg["bind_normal_deg"]))
-                iq, Pq, Nq = iq[agree], Ps[near][agree], Ns[near][agree]
-                # one row per model vertex (the mean plane of its scan points, weighted by their count):
-                # a third of the rows for the same fit, the scan's normals barely vary within a vertex's cell
-                uq, inv, cnt = np.unique(iq, return_inverse=True, return_counts=True)
-                Nm = np.stack([np.bincount(inv, Nq[:, j], len(uq)) for j in range(3)], 1)
-                Nm /= np.maximum(np.linalg.norm(Nm, axis=1, keepdims=True), 1e-12)
-                Pm = np.stack([np.bincount(inv, Pq[:, j], len(uq)) for j in range(3)], 1) / cnt[:, None]
+                uq, Nm, Pm, cnt = nearest_vertex_planes(X, vn @ R, apply_transform(Sinv, scan_points.points),
+                                                        scan_points.normals @ R, dmax / s, cfg["bind_normal_deg"])
                 As = np.einsum("mj,mjk->mk", Nm, B[uq])
                 if joint:
                     As = np.concatenate([As, np.einsum("mj,mjk->mk", Nm, similarity_jacobian(X[uq], mu))], 1)
                 bs = -(Nm * (prior.mean[uq] - Pm)).sum(1)
-                ws = cnt * (sym_w * len(bn) / max(len(iq), 1))  # the two directions weigh alike in all
+                ws = cnt * (sym_w * len(bn) / max(int(cnt.sum()), 1))  # the two directions weigh alike in all
                 Ms, rs = weighted_normal_equations(As, ws, bs)
                 M += Ms
                 rhs += rs

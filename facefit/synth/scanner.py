@@ -294,18 +294,20 @@ def _seen_from(scene, pts: np.ndarray, n: np.ndarray, to_sensor: np.ndarray, min
 
 def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: dict, subj: np.ndarray,
                 part: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray, params: dict, scfg: dict,
-                brow_height_mm: float | None, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """The faults common to both scanners (hair and cap dropouts, range noise) and the colour image of
-    one view. h: _view_samples' hits; valid: which hits survived the scanner's own faults; subj: the
-    hits in the subject frame. Returns (grid points (rows*cols, 3), grid valid (rows*cols,), image, the
-    range noise's sd in mm)."""
+                brow_height_mm: float | None, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The faults common to both scanners (grazing dropouts, hair and cap dropouts, range noise) and the
+    colour image of one view. h: _view_samples' hits; seen: which hits the scanner's sensor sees (its
+    own fault, _seen_from); subj: the hits in the subject frame. Returns (grid points (rows*cols, 3),
+    grid valid (rows*cols,), image, the range noise's sd in mm)."""
     idx, prim, pts, d = h["idx"], h["prim"], h["pts"], h["d"]
+    lo, hi = cfg["grazing_cos"]
+    valid = (rng.random(len(idx)) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)) & seen
     pk = part[prim]
     is_eye = (pk == 1) | (pk == 2)
     cap, hair = alb.cap_hair_masks(subj, eyes, params)
     # the fan closing the mouth stands for the lips' contact line (it lies nearly edge-on to the
     # rays, in the mouth): always seen, so the scan shows a closed mouth, not a slit
-    valid = valid | (pk == 3) | (pk == 4)
+    valid |= (pk == 3) | (pk == 4)
     field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
     valid &= ~(hair & (field < cfg["hair_dropout"]))
     back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
@@ -379,7 +381,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     tris, tri_uv, part, tri_y = tris[near], tri_uv[near], part[near], tri_y[near]
     scene = o3d.t.geometry.RaycastingScene()  # one scene per subject: the scan and the camera test
     scene.add_triangles(sv.astype(np.float32), tris.astype(np.uint32))
-    lo, hi = kcfg["grazing_cos"]
+    subject_from_scanner = np.linalg.inv(T0)
     times = {"ray_casting": 0.0, "faults": 0.0, "colors": 0.0, "grid_mesh": 0.0}
     views = []  # (grid points, grid valid, image, max edge per cell, wrap)
 
@@ -398,14 +400,13 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         times["ray_casting"] += t1 - t0
         # the triangulation camera sits above the laser: a point is seen when it faces the camera and
         # nothing lies between (under the chin and the nose is lost, the eyelids are not)
-        valid = rng.random(len(h["idx"])) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)
         el = np.radians(cfg["camera_elevation_deg"])
         to_cam = -h["d"] * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
-        valid &= _seen_from(scene, h["pts"], h["n"], to_cam * cfg["radius_mm"], cfg["camera_min_cos"])
+        seen = _seen_from(scene, h["pts"], h["n"], to_cam * cfg["radius_mm"], cfg["camera_min_cos"])
         t2 = time.perf_counter()
         times["faults"] += t2 - t1
-        pts, ok, image, sigma = _view_image(h, rows, cols, rng, cfg, apply_transform(np.linalg.inv(T0), h["pts"]),
-                                            part, tri_uv, eyes, params, scfg, brow_height_mm, valid)
+        pts, ok, image, sigma = _view_image(h, rows, cols, rng, cfg, apply_transform(subject_from_scanner, h["pts"]),
+                                            part, tri_uv, eyes, params, scfg, brow_height_mm, seen)
         times["colors"] += time.perf_counter() - t2
         # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
         rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
@@ -424,12 +425,12 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
             h = _view_samples(scene, rays, sv, tris)
             t2 = time.perf_counter()
             times["ray_casting"] += t2 - t1
-            valid = rng.random(len(h["idx"])) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)
-            valid &= _seen_from(scene, h["pts"], h["n"], projector - h["pts"], kcfg["camera_min_cos"])
+            seen = _seen_from(scene, h["pts"], h["n"], projector - h["pts"], kcfg["camera_min_cos"])
             t3 = time.perf_counter()
             times["faults"] += t3 - t2
-            pts, ok, image, sigma = _view_image(h, rows, cols, rng, kcfg, apply_transform(np.linalg.inv(T0), h["pts"]),
-                                                part, tri_uv, eyes, params, scfg, brow_height_mm, valid)
+            subj = apply_transform(subject_from_scanner, h["pts"])
+            pts, ok, image, sigma = _view_image(h, rows, cols, rng, kcfg, subj, part, tri_uv, eyes, params, scfg,
+                                                brow_height_mm, seen)
             times["colors"] += time.perf_counter() - t3
             # a depth jump: an edge much longer than a pixel's footprint at that range
             rng_mm = np.zeros(rows * cols)
