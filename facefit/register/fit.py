@@ -26,7 +26,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
-from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers
+from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers, unfold_triangles
 from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
 from .warp import rbf_warp
 
@@ -368,26 +368,31 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n,
                                             scan_samples=scan_samples)
             report["refinement"] = nr_rep
-        # fold-overs are judged against the prior fit where there is one: MakeHuman's targets themselves
-        # turn a few small triangles (eyelids) against the generic head, and "unfolding" those would
-        # re-interpolate a large patch of a correct fit
+        # the projection's fold-overs are re-filled against the prior fit where there is one: a harmonic
+        # re-fill against the generic head would flatten the prior's creases over a whole patch
         fold_ref = base if use_prior else G
         out = local_deform(start, head.faces, surface, rc, reference_normals=face_normals(fold_ref, head.faces),
                            anchors=anchors)
         V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
         V, touched = repair_foldovers(V, fold_ref, head.faces, rc["foldover_ring"], rc["foldover_passes"],
                                       fixed=None if anchors is None else np.fromiter(anchors, np.int64))
+        # the prior's span and the projection both turn a few triangles in tight creases (eyelids,
+        # mouth corners, nostrils, ear folds) against the generic head: slide their corners back
+        V, unfolded = unfold_triangles(V, G, head.faces, rc["unfold_area_fraction"], rc["unfold_max_passes"],
+                                       fixed=None if anchors is None else np.fromiter(anchors, np.int64))
+        if unfolded.any():  # the moved corners read the scan where they now are
+            c = surface.closest(V[unfolded])
+            distance[unfolded] = c["distance"]
+            if c["uv"] is not None:
+                uv[unfolded & bound] = c["uv"][bound[unfolded]]
+        report["unfolded_vertices"] = int(unfolded.sum())
         bound &= ~touched
         uv[touched] = np.nan
         report["foldover_repaired_vertices"] = int(touched.sum())
     times["local_deformation"] = time.perf_counter() - t0
 
     # quality ---------------------------------------------------------------------------
-    # against the shape the fit started from (the prior fit: its eyelid folds are the subject's own, the
-    # truth of a MakeHuman subject has them too), and against the generic head for the raw count
-    folds_generic = count_foldovers(V, head.faces, ref_n)
-    folds = folds_generic if method == "paper" or not use_prior else \
-        count_foldovers(V, head.faces, face_normals(base, head.faces))
+    folds = count_foldovers(V, head.faces, ref_n)  # against the generic head after the similarity
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
@@ -398,7 +403,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
         "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,
                         "p95_bound": float(np.quantile(distance[bound], 0.95)) if bound.any() else None},
-        "foldovers": folds, "foldovers_vs_generic": folds_generic, "scale": s,
+        "foldovers": folds, "scale": s,
         "confidence": _confidence(rc, rigid_rep, face_bound, resid, folds),
     })
     times["total"] = time.perf_counter() - t_all

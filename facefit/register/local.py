@@ -286,6 +286,52 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     return V, touched
 
 
+def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float = 0.1,
+                     max_passes: int = 300, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Turn every triangle of vertices (n, 3) that is flipped (or nearly flat) against the same triangle
+    of reference (n, 3) (the generic head after the similarity) back to the reference's side, moving
+    only its corners and only as far as needed.
+
+    A triangle's twice-area along the reference unit normal r, f = r . ((b - a) x (c - a)), is linear
+    in each corner: its gradient at a is (b - c) x r, a move in the reference's tangent plane (the
+    corner slides along the surface rather than off it). Each pass moves the corners of the triangles
+    with f under area_fraction x their reference twice-area by the least-norm step that reaches it
+    (a corner shared by several takes their mean) and stops once every triangle has half of it.
+    Unlike a harmonic re-fill of a patch, a crease keeps its shape: only the few offending corners move.
+    fixed (k,) int: vertices that keep their position (given points).
+    Returns (vertices (n, 3), moved (n,) bool)."""
+    R = np.asarray(reference, np.float64)
+    ref = np.cross(R[faces[:, 1]] - R[faces[:, 0]], R[faces[:, 2]] - R[faces[:, 0]])
+    ref_twice_area = np.linalg.norm(ref, axis=1)
+    r = ref / np.maximum(ref_twice_area, 1e-300)[:, None]
+    target = area_fraction * ref_twice_area
+    V = np.asarray(vertices, np.float64).copy()
+    n = len(V)
+    free = np.ones(n)
+    if fixed is not None:
+        free[np.asarray(fixed, np.int64)] = 0.0
+    moved = np.zeros(n, bool)
+    for _ in range(max_passes):
+        a, b, c = V[faces[:, 0]], V[faces[:, 1]], V[faces[:, 2]]
+        f = (np.cross(b - a, c - a) * r).sum(1)
+        if not (f < 0.5 * target).any():
+            break
+        t = np.nonzero(f < target)[0]
+        tri = faces[t]
+        A, B, C = V[tri[:, 0]], V[tri[:, 1]], V[tri[:, 2]]
+        grad = np.stack([np.cross(B - C, r[t]), np.cross(C - A, r[t]), np.cross(A - B, r[t])], 1)  # (k, 3, 3)
+        grad *= free[tri][:, :, None]
+        step = (target[t] - f[t]) / np.maximum((grad ** 2).sum((1, 2)), 1e-300)
+        move = (step[:, None, None] * grad).reshape(-1, 3)
+        idx = tri.ravel()
+        total = np.stack([np.bincount(idx, move[:, k], n) for k in range(3)], 1)
+        count = np.bincount(idx, minlength=n)
+        hit = count > 0
+        V[hit] += total[hit] / count[hit, None]
+        moved |= hit & (free > 0)
+    return V, moved
+
+
 def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
                   iterations: int) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed affine ICP of vertices (n, 3) onto the scan: head proportions (width, height, depth)

@@ -1,0 +1,47 @@
+"""The last step of the fit: triangles flipped against the generic head are turned back (local.unfold_triangles)."""
+from __future__ import annotations
+
+import numpy as np
+
+from facefit.mesh import face_normals
+from facefit.register.local import unfold_triangles
+from facefit.synth.scanner import grid_mesh
+
+
+def _creased_grid():
+    """A 12 x 12 mm grid (reference, flat) and a copy with two vertices pushed across their neighbours."""
+    u, v = np.meshgrid(np.arange(12.0), np.arange(12.0), indexing="ij")
+    ref = np.stack([u, v, 0.2 * np.sin(u / 3.0)], -1)
+    vertices, faces, _, _ = grid_mesh(ref, np.ones(u.shape, bool), 3.0, wrap=False)
+    V = vertices.copy()
+    pushed = np.array([5 * 12 + 5, 7 * 12 + 3])
+    V[pushed] += [[1.6, 1.3, 0.4], [-1.4, 0.2, -0.3]]  # past the next row: their triangles flip
+    return vertices, faces, V, pushed
+
+
+def _flipped(V, ref, faces):
+    return (face_normals(V, faces) * face_normals(ref, faces)).sum(1) < 0
+
+
+def test_unfold_turns_every_triangle_back_and_moves_only_the_offenders():
+    ref, faces, V, pushed = _creased_grid()
+    assert _flipped(V, ref, faces).sum() >= 4
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300)
+    assert not _flipped(out, ref, faces).any()
+    # only corners of the offending triangles move (all within two cells of a pushed vertex); the rest
+    # of the surface is untouched, bit for bit
+    assert moved[pushed].all()
+    assert np.array_equal(out[~moved], V[~moved])
+    near = np.linalg.norm(ref[:, None, :2] - ref[pushed][None, :, :2], axis=2).min(1) <= 2 * np.sqrt(2) + 1e-9
+    assert not (moved & ~near).any()
+    # and by no more than the fold: each pushed vertex stays near where the scan put it
+    assert np.linalg.norm(out[pushed] - V[pushed], axis=1).max() < 2.5
+
+
+def test_unfold_keeps_fixed_vertices_and_is_a_no_op_on_a_clean_mesh():
+    ref, faces, V, pushed = _creased_grid()
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, fixed=pushed[:1])
+    assert np.array_equal(out[pushed[0]], V[pushed[0]]) and not moved[pushed[0]]
+    assert not _flipped(out, ref, faces).any()
+    same, none = unfold_triangles(ref + [3.0, -1.0, 2.0], ref, faces, 0.1, 300)
+    assert not none.any() and np.array_equal(same, ref + [3.0, -1.0, 2.0])
