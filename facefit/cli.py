@@ -17,6 +17,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 from . import __version__
+from .deferred_imports import deferred_plotting_imports
 from .errors import FacefitError
 
 # (command, module, one-line help); modules are imported only when their command runs
@@ -32,14 +33,30 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _requested_command(argv: list[str]) -> str | None:
+    """The command named in argv (its first word that is not an option or --config's value), or None."""
+    words = iter(argv)
+    for a in words:
+        if a == "--config":
+            next(words, None)
+        elif not a.startswith("-"):
+            return a
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with argv, only the requested command's module is imported for its arguments
+    (importing every stage's module costs 0.2 s of each command's start)."""
     parser = argparse.ArgumentParser(prog="facefit", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefit {__version__}")
     parser.add_argument("--config", help="TOML file merged over configs/default.toml")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = None if argv is None else _requested_command(argv)
     for name, module, help_text in COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
+        if argv is not None and name != wanted:
+            continue
         try:
             importlib.import_module(module).add_arguments(p)
         except ModuleNotFoundError as exc:
@@ -50,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
@@ -65,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         # through the environment, so that spawned worker processes read the same configuration
         os.environ["FACEFIT_CONFIG"] = args.config
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
+        with deferred_plotting_imports():  # 0.35 s of every command's start
+            return int(importlib.import_module(args._module).run(args) or 0)
     except FacefitError as exc:
         print(f"facefit {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code

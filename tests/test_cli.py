@@ -153,3 +153,40 @@ def test_command_runs_blas_on_one_thread_unless_told():
     env["OPENBLAS_NUM_THREADS"] = "2"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split()[0] == "2"
+
+
+def test_commands_import_open3d_without_its_plotting_packages():
+    """cli.main defers dash/plotly (0.35 s of every command's start); Open3D's draw_plotly still works."""
+    code = (
+        "import sys\n"
+        "from facefit.deferred_imports import deferred_plotting_imports, _Placeholder\n"
+        "with deferred_plotting_imports():\n"
+        "    import open3d as o3d\n"
+        "    assert isinstance(sys.modules['dash'], _Placeholder), 'dash was imported for real'\n"
+        "    assert not any(n.startswith('dash.') for n in sys.modules), 'a dash submodule was imported'\n"
+        "assert 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
+        "import numpy as np\n"
+        "dp = sys.modules['open3d.visualization.draw_plotly']\n"
+        "pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))\n"
+        "assert type(dp.get_plotly_fig([pc])).__name__ == 'Figure'\n"
+        "import dash\n"
+        "assert not isinstance(dash, _Placeholder) and dash.__version__\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_only_the_requested_commands_module_is_imported():
+    code = (
+        "import sys\n"
+        "from facefit.cli import main\n"
+        "try:\n"
+        "    main(['--config', 'fit', 'status', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "loaded = [m for m in ('facefit.register.fit_cmd', 'facefit.synth.make_db', 'facefit.pipeline.demo') if m in sys.modules]\n"
+        "print('status' if 'facefit.pipeline.status' in sys.modules else 'no status', loaded)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "status []", out.stdout + out.stderr[-2000:]
