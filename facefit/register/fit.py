@@ -131,7 +131,8 @@ def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict)
 
 
 def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
-                   residual_mm: float, rc: dict, scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                   residual_mm: float, rc: dict, scan_points=None,
+                   vertex_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The prior fit checked against features found on the scan (_feature_checks): where one is off, the
     prior is fitted again from there with those points as anchors, and that fit replaces the first
     when its mean closest-point distance is not above the first's (residual_mm) by more than
@@ -145,7 +146,8 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
         return base, coefficients, S, rep
     base2, coef2, S2, prior_rep = fit_shape_prior(
         prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
-        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"], scan_points=scan_points)
+        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"], scan_points=scan_points,
+        vertex_weight=vertex_weight)
     after = prior_rep["rounds"][-1]["mean_mm"]
     rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
     # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
@@ -317,7 +319,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
                 base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, rc,
-                                                         prior_points)
+                                                         prior_points, vertex_weight=vw)
                 report["feature_checks"].append(prof_rep)
                 if not prof_rep["refit"]:
                     break  # the fit agrees with the profile (or the re-fit was no better)
@@ -378,7 +380,10 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
                                       fixed=None if anchors is None else np.fromiter(anchors, np.int64))
         # the prior's span and the projection both turn a few triangles in tight creases (eyelids,
         # mouth corners, nostrils, ear folds) against the generic head: slide their corners back
-        V, unfolded = unfold_triangles(V, G, head.faces, rc["unfold_area_fraction"], rc["unfold_max_passes"],
+        # against the generic head brought onto the fit by its best similarity, as fold-overs are counted
+        generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
+        V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, rc["unfold_area_fraction"],
+                                       rc["unfold_max_passes"],
                                        fixed=None if anchors is None else np.fromiter(anchors, np.int64))
         if unfolded.any():  # the moved corners read the scan where they now are
             c = surface.closest(V[unfolded])
@@ -392,7 +397,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["local_deformation"] = time.perf_counter() - t0
 
     # quality ---------------------------------------------------------------------------
-    folds = count_foldovers(V, head.faces, ref_n)  # against the generic head after the similarity
+    # against the generic head after its best similarity onto the fit (the benchmark's definition)
+    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ _rigid_onto(head.vertices, V)[:3, :3].T)
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
