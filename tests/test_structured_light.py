@@ -188,6 +188,10 @@ def test_fit_command_on_a_structured_light_scan(sl_db, tmp_path):
     assert np.mean(err) < 4.0, dict(zip(inner, np.round(err, 1)))
     report = json.loads((out / "report.json").read_text())
     assert 0.0 < report["confidence"]["value"] <= 1.0
+    # what the frontal camera saw is observed; the cap's vertex is the model's prediction
+    assert set(report["landmarks_observed"]) | set(report["landmarks_predicted"]) == set(got["landmarks"])
+    assert {"prn", "sn", "ls", "li", "n"} <= set(report["landmarks_observed"])
+    assert "v" in report["landmarks_predicted"]
 
 
 def test_smoothed_normals_see_through_noise():

@@ -404,12 +404,16 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
     lm_idx = head.points("landmarks")
     lms = {n: V[i].copy() for n, i in lm_idx.items()}
+    # a landmark on the scan is measured; one the scan does not show (under a cap, behind a frontal
+    # camera's view) is the model's prediction from the rest of the face, and less certain
+    seen = {n: bool(distance[i] <= rc["landmark_observed_mm"]) for n, i in lm_idx.items()}
     H = _rigid_onto(V, head.vertices)
     report.update({
         "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
         "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,
                         "p95_bound": float(np.quantile(distance[bound], 0.95)) if bound.any() else None},
         "foldovers": folds, "scale": s,
+        "landmarks_observed": [n for n in lm_idx if seen[n]], "landmarks_predicted": [n for n in lm_idx if not seen[n]],
         "confidence": _confidence(rc, rigid_rep, face_bound, resid, folds),
     })
     times["total"] = time.perf_counter() - t_all
