@@ -398,7 +398,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     # quality ---------------------------------------------------------------------------
     # against the generic head after its best similarity onto the fit (the benchmark's definition)
-    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ _rigid_onto(head.vertices, V)[:3, :3].T)
+    generic_turn = _rigid_onto(head.vertices, V)[:3, :3]
+    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ generic_turn.T)
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")

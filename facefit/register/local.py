@@ -289,7 +289,7 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
 def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float = 0.1,
                      max_passes: int = 300, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Turn every triangle of vertices (n, 3) that is flipped (or nearly flat) against the same triangle
-    of reference (n, 3) (the generic head after the similarity) back to the reference's side, moving
+    of reference (n, 3) (the generic head brought onto the fit) back to the reference's side, moving
     only its corners and only as far as needed.
 
     A triangle's twice-area along the reference unit normal r, f = r . ((b - a) x (c - a)), is linear
