@@ -218,13 +218,17 @@ def _line_blocks(data: bytes) -> dict[bytes, list[bytes]]:
     return out
 
 
+# the letters of each keyword (and a face's '/' separators) to blank out: numbers never hold them
+# ('nan' and 'inf' have no v or t, face indices are integers), so one translate pass replaces them all
+_BLANKS = {key: bytes.maketrans(letters, b" " * len(letters)) for key, letters in
+           ((b"v", b"v"), (b"vt", b"vt"), (b"f", b"f/"))}
+
+
 def _numbers(chunks: list[bytes], keyword: bytes, dtype) -> np.ndarray | None:
-    """All numbers in the chunks' lines after `keyword` (and '/' separators), flattened."""
-    text = b" ".join(chunks).replace(keyword + b" ", b" ").replace(keyword + b"\t", b" ")
-    if keyword == b"f":
-        text = text.replace(b"//", b" ").replace(b"/", b" ")
+    """All numbers in the chunks' lines after `keyword` ('v', 'vt' or 'f'; and '/' separators), flattened."""
+    text = (chunks[0] if len(chunks) == 1 else b" ".join(chunks)).translate(_BLANKS[keyword])
     try:
-        return np.fromstring(text.decode("ascii", errors="replace"), dtype=dtype, sep=" ")
+        return np.fromstring(text, dtype=dtype, sep=" ")
     except ValueError:  # a comment or stray word in the lines: the caller parses line by line
         return None
 
