@@ -23,10 +23,11 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes
+from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
     similarity_from_points
-from .local import ScanSurface, affine_refine, local_deform, nonrigid_refine, repair_foldovers, unfold_triangles
+from .local import ScanSurface, affine_refine, bind_vertices, local_deform, nonrigid_refine, repair_foldovers, \
+    unfold_triangles
 from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
 from .warp import rbf_warp
 
@@ -405,9 +406,12 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
     lm_idx = head.points("landmarks")
     lms = {n: V[i].copy() for n, i in lm_idx.items()}
-    # a landmark on the scan is measured; one the scan does not show (under a cap, behind a frontal
-    # camera's view) is the model's prediction from the rest of the face, and less certain
-    seen = {n: bool(distance[i] <= rc["landmark_observed_mm"]) for n, i in lm_idx.items()}
+    # a landmark whose vertex binds to the scan (near, normals agreeing) is measured; one the scan does
+    # not show (under a cap, behind a frontal camera's view) is the model's prediction, less certain
+    li = np.fromiter(lm_idx.values(), np.int64)
+    near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], rc["landmark_observed_mm"],
+                         rc["bind_normal_deg"])["bound"]
+    seen = dict(zip(lm_idx, near.tolist()))
     H = _rigid_onto(V, head.vertices)
     report.update({
         "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
