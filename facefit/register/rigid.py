@@ -720,8 +720,23 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
                                 scan_coarse, cfg, "wide")
         finals.sort(key=lambda st: -st[0])
         lap("refine")
+    # the winner to convergence; with the distance cap only when it looks one-sided (its better half
+    # scores over the whole face): a whole face needs no cap, and a capped fit locks onto any
+    # face-sized curved patch (a ball) well enough to pass for a face
+    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
+
+    def converge(start: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        inl = pose_inliers(fine, scan_ps, start, cfg)
+        one_sided = side_face_score(inl, sides, float(cfg["rigid_side_weight"])) > inl.mean()
+        pose = icp_similarity(fine, scan_ps, start, cfg["rigid_fine_iterations"], fine_cfg, with_scale=False,
+                              max_mm=(cfg["rigid_fine_max_mm"] or None) if one_sided else None)
+        return pose, pose_score(fine, scan_ps, pose, cfg), bool(one_sided)
+
+    converged = converge(finals[0][1]) if finals else None
+    lap("final")
     fallback = False
-    if not finals or finals[0][2] < cfg["rigid_fallback_score"]:
+    # judged on the converged winner: a partial scan's short refinement scores low at the right pose
+    if converged is None or converged[1] < cfg["rigid_fallback_score"]:
         # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
         fallback = True
         hyps = np.stack(_axes_and_fpfh_hypotheses(T.face, head, scan_coarse, cfg))
@@ -732,17 +747,12 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
                                  np.inf, cfg["icp_normal_deg"], workers, trim=cfg["icp_trim"])
         sc = batch_pose_score(T.coarse, scan_coarse, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], workers=workers)
         extra = [similarity_matrix(1.0, Rs[h], ts[h]) for h in np.argsort(-sc)[: cfg["rigid_keep_best"]]]
+        winner = finals[0][1]
         finals = sorted(finals + refine_starts(extra, T, scan_ps, scan_coarse, cfg, "fallback"), key=lambda st: -st[0])
         lap("fallback")
-    # the winner to convergence; with the distance cap only when it looks one-sided (its better half
-    # scores over the whole face): a whole face needs no cap, and a capped fit locks onto any
-    # face-sized curved patch (a ball) well enough to pass for a face
-    inl = pose_inliers(fine, scan_ps, finals[0][1], cfg)
-    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
-    one_sided = side_face_score(inl, sides, float(cfg["rigid_side_weight"])) > inl.mean()
-    best = icp_similarity(fine, scan_ps, finals[0][1], cfg["rigid_fine_iterations"], fine_cfg, with_scale=False,
-                          max_mm=(cfg["rigid_fine_max_mm"] or None) if one_sided else None)
-    best_score = pose_score(fine, scan_ps, best, cfg)
+        if converged is None or finals[0][1] is not winner:
+            converged = converge(finals[0][1])
+    best, best_score, one_sided = converged
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
     runner = best_other(finals[1:], best, 2)
     s = decompose_similarity(best)[0]
