@@ -747,7 +747,7 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
                                  np.inf, cfg["icp_normal_deg"], workers, trim=cfg["icp_trim"])
         sc = batch_pose_score(T.coarse, scan_coarse, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], workers=workers)
         extra = [similarity_matrix(1.0, Rs[h], ts[h]) for h in np.argsort(-sc)[: cfg["rigid_keep_best"]]]
-        winner = finals[0][1]
+        winner = finals[0][1] if finals else None
         finals = sorted(finals + refine_starts(extra, T, scan_ps, scan_coarse, cfg, "fallback"), key=lambda st: -st[0])
         lap("fallback")
         if converged is None or finals[0][1] is not winner:
