@@ -76,8 +76,6 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_missing", False):
         print(f"facefit {args.command}: not available in this build", file=sys.stderr)
         return 2
-    import os
-
     saved_config = os.environ.get("FACEFIT_CONFIG")
     if args.config:
         # through the environment, so that spawned worker processes read the same configuration

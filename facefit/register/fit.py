@@ -377,15 +377,14 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         out = local_deform(start, head.faces, surface, rc, reference_normals=face_normals(fold_ref, head.faces),
                            anchors=anchors)
         V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
-        V, touched = repair_foldovers(V, fold_ref, head.faces, rc["foldover_ring"], rc["foldover_passes"],
-                                      fixed=None if anchors is None else np.fromiter(anchors, np.int64))
+        fixed = None if anchors is None else np.fromiter(anchors, np.int64)  # given points stay put
+        V, touched = repair_foldovers(V, fold_ref, head.faces, rc["foldover_ring"], rc["foldover_passes"], fixed=fixed)
         # the prior's span and the projection both turn a few triangles in tight creases (eyelids,
         # mouth corners, nostrils, ear folds) against the generic head: slide their corners back
         # against the generic head brought onto the fit by its best similarity, as fold-overs are counted
         generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
         V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, rc["unfold_area_fraction"],
-                                       rc["unfold_max_passes"],
-                                       fixed=None if anchors is None else np.fromiter(anchors, np.int64))
+                                       rc["unfold_max_passes"], fixed=fixed)
         if unfolded.any():  # the moved corners read the scan where they now are
             c = surface.closest(V[unfolded])
             distance[unfolded] = c["distance"]
@@ -398,9 +397,9 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["local_deformation"] = time.perf_counter() - t0
 
     # quality ---------------------------------------------------------------------------
+    H = _rigid_onto(V, head.vertices)  # fit -> generic head; its inverse turn takes the head onto the fit
     # against the generic head after its best similarity onto the fit (the benchmark's definition)
-    generic_turn = _rigid_onto(head.vertices, V)[:3, :3]
-    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ generic_turn.T)
+    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
     face_mask = _face_vertex_mask(head, rc)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
@@ -412,7 +411,6 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], rc["landmark_observed_mm"],
                          rc["bind_normal_deg"])["bound"]
     seen = dict(zip(lm_idx, near.tolist()))
-    H = _rigid_onto(V, head.vertices)
     report.update({
         "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
         "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,

@@ -82,8 +82,7 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices[idx]))
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
         return PointSet(mesh.vertices[idx], orient_normals_outward(mesh.vertices[idx], np.asarray(pc.normals)))
-    # one gather and one cross product over all faces serve the areas, the sampled normals and the
-    # orientation test
+    # one gather and one cross product over all faces serve the areas and the sampled normals
     tri = mesh.vertices[mesh.faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = 0.5 * np.linalg.norm(fn, axis=1)

@@ -251,7 +251,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
         raise FacefitError(f"{', '.join(per_round)} in [register] give one value per round: make them the same length")
     schedule = list(zip(*(cfg[key] for key in per_round)))
     for lam, dmax, sym_w in schedule[first_round:]:
-        for inner in range(cfg["prior_inner"]):
+        for _ in range(cfg["prior_inner"]):
             X = shape(c)
             V = apply_transform(S, X)
             vn = vertex_normals(V, faces)
