@@ -45,3 +45,23 @@ def test_unfold_keeps_fixed_vertices_and_is_a_no_op_on_a_clean_mesh():
     assert not _flipped(out, ref, faces).any()
     same, none = unfold_triangles(ref + [3.0, -1.0, 2.0], ref, faces, 0.1, 300)
     assert not none.any() and np.array_equal(same, ref + [3.0, -1.0, 2.0])
+
+
+def test_unfold_moves_a_corner_at_most_its_reach_even_where_fixed_corners_keep_folds():
+    """Many fixed corners among scattered folds (given points in a crease): some folds cannot be undone,
+    and the least-norm steps of the triangles around them conflict. Unbounded, free corners were pushed
+    off (530 mm on a structured-light fit); each now stays within reach_edges of its mean edge length,
+    and the pass with the fewest flipped triangles is returned."""
+    u, v = np.meshgrid(np.arange(12.0), np.arange(12.0), indexing="ij")
+    ref = np.stack([u, v, 0.2 * np.sin(u / 3.0)], -1)
+    ref, faces, _, _ = grid_mesh(ref, np.ones(u.shape, bool), 3.0, wrap=False)
+    rng = np.random.default_rng(47)
+    V = ref + rng.normal(0.0, 0.5, ref.shape) * [1.0, 1.0, 0.3]
+    fixed = rng.choice(len(V), 40, replace=False)
+    before = _flipped(V, ref, faces).sum()
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, fixed=fixed, step_edges=0.25, reach_edges=2.0)
+    longest_edge = np.sqrt(2.0)  # the grid's diagonals: every vertex's mean edge is shorter
+    assert np.linalg.norm(out - V, axis=1).max() <= 2.0 * longest_edge
+    assert np.array_equal(out[fixed], V[fixed])
+    after = _flipped(out, ref, faces).sum()
+    assert after <= before // 5  # most folds are still undone

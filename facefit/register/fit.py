@@ -384,7 +384,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         # against the generic head brought onto the fit by its best similarity, as fold-overs are counted
         generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
         V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, rc["unfold_area_fraction"],
-                                       rc["unfold_max_passes"], fixed=fixed)
+                                       rc["unfold_max_passes"], fixed=fixed, step_edges=rc["unfold_step_edges"],
+                                       reach_edges=rc["unfold_reach_edges"])
         if unfolded.any():  # the moved corners read the scan where they now are
             c = surface.closest(V[unfolded])
             distance[unfolded] = c["distance"]

@@ -287,7 +287,8 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
 
 
 def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float = 0.1,
-                     max_passes: int = 300, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     max_passes: int = 300, fixed: np.ndarray | None = None, step_edges: float = 0.25,
+                     reach_edges: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Turn every triangle of vertices (n, 3) that is flipped (or nearly flat) against the same triangle
     of reference (n, 3) (the generic head brought onto the fit) back to the reference's side, moving
     only its corners and only as far as needed.
@@ -299,23 +300,35 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     (a corner shared by several takes their mean) and stops once every triangle has half of it.
     Unlike a harmonic re-fill of a patch, a crease keeps its shape: only the few offending corners move.
     fixed (k,) int: vertices that keep their position (given points).
+    A corner moves at most step_edges of its mean reference edge length a pass and reach_edges of it in
+    all: a sliver's least-norm step is huge (its gradient is one short edge), and conflicting triangles
+    around a fixed corner would otherwise push a free corner off across the head.
     Returns (vertices (n, 3), moved (n,) bool)."""
     R = np.asarray(reference, np.float64)
     ref = np.cross(R[faces[:, 1]] - R[faces[:, 0]], R[faces[:, 2]] - R[faces[:, 0]])
     ref_twice_area = np.linalg.norm(ref, axis=1)
     r = ref / np.maximum(ref_twice_area, 1e-300)[:, None]
     target = area_fraction * ref_twice_area
-    V = np.asarray(vertices, np.float64).copy()
+    V0 = np.asarray(vertices, np.float64)
+    V = V0.copy()
     n = len(V)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    length = np.linalg.norm(R[edges[:, 0]] - R[edges[:, 1]], axis=1)
+    edge_mm = (np.bincount(edges.ravel(), np.repeat(length, 2), n)
+               / np.maximum(np.bincount(edges.ravel(), minlength=n), 1))
     free = np.ones(n)
     if fixed is not None:
         free[np.asarray(fixed, np.int64)] = 0.0
     moved = np.zeros(n, bool)
+    best, best_flipped = (V.copy(), moved.copy()), np.inf
     for _ in range(max_passes):
         a, b, c = V[faces[:, 0]], V[faces[:, 1]], V[faces[:, 2]]
         f = (np.cross(b - a, c - a) * r).sum(1)
+        flipped = int((f < 0).sum())
+        if flipped < best_flipped:  # where a fold cannot be undone (a fixed corner far across), the
+            best, best_flipped = (V.copy(), moved.copy()), flipped  # pass with the fewest flipped wins
         if not (f < 0.5 * target).any():
-            break
+            return V, moved
         t = np.nonzero(f < target)[0]
         tri = faces[t]
         A, B, C = V[tri[:, 0]], V[tri[:, 1]], V[tri[:, 2]]
@@ -327,9 +340,16 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         total = np.stack([np.bincount(idx, move[:, k], n) for k in range(3)], 1)
         count = np.bincount(idx, minlength=n)
         hit = count > 0
-        V[hit] += total[hit] / count[hit, None]
+        d = total[hit] / count[hit, None]
+        d *= np.minimum(1.0, step_edges * edge_mm[hit] / np.maximum(np.linalg.norm(d, axis=1), 1e-300))[:, None]
+        off = V[hit] + d - V0[hit]
+        off *= np.minimum(1.0, reach_edges * edge_mm[hit] / np.maximum(np.linalg.norm(off, axis=1), 1e-300))[:, None]
+        V[hit] = V0[hit] + off
         moved |= hit & (free > 0)
-    return V, moved
+    a, b, c = V[faces[:, 0]], V[faces[:, 1]], V[faces[:, 2]]
+    if int(((np.cross(b - a, c - a) * r).sum(1) < 0).sum()) < best_flipped:
+        return V, moved
+    return best
 
 
 def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
