@@ -207,6 +207,8 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
     """
     if not isinstance(mesh, Mesh):
         raise FacefitError(f"clean_scan needs a facefit Mesh, got {type(mesh).__name__}")
+    if cfg is not None and isinstance(cfg.get("cleanup"), dict):
+        raise FacefitError("clean_scan takes the [cleanup] section, not the whole config: pass cfg['cleanup']")
     cfg = {**load_config().get("cleanup", {}), **(cfg or {})}
     if mesh.n_vertices == 0:
         raise FacefitError("the scan has no vertices: nothing to clean; give a scan with geometry")
@@ -273,7 +275,7 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         removed["spike_triangles"] = int(spike.sum())
 
         small, pieces = small_piece_triangles(mesh.vertices, mesh.faces,
-                                              float(cfg.get("min_piece_area_fraction", 0.05)), area)
+                                              float(cfg["min_piece_area_fraction"]), area)
         if small.any():
             mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())

@@ -149,3 +149,10 @@ def test_clean_cli(tmp_path, capsys):
     assert main(["clean", str(tmp_path / "missing.obj"), "--out", str(tmp_path / "x.ply")]) == 2
     err = capsys.readouterr().err
     assert "not found" in err and len(err.strip().splitlines()) == 1
+
+
+def test_clean_refuses_the_whole_config():
+    from facefit.config import load_config
+
+    with pytest.raises(FacefitError, match=r"\[cleanup\] section"):
+        clean_scan(good_mesh(), load_config())

@@ -402,3 +402,24 @@ def test_shape_prior_fit_recovers_a_wrong_scale(head):
     assert np.linalg.norm(V - scan.vertices, axis=1)[fm].mean() < 1.0
     assert np.linalg.norm(V - scan.vertices, axis=1).mean() < 1.5
     assert abs(np.cbrt(np.linalg.det(S[:3, :3])) - 1.08) < 0.03
+
+
+def test_fit_cleans_the_scan_with_its_own_cleanup_section(case, head):
+    """fit_scan(cfg=...) hands cfg['cleanup'] to the cleanup: a [cleanup] change in the caller's config
+    takes effect (it was merged as a whole config, and the defaults won)."""
+    import copy
+
+    from facefit.config import load_config
+    from facefit.mesh import Mesh
+    from facefit.register.fit import fit_scan
+
+    scan, truth, _ = case
+    island = scan.vertices.mean(0) + np.array([[0.0, 0.0, 400.0], [4.0, 0.0, 400.0], [0.0, 4.0, 400.0]])
+    n = scan.n_vertices
+    speck = Mesh(np.vstack([scan.vertices, island]), np.vstack([scan.faces, [[n, n + 1, n + 2]]]),
+                 uv=np.vstack([scan.uv, np.zeros((3, 2))]))
+    lms = {nm: truth[i] for nm, i in head.points("landmarks").items()}
+    cfg = copy.deepcopy(load_config())
+    assert fit_scan(speck, lms, cfg=cfg).report["cleanup"]["removed"]["small_pieces"] >= 1  # the island at least
+    cfg["cleanup"]["min_piece_area_fraction"] = 0.0
+    assert fit_scan(speck, lms, cfg=cfg).report["cleanup"]["removed"]["small_pieces"] == 0

@@ -118,7 +118,7 @@ def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     head = load_generic_head()
     lm = np.array(list(head.points("landmarks").values()))
     prior = load_shape_prior(head, rc)
-    scan, _ = clean_scan(_scan(sl_db, "s0001"), cfg)
+    scan, _ = clean_scan(_scan(sl_db, "s0001"), cfg["cleanup"])
     surface = ScanSurface.build(scan)
     truth, _ = _truth(sl_db, "s0001")
     S = procrustes(head.vertices, truth, scale=True)

@@ -234,7 +234,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         except ImportError:
             clean_scan = None
         if clean_scan is not None:
-            scan, clean_rep = clean_scan(scan, cfg)
+            scan, clean_rep = clean_scan(scan, cfg.get("cleanup"))
             report["cleanup"] = clean_rep
             check_finite(scan.vertices, "cleaned scan")
     times["cleanup"] = time.perf_counter() - t0
