@@ -156,3 +156,51 @@ def test_clean_refuses_the_whole_config():
 
     with pytest.raises(FacefitError, match=r"\[cleanup\] section"):
         clean_scan(good_mesh(), load_config())
+
+
+def _patch(corner, side_mm: float, flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A flat square (vertices (16, 3), faces (18, 3)) facing +z (-z when flip), with corner its lowest corner."""
+    u, v = np.meshgrid(np.linspace(0, side_mm, 4), np.linspace(0, side_mm, 4))
+    P = np.column_stack([u.ravel(), v.ravel(), np.zeros(16)]) + corner
+    i = np.arange(16).reshape(4, 4)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+    F = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    return P, F[:, ::-1] if flip else F
+
+
+def test_a_small_piece_near_the_face_is_kept_and_far_junk_goes():
+    """A frontal scan sees an ear as a piece of its own, tens of mm behind the cheek: a piece of 1 % of
+    the face 40 mm off it is data and stays; the same piece 200 mm away is junk and goes."""
+    good = good_mesh()
+    area = 200.0 * 260.0
+    side = float(np.sqrt(0.01 * area))
+    near_v, near_f = _patch([140.0, 100.0, 0.0], side)      # 40 mm beside the mesh's x = 100 edge
+    far_v, far_f = _patch([300.0, 100.0, 0.0], side)        # 200 mm beside it
+    n = good.n_vertices
+    mesh = Mesh(np.vstack([good.vertices, near_v, far_v]), np.vstack([good.faces, near_f + n, far_f + n + 16]))
+    out, rep = clean_scan(mesh)
+    assert rep["removed"]["small_pieces"] == 1 and rep["removed"]["small_piece_triangles"] == len(far_f)
+    assert out.n_vertices == n + 16 and (out.vertices[:, 0] > 139.0).sum() == 16
+    assert not (out.vertices[:, 0] > 299.0).any()
+    # the rule is the config's: without the near-piece allowance both go
+    _, rep0 = clean_scan(mesh, {"near_piece_gap_mm": 0.0})
+    assert rep0["removed"]["small_pieces"] == 2
+
+
+def test_small_junk_wound_the_other_way_does_not_turn_the_scan_inside_out():
+    """The convex-hull winding test is area weighted over the hull's faces, and a scan's own hull faces
+    are few: a flipped junk patch of 1 % of the area in front of the face outvotes them. The fit decides
+    the winding on the large pieces (and the cleanup keeps such a patch when it is near the face)."""
+    from facefit.register.fit import _large_piece_faces
+    from facefit.register.local import ScanSurface
+
+    good = good_mesh()
+    side = float(np.sqrt(0.01 * 200.0 * 260.0))
+    P, F = _patch([-side / 2, 130.0 - side / 2, 100.0], side, flip=True)
+    n = good.n_vertices
+    mesh = Mesh(np.vstack([good.vertices, P]), np.vstack([good.faces, F + n]))
+    assert ScanSurface.build(good).outward
+    assert not ScanSurface.build(mesh).outward  # the junk alone decides
+    large = _large_piece_faces(mesh, {"min_piece_area_fraction": 0.05})
+    assert large is not None and large.sum() == len(good.faces) and not large[len(good.faces):].any()
+    assert ScanSurface.build(mesh, winding_faces=large).outward

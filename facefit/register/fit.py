@@ -159,6 +159,20 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
     return base2, coef2, S2, rep
 
 
+def _large_piece_faces(scan: Mesh, cleanup_cfg: dict) -> np.ndarray | None:
+    """(m,) bool: the faces of the scan's pieces of at least [cleanup] min_piece_area_fraction of the
+    largest, or None when that is all of them (or a point cloud). The smaller pieces the cleanup keeps
+    near the face (an ear seen apart) serve the fit; junk among them must not decide the scan's
+    orientation or take the pose search's nose-tip candidates."""
+    fraction = cleanup_cfg.get("min_piece_area_fraction")
+    if scan.is_point_cloud or not fraction:
+        return None
+    from ..cleanup import small_piece_triangles
+
+    small, _ = small_piece_triangles(scan.vertices, scan.faces, float(fraction))
+    return ~small if small.any() else None
+
+
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
     """Triangles (m,) of vertices (n, 3) whose normal points against reference_normals (m, 3)."""
     fn = face_normals(vertices, faces)
@@ -240,7 +254,8 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["cleanup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"])
+    large = _large_piece_faces(scan, cfg.get("cleanup") or {})
+    surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"], winding_faces=large)
     times["surface"] = time.perf_counter() - t0
 
     # 2. rigid normalisation ----------------------------------------------------------
@@ -281,7 +296,11 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     else:
         # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
         rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(rc["rigid_normal_scale_mm"])
-        S, rigid_rep = rigid_align(scan, head, rc, face_normal=rigid_n)
+        if large is not None:  # the pose search sees the large pieces only (see _large_piece_faces)
+            rigid_scan, rigid_n = Mesh(scan.vertices, scan.faces[large]), rigid_n[large]
+        else:
+            rigid_scan = scan
+        S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=rigid_n)
     report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)

@@ -43,8 +43,10 @@ class ScanSurface:
 
     @classmethod
     def build(cls, mesh: Mesh, rim_spacings: float | None = None,
-              normal_scale_mm: float | None = None) -> "ScanSurface":
-        """rim_spacings, normal_scale_mm: default [register] bind_rim_spacings, normal_scale_mm."""
+              normal_scale_mm: float | None = None, winding_faces: np.ndarray | None = None) -> "ScanSurface":
+        """rim_spacings, normal_scale_mm: default [register] bind_rim_spacings, normal_scale_mm.
+        winding_faces (m,) bool: the faces whose winding decides which way is out (default all; the
+        large pieces: a small piece of junk wound the other way on the convex hull can outvote a face)."""
         if rim_spacings is None or normal_scale_mm is None:
             from ..config import load_config
 
@@ -67,7 +69,7 @@ class ScanSurface:
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
         edge = sampled_median_edge(mesh.vertices, mesh.faces)
-        outward = winding_points_outward(mesh.vertices, mesh.faces)
+        outward = winding_points_outward(mesh.vertices, mesh.faces if winding_faces is None else mesh.faces[winding_faces])
         surface = cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), outward=outward, spacing=edge,
                       rim_spacings=rim_spacings)
         surface.face_normal = surface.outward_face_normals(normal_scale_mm)
