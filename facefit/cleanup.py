@@ -155,19 +155,21 @@ def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge
 
 def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction: float,
                           areas: np.ndarray | None = None, near_fraction: float | None = None,
-                          near_gap: float = 0.0) -> tuple[np.ndarray, int]:
-    """((m,) bool, pieces): triangles of connected pieces whose area is below min_fraction x the
-    largest piece's, and how many such pieces. areas (m,) float if known.
+                          near_gap: float = 0.0) -> tuple[np.ndarray, int, int]:
+    """((m,) bool, pieces, near): triangles of connected pieces whose area is below min_fraction x the
+    largest piece's, how many such pieces, and how many smaller pieces were kept as near (below).
+    areas (m,) float if known.
     near_fraction, near_gap (mm): a piece of at least near_fraction x the largest that comes within
     near_gap of a large piece is kept (a frontal scan sees an ear as a piece of its own, tens of mm
     behind the cheek; floating junk further off goes)."""
     if len(faces) == 0:
-        return np.zeros(0, bool), 0
+        return np.zeros(0, bool), 0, 0
     component = connected_components(len(vertices), faces)
     label = component[faces[:, 0]]
     area = np.bincount(label, weights=triangle_areas(vertices, faces) if areas is None else areas)
     used = np.bincount(label) > 0  # labels that own a face (isolated vertices have labels too)
     small = area < min_fraction * area.max()
+    kept_near = 0
     if near_fraction is not None and near_gap > 0:
         candidate = small & (area >= near_fraction * area.max())
         if candidate.any():
@@ -178,8 +180,9 @@ def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction:
             gap, _ = cKDTree(vertices[big_v]).query(vertices[cand_v], distance_upper_bound=near_gap)
             near = np.zeros(len(area), bool)
             near[component[cand_v[np.isfinite(gap)]]] = True
+            kept_near = int((candidate & near).sum())
             small &= ~(candidate & near)
-    return small[label], int(small[used].sum())
+    return small[label], int(small[used].sum()), kept_near
 
 
 def cloud_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
@@ -290,12 +293,13 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
             mesh, L, area = keep_faces(mesh, ~spike), L[~spike], area[~spike]
         removed["spike_triangles"] = int(spike.sum())
 
-        small, pieces = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg["min_piece_area_fraction"]), area,
+        small, pieces, near = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg["min_piece_area_fraction"]), area,
                                               float(cfg["near_piece_area_fraction"]), float(cfg["near_piece_gap_mm"]))
         if small.any():
             mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())
         removed["small_pieces"] = pieces
+        report["near_pieces_kept"] = near  # smaller than min_piece_area_fraction, near a large piece
 
         used = np.zeros(mesh.n_vertices, bool)
         used[mesh.faces.ravel()] = True

@@ -180,11 +180,12 @@ def test_a_small_piece_near_the_face_is_kept_and_far_junk_goes():
     mesh = Mesh(np.vstack([good.vertices, near_v, far_v]), np.vstack([good.faces, near_f + n, far_f + n + 16]))
     out, rep = clean_scan(mesh)
     assert rep["removed"]["small_pieces"] == 1 and rep["removed"]["small_piece_triangles"] == len(far_f)
+    assert rep["near_pieces_kept"] == 1
     assert out.n_vertices == n + 16 and (out.vertices[:, 0] > 139.0).sum() == 16
     assert not (out.vertices[:, 0] > 299.0).any()
     # the rule is the config's: without the near-piece allowance both go
     _, rep0 = clean_scan(mesh, {"near_piece_gap_mm": 0.0})
-    assert rep0["removed"]["small_pieces"] == 2
+    assert rep0["removed"]["small_pieces"] == 2 and rep0["near_pieces_kept"] == 0
 
 
 def test_small_junk_wound_the_other_way_does_not_turn_the_scan_inside_out():

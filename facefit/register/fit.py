@@ -159,17 +159,18 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
     return base2, coef2, S2, rep
 
 
-def _large_piece_faces(scan: Mesh, cleanup_cfg: dict) -> np.ndarray | None:
+def _large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | None = None) -> np.ndarray | None:
     """(m,) bool: the faces of the scan's pieces of at least [cleanup] min_piece_area_fraction of the
     largest, or None when that is all of them (or a point cloud). The smaller pieces the cleanup keeps
     near the face (an ear seen apart) serve the fit; junk among them must not decide the scan's
-    orientation or take the pose search's nose-tip candidates."""
+    orientation or take the pose search's nose-tip candidates. cleanup_report: clean_scan's, whose
+    near_pieces_kept = 0 spares the 50 ms of connected components."""
     fraction = cleanup_cfg.get("min_piece_area_fraction")
-    if scan.is_point_cloud or not fraction:
+    if scan.is_point_cloud or not fraction or (cleanup_report or {}).get("near_pieces_kept", -1) == 0:
         return None
     from ..cleanup import small_piece_triangles
 
-    small, _ = small_piece_triangles(scan.vertices, scan.faces, float(fraction))
+    small, _, _ = small_piece_triangles(scan.vertices, scan.faces, float(fraction))
     return ~small if small.any() else None
 
 
@@ -254,7 +255,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["cleanup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    large = _large_piece_faces(scan, cfg.get("cleanup") or {})
+    large = _large_piece_faces(scan, cfg.get("cleanup") or {}, report.get("cleanup"))
     surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"], winding_faces=large)
     times["surface"] = time.perf_counter() - t0
 
