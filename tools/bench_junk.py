@@ -85,7 +85,9 @@ def main(argv=None) -> int:
         ok = [r["landmarks_mm"] for _, r, _ in res if r is not None]
         failed = [s for s, r, e in res if r is None or r["landmarks_mm"] > args.fail_mm]
         ok_mm = [m for m in ok if m <= args.fail_mm]
-        print(f"| {pieces} | {np.mean(ok_mm):.2f} | {max(ok):.2f} | {len(failed)}{' (' + ', '.join(failed) + ')' if failed else ''} |")
+        mean = f"{np.mean(ok_mm):.2f}" if ok_mm else "-"
+        worst = f"{max(ok):.2f}" if ok else "-"
+        print(f"| {pieces} | {mean} | {worst} | {len(failed)}{' (' + ', '.join(failed) + ')' if failed else ''} |")
         for s, r, e in res:
             if r is None:
                 print(f"  {s}: {e}")
