@@ -55,7 +55,7 @@ def test_unfold_moves_a_corner_at_most_its_reach_even_where_fixed_corners_keep_f
     u, v = np.meshgrid(np.arange(12.0), np.arange(12.0), indexing="ij")
     ref = np.stack([u, v, 0.2 * np.sin(u / 3.0)], -1)
     ref, faces, _, _ = grid_mesh(ref, np.ones(u.shape, bool), 3.0, wrap=False)
-    rng = np.random.default_rng(47)
+    rng = np.random.default_rng(197)  # unbounded, this one sends a corner 36.6 mm off
     V = ref + rng.normal(0.0, 0.5, ref.shape) * [1.0, 1.0, 0.3]
     fixed = rng.choice(len(V), 40, replace=False)
     before = _flipped(V, ref, faces).sum()
