@@ -423,3 +423,34 @@ def test_fit_cleans_the_scan_with_its_own_cleanup_section(case, head):
     assert fit_scan(speck, lms, cfg=cfg).report["cleanup"]["removed"]["small_pieces"] >= 1  # the island at least
     cfg["cleanup"]["min_piece_area_fraction"] = 0.0
     assert fit_scan(speck, lms, cfg=cfg).report["cleanup"]["removed"]["small_pieces"] == 0
+
+
+def test_prior_is_stiffer_only_on_coarse_partial_scans():
+    """prior_lambda_scale: (spacing / prior_coarse_spacing_mm)^2 on a coarse scan that shows little of
+    the head, 1 on a fine one or one that shows all of it, blended in between."""
+    from facefit.config import load_config
+    from facefit.mesh import Mesh
+    from facefit.register.fit import prior_lambda_scale
+    from facefit.register.local import ScanSurface
+    from facefit.synth.scanner import grid_mesh
+
+    rc = load_config()["register"]
+
+    def plane(step):
+        u, v = np.meshgrid(np.arange(0.0, 200.0 + 1e-9, step), np.arange(0.0, 200.0 + 1e-9, step), indexing="ij")
+        V, F, _, _ = grid_mesh(np.stack([u, v, np.zeros_like(u)], -1), np.ones(u.shape, bool), 10.0, wrap=False)
+        return ScanSurface.build(Mesh(V, F))
+
+    rng = np.random.default_rng(0)
+    on = np.column_stack([rng.uniform(20, 180, (400, 2)), rng.uniform(-2, 2, 400)])   # near the plane
+    off = on + [0.0, 0.0, 60.0]                                                        # 60 mm above it
+    coarse, fine = plane(3.6), plane(0.8)
+    expected = (float(np.median(coarse.spacing)) / rc["prior_coarse_spacing_mm"]) ** 2
+    assert expected > 4.0
+    half = np.empty((800, 3)); half[0::2], half[1::2] = on, off  # [::2] is what it reads: all near
+    assert prior_lambda_scale(half, coarse, rc) == 1.0            # a scan that shows all of the head
+    alt = np.repeat(np.vstack([on[:200], off[:200]]), 2, axis=0)  # half of it near
+    assert np.isclose(prior_lambda_scale(alt, coarse, rc), expected)
+    assert prior_lambda_scale(alt, fine, rc) == 1.0               # fine scans keep the loose fit
+    mid = np.repeat(np.vstack([on[:280], off[:120]]), 2, axis=0)  # 70 %: half-way blended
+    assert np.isclose(prior_lambda_scale(mid, coarse, rc), 1.0 + 0.5 * (expected - 1.0))

@@ -174,6 +174,23 @@ def _large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | Non
     return ~small if small.any() else None
 
 
+def prior_lambda_scale(generic_on_scan: np.ndarray, surface, rc: dict) -> float:
+    """The factor on prior_lambdas for a scan that is both coarse and partial: (spacing /
+    prior_coarse_spacing_mm)^2, at least 1, blended in as the share of the generic head (brought onto
+    the scan by the rigid stage, (n, 3)) within prior_coverage_mm of the scan falls from
+    prior_coverage_full to prior_coverage_partial. The ridge then grows with the scan's sample area:
+    on a frontal 3 mm scan the loose last rounds let components that barely move the face throw the
+    unseen crown and ears 10-40 mm off; a coarse all-round scan shows them and keeps its loose fit."""
+    spacing = float(np.median(surface.spacing))
+    coarse = max(1.0, (spacing / float(rc["prior_coarse_spacing_mm"])) ** 2)
+    if coarse == 1.0:
+        return 1.0
+    near = surface.closest(generic_on_scan[::2])["distance"] < float(rc["prior_coverage_mm"])
+    full, partial = float(rc["prior_coverage_full"]), float(rc["prior_coverage_partial"])
+    share = float(np.clip((full - near.mean()) / max(full - partial, 1e-9), 0.0, 1.0))
+    return 1.0 + (coarse - 1.0) * share
+
+
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
     """Triangles (m,) of vertices (n, 3) whose normal points against reference_normals (m, 3)."""
     fn = face_normals(vertices, faces)
@@ -328,6 +345,12 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         times["shape_prior_load"] = time.perf_counter() - t1
         prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, face_normal=surface.face_normal)
                         if max(rc["prior_symmetric_weights"]) > 0 else None)
+        # a coarse partial scan: stiffer rounds (see prior_lambda_scale); not with given points, which
+        # hold the face themselves (20 coarse structured-light scans: dense face 0.77 -> 0.87 mm if so)
+        lam_scale = prior_lambda_scale(G, surface, rc) if given is None else 1.0
+        report["shape_prior_lambda_scale"] = round(lam_scale, 3)
+        if lam_scale != 1.0:
+            rc = {**rc, "prior_lambdas": [lam_scale * float(v) for v in rc["prior_lambdas"]]}
         # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
         vw = np.ones(head.n_vertices)
         vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = rc["prior_ear_weight"]
