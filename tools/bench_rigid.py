@@ -82,7 +82,7 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     from facefit.io import read_mesh, read_scan
     from facefit.mesh import apply_transform
     from facefit.mesh import Mesh
-    from facefit.register.fit import _large_piece_faces
+    from facefit.register.fit import large_piece_faces
     from facefit.register.rigid import decompose_similarity, rigid_align
 
     scan, _ = read_scan(db / "scans" / sid / "scan.obj", units="mm")
@@ -95,7 +95,7 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     for var in variants:
         # a fresh generator per variant: a variant's cut does not depend on which others are listed
         cut = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]))
-        large = _large_piece_faces(cut, cfg["cleanup"])
+        large = large_piece_faces(cut, cfg["cleanup"])
         if large is not None:  # as fit_scan: the pose search sees the large pieces only
             cut = Mesh(cut.vertices, cut.faces[large])
         row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}

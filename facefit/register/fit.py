@@ -159,7 +159,7 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
     return base2, coef2, S2, rep
 
 
-def _large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | None = None) -> np.ndarray | None:
+def large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | None = None) -> np.ndarray | None:
     """(m,) bool: the faces of the scan's pieces of at least [cleanup] min_piece_area_fraction of the
     largest, or None when that is all of them (or a point cloud). The smaller pieces the cleanup keeps
     near the face (an ear seen apart) serve the fit; junk among them must not decide the scan's
@@ -272,7 +272,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["cleanup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    large = _large_piece_faces(scan, cfg.get("cleanup") or {}, report.get("cleanup"))
+    large = large_piece_faces(scan, cfg.get("cleanup") or {}, report.get("cleanup"))
     surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"], winding_faces=large)
     times["surface"] = time.perf_counter() - t0
 
@@ -314,7 +314,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     else:
         # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
         rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(rc["rigid_normal_scale_mm"])
-        if large is not None:  # the pose search sees the large pieces only (see _large_piece_faces)
+        if large is not None:  # the pose search sees the large pieces only (see large_piece_faces)
             rigid_scan, rigid_n = Mesh(scan.vertices, scan.faces[large]), rigid_n[large]
         else:
             rigid_scan = scan
@@ -349,12 +349,11 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         # hold the face themselves (20 coarse structured-light scans: dense face 0.77 -> 0.87 mm if so)
         lam_scale = prior_lambda_scale(G, surface, rc) if given is None else 1.0
         report["shape_prior_lambda_scale"] = round(lam_scale, 3)
-        if lam_scale != 1.0:
-            rc = {**rc, "prior_lambdas": [lam_scale * float(v) for v in rc["prior_lambdas"]]}
+        prior_rc = {**rc, "prior_lambdas": [lam_scale * float(v) for v in rc["prior_lambdas"]]}
         # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
         vw = np.ones(head.n_vertices)
         vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = rc["prior_ear_weight"]
-        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors,
+        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, prior_rc, anchors=anchors,
                                                    scan_points=prior_points, vertex_weight=vw)
         report["shape_prior"] = prior_rep
         auto_fit = None
@@ -362,7 +361,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             report["feature_checks"] = []
             prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
-                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, rc,
+                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, prior_rc,
                                                          prior_points, vertex_weight=vw)
                 report["feature_checks"].append(prof_rep)
                 if not prof_rep["refit"]:

@@ -323,7 +323,7 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         free[np.asarray(fixed, np.int64)] = 0.0
     moved = np.zeros(n, bool)
     best, best_flipped = (V.copy(), moved.copy()), np.inf
-    for _ in range(max_passes):
+    for done in range(max_passes + 1):
         a, b, c = V[faces[:, 0]], V[faces[:, 1]], V[faces[:, 2]]
         f = (np.cross(b - a, c - a) * r).sum(1)
         flipped = int((f < 0).sum())
@@ -331,6 +331,8 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
             best, best_flipped = (V.copy(), moved.copy()), flipped  # pass with the fewest flipped wins
         if not (f < 0.5 * target).any():
             return V, moved
+        if done == max_passes:
+            return best
         t = np.nonzero(f < target)[0]
         tri = faces[t]
         A, B, C = V[tri[:, 0]], V[tri[:, 1]], V[tri[:, 2]]
@@ -342,16 +344,15 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         total = np.stack([np.bincount(idx, move[:, k], n) for k in range(3)], 1)
         count = np.bincount(idx, minlength=n)
         hit = count > 0
-        d = total[hit] / count[hit, None]
-        d *= np.minimum(1.0, step_edges * edge_mm[hit] / np.maximum(np.linalg.norm(d, axis=1), 1e-300))[:, None]
-        off = V[hit] + d - V0[hit]
-        off *= np.minimum(1.0, reach_edges * edge_mm[hit] / np.maximum(np.linalg.norm(off, axis=1), 1e-300))[:, None]
-        V[hit] = V0[hit] + off
+        d = _clamp_rows(total[hit] / count[hit, None], step_edges * edge_mm[hit])
+        V[hit] = V0[hit] + _clamp_rows(V[hit] + d - V0[hit], reach_edges * edge_mm[hit])
         moved |= hit & (free > 0)
-    a, b, c = V[faces[:, 0]], V[faces[:, 1]], V[faces[:, 2]]
-    if int(((np.cross(b - a, c - a) * r).sum(1) < 0).sum()) < best_flipped:
-        return V, moved
     return best
+
+
+def _clamp_rows(x: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """The rows of x (k, 3) shortened to at most limit (k,) long, directions kept."""
+    return x * np.minimum(1.0, limit / np.maximum(np.linalg.norm(x, axis=1), 1e-300))[:, None]
 
 
 def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
