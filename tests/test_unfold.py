@@ -65,3 +65,21 @@ def test_unfold_moves_a_corner_at_most_its_reach_even_where_fixed_corners_keep_f
     assert np.array_equal(out[fixed], V[fixed])
     after = _flipped(out, ref, faces).sum()
     assert after <= before // 5  # most folds are still undone
+
+
+def test_folds_pinned_by_fixed_corners_are_undone_when_they_may_slide_a_fraction_of_an_edge():
+    """The fit's escalation for given points: where folds remain between fixed corners, a second call
+    lets the fixed corners slide at most fixed_reach_edges of their mean edge, and every fold goes."""
+    u, v = np.meshgrid(np.arange(12.0), np.arange(12.0), indexing="ij")
+    ref = np.stack([u, v, 0.2 * np.sin(u / 3.0)], -1)
+    ref, faces, _, _ = grid_mesh(ref, np.ones(u.shape, bool), 3.0, wrap=False)
+    rng = np.random.default_rng(197)
+    V = ref + rng.normal(0.0, 0.5, ref.shape) * [1.0, 1.0, 0.3]
+    fixed = rng.choice(len(V), 40, replace=False)
+    pinned, _ = unfold_triangles(V, ref, faces, 0.1, 300, fixed=fixed)
+    assert _flipped(pinned, ref, faces).sum() > 0  # the fixed corners hold some folds
+    out, moved = unfold_triangles(pinned, ref, faces, 0.1, 300, fixed=fixed, fixed_reach_edges=0.25)
+    assert not _flipped(out, ref, faces).any()
+    slid = np.linalg.norm(out[fixed] - pinned[fixed], axis=1)
+    assert 0 < slid.max() <= 0.25 * np.sqrt(2.0) + 1e-9
+    assert np.array_equal(out[~moved], pinned[~moved])

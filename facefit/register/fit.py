@@ -425,9 +425,17 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         # mouth corners, nostrils, ear folds) against the generic head: slide their corners back
         # against the generic head brought onto the fit by its best similarity, as fold-overs are counted
         generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
-        V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, rc["unfold_area_fraction"],
-                                       rc["unfold_max_passes"], fixed=fixed, step_edges=rc["unfold_step_edges"],
-                                       reach_edges=rc["unfold_reach_edges"])
+        unfold = dict(area_fraction=rc["unfold_area_fraction"], max_passes=rc["unfold_max_passes"],
+                      step_edges=rc["unfold_step_edges"], reach_edges=rc["unfold_reach_edges"])
+        V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, fixed=fixed, **unfold)
+        if fixed is not None and count_foldovers(V, head.faces, face_normals(generic_on_fit, head.faces)):
+            # a fold pinned by given points (between two mouth corners where the scan itself folds): they
+            # slide a fraction of an edge, well inside a person's placement error
+            pinned = V[fixed]
+            V, again = unfold_triangles(V, generic_on_fit, head.faces, fixed=fixed,
+                                        fixed_reach_edges=rc["unfold_given_reach_edges"], **unfold)
+            unfolded |= again
+            report["given_points_slid_mm"] = round(float(np.linalg.norm(V[fixed] - pinned, axis=1).max()), 3)
         if unfolded.any():  # the moved corners read the scan where they now are
             c = surface.closest(V[unfolded])
             distance[unfolded] = c["distance"]

@@ -290,7 +290,7 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
 
 def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float = 0.1,
                      max_passes: int = 300, fixed: np.ndarray | None = None, step_edges: float = 0.25,
-                     reach_edges: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+                     reach_edges: float = 2.0, fixed_reach_edges: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Turn every triangle of vertices (n, 3) that is flipped (or nearly flat) against the same triangle
     of reference (n, 3) (the generic head brought onto the fit) back to the reference's side, moving
     only its corners and only as far as needed.
@@ -301,7 +301,8 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     with f under area_fraction x their reference twice-area by the least-norm step that reaches it
     (a corner shared by several takes their mean) and stops once every triangle has half of it.
     Unlike a harmonic re-fill of a patch, a crease keeps its shape: only the few offending corners move.
-    fixed (k,) int: vertices that keep their position (given points).
+    fixed (k,) int: vertices that move at most fixed_reach_edges (0: they keep their position; given
+    points, which a caller lets slide a fraction of an edge only where a fold cannot be undone otherwise).
     A corner moves at most step_edges of its mean reference edge length a pass and reach_edges of it in
     all: a sliver's least-norm step is huge (its gradient is one short edge), and conflicting triangles
     around a fixed corner would otherwise push a free corner off across the head.
@@ -319,8 +320,11 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     edge_mm = (np.bincount(edges.ravel(), np.repeat(length, 2), n)
                / np.maximum(np.bincount(edges.ravel(), minlength=n), 1))
     free = np.ones(n)
+    reach = np.full(n, float(reach_edges))
     if fixed is not None:
-        free[np.asarray(fixed, np.int64)] = 0.0
+        fixed = np.asarray(fixed, np.int64)
+        free[fixed] = float(fixed_reach_edges > 0)
+        reach[fixed] = fixed_reach_edges
     moved = np.zeros(n, bool)
     best, best_flipped = (V.copy(), moved.copy()), np.inf
     for done in range(max_passes + 1):
@@ -345,7 +349,7 @@ def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         count = np.bincount(idx, minlength=n)
         hit = count > 0
         d = _clamp_rows(total[hit] / count[hit, None], step_edges * edge_mm[hit])
-        V[hit] = V0[hit] + _clamp_rows(V[hit] + d - V0[hit], reach_edges * edge_mm[hit])
+        V[hit] = V0[hit] + _clamp_rows(V[hit] + d - V0[hit], reach[hit] * edge_mm[hit])
         moved |= hit & (free > 0)
     return best
 
