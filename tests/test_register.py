@@ -454,3 +454,33 @@ def test_prior_is_stiffer_only_on_coarse_partial_scans():
     assert prior_lambda_scale(alt, fine, rc) == 1.0               # fine scans keep the loose fit
     mid = np.repeat(np.vstack([on[:280], off[:120]]), 2, axis=0)  # 70 %: half-way blended
     assert np.isclose(prior_lambda_scale(mid, coarse, rc), 1.0 + 0.5 * (expected - 1.0))
+
+
+def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(case, head, monkeypatch):
+    """When the pose search prefers a wrong pose (a half turn, as on some one-sided scans), the fit binds
+    next to nothing of the face; fit_scan then refits from the search's clearly different runner-up
+    poses and keeps the one binding the most. Here the search is made to pick the face upside down,
+    with the true pose second among the alternatives."""
+    from facefit.register import fit as fit_mod
+
+    scan, truth, T = case
+    turn = np.eye(4)
+    turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # half a turn about the face's forward axis
+    wrong, other = T @ turn, T @ np.diag([1.0, -1.0, -1.0, 1.0])
+
+    def fake_rigid_align(scan, head, cfg, outward=None, face_normal=None):
+        return wrong, {"score": 0.3, "runner_up_score": 0.25, "scale": 1.0,
+                       "alternatives": [{"pose": other.tolist(), "score": 0.2}, {"pose": T.tolist(), "score": 0.2}]}
+
+    monkeypatch.setattr(fit_mod, "rigid_align", fake_rigid_align)
+    r = fit_mod.fit_scan(scan)
+    retry = r.report["pose_retry"]
+    # the wrong pose's fit either binds next to nothing or fails outright; either way the true pose wins
+    assert retry["chosen"] == 2
+    assert retry["first_failed"] or retry["face_bound_fractions"][0] < 0.25
+    assert round(r.report["face_bound_fraction"], 3) == max(b for b in retry["face_bound_fractions"] if b) > 0.6
+    assert np.abs(r.scan_from_head[:3, :3] - T[:3, :3]).max() < 0.2  # the right way up
+    assert _landmark_errors(r, truth, head).mean() < 3.0
+    # the rigid report is the chosen pose's, with the search's first pick as the runner-up
+    assert r.report["rigid"]["retried"] and r.report["rigid"]["score"] == 0.2
+    assert r.report["rigid"]["runner_up_score"] == 0.3

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmark the automatic rigid normalisation (facefit.register.rigid.rigid_align) against ground truth.
 
-    python tools/bench_rigid.py [--db DB] [--n 60] [--seed 101] [--variants full,frontal,half] [--limit K]
+    python tools/bench_rigid.py [--db DB] [--n 60] [--seed 101] [--variants full,frontal,half] [--limit K] [--fit]
 
 Without --db a database of --n low-resolution make-db scans (seed --seed, not the tests' seed) is made
 in a temporary folder. For each scan (cleaned as `facefit fit` does) and each variant:
@@ -15,7 +15,9 @@ cut draws from its own generator (seed, scan), so it does not depend on which va
 Reported per scan: rotation error (degrees), translation error (mm, where the two similarities put
 the generic head's inner face), scale error (%), wall and CPU seconds; then a summary per variant
 with the failures (rotation error > --fail-deg) and how often the cascade's wide stage, the fallback
-and the one-sided fit ran.
+and the one-sided fit ran. With --fit each cut is also fitted automatically (`fit_scan`, which retries
+the rigid stage's runner-up poses when a fit binds too little of the face): mean landmark error
+against DB/truth/<id>/landmarks.json, the fit's confidence, and whether the retry ran.
 """
 from __future__ import annotations
 
@@ -76,7 +78,7 @@ def _cpu() -> float:
     return t.user + t.system
 
 
-def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int) -> list[dict]:
+def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int, fit: bool = False) -> list[dict]:
     from facefit.cleanup import clean_scan
     from facefit.errors import FacefitError
     from facefit.io import read_mesh, read_scan
@@ -94,11 +96,13 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     rows = []
     for var in variants:
         # a fresh generator per variant: a variant's cut does not depend on which others are listed
-        cut = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]))
-        large = large_piece_faces(cut, cfg["cleanup"])
-        if large is not None:  # as fit_scan: the pose search sees the large pieces only
-            cut = Mesh(cut.vertices, cut.faces[large])
+        whole = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]))
+        large = large_piece_faces(whole, cfg["cleanup"])
+        # as fit_scan: the pose search sees the large pieces only
+        cut = whole if large is None else Mesh(whole.vertices, whole.faces[large])
         row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}
+        if fit:
+            row.update(fit_row(whole, db, sid, cfg))
         w0, c0 = time.perf_counter(), _cpu()
         try:
             S, rep = rigid_align(cut, head, cfg["register"])
@@ -116,6 +120,42 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
         row.update({k: bool(rep[k]) for k in ("fallback", "wide", "one_sided") if k in rep})
         rows.append(row)
     return rows
+
+
+def fit_row(scan, db: Path, sid: str, cfg: dict) -> dict:
+    """The automatic fit of scan (a cut, cleaned): fit_lm_mm (mean landmark error), fit_confidence
+    (its level), fit_retried (the runner-up poses were tried), fit_s; or fit_error."""
+    from facefit.errors import FacefitError
+    from facefit.register.fit import fit_scan
+
+    truth = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
+    t0 = time.perf_counter()
+    try:
+        r = fit_scan(scan, None, cfg=cfg)
+    except FacefitError as e:
+        return {"fit_error": str(e)}
+    err = [float(np.linalg.norm(r.landmarks[n] - np.asarray(truth[n]))) for n in r.landmarks if n in truth]
+    return {"fit_lm_mm": float(np.mean(err)), "fit_confidence": r.report["confidence"]["level"],
+            "fit_retried": "pose_retry" in r.report, "fit_s": time.perf_counter() - t0}
+
+
+def summarise_fits(rows: list[dict], fail_mm: float = 5.0) -> str:
+    """Per variant: the automatic fits' landmark error, failures (over fail_mm, or an error) and their
+    confidence levels, retries."""
+    lines = []
+    for var in dict.fromkeys(r["variant"] for r in rows):
+        rs = [r for r in rows if r["variant"] == var and ("fit_lm_mm" in r or "fit_error" in r)]
+        if not rs:
+            continue
+        ok = [r for r in rs if "fit_lm_mm" in r]
+        lm = np.array([r["fit_lm_mm"] for r in ok])
+        bad = [r for r in ok if r["fit_lm_mm"] > fail_mm]
+        levels = ", ".join(sorted({r["fit_confidence"] for r in bad})) or "-"
+        lines.append(
+            f"{var:8s} fits n={len(rs):3d}  landmarks mean {lm.mean():.2f} median {np.median(lm):.2f} mm  "
+            f"over {fail_mm:g} mm {len(bad)} (confidence {levels})  errors {len(rs) - len(ok)}  "
+            f"retried {sum(r['fit_retried'] for r in ok)}  fit s median {np.median([r['fit_s'] for r in ok]):.2f}")
+    return "\n".join(lines)
 
 
 def summarise(rows: list[dict], fail_deg: float) -> str:
@@ -153,6 +193,7 @@ def main(argv=None) -> int:
     p.add_argument("--limit", type=int, default=0, help="only the first K scans (0: all)")
     p.add_argument("--fail-deg", type=float, default=10.0)
     p.add_argument("--json", default=None, help="write the rows here")
+    p.add_argument("--fit", action="store_true", help="also fit each cut automatically (slower: about 1.5 s a cut)")
     args = p.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     tmp = None
@@ -179,7 +220,7 @@ def main(argv=None) -> int:
         print(f"{'scan':8s} {'variant':8s} {'points':>7s} {'rot_deg':>8s} {'trans_mm':>9s} {'scale_%':>8s} "
               f"{'score':>6s} {'runner':>6s} {'wall_s':>7s} {'cpu_s':>6s}")
         for sid in tqdm(ids, desc="bench-rigid", file=sys.stderr):
-            for r in bench_one(db, sid, variants, head, cfg, args.seed):
+            for r in bench_one(db, sid, variants, head, cfg, args.seed, args.fit):
                 rows.append(r)
                 if "rot_deg" in r:
                     tqdm.write(f"{r['scan']:8s} {r['variant']:8s} {r['points']:7d} {r['rot_deg']:8.2f} {r['trans_mm']:9.2f} "
@@ -188,6 +229,8 @@ def main(argv=None) -> int:
                 else:
                     tqdm.write(f"{r['scan']:8s} {r['variant']:8s} {r['points']:7d} ERROR {r['error']}", file=sys.stdout)
         print(summarise(rows, args.fail_deg))
+        if args.fit:
+            print(summarise_fits(rows))
         if args.json:
             from facefit.pipeline.cache import atomic_write_json
 

@@ -251,7 +251,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     if method not in METHODS:
         raise FacefitError(f"unknown fit method '{method}': expected one of {', '.join(METHODS)}")
     cfg = cfg or load_config()
-    rc, rbf_cfg = cfg["register"], cfg.get("rbf", {})
+    rc = cfg["register"]
     head = head or load_generic_head()
     if not isinstance(scan, Mesh):
         raise FacefitError(f"fit_scan needs a facefit Mesh, got {type(scan).__name__}: read it with facefit.io.read_scan")
@@ -320,10 +320,60 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             rigid_scan = scan
         S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=rigid_n)
     report["rigid"] = rigid_rep
+    times["rigid"] = time.perf_counter() - t0
+    fit = dict(scan=scan, surface=surface, given=given, cfg=cfg, head=head, method=method, t_all=t_all)
+    others = rigid_rep.get("alternatives") if given is None and method == "facefit" else None
+    if not others:
+        return _fit_from_pose(S, rigid_rep, dict(report), dict(times), **fit)
+    # an automatic fit from a searched pose: when it binds too little of the face (or fails), the
+    # search's runner-up poses are tried too (see _best_of_poses)
+    try:
+        first = _fit_from_pose(S, rigid_rep, dict(report), dict(times), **fit)
+        if first.report["face_bound_fraction"] >= rc["retry_face_bound"]:
+            return first
+    except FacefitError as e:
+        first = e
+    return _best_of_poses(first, others, rigid_rep, report, times, fit)
+
+
+def _best_of_poses(first: FitResult | FacefitError, others: list[dict], rigid_rep: dict, report: dict,
+                   times: dict, fit: dict) -> FitResult:
+    """The fit binding the most of the face among the first (a FitResult, or the FacefitError it
+    raised) and the fits from each of the rigid search's clearly different runner-up poses (others:
+    [{"pose": 4x4 list, "score": inner-face score}]). On a one-sided scan the search can prefer a half
+    turn whose fit binds next to nothing (or fails), while the right pose among the runners-up binds
+    40 % of the face and more (186 half-face cuts: 6 of 7 failures mended)."""
+    t0 = time.perf_counter()
+    # index (0 the first pose, k the k-th alternative) -> its fit, where it did not fail
+    fits = {} if isinstance(first, FacefitError) else {0: first}
+    for k, alt in enumerate(others, 1):
+        rep = {**rigid_rep, "score": alt["score"], "runner_up_score": rigid_rep["score"], "retried": True}
+        try:
+            fits[k] = _fit_from_pose(np.asarray(alt["pose"]), rep, dict(report), dict(times), **fit)
+        except FacefitError:
+            continue
+    if not fits:
+        raise first
+    bound = [fits[k].report["face_bound_fraction"] if k in fits else None for k in range(len(others) + 1)]
+    chosen = max(fits, key=lambda k: bound[k])
+    best = fits[chosen]
+    best.report["pose_retry"] = {"first_failed": str(first) if isinstance(first, FacefitError) else None,
+                                 "face_bound_fractions": [None if b is None else round(b, 3) for b in bound],
+                                 "chosen": chosen}
+    best.report["seconds"]["pose_retry"] = round(time.perf_counter() - t0, 4)
+    best.report["seconds"]["total"] = round(time.perf_counter() - fit["t_all"], 4)
+    return best
+
+
+def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *, scan: Mesh, surface, given,
+                   cfg: dict, head, method: str, t_all: float) -> FitResult:
+    """Steps 3-5 of fit_scan and the fit's quality from the similarity S (4x4 scan_from_head) that step
+    2 found; report and times: those of steps 1-2, completed here."""
+    rc, rbf_cfg = cfg["register"], cfg.get("rbf", {})
+    report["rigid"] = rigid_rep
     s, R, _ = decompose_similarity(S)
     G = apply_transform(S, head.vertices)
     ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
-    times["rigid"] = time.perf_counter() - t0
 
     # 3. feature points ---------------------------------------------------------------
     t0 = time.perf_counter()
@@ -473,3 +523,4 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     times["total"] = time.perf_counter() - t_all
     report["seconds"] = {k: round(v, 4) for k, v in times.items()}
     return FitResult(V, head.faces.copy(), uv, bound, distance, S, apply_transform(H, V), lms, report)
+

@@ -653,6 +653,20 @@ def side_face_score(inliers: np.ndarray, sides: np.ndarray, weight: float) -> fl
     return max(float(inliers.mean()), weight * max(float(inliers[m].mean()) for m in sides))
 
 
+def other_poses(finals: list[tuple], best: np.ndarray, k: int) -> list[dict]:
+    """Up to k entries of finals (value, pose, score, origin; best first) whose poses differ clearly (over
+    20 degrees or 20 mm) from the 4x4 best and from each other, in finals' order, as
+    {"pose": 4x4 list, "score": inner-face score}."""
+    out, poses = [], [best]
+    for f in finals:
+        if len(out) == k:
+            break
+        if all(rotation_angle_deg(o, f[1]) > 20 or np.linalg.norm(o[:3, 3] - f[1][:3, 3]) > 20 for o in poses):
+            poses.append(f[1])
+            out.append({"pose": f[1].tolist(), "score": float(f[2])})
+    return out
+
+
 def best_other(finals: list[tuple], best: np.ndarray, index: int) -> float:
     """The largest entry `index` of finals (value, pose, score, origin) whose pose differs clearly (over 20
     degrees or 20 mm) from the 4x4 best; 0 when there is none."""
@@ -759,7 +773,8 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
     lap("final")
     report = {"score": best_score, "runner_up_score": runner, "scale": s, "scan_on_head": coverage,
               "hypotheses": n_hyp, "fallback": fallback, "wide": wide, "one_sided": bool(one_sided),
-              "winner": finals[0][3], "seconds": seconds}
+              "winner": finals[0][3], "seconds": seconds,
+              "alternatives": other_poses(finals, best, int(cfg["rigid_alternatives"]))}
     if best_score < cfg["rigid_min_score"]:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
