@@ -61,6 +61,27 @@ def test_profile_finds_the_nose_tip_and_the_lips_line(rc):
     assert "sto" not in found and abs(found["prn"][0]) <= 0.5
 
 
+def test_every_crease_that_may_be_the_lips_line_is_a_candidate(rc):
+    """A second, deeper crease above the lips (where the columella meets the upper lip): the deepest is
+    sto, and the lips' line stays a candidate for the re-fit even when it is shallower than
+    profile_notch_min_mm; a crease shallower than profile_sto_other_min_mm is none."""
+    from facefit.register.profile import crease_candidates, profile_landmarks
+
+    y, z, valid = synthetic_profile()
+    deeper = z - np.clip(2.5 - 2.5 * np.abs(y + 16) / 1.2, 0.0, None)
+    found = profile_landmarks(y, deeper, valid, 0.0, rc)
+    assert abs(found["sto"][0] + 16.0) <= 0.5
+    assert [round(c[0] / 2) * 2 for c in found["sto_candidates"]] == [-16, -24]
+    # the lips' line 0.15 mm deep: not deep enough to be sto alone, but still a candidate after the deepest
+    shallow = np.where(valid, z + np.clip(1.35 - 1.35 * np.abs(y + 24) / 1.2, 0.0, None), np.nan)
+    shallow = shallow - np.clip(2.5 - 2.5 * np.abs(y + 16) / 1.2, 0.0, None)
+    cands = crease_candidates(y, shallow, valid, 0.0, rc)
+    assert len(cands) == 2 and abs(cands[0][0] + 16.0) <= 0.5 and abs(cands[1][0] + 24.0) <= 0.5
+    # without the deep one, that shallow crease alone is no stomion
+    alone = np.where(valid, z + np.clip(1.35 - 1.35 * np.abs(y + 24) / 1.2, 0.0, None), np.nan)
+    assert crease_candidates(y, alone, valid, 0.0, rc) == []
+
+
 @pytest.fixture(scope="module")
 def full_scan(facefit_home, tmp_path_factory):
     """One full-resolution make-db scan (the lips' line needs the scanner's 0.6 mm rows), its truth

@@ -114,10 +114,11 @@ def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np
     return names, np.array([pts[n] for n in names]), np.array([points[n] for n in names])
 
 
-def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict) -> tuple[dict, dict]:
+def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict) -> tuple[list[dict], dict]:
     """Features found on the scan against the prior fit base (n, 3) (scan frame, S head -> scan): the
-    nose tip and lips' line on the midline profile (register/profile.py). Returns (anchors {head
-    vertex: (3,) scan-frame position} for the features off by more than profile_refit_mm, report)."""
+    nose tip and lips' line on the midline profile (register/profile.py). Returns (anchor sets to
+    re-fit from, each {head vertex: (3,) scan-frame position} of the features off by more than
+    profile_refit_mm, one set per lips'-line candidate off that far when the deepest is; report)."""
     from .profile import scan_profile_landmarks
 
     lm = head.points("landmarks")
@@ -125,37 +126,48 @@ def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict)
     B = apply_transform(Sinv, base)
     model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto") if n in lm}
     found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
-    off = {n: float(np.linalg.norm(found[n] - model[n])) for n in found if n in model}
+    off = {n: float(np.linalg.norm(found[n] - model[n])) for n in ("prn", "sto") if n in found and n in model}
     wrong = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
     rep = {"profile_offset_mm": {n: round(v, 2) for n, v in off.items()}, "tried": wrong}
-    return {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}, rep
+    if not wrong:
+        return [], rep
+    first = {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}
+    sets = [first]
+    if "sto" in wrong:
+        for c in found["sto_candidates"][1:]:
+            if np.linalg.norm(c - model["sto"]) > rc["profile_refit_mm"]:
+                sets.append({**first, lm["sto"]: apply_transform(S, c[None])[0]})
+    return sets, rep
 
 
 def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
                    residual_mm: float, rc: dict, scan_points=None,
                    vertex_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The prior fit checked against features found on the scan (_feature_checks): where one is off, the
-    prior is fitted again from there with those points as anchors, and that fit replaces the first
-    when its mean closest-point distance is not above the first's (residual_mm) by more than
-    profile_accept_worse. Returns (base, coefficients, S, report; report["refit"] names the features
-    of a kept re-fit)."""
+    prior is fitted again from there with those points as anchors (once per lips'-line candidate), and
+    the re-fit closest to the scan replaces the first when its mean closest-point distance is not above
+    the first's (residual_mm) by more than profile_accept_worse. Returns (base, coefficients, S,
+    report; report["refit"] names the features of a kept re-fit)."""
     from .shape_prior import fit_shape_prior
 
-    anchors, rep = _feature_checks(head, scan, base, S, rc)
+    anchor_sets, rep = _feature_checks(head, scan, base, S, rc)
     rep["refit"] = []
-    if not anchors:
+    if not anchor_sets:
         return base, coefficients, S, rep
-    base2, coef2, S2, prior_rep = fit_shape_prior(
-        prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
-        first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"], scan_points=scan_points,
-        vertex_weight=vertex_weight)
-    after = prior_rep["rounds"][-1]["mean_mm"]
-    rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
+    fits = [fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
+                            first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"],
+                            scan_points=scan_points, vertex_weight=vertex_weight) for anchors in anchor_sets]
+    after = [f[3]["rounds"][-1]["mean_mm"] for f in fits]
+    k = int(np.argmin(after))
+    rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after[k], 4))
+    if len(fits) > 1:
+        rep["candidates_mean_mm"] = [round(a, 4) for a in after]
     # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
     # kept only when it fits the scan about as well or better
-    if after > residual_mm * (1.0 + rc["profile_accept_worse"]):
+    if after[k] > residual_mm * (1.0 + rc["profile_accept_worse"]):
         return base, coefficients, S, rep
     rep["refit"] = rep["tried"]
+    base2, coef2, S2, _ = fits[k]
     return base2, coef2, S2, rep
 
 

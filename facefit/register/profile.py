@@ -77,11 +77,39 @@ def notch_depth(z: np.ndarray, valid: np.ndarray, halfwidth: int) -> np.ndarray:
     return d
 
 
+def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: float, cfg: dict) -> list[tuple]:
+    """[(y, z)] the creases of the profile (y (b,) top to bottom, z (b,), valid (b,)) that may be the
+    lips' line, deepest first: local maxima of notch_depth (at profile_notch_mm) from
+    profile_sto_below_prn_mm[0] to [1] below the nose tip's height y_prn, profile_sto_separation_mm
+    apart, at most profile_sto_candidates; none unless the deepest is profile_notch_min_mm deep, the
+    others at least profile_sto_other_min_mm. Where the columella meets the upper lip the profile can
+    crease about as deep as between the lips, and the lips' line is narrow: a cut a fraction of a
+    millimetre aside halves its depth (one scan: 0.41 and 0.16 mm, as rounding moved the fit). So the
+    fit tries the others too, and the scan decides."""
+    bin_mm = float(abs(y[1] - y[0])) if len(y) > 1 else 1.0
+    d = notch_depth(z, valid, max(1, int(round(cfg["profile_notch_mm"] / bin_mm))))
+    lo, hi = cfg["profile_sto_below_prn_mm"]
+    below = y_prn - y
+    cand = np.where((below >= lo) & (below <= hi), d, 0.0)
+    left, right = np.r_[-np.inf, cand[:-1]], np.r_[cand[1:], -np.inf]
+    peaks = np.nonzero((cand >= left) & (cand > right) & (cand >= cfg["profile_sto_other_min_mm"]))[0]
+    peaks = peaks[np.argsort(-cand[peaks], kind="stable")]
+    if not len(peaks) or cand[peaks[0]] < cfg["profile_notch_min_mm"]:
+        return []
+    out: list[int] = []
+    for i in peaks:
+        if len(out) == int(cfg["profile_sto_candidates"]):
+            break
+        if all(abs(y[i] - y[j]) >= cfg["profile_sto_separation_mm"] for j in out):
+            out.append(int(i))
+    return [(float(y[i]), float(z[i])) for i in out]
+
+
 def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess_y: float, cfg: dict) -> dict:
     """{name: (y, z)} found on the profile (y (b,) top to bottom, z (b,), valid (b,)): prn, the
-    front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease
-    (notch_depth at profile_notch_mm) from profile_sto_below_prn_mm[0] to [1] below the nose tip, when
-    it is at least profile_notch_min_mm deep (an open mouth or a hole there gives none)."""
+    front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease below it
+    (crease_candidates' first; an open mouth or a hole there gives none), and sto_candidates, all of
+    them [(y, z)]."""
     if valid.sum() < 10:
         return {}
     win = valid & (np.abs(y - prn_guess_y) <= cfg["profile_prn_window_mm"])
@@ -89,14 +117,9 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
         return {}
     i_prn = int(np.argmax(np.where(win, z, -np.inf)))
     out = {"prn": (float(y[i_prn]), float(z[i_prn]))}
-    bin_mm = float(abs(y[1] - y[0])) if len(y) > 1 else 1.0
-    d = notch_depth(z, valid, max(1, int(round(cfg["profile_notch_mm"] / bin_mm))))
-    lo, hi = cfg["profile_sto_below_prn_mm"]
-    below = y[i_prn] - y
-    cand = np.where((below >= lo) & (below <= hi), d, 0.0)
-    i_sto = int(np.argmax(cand))
-    if cand[i_sto] >= cfg["profile_notch_min_mm"]:
-        out["sto"] = (float(y[i_sto]), float(z[i_sto]))
+    creases = crease_candidates(y, z, valid, float(y[i_prn]), cfg)
+    if creases:
+        out["sto"], out["sto_candidates"] = creases[0], creases
     return out
 
 
@@ -104,7 +127,8 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
                            model_landmarks: dict, cfg: dict) -> dict:
     """{name: (3,) head-frame position} of the profile landmarks of a scan (vertices (n, 3) and faces
     (m, 3), or None for a point cloud) mapped into the head frame by head_from_scan (4x4); the profile
-    spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin."""
+    spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin.
+    With a stomion, "sto_candidates" (k, 3) holds every crease that may be it, deepest (sto) first."""
     V = apply_transform(head_from_scan, scan_vertices)
     if scan_faces is not None and len(scan_faces):
         P = plane_section(V, scan_faces, np.array([1.0, 0.0, 0.0]))
@@ -119,4 +143,7 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg["profile_bin_mm"],
                                   cfg["profile_max_gap_mm"], cfg["profile_smooth_mm"])
     found = profile_landmarks(y, z, valid, float(model_landmarks["prn"][1]), cfg)
-    return {n: np.array([0.0, yy, zz]) for n, (yy, zz) in found.items()}
+    out = {n: np.array([0.0, *found[n]]) for n in ("prn", "sto") if n in found}
+    if "sto_candidates" in found:
+        out["sto_candidates"] = np.array([[0.0, yy, zz] for yy, zz in found["sto_candidates"]])
+    return out
