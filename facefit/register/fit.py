@@ -255,7 +255,10 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     initial_similarity: an optional 4x4 similarity scan_from_head (generic head frame -> scan frame, mm)
     that replaces the rigid normalisation (step 2). A debugging / benchmark hook (start from the true
-    pose to measure the later steps alone), also useful for scans that are already aligned."""
+    pose to measure the later steps alone), also useful for scans that are already aligned.
+
+    An automatic fit from the pose search that binds under retry_face_bound of the inner face (or
+    fails) is redone from the search's runner-up poses (_best_of_poses; report "pose_retry")."""
     from ..generic import load_generic_head
 
     times = {}
@@ -535,4 +538,3 @@ def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *,
     times["total"] = time.perf_counter() - t_all
     report["seconds"] = {k: round(v, 4) for k, v in times.items()}
     return FitResult(V, head.faces.copy(), uv, bound, distance, S, apply_transform(H, V), lms, report)
-

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, face_normals, orient_normals_outward, winding_points_outward
+from ..mesh import Mesh, apply_transform, orient_normals_outward, winding_points_outward
 
 
 @dataclass
