@@ -484,3 +484,27 @@ def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(c
     # the rigid report is the chosen pose's, with the search's first pick as the runner-up
     assert r.report["rigid"]["retried"] and r.report["rigid"]["score"] == 0.2
     assert r.report["rigid"]["runner_up_score"] == 0.3
+
+
+def test_a_noisy_scan_is_aligned_on_averaged_normals(head):
+    """0.5 mm of noise along the normals of a 1 mm scan scatters its triangles' normals by about 40
+    degrees: the pose search on them finds nothing that scores like a face. fit_scan then searches on
+    the normals averaged over normal_scale_mm, and the fit is right."""
+    from facefit.config import load_config
+    from facefit.errors import FacefitError
+    from facefit.mesh import vertex_normals
+    from facefit.register.fit import fit_scan
+    from facefit.register.local import ScanSurface
+    from facefit.register.rigid import rigid_align
+
+    rc = load_config()["register"]
+    scan, truth, _ = make_case(3, n_theta=360, n_height=400)
+    rng = np.random.default_rng(5)
+    noisy = Mesh(scan.vertices + vertex_normals(scan.vertices, scan.faces) * rng.normal(0, 0.5, (scan.n_vertices, 1)),
+                 scan.faces, uv=scan.uv)
+    own = ScanSurface.build(noisy).outward_face_normals(rc["rigid_normal_scale_mm"])
+    with pytest.raises(FacefitError, match="does not look like a face"):
+        rigid_align(noisy, head, rc, face_normal=own)
+    r = fit_scan(noisy)
+    assert "normals" in r.report["rigid"]
+    assert _landmark_errors(r, truth, head).mean() < 1.5

@@ -329,11 +329,19 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     else:
         # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
         rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(rc["rigid_normal_scale_mm"])
+        smooth_n = None if scan.is_point_cloud else surface.face_normal
+        rigid_scan = scan
         if large is not None:  # the pose search sees the large pieces only (see large_piece_faces)
-            rigid_scan, rigid_n = Mesh(scan.vertices, scan.faces[large]), rigid_n[large]
-        else:
-            rigid_scan = scan
-        S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=rigid_n)
+            rigid_scan, rigid_n, smooth_n = Mesh(scan.vertices, scan.faces[large]), rigid_n[large], smooth_n[large]
+        try:
+            S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=rigid_n)
+        except FacefitError:
+            if smooth_n is None:
+                raise
+            # a noisy scan (0.5 mm along the normals on 1 mm triangles): its triangles' normals scatter by
+            # 40 degrees and no pose scores like a face; the normals averaged over normal_scale_mm do
+            S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=smooth_n)
+            rigid_rep["normals"] = f"averaged over {rc['normal_scale_mm']} mm (the scan's own did not align)"
     report["rigid"] = rigid_rep
     times["rigid"] = time.perf_counter() - t0
     fit = dict(scan=scan, surface=surface, given=given, cfg=cfg, head=head, method=method, t_all=t_all)
