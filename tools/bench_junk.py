@@ -82,16 +82,23 @@ def main(argv=None) -> int:
     print("| junk patches | landmarks mean mm | worst scan mm | failed |")
     print("|---|---|---|---|")
     for pieces, res in rows.items():
-        ok = [r["landmarks_mm"] for _, r, _ in res if r is not None]
-        failed = [s for s, r, e in res if r is None or r["landmarks_mm"] > args.fail_mm]
-        ok_mm = [m for m in ok if m <= args.fail_mm]
-        mean = f"{np.mean(ok_mm):.2f}" if ok_mm else "-"
-        worst = f"{max(ok):.2f}" if ok else "-"
-        print(f"| {pieces} | {mean} | {worst} | {len(failed)}{' (' + ', '.join(failed) + ')' if failed else ''} |")
-        for s, r, e in res:
-            if r is None:
-                print(f"  {s}: {e}")
+        mean, worst, failed, errors = fit_summary(res, args.fail_mm)
+        print(f"| {pieces} | {mean} | {worst} | {failed} |")
+        print(errors, end="")
     return 0
+
+
+def fit_summary(res: list[tuple], fail_mm: float) -> tuple[str, str, str, str]:
+    """Table cells of a batch of automatic fits, res [(scan, row {"landmarks_mm": ...} or None, error)]:
+    (mean landmark error of the fits that did not fail, worst scan's, failures "k (ids)", one line per
+    error)."""
+    done = [r["landmarks_mm"] for _, r, _ in res if r is not None]
+    failed = [s for s, r, _ in res if r is None or r["landmarks_mm"] > fail_mm]
+    ok_mm = [m for m in done if m <= fail_mm]
+    mean = f"{np.mean(ok_mm):.2f}" if ok_mm else "-"
+    worst = f"{max(done):.2f}" if done else "-"
+    errors = "".join(f"  {s}: {e}\n" for s, r, e in res if r is None)
+    return mean, worst, f"{len(failed)}{' (' + ', '.join(failed) + ')' if failed else ''}", errors
 
 
 if __name__ == "__main__":

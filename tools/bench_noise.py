@@ -52,6 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7, help="seed of the noise")
     ap.add_argument("--fail-mm", type=float, default=10.0, help="a mean landmark error over this is a failure")
     args = ap.parse_args(argv)
+    from bench_junk import fit_summary
     from facefit.pipeline.executors import run_batch
 
     ids = sorted(p.name for p in (Path(args.db) / "scans").iterdir())
@@ -63,16 +64,10 @@ def main(argv=None) -> int:
         tasks = [{"db": args.db, "scan": s, "sigma": sigma, "seed": args.seed} for s in ids]
         res = [(t["scan"], r, e) for t, r, e in run_batch(fit_one, tasks, workers=args.workers, desc=f"noise {sigma}")]
         done = [r for _, r, _ in res if r is not None]
-        failed = [s for s, r, _ in res if r is None or r["landmarks_mm"] > args.fail_mm]
-        ok_mm = [r["landmarks_mm"] for r in done if r["landmarks_mm"] <= args.fail_mm]
-        mean = f"{np.mean(ok_mm):.2f}" if ok_mm else "-"
-        worst = f"{max(r['landmarks_mm'] for r in done):.2f}" if done else "-"
+        mean, worst, failed, errors = fit_summary(res, args.fail_mm)
         print(f"| {sigma:g} | {mean} | {worst} | {sum(r['foldovers'] for r in done)} | "
-              f"{sum(r['averaged_normals'] for r in done)} | {len(failed)}{' (' + ', '.join(failed) + ')' if failed else ''} |",
-              flush=True)
-        for s, r, e in res:
-            if r is None:
-                print(f"  {s}: {e}")
+              f"{sum(r['averaged_normals'] for r in done)} | {failed} |", flush=True)
+        print(errors, end="")
     return 0
 
 
