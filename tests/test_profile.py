@@ -82,6 +82,19 @@ def test_every_crease_that_may_be_the_lips_line_is_a_candidate(rc):
     assert crease_candidates(y, alone, valid, 0.0, rc) == []
 
 
+def test_the_chin_is_found_below_the_chin_lip_hollow_and_not_where_it_is_cut_off(rc):
+    """The synthetic profile's chin bulges at y = -48 below the hollow at -38: that is pg, whatever the
+    lower lip's height; cut off at -46 (a face mask), the front-most point left is the window's edge,
+    and no pg is given."""
+    from facefit.register.profile import chin_point, profile_landmarks
+
+    y, z, valid = synthetic_profile()
+    found = profile_landmarks(y, z, valid, 0.0, rc)
+    assert abs(found["pg"][0] + 48.0) <= 1.0, found
+    cut = valid & (y > -46.0)
+    assert chin_point(y, np.where(cut, z, np.nan), cut, found["sto"][0], rc) is None
+
+
 @pytest.fixture(scope="module")
 def full_scan(facefit_home, tmp_path_factory):
     """One full-resolution make-db scan (the lips' line needs the scanner's 0.6 mm rows), its truth

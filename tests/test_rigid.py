@@ -104,6 +104,20 @@ def test_frontal_face_only_scan(cases, head, rc):
         assert rotation_error_deg(S, T_true) < 6.0, rep
 
 
+def test_face_mask_scan(cases, head, rc):
+    """A face mask (the triangles within 90 mm of the nose tip: no ears, crown or neck, as
+    tools/bench_rigid.py's mask variant) aligns too."""
+    from facefit.register.rigid import rigid_align
+
+    for scan, T_true in cases[:2]:
+        prn = apply_transform(T_true, head.vertices[[head.points("landmarks")["prn"]]])[0]
+        near = np.linalg.norm(scan.vertices - prn, axis=1) <= 90.0
+        cut = submesh(scan, near[scan.faces].all(1))[0]
+        assert cut.n_vertices < 0.5 * scan.n_vertices
+        S, rep = rigid_align(cut, head, rc)
+        assert rotation_error_deg(S, T_true) < 6.0, rep
+
+
 def test_point_cloud_scan(cases, head, rc):
     from facefit.register.rigid import rigid_align
 

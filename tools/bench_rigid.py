@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmark the automatic rigid normalisation (facefit.register.rigid.rigid_align) against ground truth.
 
-    python tools/bench_rigid.py [--db DB] [--n 60] [--seed 101] [--variants full,frontal,half] [--limit K] [--fit]
+    python tools/bench_rigid.py [--db DB] [--n 60] [--seed 101] [--variants full,frontal,half,mask] [--limit K] [--fit]
 
 Without --db a database of --n low-resolution make-db scans (seed --seed, not the tests' seed) is made
 in a temporary folder. For each scan (cleaned as `facefit fit` does) and each variant:
@@ -9,6 +9,8 @@ in a temporary folder. For each scan (cleaned as `facefit fit` does) and each va
   frontal  only the part a structured-light camera in front of the face sees (within 25 degrees of
            the face's forward direction);
   half     one side: the part a camera 55-75 degrees to the subject's left or right sees;
+  mask     a face mask: the triangles within 80-100 mm (--mask-mm) of the subject's nose tip (no
+           ears, crown or neck), as photogrammetry or a cropped export gives;
 the similarity is compared with the truth similarity: Procrustes (with scale) of the generic head's
 inner-face vertices onto the subject's (DB/truth/<id>/head.ply, in the scan's frame). Each variant's
 cut draws from its own generator (seed, scan), so it does not depend on which variants are listed.
@@ -17,7 +19,9 @@ the generic head's inner face), scale error (%), wall and CPU seconds; then a su
 with the failures (rotation error > --fail-deg) and how often the cascade's wide stage, the fallback
 and the one-sided fit ran. With --fit each cut is also fitted automatically (`fit_scan`, which retries
 the rigid stage's runner-up poses when a fit binds too little of the face): mean landmark error
-against DB/truth/<id>/landmarks.json, the fit's confidence, and whether the retry ran.
+against DB/truth/<id>/landmarks.json, over all landmarks and over those the cut shows (the truth
+landmark within --shown-mm of a cut vertex; the others the prior predicts), the fit's confidence, and
+whether the retry ran. Configuration overrides: $FACEFIT_CONFIG (a TOML merged over the defaults).
 """
 from __future__ import annotations
 
@@ -47,11 +51,19 @@ def rotate_about(axis: np.ndarray, deg: float) -> np.ndarray:
     return rodrigues(a / np.linalg.norm(a) * np.radians(deg))
 
 
-def variant_scan(scan, truth_T: np.ndarray, variant: str, rng: np.random.Generator):
-    """The scan (Mesh) cut as `variant` ('full', 'frontal', 'half'); truth_T the 4x4 truth similarity
-    head -> scan (its rotation gives the face's forward and up directions in the scan frame)."""
+def variant_scan(scan, truth_T: np.ndarray, variant: str, rng: np.random.Generator, nose_tip: np.ndarray | None = None,
+                 mask_mm: tuple = (80.0, 100.0)):
+    """The scan (Mesh) cut as `variant` ('full', 'frontal', 'half', 'mask'); truth_T the 4x4 truth
+    similarity head -> scan (its rotation gives the face's forward and up directions in the scan
+    frame); nose_tip (3,) the subject's, scan frame, and mask_mm the range of the mask's radius (for
+    'mask')."""
+    from facefit.mesh import submesh
+
     if variant == "full":
         return scan
+    if variant == "mask":
+        near = np.linalg.norm(scan.vertices - nose_tip, axis=1) <= rng.uniform(*mask_mm)
+        return submesh(scan, near[scan.faces].all(1))[0]
     R = truth_T[:3, :3] / np.cbrt(np.linalg.det(truth_T[:3, :3]))
     fwd, up = R @ [0.0, 0.0, 1.0], R @ [0.0, 1.0, 0.0]
     if variant == "frontal":
@@ -78,7 +90,8 @@ def _cpu() -> float:
     return t.user + t.system
 
 
-def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int, fit: bool = False) -> list[dict]:
+def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int, fit: bool = False,
+              shown_mm: float = 3.0, mask_mm: tuple = (80.0, 100.0)) -> list[dict]:
     from facefit.cleanup import clean_scan
     from facefit.errors import FacefitError
     from facefit.io import read_mesh, read_scan
@@ -96,13 +109,14 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     rows = []
     for var in variants:
         # a fresh generator per variant: a variant's cut does not depend on which others are listed
-        whole = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]))
+        whole = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]),
+                             tv[head.points("landmarks")["prn"]], mask_mm)
         large = large_piece_faces(whole, cfg["cleanup"])
         # as fit_scan: the pose search sees the large pieces only
         cut = whole if large is None else Mesh(whole.vertices, whole.faces[large])
         row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}
         if fit:
-            row.update(fit_row(whole, db, sid, cfg))
+            row.update(fit_row(whole, db, sid, cfg, shown_mm))
         w0, c0 = time.perf_counter(), _cpu()
         try:
             S, rep = rigid_align(cut, head, cfg["register"])
@@ -122,9 +136,11 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
     return rows
 
 
-def fit_row(scan, db: Path, sid: str, cfg: dict) -> dict:
-    """The automatic fit of scan (a cut, cleaned): fit_lm_mm (mean landmark error), fit_confidence
-    (its level), fit_retried (the runner-up poses were tried), fit_s; or fit_error."""
+def fit_row(scan, db: Path, sid: str, cfg: dict, shown_mm: float = 3.0) -> dict:
+    """The automatic fit of scan (a cut, cleaned): fit_lm_mm (mean landmark error), fit_shown_mm (over
+    the landmarks within shown_mm of a scan vertex), fit_confidence (its level), fit_retried (the
+    runner-up poses were tried), fit_s; or fit_error."""
+    from scipy.spatial import cKDTree
     from facefit.errors import FacefitError
     from facefit.register.fit import fit_scan
 
@@ -134,8 +150,13 @@ def fit_row(scan, db: Path, sid: str, cfg: dict) -> dict:
         r = fit_scan(scan, None, cfg=cfg)
     except FacefitError as e:
         return {"fit_error": str(e)}
-    err = [float(np.linalg.norm(r.landmarks[n] - np.asarray(truth[n]))) for n in r.landmarks if n in truth]
-    return {"fit_lm_mm": float(np.mean(err)), "fit_confidence": r.report["confidence"]["level"],
+    names = [n for n in r.landmarks if n in truth]
+    true = np.array([truth[n] for n in names], float)
+    err = np.linalg.norm(np.array([r.landmarks[n] for n in names]) - true, axis=1)
+    shown = cKDTree(scan.vertices).query(true)[0] <= shown_mm
+    return {"fit_lm_mm": float(err.mean()), "fit_shown_mm": float(err[shown].mean()) if shown.any() else float("nan"),
+            "fit_worst_shown": names[int(np.argmax(np.where(shown, err, -1)))] if shown.any() else "",
+            "fit_confidence": r.report["confidence"]["level"],
             "fit_retried": "pose_retry" in r.report, "fit_s": time.perf_counter() - t0}
 
 
@@ -149,10 +170,13 @@ def summarise_fits(rows: list[dict], fail_mm: float = 5.0) -> str:
             continue
         ok = [r for r in rs if "fit_lm_mm" in r]
         lm = np.array([r["fit_lm_mm"] for r in ok])
+        shown = np.array([r["fit_shown_mm"] for r in ok])
+        worst = max(ok, key=lambda r: r["fit_shown_mm"]) if ok else None
         bad = [r for r in ok if r["fit_lm_mm"] > fail_mm]
         levels = ", ".join(sorted({r["fit_confidence"] for r in bad})) or "-"
         lines.append(
             f"{var:8s} fits n={len(rs):3d}  landmarks mean {lm.mean():.2f} median {np.median(lm):.2f} mm  "
+            f"shown mean {np.nanmean(shown):.2f} worst {worst['fit_shown_mm']:.2f} ({worst['scan']}, {worst['fit_worst_shown']}) mm  "
             f"over {fail_mm:g} mm {len(bad)} (confidence {levels})  errors {len(rs) - len(ok)}  "
             f"retried {sum(r['fit_retried'] for r in ok)}  fit s median {np.median([r['fit_s'] for r in ok]):.2f}")
     return "\n".join(lines)
@@ -189,7 +213,9 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=60, help="scans of the database made without --db")
     p.add_argument("--seed", type=int, default=101, help="seed of that database and of the variant cuts")
     p.add_argument("--resolution", default="low", choices=["low", "full"])
-    p.add_argument("--variants", default="full", help="comma list of full, frontal, half")
+    p.add_argument("--variants", default="full", help="comma list of full, frontal, half, mask")
+    p.add_argument("--mask-mm", default="80,100", help="the mask's radius range LO,HI (mm), drawn per scan")
+    p.add_argument("--shown-mm", type=float, default=3.0, help="with --fit: a truth landmark this near the cut is one it shows")
     p.add_argument("--limit", type=int, default=0, help="only the first K scans (0: all)")
     p.add_argument("--fail-deg", type=float, default=10.0)
     p.add_argument("--json", default=None, help="write the rows here")
@@ -220,7 +246,8 @@ def main(argv=None) -> int:
         print(f"{'scan':8s} {'variant':8s} {'points':>7s} {'rot_deg':>8s} {'trans_mm':>9s} {'scale_%':>8s} "
               f"{'score':>6s} {'runner':>6s} {'wall_s':>7s} {'cpu_s':>6s}")
         for sid in tqdm(ids, desc="bench-rigid", file=sys.stderr):
-            for r in bench_one(db, sid, variants, head, cfg, args.seed, args.fit):
+            for r in bench_one(db, sid, variants, head, cfg, args.seed, args.fit, args.shown_mm,
+                               tuple(float(x) for x in args.mask_mm.split(","))):
                 rows.append(r)
                 if "rot_deg" in r:
                     tqdm.write(f"{r['scan']:8s} {r['variant']:8s} {r['points']:7d} {r['rot_deg']:8.2f} {r['trans_mm']:9.2f} "

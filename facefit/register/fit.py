@@ -116,27 +116,35 @@ def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np
 
 def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict) -> tuple[list[dict], dict]:
     """Features found on the scan against the prior fit base (n, 3) (scan frame, S head -> scan): the
-    nose tip and lips' line on the midline profile (register/profile.py). Returns (anchor sets to
-    re-fit from, each {head vertex: (3,) scan-frame position} of the features off by more than
-    profile_refit_mm, one set per lips'-line candidate off that far when the deepest is; report)."""
+    nose tip, lips' line and chin on the midline profile (register/profile.py). Returns (anchor sets
+    to re-fit from, each {head vertex: (3,) scan-frame position} of the features off by more than
+    profile_refit_mm, one set per lips'-line candidate off that far when the deepest is, each with the
+    chin found below its candidate; report)."""
     from .profile import scan_profile_landmarks
 
     lm = head.points("landmarks")
     Sinv = np.linalg.inv(S)
     B = apply_transform(Sinv, base)
-    model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto") if n in lm}
+    model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto", "pg") if n in lm}
     found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
-    off = {n: float(np.linalg.norm(found[n] - model[n])) for n in ("prn", "sto") if n in found and n in model}
+    off = {n: float(np.linalg.norm(found[n] - model[n])) for n in ("prn", "sto", "pg") if n in found and n in model}
     wrong = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
     rep = {"profile_offset_mm": {n: round(v, 2) for n, v in off.items()}, "tried": wrong}
     if not wrong:
         return [], rep
-    first = {lm[n]: apply_transform(S, found[n][None])[0] for n in wrong}
-    sets = [first]
+    on_scan = {n: apply_transform(S, found[n][None])[0] for n in wrong}
+    sets = [{lm[n]: p for n, p in on_scan.items()}]
     if "sto" in wrong:
-        for c in found["sto_candidates"][1:]:
-            if np.linalg.norm(c - model["sto"]) > rc["profile_refit_mm"]:
-                sets.append({**first, lm["sto"]: apply_transform(S, c[None])[0]})
+        # each other lips'-line candidate, with the chin found below it in place of the first's
+        chins = found.get("pg_candidates") or [None] * len(found["sto_candidates"])
+        for c, chin in zip(found["sto_candidates"][1:], chins[1:]):
+            if np.linalg.norm(c - model["sto"]) <= rc["profile_refit_mm"]:
+                continue
+            other = {n: p for n, p in on_scan.items() if n != "pg"}
+            other["sto"] = apply_transform(S, c[None])[0]
+            if chin is not None and "pg" in model and np.linalg.norm(chin - model["pg"]) > rc["profile_refit_mm"]:
+                other["pg"] = apply_transform(S, chin[None])[0]
+            sets.append({lm[n]: p for n, p in other.items()})
     return sets, rep
 
 

@@ -13,6 +13,7 @@ under the current similarity; the functions take scan geometry already mapped in
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import minimum_filter1d
 
 from ..mesh import apply_transform
 
@@ -109,7 +110,8 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
     """{name: (y, z)} found on the profile (y (b,) top to bottom, z (b,), valid (b,)): prn, the
     front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease below it
     (crease_candidates' first; an open mouth or a hole there gives none), and sto_candidates, all of
-    them [(y, z)]."""
+    them [(y, z)]; with profile_pg_enabled, pg_candidates, the chin below each (chin_point, or None),
+    and pg, the first's."""
     if valid.sum() < 10:
         return {}
     win = valid & (np.abs(y - prn_guess_y) <= cfg["profile_prn_window_mm"])
@@ -120,7 +122,39 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
     creases = crease_candidates(y, z, valid, float(y[i_prn]), cfg)
     if creases:
         out["sto"], out["sto_candidates"] = creases[0], creases
+    if cfg.get("profile_pg_enabled") and creases:
+        # the chin below each candidate lips' line (below a wrong one it can be the lower lip)
+        out["pg_candidates"] = [chin_point(y, z, valid, c[0], cfg) for c in creases]
+        if out["pg_candidates"][0] is not None:
+            out["pg"] = out["pg_candidates"][0]
     return out
+
+
+def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cfg: dict) -> tuple | None:
+    """(y, z) the chin's front-most profile point (the pogonion) below the lips' line at height y_sto:
+    the chin-lip fold is the first point from profile_pg_below_sto_mm[0] down that lies deepest within
+    profile_pg_fold_mm above and below; the pogonion the front-most point from there down to [1],
+    when it bulges profile_pg_bulge_mm in front of the fold and is not the window's lower edge (the
+    profile ends there, or the chin is cut off); else None."""
+    lo, hi = cfg["profile_pg_below_sto_mm"]
+    below = y_sto - y
+    win = np.nonzero(valid & (below >= lo) & (below <= hi))[0]
+    if len(win) < 3:
+        return None
+    bin_mm = float(abs(y[1] - y[0]))
+    k = max(1, int(round(cfg["profile_pg_fold_mm"] / bin_mm)))
+    zw = np.where(valid, z, np.inf)
+    deepest = win[zw[win] <= minimum_filter1d(zw, 2 * k + 1, mode="constant", cval=np.inf)[win]]
+    if not len(deepest):
+        return None
+    fold = deepest[0]
+    rest = win[win > fold]  # y runs top to bottom: below the fold
+    if len(rest) < 2:
+        return None
+    i = rest[int(np.argmax(z[rest]))]
+    if i == rest[-1] or not valid[i + 1] or z[i] - z[fold] < cfg["profile_pg_bulge_mm"]:
+        return None
+    return float(y[i]), float(z[i])
 
 
 def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | None, head_from_scan: np.ndarray,
@@ -128,7 +162,8 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     """{name: (3,) head-frame position} of the profile landmarks of a scan (vertices (n, 3) and faces
     (m, 3), or None for a point cloud) mapped into the head frame by head_from_scan (4x4); the profile
     spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin.
-    With a stomion, "sto_candidates" (k, 3) holds every crease that may be it, deepest (sto) first."""
+    With a stomion, "sto_candidates" (k, 3) holds every crease that may be it, deepest (sto) first,
+    and "pg_candidates" [(3,) or None] the chin below each (pg: the first's)."""
     V = apply_transform(head_from_scan, scan_vertices)
     if scan_faces is not None and len(scan_faces):
         P = plane_section(V, scan_faces, np.array([1.0, 0.0, 0.0]))
@@ -137,13 +172,15 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     if len(P) < 10 or not {"n", "gn", "prn"} <= set(model_landmarks):
         return {}
     m = cfg["profile_margin_mm"]
-    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - m
+    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - cfg.get("profile_margin_below_mm", m)
     # only the face's front: behind the nasion-gnathion depth the cut runs through the cheeks' shadow
     front = P[:, 2] > min(model_landmarks["n"][2], model_landmarks["gn"][2]) - cfg["profile_depth_mm"]
     y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg["profile_bin_mm"],
                                   cfg["profile_max_gap_mm"], cfg["profile_smooth_mm"])
     found = profile_landmarks(y, z, valid, float(model_landmarks["prn"][1]), cfg)
-    out = {n: np.array([0.0, *found[n]]) for n in ("prn", "sto") if n in found}
+    out = {n: np.array([0.0, *found[n]]) for n in ("prn", "sto", "pg") if n in found}
     if "sto_candidates" in found:
         out["sto_candidates"] = np.array([[0.0, yy, zz] for yy, zz in found["sto_candidates"]])
+    if "pg_candidates" in found:
+        out["pg_candidates"] = [None if c is None else np.array([0.0, *c]) for c in found["pg_candidates"]]
     return out
