@@ -224,7 +224,7 @@ def build_generic_head(cfg: dict | None = None) -> GenericHead:
 
     w_rows = [sp.csr_matrix((np.ones(len(base_index)), (np.arange(len(base_index)), base_index)),
                             shape=(len(base_index), n_base))]
-    new_faces, new_face_uv = [], []
+    new_faces = []
     n_head = len(base_index)
     if cfg.get("close_openings", True):
         # every opening but the neck (the mouth slit) is closed by a fan to its centroid

@@ -115,7 +115,6 @@ def test_step_functions():
 
 
 def test_point_cloud_outliers():
-    rng = np.random.default_rng(1)
     g = good_mesh().vertices
     far = np.array([[0, 130, 400], [300, 500, -200], [-250, -300, 50]], float)
     pts = np.vstack([g, g[:7], far, [[np.nan, 1, 2]]])

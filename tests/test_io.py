@@ -1,9 +1,6 @@
 """facefit.io: mesh / point-cloud / landmark round trips, units, bad input, `facefit landmarks`."""
 from __future__ import annotations
 
-import json
-import os
-
 import numpy as np
 import pytest
 

@@ -1,6 +1,5 @@
 """`facefit landmarks edit` for real: the Open3D picking window under Xvfb, driven by xdotool
 (shift+click on the scan, then q). Skipped where Xvfb or xdotool is not installed."""
-import json
 import os
 import shutil
 import subprocess

@@ -11,7 +11,6 @@ import pytest
 
 import facefit
 from facefit.errors import FacefitError
-from facefit.pipeline import cache
 from facefit.pipeline.cache import (artifact_key, atomic_dir, atomic_path, atomic_write_bytes, atomic_write_json,
                                     atomic_write_text, file_digest, is_complete, mark_complete)
 from facefit.pipeline.catalog import Catalog

@@ -208,7 +208,6 @@ def test_bad_inputs_exit_2(tmp_path, case, head, capsys):
 
     scan, truth, _ = case
     write_mesh(tmp_path / "scan.obj", scan)
-    names = list(head.points("landmarks"))
 
     def fit(*extra):
         return main(["fit", str(tmp_path / "scan.obj"), "--out", str(tmp_path / "o"), *extra])

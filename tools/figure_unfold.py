@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     from facefit.config import load_config
     from facefit.generic import load_generic_head
     from facefit.io import read_scan
-    from facefit.mesh import Mesh, apply_transform
+    from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
     from facefit.render import montage, render, save_png
 
