@@ -40,6 +40,7 @@ def junk_patches(scan_vertices: np.ndarray, pieces: int, rng: np.random.Generato
 
 
 def fit_one(task: dict) -> dict:
+    from bench_register import landmark_errors
     from facefit.io import read_scan
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
@@ -54,7 +55,7 @@ def fit_one(task: dict) -> dict:
     if task["cloud"]:
         scan = Mesh(scan.vertices, np.zeros((0, 3), np.int64))
     r = fit_scan(scan, None)
-    err = [float(np.linalg.norm(r.landmarks[n] - np.asarray(truth[n]))) for n in r.landmarks if n in truth]
+    err = list(landmark_errors(r.landmarks, truth, list(r.landmarks)).values())
     return {"scan": sid, "pieces": task["pieces"], "landmarks_mm": float(np.mean(err)),
             "confidence": r.report["confidence"]["value"]}
 

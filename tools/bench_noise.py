@@ -27,6 +27,7 @@ def noisy_vertices(vertices: np.ndarray, faces: np.ndarray, sigma: float, rng: n
 
 
 def fit_one(task: dict) -> dict:
+    from bench_register import landmark_errors
     from facefit.io import read_scan
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
@@ -38,7 +39,7 @@ def fit_one(task: dict) -> dict:
         rng = np.random.default_rng([task["seed"], int(sid.lstrip("s") or 0)])
         scan = Mesh(noisy_vertices(scan.vertices, scan.faces, sigma, rng), scan.faces, uv=scan.uv, texture=scan.texture)
     r = fit_scan(scan, None)
-    err = [float(np.linalg.norm(r.landmarks[n] - np.asarray(truth[n]))) for n in r.landmarks if n in truth]
+    err = list(landmark_errors(r.landmarks, truth, list(r.landmarks)).values())
     return {"scan": sid, "sigma": sigma, "landmarks_mm": float(np.mean(err)), "foldovers": r.report["foldovers"],
             "averaged_normals": "normals" in r.report["rigid"], "confidence": r.report["confidence"]["value"]}
 

@@ -140,6 +140,7 @@ def fit_row(scan, db: Path, sid: str, cfg: dict, shown_mm: float = 3.0) -> dict:
     """The automatic fit of scan (a cut, cleaned): fit_lm_mm (mean landmark error), fit_shown_mm (over
     the landmarks within shown_mm of a scan vertex), fit_confidence (its level), fit_retried (the
     runner-up poses were tried), fit_s; or fit_error."""
+    from bench_register import landmark_errors
     from scipy.spatial import cKDTree
     from facefit.errors import FacefitError
     from facefit.register.fit import fit_scan
@@ -150,10 +151,9 @@ def fit_row(scan, db: Path, sid: str, cfg: dict, shown_mm: float = 3.0) -> dict:
         r = fit_scan(scan, None, cfg=cfg)
     except FacefitError as e:
         return {"fit_error": str(e)}
-    names = [n for n in r.landmarks if n in truth]
-    true = np.array([truth[n] for n in names], float)
-    err = np.linalg.norm(np.array([r.landmarks[n] for n in names]) - true, axis=1)
-    shown = cKDTree(scan.vertices).query(true)[0] <= shown_mm
+    names = list(r.landmarks)
+    err = np.array(list(landmark_errors(r.landmarks, truth, names).values()))
+    shown = cKDTree(scan.vertices).query(np.array([truth[n] for n in names], float))[0] <= shown_mm
     return {"fit_lm_mm": float(err.mean()), "fit_shown_mm": float(err[shown].mean()) if shown.any() else float("nan"),
             "fit_worst_shown": names[int(np.argmax(np.where(shown, err, -1)))] if shown.any() else "",
             "fit_confidence": r.report["confidence"]["level"],

@@ -350,7 +350,6 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             # 40 degrees and no pose scores like a face; the normals averaged over normal_scale_mm do
             S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=smooth_n)
             rigid_rep["normals"] = f"averaged over {rc['normal_scale_mm']} mm (the scan's own did not align)"
-    report["rigid"] = rigid_rep
     times["rigid"] = time.perf_counter() - t0
     fit = dict(scan=scan, surface=surface, given=given, cfg=cfg, head=head, method=method, t_all=t_all)
     others = rigid_rep.get("alternatives") if given is None and method == "facefit" else None

@@ -78,6 +78,12 @@ def notch_depth(z: np.ndarray, valid: np.ndarray, halfwidth: int) -> np.ndarray:
     return d
 
 
+def bins_within(y: np.ndarray, mm: float) -> int:
+    """How many of the profile's bins (heights y (b,), evenly spaced) span mm, at least 1."""
+    bin_mm = float(abs(y[1] - y[0])) if len(y) > 1 else 1.0
+    return max(1, int(round(mm / bin_mm)))
+
+
 def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: float, cfg: dict) -> list[tuple]:
     """[(y, z)] the creases of the profile (y (b,) top to bottom, z (b,), valid (b,)) that may be the
     lips' line, deepest first: local maxima of notch_depth (at profile_notch_mm) from
@@ -87,8 +93,7 @@ def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: fl
     crease about as deep as between the lips, and the lips' line is narrow: a cut a fraction of a
     millimetre aside halves its depth (one scan: 0.41 and 0.16 mm, as rounding moved the fit). So the
     fit tries the others too, and the scan decides."""
-    bin_mm = float(abs(y[1] - y[0])) if len(y) > 1 else 1.0
-    d = notch_depth(z, valid, max(1, int(round(cfg["profile_notch_mm"] / bin_mm))))
+    d = notch_depth(z, valid, bins_within(y, cfg["profile_notch_mm"]))
     lo, hi = cfg["profile_sto_below_prn_mm"]
     below = y_prn - y
     cand = np.where((below >= lo) & (below <= hi), d, 0.0)
@@ -122,7 +127,7 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
     creases = crease_candidates(y, z, valid, float(y[i_prn]), cfg)
     if creases:
         out["sto"], out["sto_candidates"] = creases[0], creases
-    if cfg.get("profile_pg_enabled") and creases:
+    if cfg["profile_pg_enabled"] and creases:
         # the chin below each candidate lips' line (below a wrong one it can be the lower lip)
         out["pg_candidates"] = [chin_point(y, z, valid, c[0], cfg) for c in creases]
         if out["pg_candidates"][0] is not None:
@@ -141,8 +146,7 @@ def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cf
     win = np.nonzero(valid & (below >= lo) & (below <= hi))[0]
     if len(win) < 3:
         return None
-    bin_mm = float(abs(y[1] - y[0]))
-    k = max(1, int(round(cfg["profile_pg_fold_mm"] / bin_mm)))
+    k = bins_within(y, cfg["profile_pg_fold_mm"])
     zw = np.where(valid, z, np.inf)
     deepest = win[zw[win] <= minimum_filter1d(zw, 2 * k + 1, mode="constant", cval=np.inf)[win]]
     if not len(deepest):
@@ -172,7 +176,7 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     if len(P) < 10 or not {"n", "gn", "prn"} <= set(model_landmarks):
         return {}
     m = cfg["profile_margin_mm"]
-    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - cfg.get("profile_margin_below_mm", m)
+    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - cfg["profile_margin_below_mm"]
     # only the face's front: behind the nasion-gnathion depth the cut runs through the cheeks' shadow
     front = P[:, 2] > min(model_landmarks["n"][2], model_landmarks["gn"][2]) - cfg["profile_depth_mm"]
     y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg["profile_bin_mm"],

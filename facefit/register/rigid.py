@@ -653,26 +653,31 @@ def side_face_score(inliers: np.ndarray, sides: np.ndarray, weight: float) -> fl
     return max(float(inliers.mean()), weight * max(float(inliers[m].mean()) for m in sides))
 
 
+def clearly_different(A: np.ndarray, B: np.ndarray) -> bool:
+    """Two 4x4 poses differ clearly: over 20 degrees of rotation or 20 mm of translation apart."""
+    return rotation_angle_deg(A, B) > 20 or float(np.linalg.norm(A[:3, 3] - B[:3, 3])) > 20
+
+
 def other_poses(finals: list[tuple], best: np.ndarray, k: int) -> list[dict]:
-    """Up to k entries of finals (value, pose, score, origin; best first) whose poses differ clearly (over
-    20 degrees or 20 mm) from the 4x4 best and from each other, in finals' order, as
+    """Up to k entries of finals (value, pose, score, origin; best first) whose poses differ clearly
+    (clearly_different) from the 4x4 best and from each other, in finals' order, as
     {"pose": 4x4 list, "score": inner-face score}."""
     out, poses = [], [best]
     for f in finals:
         if len(out) == k:
             break
-        if all(rotation_angle_deg(o, f[1]) > 20 or np.linalg.norm(o[:3, 3] - f[1][:3, 3]) > 20 for o in poses):
+        if all(clearly_different(o, f[1]) for o in poses):
             poses.append(f[1])
             out.append({"pose": f[1].tolist(), "score": float(f[2])})
     return out
 
 
 def best_other(finals: list[tuple], best: np.ndarray, index: int) -> float:
-    """The largest entry `index` of finals (value, pose, score, origin) whose pose differs clearly (over 20
-    degrees or 20 mm) from the 4x4 best; 0 when there is none."""
+    """The largest entry `index` of finals (value, pose, score, origin) whose pose differs clearly
+    (clearly_different) from the 4x4 best; 0 when there is none."""
     out = 0.0
     for f in finals:
-        if rotation_angle_deg(best, f[1]) > 20 or np.linalg.norm(best[:3, 3] - f[1][:3, 3]) > 20:
+        if clearly_different(best, f[1]):
             out = max(out, f[index])
     return out
 
