@@ -49,7 +49,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     (importing every stage's module costs 0.2 s of each command's start)."""
     parser = argparse.ArgumentParser(prog="facefit", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefit {__version__}")
-    parser.add_argument("--config", help="TOML file merged over configs/default.toml")
+    parser.add_argument("--config", help="TOML file merged over the default configuration (configs/default.toml)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = None if argv is None else _requested_command(argv)
     for name, module, help_text in COMMANDS:
@@ -81,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         # through the environment, so that spawned worker processes read the same configuration
         os.environ["FACEFIT_CONFIG"] = args.config
     try:
+        from .config import load_config
+
+        load_config()  # a bad configuration is refused before any work
         with deferred_plotting_imports():  # 0.35 s of every command's start
             return int(importlib.import_module(args._module).run(args) or 0)
     except FacefitError as exc:
