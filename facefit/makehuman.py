@@ -12,6 +12,7 @@ import numpy as np
 
 from .assets import asset_path, facefit_home
 from .config import load_config
+from .errors import FacefitError
 
 
 def _mm() -> float:
@@ -125,3 +126,43 @@ def texture_mask(name: str) -> np.ndarray:
 
     img = cv2.imread(str(asset_path(f"textures/mpfb_{name}.jpg")), cv2.IMREAD_GRAYSCALE)
     return img.astype(np.float64) / 255.0
+
+
+TARGET_HALVES = ("all", "a", "b")
+
+
+@lru_cache(maxsize=1)
+def _slider_of_target() -> dict[str, str]:
+    """{target name: its slider} from MakeHuman's target.json: the targets one slider drives (its two
+    directions, both sides) belong together, so a split never puts half a slider on each side."""
+    meta = json.loads(asset_path("targets/target.json").read_text())
+    out = {}
+    for folder, entry in meta.items():
+        for cat in entry.get("categories", []):
+            for t in cat.get("targets", []):
+                out[f"{folder}/{t}"] = f"{folder}/{cat['name']}"
+    return out
+
+
+def split_targets(names, half: str, seed: int = 0) -> tuple[str, ...]:
+    """The targets of one of two disjoint halves ("a" or "b"; "all" keeps every name) of `names`:
+    within each folder (a region: nose, mouth, ...) its sliders are shuffled by `seed` and dealt
+    alternately to a and b. Targets of no slider (macrodetails' race/gender/age blends) are split
+    the same way, each its own group. A benchmark builds the shape prior from one half and
+    simulates its population from the other, so that the prior has not seen the test faces."""
+    if half not in TARGET_HALVES:
+        raise FacefitError(f"unknown target half '{half}': expected one of {', '.join(TARGET_HALVES)}")
+    names = tuple(names)
+    if half == "all":
+        return names
+    slider = _slider_of_target()
+    groups: dict[str, dict[str, None]] = {}
+    for n in names:
+        folder = n.split("/", 1)[0]
+        groups.setdefault(folder, {}).setdefault(slider.get(n, n), None)
+    keep = set()
+    for folder in sorted(groups):
+        keys = sorted(groups[folder])
+        order = np.random.default_rng([seed, sum(map(ord, folder))]).permutation(len(keys))
+        keep |= {keys[i] for j, i in enumerate(order) if (j % 2 == 0) == (half == "a")}
+    return tuple(n for n in names if slider.get(n, n) in keep)
