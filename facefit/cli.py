@@ -1,7 +1,15 @@
 """`facefit <command>`: one subcommand per stage.
 
-Each command lives in its own module, which defines `add_arguments(parser)` and `run(args) -> int`.
-Bad input raises FacefitError: one line on stderr, exit status 2.
+The convention, for every command (a new stage adds one line to COMMANDS):
+- the command is a module `<area>/<name>_cmd.py` (e.g. facefit/synth/make_db_cmd.py) with
+  `add_arguments(parser)` and `run(args) -> int`; it parses and checks its options and calls the
+  stage's Python API beside it (synth/make_db.py's make_db), which scripts and the demo call too;
+- it is imported only when its command runs (importing every stage costs start-up time);
+- its results go to stdout, progress and warnings to stderr; exit 0 on success, 1 when some items
+  of a batch failed (recorded in the catalog), 2 on bad input: a FacefitError, printed as one line;
+- inputs and the output location are checked before any work (pipeline.cache.check_writable_folder);
+- a per-scan batch stage runs through pipeline.stage.run_stage over DatabaseLayout(db)'s folders;
+- a thin script in tools/ (tools/fit.py) runs `facefit <command>`.
 """
 from __future__ import annotations
 
@@ -23,13 +31,13 @@ from .errors import FacefitError
 # (command, module, one-line help); modules are imported only when their command runs
 COMMANDS = [
     ("assets", "facefit.assets_cmd", "download (hash-checked) and cache the MakeHuman CC0 assets"),
-    ("make-db", "facefit.synth.make_db", "simulate a database of Cyberware-like face scans with ground truth"),
+    ("make-db", "facefit.synth.make_db_cmd", "simulate a database of face scans (cylindrical or structured light) with ground truth"),
     ("clean", "facefit.cleanup", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
     ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
-    ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
+    ("register", "facefit.register.register_cmd", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
-    ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
-    ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
+    ("status", "facefit.status_cmd", "what a database holds and what each stage did (catalog counts, timings, errors)"),
+    ("demo", "facefit.demo_cmd", "the main job on the embedded default data, results and pictures in one folder"),
 ]
 
 
@@ -55,26 +63,18 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     for name, module, help_text in COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        if argv is not None and name != wanted:
-            continue
-        try:
+        if argv is None or name == wanted:
             importlib.import_module(module).add_arguments(p)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            p.set_defaults(_missing=True)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run `facefit ARGV`; returns the exit status."""
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
-        return 2
-    if getattr(args, "_missing", False):
-        print(f"facefit {args.command}: not available in this build", file=sys.stderr)
         return 2
     saved_config = os.environ.get("FACEFIT_CONFIG")
     if args.config:

@@ -33,7 +33,20 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "default.toml"
 
 # dotted section path -> "module:Class" of its frozen dataclass (modules import nothing heavy);
 # load_config builds each one, so a bad value is refused when the file is read
-SECTION_CLASSES: dict[str, str] = {}
+SECTION_CLASSES: dict[str, str] = {
+    "assets": "facefit.head_config:AssetsConfig",
+    "generic": "facefit.head_config:GenericConfig",
+    "annotation": "facefit.head_config:AnnotationConfig",
+    "io": "facefit.io.config:IoConfig",
+    "register_batch": "facefit.register.batch_config:RegisterBatchConfig",
+    "bench_register": "facefit.register.batch_config:BenchRegisterConfig",
+    "synth": "facefit.synth.config:SynthConfig",
+    "synth.slider_sd": "facefit.synth.config:SliderSdConfig",
+    "scanner": "facefit.synth.config:ScannerConfig",
+    "scanner.structured_light": "facefit.synth.config:StructuredLightConfig",
+    "pipeline": "facefit.pipeline.config:PipelineConfig",
+    "demo": "facefit.pipeline.config:DemoConfig",
+}
 
 T = TypeVar("T", bound="Section")
 

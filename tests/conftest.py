@@ -5,7 +5,7 @@ $FACEFIT_HOME or, by default, the user cache ~/.cache/facefit. A user's FACEFIT_
 that every test sees configs/default.toml.
 
 small_db: a small simulated database (facefit make-db at low resolution), built once per session
-and only when a test asks for it and the synth module is in this build.
+and only when a test asks for it.
 """
 from __future__ import annotations
 
@@ -33,7 +33,8 @@ def pytest_configure(config):
 @pytest.fixture(scope="session")
 def facefit_home() -> Path:
     """The FACEFIT_HOME folder with the MakeHuman assets in it (fetched on first use)."""
-    from facefit.assets import ensure_assets, facefit_home as home
+    from facefit.assets import ensure_assets
+    from facefit.assets import facefit_home as home
 
     ensure_assets(quiet=True)
     return home()
@@ -42,15 +43,9 @@ def facefit_home() -> Path:
 @pytest.fixture(scope="session")
 def small_db(facefit_home, tmp_path_factory) -> Path:
     """A database folder made by `facefit make-db` with SMALL_DB_SUBJECTS low-resolution scans."""
-    import importlib.util
-
-    if importlib.util.find_spec("facefit.synth.make_db") is None:
-        pytest.skip("facefit.synth.make_db is not in this build")
     from facefit.cli import main
-    from facefit.pipeline.demo import _make_db_argv, _make_db_options
 
     db = tmp_path_factory.mktemp("small_db") / "db"
-    extra = ["--resolution", "low"] if "--resolution" in _make_db_options() else []
-    rc = main(_make_db_argv(db, SMALL_DB_SUBJECTS, extra))
+    rc = main(["make-db", "--out", str(db), "--n", str(SMALL_DB_SUBJECTS), "--resolution", "low", "--workers", "1"])
     assert rc == 0, f"make-db failed with status {rc}"
     return db

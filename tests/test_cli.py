@@ -1,7 +1,6 @@
 """The command line: help for every command, bad input exits 2 with one line, the thin tool scripts."""
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -12,13 +11,6 @@ import facefit
 from facefit.cli import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _has(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
 
 
 def _one_line_error(capsys, command: str) -> str:
@@ -76,7 +68,6 @@ def test_missing_config_file_exits_2(tmp_path, capsys, monkeypatch):
     assert "missing.toml" in _one_line_error(capsys, "demo")
 
 
-@pytest.mark.skipif(not _has("facefit.register.fit_cmd"), reason="facefit fit is not in this build")
 def test_fit_on_missing_file_exits_2(tmp_path, capsys):
     rc = main(["fit", str(tmp_path / "no_scan.obj"), "--out", str(tmp_path / "fit")])
     assert rc == 2
@@ -84,13 +75,74 @@ def test_fit_on_missing_file_exits_2(tmp_path, capsys):
     assert not (tmp_path / "fit").exists()
 
 
-@pytest.mark.skipif(not _has("facefit.synth.make_db"), reason="facefit make-db is not in this build")
 def test_make_db_with_no_subjects_exits_2(tmp_path, capsys):
-    from facefit.pipeline.demo import _make_db_argv
-
-    rc = main(_make_db_argv(tmp_path / "db", 0, []))
+    rc = main(["make-db", "--out", str(tmp_path / "db"), "--n", "0"])
     assert rc == 2
-    assert "0" in _one_line_error(capsys, "make-db")
+    assert "--n 0" in _one_line_error(capsys, "make-db")
+
+
+@pytest.mark.parametrize("command", [["make-db", "--out", "{out}", "--n", "1"], ["demo", "--out", "{out}", "--n", "1"],
+                                     ["register", "{db}"], ["fit", "{scan}", "--out", "{out}"]])
+def test_zero_workers_or_an_unwritable_output_exits_2_before_any_work(tmp_path, capsys, command):
+    """--workers 0, --out an existing file, --out a folder that cannot be written: one line, exit 2, at once."""
+    import os
+    import time
+
+    from facefit.pipeline.catalog import Catalog
+
+    Catalog(tmp_path / "db")
+    scan = tmp_path / "scan.obj"
+    scan.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    os.chmod(locked, 0o500)
+    fill = {"db": str(tmp_path / "db"), "scan": str(scan)}
+    cases = [] if command[0] == "fit" else \
+        [[c.format(out=str(tmp_path / "new"), **fill) for c in command] + ["--workers", "0"]]
+    if "{out}" in command:
+        cases += [[c.format(out=str(a_file), **fill) for c in command],
+                  [c.format(out=str(locked / "sub"), **fill) for c in command]]
+    try:
+        for argv in cases:
+            if os.geteuid() == 0 and str(locked) in " ".join(argv):
+                continue  # root may write anywhere
+            t0 = time.perf_counter()
+            assert main(argv) == 2, argv
+            line = _one_line_error(capsys, command[0])
+            assert ("--workers 0" in line) or ("--out" in line), line
+            assert time.perf_counter() - t0 < 5.0
+    finally:
+        os.chmod(locked, 0o700)
+
+
+def test_status_failed_with_an_unknown_stage_exits_2(tmp_path, capsys):
+    from facefit.pipeline.catalog import Catalog
+
+    Catalog(tmp_path).record("register", "s1", "ok")
+    assert main(["status", str(tmp_path), "--failed", "NOSTAGE"]) == 2
+    assert "register" in _one_line_error(capsys, "status")
+
+
+def test_status_with_a_missing_config_file_exits_2(tmp_path, capsys):
+    from facefit.pipeline.catalog import Catalog
+
+    Catalog(tmp_path)
+    assert main(["--config", str(tmp_path / "nofile.toml"), "status", str(tmp_path)]) == 2
+    assert "nofile.toml" in _one_line_error(capsys, "status")
+
+
+@pytest.mark.parametrize("text,expected", [("[rbf]\nkernal = \"gaussian\"\n", "did you mean kernel"),
+                                           ("[nosuch]\nx = 1\n", "unknown section nosuch"),
+                                           ("[demo]\nn_subjects = 0\n", "demo.n_subjects = 0 is outside"),
+                                           ("[scanner]\npose = \"sideways\"\n", "scanner.pose"),
+                                           ("[pipeline]\nworkers = -1\n", "pipeline.workers")])
+def test_a_configuration_with_a_typo_or_a_bad_value_is_refused_when_read(tmp_path, capsys, text, expected):
+    cfg = tmp_path / "my.toml"
+    cfg.write_text(text)
+    assert main(["--config", str(cfg), "status", str(tmp_path)]) == 2
+    assert expected in _one_line_error(capsys, "status")
 
 
 def test_demo_with_no_subjects_exits_2(tmp_path, capsys):
@@ -118,7 +170,6 @@ def test_status_reports_catalog_counts(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == "s2\tno face: check the scan"
 
 
-@pytest.mark.skipif(not _has("facefit.register.batch"), reason="facefit register is not in this build")
 def test_register_on_folder_without_catalog_exits_2(tmp_path, capsys):
     rc = main(["register", str(tmp_path / "nothing_here")])
     assert rc == 2
@@ -185,8 +236,8 @@ def test_only_the_requested_commands_module_is_imported():
         "    main(['--config', 'fit', 'status', '--help'])\n"
         "except SystemExit:\n"
         "    pass\n"
-        "loaded = [m for m in ('facefit.register.fit_cmd', 'facefit.synth.make_db', 'facefit.pipeline.demo') if m in sys.modules]\n"
-        "print('status' if 'facefit.pipeline.status' in sys.modules else 'no status', loaded)\n"
+        "loaded = [m for m in ('facefit.register.fit_cmd', 'facefit.synth.make_db_cmd', 'facefit.demo_cmd', 'numpy') if m in sys.modules]\n"
+        "print('status' if 'facefit.status_cmd' in sys.modules else 'no status', loaded)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip().splitlines()[-1] == "status []", out.stdout + out.stderr[-2000:]

@@ -4,7 +4,7 @@ import os
 import shutil
 import subprocess
 import sys
-import time
+import threading
 
 import numpy as np
 import pytest
@@ -15,13 +15,18 @@ pytestmark = pytest.mark.skipif(not (shutil.which("Xvfb") and shutil.which("xdot
 
 @pytest.fixture
 def display(tmp_path):
-    num = 90 + os.getpid() % 100
-    proc = subprocess.Popen(["Xvfb", f":{num}", "-screen", "0", "1400x1000x24"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.0)
+    """A virtual screen: Xvfb picks a free display number and writes it to a pipe once it accepts clients."""
+    read_end, write_end = os.pipe()
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-screen", "0", "1400x1000x24"],
+                            pass_fds=(write_end,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(write_end)
+    number = b""
+    with os.fdopen(read_end, "rb") as fh:
+        number = fh.readline().strip()
+    assert number.isdigit(), "Xvfb did not start"
     runtime = tmp_path / "xdg"
     runtime.mkdir(mode=0o700)
-    env = dict(os.environ, DISPLAY=f":{num}", XDG_RUNTIME_DIR=str(runtime))
+    env = dict(os.environ, DISPLAY=f":{number.decode()}", XDG_RUNTIME_DIR=str(runtime))
     yield env
     proc.terminate()
     proc.wait(timeout=10)
@@ -29,6 +34,27 @@ def display(tmp_path):
 
 def _xdo(env, *args):
     return subprocess.run(["xdotool", *args], env=env, capture_output=True, text=True, timeout=60)
+
+
+class _Lines:
+    """The app's output lines, collected by a thread, so that the test waits on what the window says."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self._new = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream):
+        for line in stream:
+            with self._new:
+                self.lines.append(line)
+                self._new.notify_all()
+
+    def wait_for(self, text: str, count: int = 1, timeout: float = 30.0) -> bool:
+        """Wait until `count` lines contain `text` (or timeout); whether they do."""
+        with self._new:
+            return self._new.wait_for(lambda: sum(text in ln for ln in self.lines) >= count, timeout=timeout)
 
 
 def test_pick_two_points_and_save(small_db, tmp_path, display):
@@ -39,23 +65,28 @@ def test_pick_two_points_and_save(small_db, tmp_path, display):
     out = tmp_path / "picked.json"
     cmd = [sys.executable, "-m", "facefit.cli", "landmarks", "edit", str(scan_path), "--names", "prn,sn",
            "--out", str(out)]
-    app = subprocess.Popen(cmd, env=display, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    app = subprocess.Popen(cmd, env=display, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    lines = _Lines(app.stdout)
     try:
-        found = _xdo(display, "search", "--sync", "--name", "facefit landmarks")
+        found = _xdo(display, "search", "--sync", "--onlyvisible", "--name", "facefit landmarks")
         win = found.stdout.split()[0]
-        time.sleep(2.0)  # let the first frame render
-        # the scan fills the middle of the window: two shift+clicks near the centre
-        for dx, dy in ((0, 0), (10, 25)):
-            _xdo(display, "mousemove", "--window", win, str(640 + dx), str(450 + dy))
-            _xdo(display, "keydown", "shift")
-            _xdo(display, "click", "1")
-            _xdo(display, "keyup", "shift")
-            time.sleep(0.5)
+        # the scan fills the middle of the window: two shift+clicks near the centre, each repeated until
+        # Open3D reports the pick (the first frame may not be drawn when the window shows)
+        for k, (dx, dy) in enumerate(((0, 0), (10, 25)), start=1):
+            for _attempt in range(20):
+                _xdo(display, "mousemove", "--window", win, str(640 + dx), str(450 + dy))
+                _xdo(display, "keydown", "shift")
+                _xdo(display, "click", "1")
+                _xdo(display, "keyup", "shift")
+                if lines.wait_for("Picked point", count=k, timeout=1.0):
+                    break
+            assert lines.wait_for("Picked point", count=k, timeout=0.1), "".join(lines.lines)
         _xdo(display, "key", "--window", win, "q")
-        log, _ = app.communicate(timeout=60)
+        app.wait(timeout=60)
     finally:
         if app.poll() is None:
             app.kill()
+    log = "".join(lines.lines)
     assert app.returncode == 0, log
     landmarks, units = read_landmarks(out)
     assert list(landmarks) == ["prn", "sn"] and units == "mm"

@@ -11,8 +11,17 @@ import pytest
 
 import facefit
 from facefit.errors import FacefitError
-from facefit.pipeline.cache import (artifact_key, atomic_dir, atomic_path, atomic_write_bytes, atomic_write_json,
-                                    atomic_write_text, file_digest, is_complete, mark_complete)
+from facefit.pipeline.cache import (
+    artifact_key,
+    atomic_dir,
+    atomic_path,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    file_digest,
+    is_complete,
+    mark_complete,
+)
 from facefit.pipeline.catalog import Catalog
 from facefit.pipeline.executors import run_batch
 from facefit.pipeline.stage import StageJob, run_stage
@@ -273,37 +282,81 @@ def test_run_batch_unreachable_dask_scheduler_is_a_clear_error(tmp_path, monkeyp
 
 # a stage: skip cached, resume, record ---------------------------------------------------------
 def test_run_stage_records_and_resumes(tmp_path):
+    import dataclasses
+
     cat = Catalog(tmp_path)
-    jobs = [StageJob(f"s{i}", tmp_path / "art" / f"s{i}", artifact_key("demo", [f"s{i}"], {}), payload="good")
-            for i in range(4)]
-    jobs[2].payload = "bad"
+    jobs = [StageJob(f"s{i}", tmp_path / "art" / f"s{i}", artifact_key("demo", [f"s{i}"], {}),
+                     payload="bad" if i == 2 else "good") for i in range(4)]
     first = run_stage("demo", cat, jobs, write_artifact)
     assert (first.ok, first.failed, first.cached) == (3, 1, 0)
+    assert [r.scan_id for r in first.records] == ["s0", "s1", "s2", "s3"]
     assert "this scan is broken" in first.errors["s2"]
     assert (tmp_path / "art" / "s0" / "out.txt").read_text() == "s0\n"
+    assert (tmp_path / "art" / "s0" / ".key").read_text().strip() == jobs[0].key
     assert not (tmp_path / "art" / "s2").exists()
     assert cat.latest("demo", "s1")["metrics"] == {"length": 2}
     assert cat.latest("demo", "s2")["status"] == "failed"
-    # the rerun skips what is complete and retries the failure
-    jobs[2].payload = "good"
+    assert cat.claims() == []  # every claim released
+    # the rerun skips what is complete (logged with the metrics that made it) and retries the failure
+    jobs[2] = dataclasses.replace(jobs[2], payload="good")
     second = run_stage("demo", cat, jobs, write_artifact)
     assert (second.ok, second.failed, second.cached) == (1, 0, 3)
     assert cat.counts("demo") == {"cached": 3, "ok": 1}
+    assert cat.latest("demo", "s1")["metrics"] == {"length": 2}
     # a changed key (new config) reruns that item
-    jobs[0].key = artifact_key("demo", ["s0"], {"changed": True})
+    jobs[0] = dataclasses.replace(jobs[0], key=artifact_key("demo", ["s0"], {"changed": True}))
     third = run_stage("demo", cat, jobs, write_artifact)
     assert (third.ok, third.cached) == (1, 3)
     with pytest.raises(FacefitError):
         run_stage("demo", cat, jobs + jobs[:1], write_artifact)
 
 
+def test_run_stage_leaves_a_scan_claimed_by_a_live_run_and_takes_over_a_dead_ones(tmp_path):
+    """Two runs on one database share the work: a scan claimed by another live process is skipped
+    (that run records it); a claim of a killed process is taken over and its temporaries removed."""
+    cat = Catalog(tmp_path)
+    jobs = [StageJob(f"s{i}", tmp_path / "art" / f"s{i}", artifact_key("demo", [f"s{i}"], {}), "good")
+            for i in range(3)]
+    live = mp.get_context("spawn").Process(target=_sleep, args=(30,))
+    live.start()
+    dead = mp.get_context("spawn").Process(target=_sleep, args=(0,))
+    dead.start()
+    dead.join()
+    try:
+        with sqlite3.connect(cat.path) as con:
+            for sid, pid in (("s0", live.pid), ("s1", dead.pid)):
+                con.execute("INSERT INTO claims VALUES ('demo', ?, ?, ?, ?)", (sid, __import__("socket").gethostname(),
+                                                                               pid, 0.0))
+        # the killed run's half-written folder of s1, and a stale one of a complete scan elsewhere
+        (tmp_path / "art").mkdir()
+        (tmp_path / "art" / f"s1.tmp.{dead.pid}.abcd1234").mkdir()
+        summary = run_stage("demo", cat, jobs, write_artifact)
+    finally:
+        live.kill()
+        live.join()
+    assert [r.status for r in summary.records] == ["skipped", "ok", "ok"]
+    assert str(live.pid) in summary.records[0].error
+    assert not (tmp_path / "art" / "s0").exists() and (tmp_path / "art" / "s1" / ".key").is_file()
+    assert sorted(p.name for p in (tmp_path / "art").iterdir()) == ["s1", "s2"]
+    assert [c["scan_id"] for c in cat.claims()] == ["s0"]  # only the live run's claim is left
+    # once that run is gone, the next run fits s0
+    assert [r.status for r in run_stage("demo", cat, jobs, write_artifact).records] == ["ok", "cached", "cached"]
+
+
+def _sleep(seconds):
+    import time
+
+    time.sleep(seconds)
+
+
 # the demo's summary and pictures on a small simulated database --------------------------------
 def test_demo_summary_and_pictures(small_db, tmp_path):
     import numpy as np
 
-    from facefit.pipeline.demo import picture_scans_and_fits, stage_summary
+    from facefit.demo_cmd import picture_scans_and_fits
+    from facefit.pipeline.catalog import stage_summary
 
-    summary = stage_summary(small_db)
+    summary = stage_summary(Catalog(small_db))
     scan_ids = [s["scan_id"] for s in Catalog(small_db).scans()]
     assert summary["scans"] == len(scan_ids) >= 1
     made = summary["stages"]["make-db"]

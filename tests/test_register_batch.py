@@ -101,7 +101,7 @@ def tiny_db(tmp_path_factory) -> Path:
     from facefit.cli import main
 
     db = tmp_path_factory.mktemp("regdb") / "db"
-    assert main(["make-db", "--out", str(db), "--n", "3", "--resolution", "low"]) == 0
+    assert main(["make-db", "--out", str(db), "--n", "3", "--resolution", "low", "--workers", "1"]) == 0
     return db
 
 
@@ -164,24 +164,24 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
 
 def test_plan_uses_landmarks_beside_the_scan_and_rekeys(tiny_db, tmp_path):
     from facefit.config import load_config
-    from facefit.register.batch import plan_tasks
+    from facefit.register.batch import plan_jobs
 
     db = _copy_db(tiny_db, tmp_path / "db", with_truth=True)
     cfg = load_config()
-    todo, done = plan_tasks(db, cfg)
-    assert len(todo) == 3 and not done and all(t["landmarks_path"] is None for t in todo)
-    sid = todo[0]["scan_id"]
+    jobs = plan_jobs(db, cfg)
+    assert len(jobs) == 3 and all(j.payload["landmarks_path"] is None for j in jobs)
+    assert [j.artifact_dir for j in jobs] == [db / "fits" / j.scan_id for j in jobs]
+    sid = jobs[0].scan_id
     # a user's own points beside the scan are used (here: copied from the truth, as a user might click them)
     truth = json.loads((db / "truth" / sid / "landmarks.json").read_text())
-    lm = Path(todo[0]["scan_path"]).parent / "landmarks.json"
+    lm = Path(jobs[0].payload["scan_path"]).parent / "landmarks.json"
     lm.write_text(json.dumps(truth))
-    todo2, _ = plan_tasks(db, cfg)
-    first = next(t for t in todo2 if t["scan_id"] == sid)
-    assert first["landmarks_path"] == str(lm)
-    assert first["key"] != todo[0]["key"]  # new input, new key
-    assert [t["key"] for t in todo2[1:]] == [t["key"] for t in todo[1:]]
+    jobs2 = plan_jobs(db, cfg)
+    assert jobs2[0].scan_id == sid and jobs2[0].payload["landmarks_path"] == str(lm)
+    assert jobs2[0].key != jobs[0].key  # new input, new key
+    assert [j.key for j in jobs2[1:]] == [j.key for j in jobs[1:]]
     # another method or configuration makes other keys
-    assert plan_tasks(db, cfg, method="paper")[0][1]["key"] != todo2[1]["key"]
+    assert plan_jobs(db, cfg, method="paper")[1].key != jobs2[1].key
 
 
 def test_register_bad_database_is_a_clear_error(tmp_path, capsys):
@@ -201,8 +201,8 @@ def test_register_on_a_dask_cluster(tiny_db, tmp_path):
     sid = Catalog(db).scans()[0]["scan_id"]
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1",
                                   protocol="tcp", dashboard_address=None) as cluster:
-        rows = register_database(db, dask_scheduler=cluster.scheduler_address, scan_ids=[sid])
-    assert [r["status"] for r in rows] == ["ok"], rows
+        summary = register_database(db, dask_scheduler=cluster.scheduler_address, scan_ids=[sid])
+    assert [r.status for r in summary.records] == ["ok"], summary.records
     row = Catalog(db).latest("register", sid)
     assert row["status"] == "ok" and (db / "fits" / sid / ".key").read_text().strip() == row["key"]
 

@@ -16,7 +16,7 @@ def db(facefit_home, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("synth") / "db"
     report = make_db(out, n=2, seed=3, workers=1, resolution="low")
-    assert all("error" not in r for r in report), report
+    assert [r["id"] for r in report] == ["s0000", "s0001"] and not [r for r in report if "error" in r], report
     return out
 
 
@@ -180,8 +180,19 @@ def test_colours_skin_at_nose_cap_on_top(db):
 def test_make_db_skips_complete_scans(db):
     from facefit.synth.make_db import make_db
 
+    from facefit.pipeline.catalog import Catalog
+
+    mtime = (db / "scans" / "s0000" / "scan.obj").stat().st_mtime_ns
     report = make_db(db, n=2, seed=3, workers=1, resolution="low")
-    assert all(r["skipped"] for r in report)
+    assert [(r["id"], r["skipped"]) for r in report] == [("s0000", True), ("s0001", True)]
+    assert (db / "scans" / "s0000" / "scan.obj").stat().st_mtime_ns == mtime
+    assert Catalog(db).counts("make-db") == {"cached": 2}
+    # a lost catalog is rebuilt from the complete folders
+    (db / "catalog.sqlite").unlink()
+    for extra in ("catalog.sqlite-wal", "catalog.sqlite-shm"):
+        (db / extra).unlink(missing_ok=True)
+    make_db(db, n=2, seed=3, workers=1, resolution="low")
+    assert [s["scan_id"] for s in Catalog(db).scans()] == ["s0000", "s0001"]
 
 
 def test_bad_input_messages(tmp_path, facefit_home):
@@ -263,7 +274,8 @@ def test_mouth_closed_in_scan(db):
 
 
 def test_obj_number_text_equals_percent_formatting():
-    from facefit.io.meshes import _format_rows, _format_rows_pairs
+    from facefit.io.text import format_rows as _format_rows
+    from facefit.io.text import format_rows_pairs as _format_rows_pairs
 
     rng = np.random.default_rng(11)
     x = np.concatenate([rng.normal(0, 200, (3000, 3)), rng.random((300, 3)) * 1e-3 - 5e-4,
@@ -281,8 +293,13 @@ def test_obj_number_text_equals_percent_formatting():
 
 def test_stacked_targets_match_adding_each_target(facefit_home):
     from facefit import makehuman as mh
-    from facefit.synth.population import (apply_targets, local_weights, macro_weights, population_target_names,
-                                          sample_subject)
+    from facefit.synth.population import (
+        apply_targets,
+        local_weights,
+        macro_weights,
+        population_target_names,
+        sample_subject,
+    )
 
     params = sample_subject(4, seed=2)
     base = mh.load_base_mesh()["vertices"]

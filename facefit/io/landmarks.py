@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import load_config
+from ..config import load_config, section
 from ..errors import FacefitError
-from .atomic import atomic_write_text
+from ..pipeline.cache import atomic_write_text
+from .config import IoConfig
 from .units import UNIT_SCALE_MM
 
 LANDMARK_FORMATS = (".json", ".pp", ".csv")
@@ -111,7 +112,7 @@ def check_landmarks(landmarks: dict[str, np.ndarray], where: str = "landmarks",
     if len(P) > 1:
         from scipy.spatial import cKDTree
 
-        tol = float(load_config().get("io", {}).get("landmark_same_position_tol", 1e-9))
+        tol = section(load_config(), "io", IoConfig).landmark_same_position_tol
         pairs = sorted(cKDTree(P).query_pairs(max(tol, 0.0) + 1e-300))
         if pairs:
             i, j = pairs[0]

@@ -20,12 +20,65 @@ from ..errors import FacefitError
 KEY_FILE = ".key"
 
 
-def _temp_sibling(path: Path, suffix: str = "") -> Path:
-    """A unique temporary name in the same folder as `path` (same filesystem, so os.replace is atomic).
+TEMP_MARK = ".tmp."
 
-    The name matches the `*.tmp.*` pattern that .gitignore and clean-ups recognise.
-    """
-    return path.with_name(f"{path.stem}.tmp.{os.getpid()}{secrets.token_hex(4)}{suffix}")
+
+def _temp_sibling(path: Path, suffix: str = "") -> Path:
+    """A unique temporary name in the same folder as `path` (same filesystem, so os.replace is atomic):
+    `<stem>.tmp.<pid>.<random><suffix>`, the pattern that .gitignore and stale_temporaries recognise."""
+    stem = path.stem if suffix else path.name
+    return path.with_name(f"{stem}{TEMP_MARK}{os.getpid()}.{secrets.token_hex(4)}{suffix}")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists on this machine."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _temp_pid(name: str) -> int | None:
+    """The writer's pid in a temporary name made by _temp_sibling, or None."""
+    head = name.split(TEMP_MARK, 1)[1].split(".", 1)[0] if TEMP_MARK in name else ""
+    return int(head) if head.isdigit() else None
+
+
+def stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """The temporary files and folders directly in `folder` whose writer process is gone from this
+    machine (left by a killed run), sorted."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    out = []
+    for p in folder.iterdir():
+        pid = _temp_pid(p.name)
+        if pid is not None and pid != os.getpid() and not pid_alive(pid):
+            out.append(p)
+    return sorted(out)
+
+
+def remove_temporaries(folder: str | os.PathLike, only: Path | None = None) -> int:
+    """Remove the temporaries of artifact folder `folder`: its `<name>.tmp.*` siblings and the
+    `*.tmp.*` files inside it (or just `only`). Call it only while no one else writes the folder
+    (the stage runner holds the scan's claim). Returns how many were removed."""
+    folder = Path(folder)
+    if only is not None:
+        victims = [only]
+    else:
+        victims = list(folder.parent.glob(f"{folder.name}{TEMP_MARK}*")) if folder.parent.is_dir() else []
+        if folder.is_dir():
+            victims += [p for p in folder.iterdir() if TEMP_MARK in p.name]
+    for p in victims:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+    return len(victims)
 
 
 @contextlib.contextmanager
@@ -93,7 +146,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         old = None
         if path.exists():
             # a folder cannot be os.replace'd onto a non-empty folder: move the old one aside first
-            old = _temp_sibling(path, ".old")
+            old = Path(f"{_temp_sibling(path)}.old")
             os.replace(path, old)
         os.replace(tmp, path)
         if old is not None:
@@ -101,6 +154,22 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_writable_folder(path: str | os.PathLike, what: str = "the output folder") -> Path:
+    """Make folder `path` (with its parents) and check that files can be made in it, before any work:
+    a FacefitError naming `what` (e.g. "--out") when it is a file or cannot be written."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise FacefitError(f"{what} {path} is a file: give a folder (a new or an existing one)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = _temp_sibling(path / ".write-test")
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise FacefitError(f"{what} {path} cannot be written ({exc.strerror or exc}): give a folder you may write") from None
+    return path
 
 
 def file_digest(path: str | os.PathLike) -> str:

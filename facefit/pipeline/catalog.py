@@ -1,15 +1,19 @@
 """The catalog: what is in a database and what each stage did to each scan (stdlib sqlite3).
 
-DB/catalog.sqlite holds two tables:
+DB/catalog.sqlite holds three tables:
 
   scans(scan_id TEXT PRIMARY KEY, path TEXT, source TEXT, meta TEXT(json), added REAL)
   results(id INTEGER PRIMARY KEY, stage TEXT, scan_id TEXT, status TEXT, key TEXT, seconds REAL,
           error TEXT, artifact TEXT, metrics TEXT(json), time REAL, host TEXT, pid INTEGER)
 
+  claims(stage TEXT, scan_id TEXT, host TEXT, pid INTEGER, time REAL, PRIMARY KEY (stage, scan_id))
+
 `results` is a log: every attempt adds a row, `latest()` is the newest row of one (stage, scan).
 The file is in WAL mode with a busy timeout, and every write is one short IMMEDIATE transaction on a
 fresh connection, so several worker processes (or machines sharing the folder on a local disk) can
-record at once. A Catalog holds only its folder, so it pickles to worker processes.
+record at once. `claims` holds the scans a stage is working on right now (stage.run_stage claims each
+one before its work and releases it after), so that two runs on one database share the work. A
+Catalog holds only its folder, so it pickles to worker processes.
 """
 from __future__ import annotations
 
@@ -22,8 +26,9 @@ import time
 from pathlib import Path
 
 from ..errors import FacefitError
+from .cache import pid_alive
+from .layout import CATALOG_FILE
 
-CATALOG_FILE = "catalog.sqlite"
 BUSY_TIMEOUT_S = 60.0
 STATUSES = ("ok", "failed", "cached", "skipped")
 
@@ -48,6 +53,14 @@ CREATE TABLE IF NOT EXISTS results (
     time     REAL NOT NULL,
     host     TEXT,
     pid      INTEGER
+);
+CREATE TABLE IF NOT EXISTS claims (
+    stage   TEXT NOT NULL,
+    scan_id TEXT NOT NULL,
+    host    TEXT NOT NULL,
+    pid     INTEGER NOT NULL,
+    time    REAL NOT NULL,
+    PRIMARY KEY (stage, scan_id)
 );
 CREATE INDEX IF NOT EXISTS results_stage_scan ON results (stage, scan_id, id);
 CREATE INDEX IF NOT EXISTS results_stage_status ON results (stage, status);
@@ -189,10 +202,64 @@ class Catalog:
             out[r["status"]] = out.get(r["status"], 0) + 1
         return out
 
+    # claims ----------------------------------------------------------------------------
+    def claim(self, stage: str, scan_id: str, stale_s: float) -> dict | None:
+        """Claim `scan_id` for this process's work on `stage`. Returns None when the claim is ours
+        (it was free, ours already, or its holder is gone: a dead process on this machine, or a claim
+        from another machine older than stale_s seconds), else the live holder's {host, pid, time}."""
+        host, pid, now = socket.gethostname(), os.getpid(), time.time()
+        with self._write() as con:
+            row = con.execute("SELECT host, pid, time FROM claims WHERE stage = ? AND scan_id = ?",
+                              (stage, scan_id)).fetchone()
+            if row is not None and not (row["host"] == host and row["pid"] == pid):
+                alive = pid_alive(row["pid"]) if row["host"] == host else now - row["time"] < stale_s
+                if alive:
+                    return dict(row)
+            con.execute("INSERT OR REPLACE INTO claims (stage, scan_id, host, pid, time) VALUES (?, ?, ?, ?, ?)",
+                        (stage, scan_id, host, pid, now))
+        return None
+
+    def release(self, stage: str, scan_id: str, any_owner: bool = False) -> None:
+        """Drop this process's claim on `scan_id` (any_owner: whoever holds it)."""
+        sql, args = "DELETE FROM claims WHERE stage = ? AND scan_id = ?", [stage, scan_id]
+        if not any_owner:
+            sql += " AND host = ? AND pid = ?"
+            args += [socket.gethostname(), os.getpid()]
+        with self._write() as con:
+            con.execute(sql, args)
+
+    def claims(self, stage: str | None = None) -> list[dict]:
+        """The claims held now: [{stage, scan_id, host, pid, time}]."""
+        sql, args = "SELECT * FROM claims", []
+        if stage is not None:
+            sql, args = sql + " WHERE stage = ?", [stage]
+        with self._connect() as con:
+            return [dict(r) for r in con.execute(sql + " ORDER BY stage, scan_id", args)]
+
     def stages(self) -> list[str]:
         """Names of the stages that have recorded anything."""
         with self._connect() as con:
             return [r[0] for r in con.execute("SELECT DISTINCT stage FROM results ORDER BY stage")]
+
+
+def stage_summary(catalog: Catalog) -> dict:
+    """{"scans": n, "stages": {stage: {"counts", "seconds": {mean, median, max, n} over 'ok' rows,
+    "failures": {scan_id: error}}}} from the catalog."""
+    import statistics
+
+    out = {"scans": len(catalog.scans()), "stages": {}}
+    for stage in catalog.stages():
+        rows = catalog.results(stage, latest_only=True)
+        ok_secs = [r["seconds"] for r in catalog.results(stage, "ok") if r["seconds"] is not None]
+        entry: dict = {"counts": catalog.counts(stage)}
+        if ok_secs:
+            entry["seconds"] = {"mean": statistics.fmean(ok_secs), "median": statistics.median(ok_secs),
+                                "max": max(ok_secs), "n": len(ok_secs)}
+        failures = {r["scan_id"]: r["error"] for r in rows if r["status"] == "failed"}
+        if failures:
+            entry["failures"] = failures
+        out["stages"][stage] = entry
+    return out
 
 
 def _plain(obj):

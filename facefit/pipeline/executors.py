@@ -131,9 +131,10 @@ def _run_dask(fn, items, address, desc):
         from distributed import Client, as_completed
     except ImportError as exc:
         raise FacefitError("--dask-scheduler needs dask.distributed: pip install 'facefit[cluster]'") from exc
-    from ..config import load_config
+    from ..config import load_config, section
+    from .config import PipelineConfig
 
-    timeout = float(load_config().get("pipeline", {}).get("dask_connect_timeout_s", 20.0))
+    timeout = section(load_config(), "pipeline", PipelineConfig).dask_connect_timeout_s
     try:
         client = Client(address, timeout=f"{timeout}s")
     except (OSError, TimeoutError, ValueError) as exc:
@@ -186,9 +187,10 @@ def default_workers(requested: int | None = None) -> int:
     every CPU this process may use."""
     if requested:
         return int(requested)
-    from ..config import load_config
+    from ..config import load_config, section
+    from .config import PipelineConfig
 
-    configured = int(load_config().get("pipeline", {}).get("workers", 0))
+    configured = section(load_config(), "pipeline", PipelineConfig).workers
     if configured > 0:
         return configured
     try:

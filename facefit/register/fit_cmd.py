@@ -2,28 +2,49 @@
 fit the generic head to one scan and write fit.ply, landmarks.json, report.json and fit.npz."""
 from __future__ import annotations
 
+import argparse
+import resource
 import sys
 import time
+from pathlib import Path
+
+from .batch_config import METHODS, UNITS
 
 
-def add_arguments(parser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scan", help="the scan: any mesh or point cloud facefit.io.read_scan takes")
     parser.add_argument("--out", required=True, help="output folder (fit.ply, landmarks.json, report.json, fit.npz)")
     parser.add_argument("--landmarks", help="JSON / MeshLab .pp / CSV file with any subset of named points "
                                             "(Farkas names or the model's feature-point names)")
-    parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
+    parser.add_argument("--units", default="auto", choices=UNITS,
                         help="units of the scan (default: declared by the file or detected from its size)")
-    parser.add_argument("--method", default="facefit", choices=["facefit", "paper"],
+    parser.add_argument("--method", default="facefit", choices=METHODS,
                         help="facefit: regularised fit with binding (default); paper: RBF + closest points")
 
 
-def run(args) -> int:
+def check_output_folder(out: str | Path) -> Path:
+    """The --out folder: new, or an existing folder (its fit files are replaced); made and checked
+    for writing before the fit starts."""
+    from ..pipeline.cache import check_writable_folder
+
+    return check_writable_folder(out, "--out")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import check
+
+    check(Path(args.scan).is_file(), f"scan {args.scan} not found: give an existing mesh or point-cloud file")
+    if args.landmarks:
+        check(Path(args.landmarks).is_file(), f"--landmarks {args.landmarks} not found: give an existing file")
+    out = check_output_folder(args.out)
     t_imports = time.perf_counter()
-    from ..config import load_config
-    from ..io import read_scan
-    from .fit import fit_scan
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
+
+    from ..config import load_config
+    from ..io import read_scan
+    from ..pipeline.cache import atomic_write_json
+    from .fit import fit_scan
 
     t0 = time.perf_counter()
     t_imports = t0 - t_imports
@@ -42,21 +63,16 @@ def run(args) -> int:
     result.report["seconds"]["read"] = round(t_read, 4)
     t1 = time.perf_counter()
     result.report["seconds"]["write"] = 0.0
-    result.save(args.out, units=info["units"])
+    result.save(out, units=info["units"])
     result.report["seconds"]["write"] = round(time.perf_counter() - t1, 4)
     result.report["seconds"]["command"] = round(time.perf_counter() - t0, 4)  # read .. write
     result.report["seconds"]["imports"] = round(t_imports, 4)
-    import resource
-
     result.report["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
-    from ..pipeline.cache import atomic_write_json
-    from pathlib import Path
-
-    atomic_write_json(Path(args.out) / "report.json", result.report)  # with the write time
+    atomic_write_json(out / "report.json", result.report)  # with the write time
     conf = result.report["confidence"]
     print(f"fit {args.scan}: {result.report['bound']}/{result.report['vertices']} vertices bound, "
           f"{result.report['foldovers']} fold-overs, confidence {conf['value']} ({conf['level']}) "
-          f"in {result.report['seconds']['command']:.2f} s -> {args.out}", file=sys.stderr)
+          f"in {result.report['seconds']['command']:.2f} s -> {args.out}")
     for reason in conf["reasons"]:
         print(f"  note: {reason}", file=sys.stderr)
     return 0

@@ -1,4 +1,4 @@
-"""`facefit make-db`: simulate a database of Cyberware-like scans with ground truth.
+"""Simulate a database of scans with ground truth (`facefit make-db`, synth/make_db_cmd.py).
 
 Layout (all mm):
   DB/catalog.sqlite
@@ -8,7 +8,8 @@ Layout (all mm):
                /pose.json       {"scan_from_subject": 4x4}
                /subject.json    the subject's parameters
                /albedo.png      the subject's albedo in MakeHuman UV space
-A scan whose folders carry the current cache key (same subject, configuration, code version) is skipped.
+The stage runs through pipeline/stage.run_stage: a scan whose folders carry the current cache key
+(same subject, configuration, code version) is skipped.
 """
 from __future__ import annotations
 
@@ -20,24 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import load_config
-from ..errors import FacefitError
+from ..config import load_config, section
+from ..errors import FacefitError, check
+from ..pipeline.stage import StageJob
 
 STAGE = "make-db"
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--n", type=int, default=186, help="number of subjects (default 186, as the USF database)")
-    parser.add_argument("--out", required=True, help="database folder (created)")
-    parser.add_argument("--seed", type=int, default=0, help="population seed (default 0)")
-    parser.add_argument("--workers", type=int, default=0, help="processes (default: [pipeline] workers / all CPUs)")
-    parser.add_argument("--dask-scheduler", default=None, help="dask.distributed scheduler address (optional)")
-    parser.add_argument("--resolution", choices=["full", "low"], default="full",
-                        help="full: 360 x 524 grid and 1024 albedo; low: a small grid for fast fixtures")
-    parser.add_argument("--first", type=int, default=0, help="index of the first subject (default 0)")
-    parser.add_argument("--scanner", choices=["cylindrical", "structured-light"], default=None,
-                        help="cylindrical (Cyberware-like, 360 degrees) or structured-light (frontal camera and "
-                             "projector); default [scanner] kind")
+SCAN_FILE = "scan.obj"
+RESOLUTIONS = ("full", "low")
 
 
 def _encode_png(image: np.ndarray) -> bytes:
@@ -61,8 +51,8 @@ def scan_key(params: dict, resolution: str, cfg: dict, scanner: str) -> str:
     config, code version."""
     from ..pipeline.cache import artifact_key
 
-    section = {k: cfg.get(k) for k in ("synth", "scanner", "generic", "assets")}
-    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution, scanner], section)
+    sections = {k: cfg[k] for k in ("synth", "scanner", "generic", "assets")}
+    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution, scanner], sections)
 
 
 def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[str, list[str]]]:
@@ -85,30 +75,25 @@ def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[st
     return points, groups
 
 
-def make_one(job: dict) -> dict:
-    """Simulate and write one subject's scan and truth. job: {index, seed, out, resolution, scanner}.
-
-    Returns {"id", "skipped", "key", "timings": {stage: s}, "meta"}. Runs in a worker process.
-    """
+def make_one(job: StageJob) -> dict:
+    """Simulate and write one subject's scan (job.artifact_dir) and truth (job.also[0]); add the scan
+    to the catalog. job.payload: {db, params, resolution, scanner}. Runs in a worker process; the
+    stage runner writes the keys. Returns the catalog metrics {"timings": {step: s}, "meta", "worker"}."""
     from ..generic import load_generic_head
     from ..io import write_mesh
     from ..mesh import Mesh, apply_transform
-    from ..pipeline.cache import atomic_write_bytes, atomic_write_json, is_complete, mark_complete
+    from ..pipeline.cache import atomic_write_bytes, atomic_write_json
+    from ..pipeline.catalog import Catalog
     from . import albedo as alb
-    from .population import sample_subject, subject_base_vertices
+    from .population import subject_base_vertices
     from .scanner import scan_subject
 
     cfg = load_config()
     t0 = time.perf_counter()
-    params = sample_subject(job["index"], job["seed"], cfg["synth"])
-    sid = params["id"]
-    out = Path(job["out"])
-    scan_dir, truth_dir = out / "scans" / sid, out / "truth" / sid
-    key = scan_key(params, job["resolution"], cfg, job["scanner"])
-    meta = {"subject": sid, "seed": job["seed"], "index": job["index"], "resolution": job["resolution"],
-            "scanner": job["scanner"]}
-    if is_complete(scan_dir, key) and is_complete(truth_dir, key):
-        return {"id": sid, "skipped": True, "key": key, "timings": {}, "meta": meta}
+    task = job.payload
+    params = task["params"]
+    scan_dir, truth_dir = Path(job.artifact_dir), Path(job.also[0])
+    meta = scan_meta(task)
     timings = {}
     base = subject_base_vertices(params, cfg["synth"])
     head = load_generic_head()
@@ -118,20 +103,20 @@ def make_one(job: dict) -> dict:
     t = time.perf_counter()
     eyes = alb.eye_centers(base)
     brow_h = alb.brow_height(head_v, eyes)
-    size = cfg["synth"]["albedo_size"] if job["resolution"] == "full" else cfg["synth"]["albedo_size_low"]
+    size = cfg["synth"]["albedo_size"] if task["resolution"] == "full" else cfg["synth"]["albedo_size_low"]
     albedo = alb.paint_albedo(base, params, size, cfg["synth"], brow_h)
     timings["albedo"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    scan, scan_times = scan_subject(base, params, job["resolution"], cfg["scanner"], cfg["synth"], brow_h,
-                                    job["scanner"])
+    scan, scan_times = scan_subject(base, params, task["resolution"], cfg["scanner"], cfg["synth"], brow_h,
+                                    task["scanner"])
     timings["scan"] = time.perf_counter() - t
 
     t = time.perf_counter()
     scan_dir.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
     T = scan.scan_from_subject
-    write_mesh(scan_dir / "scan.obj", scan.mesh)
+    write_mesh(scan_dir / SCAN_FILE, scan.mesh)
     timings["write_scan"] = time.perf_counter() - t
     t = time.perf_counter()
     write_mesh(truth_dir / "head.ply", Mesh(apply_transform(T, head_v), head.faces))
@@ -143,13 +128,18 @@ def make_one(job: dict) -> dict:
     meta.update(scan.info)
     meta["n_vertices"] = scan.mesh.n_vertices
     meta["n_faces"] = len(scan.mesh.faces)
-    # the key files go last: a folder is complete only once everything in it is written
-    mark_complete(truth_dir, key)
-    mark_complete(scan_dir, key)
     timings["write_truth"] = time.perf_counter() - t
+    Catalog(task["db"]).add_scan(job.scan_id, scan_dir / SCAN_FILE, source="synthetic", meta=meta)
     worker = {"pid": os.getpid(), "cpu_s": time.process_time(), "max_rss_mb": _max_rss_mb(),
               "scan_parts": scan_times}
-    return {"id": sid, "skipped": False, "key": key, "timings": timings, "meta": meta, "worker": worker}
+    return {"timings": timings, "meta": meta, "worker": worker}
+
+
+def scan_meta(task: dict) -> dict:
+    """The catalog's description of one simulated scan (before its scan info is added)."""
+    p = task["params"]
+    return {"subject": p["id"], "seed": task["seed"], "index": task["index"], "resolution": task["resolution"],
+            "scanner": task["scanner"]}
 
 
 @contextmanager
@@ -171,66 +161,56 @@ def single_threaded_blas(active: bool = True):
 
 
 def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, resolution: str = "full",
-            dask_scheduler: str | None = None, first: int = 0, scanner: str | None = None) -> list[dict]:
-    """Simulate n subjects' scans into the database folder `out` and record them in its catalog.
+            dask_scheduler: str | None = None, first: int = 0, scanner: str | None = None,
+            force: bool = False) -> list[dict]:
+    """Simulate subjects first .. first + n - 1 into the database folder `out` (scans/, truth/, the
+    catalog) through the stage runner: a complete scan is skipped, every outcome is recorded.
 
     scanner: "cylindrical" or "structured-light" (facefit.synth.scanner.SCANNERS); default [scanner] kind.
-
-    Returns one dict per subject as make_one (or {"id", "error"} for a failed one).
+    Returns one dict per subject: {"id", "skipped", "key", "timings", "meta"}, or {"id", "error"}.
     """
+    from ..pipeline.cache import check_writable_folder
     from ..pipeline.catalog import Catalog
-    from ..pipeline.executors import run_batch
-
-    if n < 1:
-        raise FacefitError(f"--n {n}: give at least one subject")
-    if resolution not in ("full", "low"):
-        raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
+    from ..pipeline.layout import DatabaseLayout
+    from ..pipeline.stage import run_stage
+    from .config import ScannerConfig, SynthConfig
+    from .population import sample_subject
     from .scanner import SCANNERS
 
-    scanner = scanner or load_config()["scanner"]["kind"]
-    if scanner not in SCANNERS:
-        raise FacefitError(f"scanner '{scanner}' is unknown: use one of {', '.join(SCANNERS)}")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise FacefitError(f"{out} is a file: give a folder for the database")
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [{"index": i, "seed": int(seed), "out": str(out), "resolution": resolution, "scanner": scanner}
-            for i in range(first, first + n)]
+    check(isinstance(n, int) and n >= 1, f"--n {n}: give at least one subject")
+    check(isinstance(first, int) and first >= 0, f"--first {first}: give 0 or more")
+    check(isinstance(workers, int) and workers >= 1, f"--workers {workers}: give 1 or more worker processes")
+    check(resolution in RESOLUTIONS, f"resolution '{resolution}' is unknown: use {' or '.join(RESOLUTIONS)}")
+    cfg = load_config()
+    scanner = scanner or section(cfg, "scanner", ScannerConfig).kind
+    check(scanner in SCANNERS, f"scanner '{scanner}' is unknown: use one of {', '.join(SCANNERS)}")
+    section(cfg, "synth", SynthConfig)
+    layout = DatabaseLayout(out)
+    check_writable_folder(layout.root, "--out")
+    catalog = Catalog(layout.root)
+    jobs = []
+    for i in range(first, first + n):
+        params = sample_subject(i, seed, cfg["synth"])
+        sid = params["id"]
+        task = {"db": str(layout.root), "params": params, "index": i, "seed": int(seed), "resolution": resolution,
+                "scanner": scanner}
+        jobs.append(StageJob(sid, layout.scan_dir(sid), scan_key(params, resolution, cfg, scanner), task,
+                             also=(layout.truth_dir(sid),)))
     with single_threaded_blas(workers > 1 and dask_scheduler is None):
         # worker processes are reused across scans: the per-process caches (stacked targets, UV raster,
         # scene topology) are made once per worker
-        results = run_batch(make_one, jobs, workers=workers, dask_scheduler=dask_scheduler, desc="make-db")
-    catalog = Catalog(out)
+        summary = run_stage(STAGE, catalog, jobs, make_one, workers=workers, dask_scheduler=dask_scheduler,
+                            force=force)
+    known = {s["scan_id"] for s in catalog.scans()}
     report = []
-    for job, res, err in results:
-        sid = f"s{job['index']:04d}"
-        if err is not None:
-            catalog.record(STAGE, sid, "failed", error=err)
-            report.append({"id": sid, "error": err})
+    for job, rec in zip(jobs, summary.records):
+        if rec.status in ("failed", "skipped"):
+            report.append({"id": rec.scan_id, "error": rec.error})
             continue
-        catalog.add_scan(sid, out / "scans" / sid / "scan.obj", source="synthetic", meta=res["meta"])
-        if res["skipped"]:
-            catalog.record(STAGE, sid, "cached", key=res["key"], artifact=str(Path("scans") / sid))
-        else:
-            catalog.record(STAGE, sid, "ok", key=res["key"], seconds=float(sum(res["timings"].values())),
-                           artifact=str(Path("scans") / sid), metrics=res["timings"])
-        report.append(res)
+        if rec.scan_id not in known:  # complete on disk, but not in this catalog (a new or lost one)
+            catalog.add_scan(rec.scan_id, Path(job.artifact_dir) / SCAN_FILE, source="synthetic",
+                             meta=rec.metrics.get("meta") or scan_meta(job.payload))
+        report.append({"id": rec.scan_id, "skipped": rec.status == "cached", "key": rec.key,
+                       "timings": rec.metrics.get("timings", {}) if rec.status == "ok" else {},
+                       "meta": rec.metrics.get("meta") or scan_meta(job.payload)})
     return report
-
-
-def run(args) -> int:
-    import sys
-
-    from ..pipeline.executors import default_workers
-
-    t = time.perf_counter()
-    report = make_db(args.out, args.n, args.seed, default_workers(args.workers), args.resolution,
-                     args.dask_scheduler, args.first, args.scanner)
-    failed = [r for r in report if "error" in r]
-    made = sum(1 for r in report if not r.get("skipped") and "error" not in r)
-    skipped = sum(1 for r in report if r.get("skipped"))
-    print(f"make-db: {made} scans made, {skipped} already complete, {len(failed)} failed, "
-          f"{time.perf_counter() - t:.1f} s -> {args.out}")
-    for r in failed:
-        print(f"  {r['id']}: {r['error']}", file=sys.stderr)
-    return 1 if failed else 0
