@@ -17,18 +17,19 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import makehuman as mh
-from .config import config_hash, load_config
+from .config import config_hash, load_config, section
 from .errors import FacefitError
+from .head_config import AssetsConfig, GenericConfig
 from .mesh import Mesh, boundary_loops, connected_components
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 
 
-def _cut_keep(vertices: np.ndarray, cfg: dict) -> np.ndarray:
+def _cut_keep(vertices: np.ndarray, cfg: GenericConfig) -> np.ndarray:
     """(n,) bool: base vertices above the tilted neck plane."""
-    unit = float(load_config()["assets"]["makehuman_unit_mm"])
-    y0 = cfg["neck_cut_y"] * unit
-    slope = np.tan(np.radians(cfg["neck_cut_tilt_deg"]))
+    unit = section(load_config(), "assets", AssetsConfig).makehuman_unit_mm
+    y0 = cfg.neck_cut_y * unit
+    slope = np.tan(np.radians(cfg.neck_cut_tilt_deg))
     return vertices[:, 1] > y0 + slope * vertices[:, 2]
 
 
@@ -180,9 +181,9 @@ def _load_annotations() -> dict:
     return out
 
 
-def build_generic_head(cfg: dict | None = None) -> GenericHead:
+def build_generic_head(cfg: GenericConfig | None = None) -> GenericHead:
     """Cut, triangulate and close the generic head from the cached MakeHuman assets (deterministic)."""
-    cfg = cfg or load_config()["generic"]
+    cfg = cfg or section(load_config(), "generic", GenericConfig)
     base = mh.load_base_mesh()
     bv = base["vertices"]
     n_base = len(bv)
@@ -226,7 +227,7 @@ def build_generic_head(cfg: dict | None = None) -> GenericHead:
                             shape=(len(base_index), n_base))]
     new_faces = []
     n_head = len(base_index)
-    if cfg.get("close_openings", True):
+    if cfg.close_openings:
         # every opening but the neck (the mouth slit) is closed by a fan to its centroid
         for loop in boundary_loops(faces)[1:]:
             k = len(loop)
@@ -251,10 +252,10 @@ def load_generic_head() -> GenericHead:
     """The generic head, built once per configuration and cached as .npz in $FACEFIT_HOME."""
     from .assets import facefit_home
 
-    cfg = load_config()["generic"]
+    cfg = section(load_config(), "generic", GenericConfig)
     # the key covers the configuration and the code that builds the head, so an edit never reuses a stale cache
     code = hashlib.sha256(Path(__file__).read_bytes() + Path(mh.__file__).read_bytes()).hexdigest()[:12]
-    key = config_hash({"generic": cfg, "code": code})
+    key = config_hash({"generic": cfg.to_dict(), "code": code})
     cache = facefit_home() / "cache" / f"generic_head_{key}.npz"
     if cache.is_file():
         z = np.load(cache)

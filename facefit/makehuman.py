@@ -11,12 +11,13 @@ from functools import lru_cache
 import numpy as np
 
 from .assets import asset_path, facefit_home
-from .config import load_config
+from .config import load_config, section
 from .errors import FacefitError
+from .head_config import AssetsConfig
 
 
 def _mm() -> float:
-    return float(load_config()["assets"]["makehuman_unit_mm"])
+    return section(load_config(), "assets", AssetsConfig).makehuman_unit_mm
 
 
 @lru_cache(maxsize=1)

@@ -1,4 +1,8 @@
-"""Reading and writing scans, meshes and landmark files; units (mm inside the toolkit)."""
+"""Reading and writing scans, meshes and landmark files; units (mm inside the toolkit).
+
+meshes.py dispatches by extension to one module per format (obj, ply, glb, off, o3d); landmarks.py
+reads and writes landmark files; units.py detects units. Writes go through the one atomic writer,
+facefit.pipeline.cache."""
 from .landmarks import (
     check_landmarks,
     landmarks_from_picks,

@@ -1,8 +1,11 @@
 """glTF binary (GLB): a small reader and writer with numpy and json (positions, indices, vertex
 colours, uv, one embedded PNG texture, the units in asset.extras).
 
-Own code: Open3D reads GLB without uv-per-vertex and texture, and it needs no further dependency
-(pygltflib or trimesh would do it too: figures in docs/io.md).
+Own code: Open3D 0.20's GLB writer makes files its own reader rejects, and its reader is slow and
+drops per-vertex uv. The 158k-vertex scan as GLB (6.9 MB, `python tools/bench_io.py DB`): read
+0.034 s (Open3D 0.47 s; trimesh 0.095 s, uv dropped without a texture; pygltflib parses the file in
+0.010 s but leaves decoding the accessors to the caller, which is most of our 0.034 s: not worth a
+dependency); write 0.026 s (Open3D 0.045 s; trimesh needs Pillow).
 """
 from __future__ import annotations
 

@@ -1,8 +1,14 @@
-"""Reading and writing meshes and point clouds: OBJ (+ MTL + texture), PLY, STL, OFF, GLB, PCD, XYZ.
+"""Reading and writing meshes and point clouds by extension: the dispatch, units and checks.
 
-OBJ and binary PLY are read and written with numpy (fast, keep per-vertex uv, colours and the
-texture); the other formats go through Open3D. Everything inside the toolkit is in millimetres:
-`read_scan` converts to mm, `write_mesh` converts from mm to the units asked for.
+`read_scan` reads any supported file, checks it (missing, empty, garbage, NaN, faces out of range)
+and converts it to mm (declared, given or detected units); `write_mesh` converts from mm and writes
+by extension. The formats live one per module, each saying in its docstring why it is facefit's
+own code or a library's, with the measured figures (tools/bench_io.py):
+
+    obj.py   OBJ + MTL + texture (numpy)          ply.py   binary PLY (numpy), other PLY (Open3D)
+    glb.py   GLB (numpy + json)                   off.py   OFF writer (numpy)
+    o3d.py   STL, OFF reading, PCD, XYZ (Open3D)  text.py  the number formatter, units comments
+    images.py texture images (OpenCV)
 """
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""The formats that Open3D reads and writes for us: STL, OFF (reading), ASCII PLY, PCD, XYZ, GLTF."""
+"""The formats Open3D reads and writes for facefit (no own code): STL, OFF (reading), ASCII PLY,
+PCD, XYZ, point clouds.
+"""
 from __future__ import annotations
 
 from pathlib import Path

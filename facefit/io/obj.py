@@ -1,8 +1,10 @@
 """Wavefront OBJ (+ MTL + texture image): read and write with numpy.
 
-Own code, not a library's: it keeps one uv per vertex (splitting a vertex only on a real uv seam),
-the `# units:` comment, vertex colours and the texture, and it is faster than the libraries at it
-(tools/bench_io.py, figures in docs/io.md).
+Own code, because no library does the job as fast: it keeps one uv per vertex (a vertex is split
+only on a real uv seam), the texture, vertex colours and the `# units:` comment. A 158k-vertex
+simulated scan (21.8 MB, `python tools/bench_io.py DB`, 2 busy cores): read 0.28 s (Open3D 0.55 s,
+uv per triangle corner only; trimesh 0.81 s, no texture without Pillow; meshio 1.35 s, no texture);
+write 0.40 s (Open3D 0.58 s without uv; trimesh 0.59 s; meshio 0.95 s).
 """
 from __future__ import annotations
 

@@ -1,11 +1,15 @@
 """PLY: binary little-endian read and write with numpy (vertex colours, per-vertex uv as
-texture_u/texture_v, a TextureFile comment); ASCII and other PLY variants are read with Open3D.
+texture_u/texture_v, `comment units mm`, `comment TextureFile x.png`); ASCII and other PLY variants
+are read with Open3D.
 
-Own code for the binary case: Open3D drops per-vertex uv and the TextureFile comment, and the numpy
-reader is faster (tools/bench_io.py, figures in docs/io.md).
+Own code for the binary case: the libraries drop what facefit needs or are slower. The 158k-vertex
+scan as binary PLY (9.1 MB, `python tools/bench_io.py DB`): read 0.022 s (Open3D 0.079 s and no uv;
+meshio 0.21 s; trimesh needs Pillow for it); write 0.023 s with fsync (meshio 0.006 s and trimesh
+0.011 s, but neither writes the units or TextureFile comments; Open3D 0.026 s without uv).
 """
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -14,7 +18,7 @@ import numpy as np
 from .. import __version__
 from ..errors import FacefitError
 from ..mesh import Mesh
-from ..pipeline.cache import atomic_write_bytes
+from ..pipeline.cache import atomic_path, atomic_write_bytes
 from .images import encode_png, read_image_rgb
 from .o3d import read_o3d_cloud, read_o3d_mesh
 
@@ -142,13 +146,19 @@ def write_ply(path: Path, mesh: Mesh, units: str) -> list[Path]:
         written.append(png)
         comments.append(f"comment TextureFile {png.name}")
     header = ["ply", "format binary_little_endian 1.0", *comments, f"element vertex {mesh.n_vertices}", *props]
-    body = [v.tobytes()]
+    body = [v]
     if len(mesh.faces):
         header += [f"element face {len(mesh.faces)}", "property list uchar int vertex_indices"]
         f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
         f["n"] = 3
         f["i"] = mesh.faces
-        body.append(f.tobytes())
+        body.append(f)
     header.append("end_header")
-    atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + b"".join(body))
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        # the arrays go to the file as they are: joining them into one bytes object first cost a copy
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        for part in body:
+            fh.write(memoryview(part))
+        fh.flush()
+        os.fsync(fh.fileno())
     return [path] + written

@@ -1,8 +1,8 @@
 """Text formats' shared pieces: a fast fixed-point number formatter (numpy character tables) and the
 `# units: mm` header comment.
 
-Measured (tools/bench_io.py): see docs/io.md; numpy's savetxt / Python %-formatting of the same rows
-is several times slower, so the formatter stays.
+The formatter is why the OBJ writer beats the libraries (io/obj.py's figures): Python's
+%-formatting of 100k rows takes ~0.3 s a column set.
 """
 from __future__ import annotations
 
