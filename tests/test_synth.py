@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from facefit.config import load_config
+from facefit.config import load_config, section
 from facefit.errors import FacefitError
 
 
@@ -161,7 +161,7 @@ def _color_at(mesh, points):
 def test_colours_skin_at_nose_cap_on_top(db):
     from facefit.synth.albedo import skin_color
 
-    cfg = load_config()["synth"]
+    cfg = section(load_config(), "synth")
     for sid in ("s0000", "s0001"):
         subject = json.loads((db / "truth" / sid / "subject.json").read_text())
         lm = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
@@ -178,9 +178,8 @@ def test_colours_skin_at_nose_cap_on_top(db):
 
 
 def test_make_db_skips_complete_scans(db):
-    from facefit.synth.make_db import make_db
-
     from facefit.pipeline.catalog import Catalog
+    from facefit.synth.make_db import make_db
 
     mtime = (db / "scans" / "s0000" / "scan.obj").stat().st_mtime_ns
     report = make_db(db, n=2, seed=3, workers=1, resolution="low")
@@ -355,10 +354,10 @@ def test_albedo_texels_and_brows(facefit_home):
     np.testing.assert_array_equal(ok, prim >= 0)
     np.testing.assert_allclose(pos[ok], np.einsum("ij,ijk->ik", bary[ok], base[tris[prim[ok]]]), atol=1e-9)
     # the brows: dark above the eyes, exactly nothing beside or behind them
-    cfg = load_config()["synth"]
+    cfg = section(load_config(), "synth")
     eyes = alb.eye_centers(base)
-    above = eyes + [0.0, cfg["brow_height_mm"] + 2.0, 8.0]
-    far = np.array([[0.0, eyes[0, 1] - 60.0, eyes[0, 2]], eyes[0] + [cfg["brow_half_width_mm"] + 1, 18.0, 5.0],
+    above = eyes + [0.0, cfg.brow_height_mm + 2.0, 8.0]
+    far = np.array([[0.0, eyes[0, 1] - 60.0, eyes[0, 2]], eyes[0] + [cfg.brow_half_width_mm + 1, 18.0, 5.0],
                     eyes[0] + [0.0, 18.0, -20.0]])
     m = alb.brow_mask(np.concatenate([above, far]), eyes, cfg)
     assert (m[:2] > 0.4).all() and (m[2:] == 0).all()

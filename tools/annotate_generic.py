@@ -23,8 +23,9 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from facefit import makehuman as mh
-from facefit.config import load_config
+from facefit.config import load_config, section
 from facefit.generic import DATA_DIR, build_generic_head
+from facefit.head_config import AnnotationConfig
 from facefit.mesh import vertex_adjacency, vertex_normals
 
 LANDMARK_NAMES = [
@@ -50,7 +51,7 @@ def atomic_write_json(path: Path, obj) -> None:
 class Annotator:
     """Geometry queries on the generic head (head-vertex indices); results are mapped to base indices at the end."""
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: AnnotationConfig):
         self.cfg = cfg
         self.head = build_generic_head()
         self.V = self.head.vertices
@@ -145,7 +146,7 @@ class Annotator:
         p["prn"] = prn = int(face[z[face].argmax()])
         # se: deepest point of the nasal bridge; n a little above it (g needs the brows: see glabella())
         p["se"] = se = pick(y[prn], y[prn] + 60, lambda s: -z[s])
-        p["n"] = pick(y[se] + self.cfg["nasion_above_se_mm"], y[se] + 40, lambda s: -y[s])
+        p["n"] = pick(y[se] + self.cfg.nasion_above_se_mm, y[se] + 40, lambda s: -y[s])
         # ls: most anterior upper-lip point; sn deepest point between prn and ls
         p["ls"] = ls = pick(y[prn] - 35, y[prn] - 12, lambda s: z[s])
         p["sn"] = deepest(prn, ls)
@@ -156,7 +157,7 @@ class Annotator:
         lips = self.lips_mask()
         low = face[lips[face] & (y[face] < y[lip_front]) & (y[face] > y[lip_front] - 20)]
         p["li"] = li = int(low[y[low].argmin()])
-        p["pg"] = pg = pick(y[li] - 35, y[li] - self.cfg["pogonion_below_li_mm"], lambda s: z[s])
+        p["pg"] = pg = pick(y[li] - 35, y[li] - self.cfg.pogonion_below_li_mm, lambda s: z[s])
         p["sl"] = deepest(li, pg)
         # gn: most anterior-inferior chin point (45 degrees between pg and menton)
         below = face[(y[face] < y[pg]) & (z[face] > z[pg] - 40)]
@@ -170,8 +171,8 @@ class Annotator:
         V = self.V
         face = self.midline[self.front_visible[self.midline]]
         face = face[V[face, 2] > 60.0]
-        lo = V[n, 1] + self.cfg["glabella_above_n_mm"][0]
-        hi = min(top_y + self.cfg["glabella_above_brows_mm"], V[n, 1] + self.cfg["glabella_above_n_mm"][1])
+        lo = V[n, 1] + self.cfg.glabella_above_n_mm[0]
+        hi = min(top_y + self.cfg.glabella_above_brows_mm, V[n, 1] + self.cfg.glabella_above_n_mm[1])
         s = face[(V[face, 1] >= lo) & (V[face, 1] <= hi)]
         if not len(s):  # the window is narrower than the profile's vertex spacing: the vertex nearest to it
             return int(face[np.argmin(np.abs(V[face, 1] - 0.5 * (lo + hi)))])
@@ -185,7 +186,7 @@ class Annotator:
         for name in ("helper-l-eyelashes-2", "helper-l-eyelashes-1"):  # 2: upper lid, 1: lower lid
             P = base[groups[name]]
             d, j = self.tree.query(P)
-            out.append(np.unique(j[d < self.cfg["lash_root_mm"]]))
+            out.append(np.unique(j[d < self.cfg.lash_root_mm]))
         return out[0], out[1]
 
     def lips_mask(self) -> np.ndarray:
@@ -203,7 +204,7 @@ class Annotator:
         return mask[py, px] > 0.5
 
 
-def build(cfg: dict) -> tuple[Annotator, dict]:
+def build(cfg: AnnotationConfig) -> tuple[Annotator, dict]:
     A = Annotator(cfg)
     V = A.V
     L: dict[str, int] = A.profile()
@@ -218,8 +219,8 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     pl["pi"] = int(lower[V[lower, 1].argmin()])
     eye_w = V[ex, 0] - V[en, 0]
     xm = 0.5 * (V[en, 0] + V[ex, 0])
-    pl["or"] = A.front(xm, V[pl["pi"], 1] - cfg["orbitale_below_pi"] * eye_w)
-    pl["mf"] = A.front(cfg["mf_x_of_en"] * V[en, 0], V[en, 1] + cfg["mf_above_en_mm"])
+    pl["or"] = A.front(xm, V[pl["pi"], 1] - cfg.orbitale_below_pi * eye_w)
+    pl["mf"] = A.front(cfg.mf_x_of_en * V[en, 0], V[en, 1] + cfg.mf_above_en_mm)
 
     def lid_point(lidv, frac):
         x = V[en, 0] + frac * eye_w
@@ -230,12 +231,12 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
 
     # nose: lateral-most point of the nose region is the ala
     # nose: the ala is where the flaring target pushes most; subalare the lowest point of the alar base
-    idx, delta = mh.load_target(cfg["alar_target"])
+    idx, delta = mh.load_target(cfg.alar_target)
     flare = np.zeros(len(A.mirror_base))
     flare[idx] = np.linalg.norm(delta, axis=1)
     flare = flare[np.maximum(A.base, 0)] * (A.base >= 0) * (V[:, 0] > 0) * A.front_visible
     pl["al"] = int(flare.argmax())
-    alar = np.nonzero(flare > cfg["alar_base_fraction"] * flare.max())[0]
+    alar = np.nonzero(flare > cfg.alar_base_fraction * flare.max())[0]
     alar = alar[(V[alar, 1] < V[pl["al"], 1])]
     pl["sbal"] = int(alar[np.argmin(V[alar, 1] - 0.3 * V[alar, 2])])
 
@@ -250,17 +251,17 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
 
     def lip_edge(lipv, frac, top):
         x = frac * ch_x
-        s = lipv[np.abs(V[lipv, 0] - x) < cfg["lip_slab_mm"]]
+        s = lipv[np.abs(V[lipv, 0] - x) < cfg.lip_slab_mm]
         return int(s[V[s, 1].argmax()] if top else s[V[s, 1].argmin()])
 
     cph_cands = upper_lip[(V[upper_lip, 0] > 2.0) & (V[upper_lip, 0] < 0.5 * ch_x)]
     pl["cph"] = int(cph_cands[V[cph_cands, 1].argmax()])
 
     # side of the head: tragion from the ear, zygion, gonion
-    idx, delta = mh.load_target(cfg["ear_target"])
+    idx, delta = mh.load_target(cfg.ear_target)
     n = np.linalg.norm(delta, axis=1)
     ear_mask = np.zeros(len(A.mirror_base), bool)
-    ear_mask[idx[n > cfg["ear_threshold"] * n.max()]] = True
+    ear_mask[idx[n > cfg.ear_threshold * n.max()]] = True
     ear_mask = ear_mask[np.maximum(A.base, 0)] & (A.base >= 0)
     lab = A.components(ear_mask)
     ear = np.nonzero(lab == np.bincount(lab[lab >= 0]).argmax())[0]
@@ -270,17 +271,17 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     not_ear[ear] = False
     # zygion: the widest non-ear point in front of the tragion, in a band at the orbitale's height (the side
     # of the MakeHuman head is nearly vertical from the cheek to the temple, so "widest" alone drifts upwards)
-    zy = np.nonzero(not_ear & (V[:, 1] > V[pl["or"], 1] - cfg["zygion_below_or_mm"])
-                    & (V[:, 1] < V[pl["or"], 1] + cfg["zygion_above_or_mm"])
-                    & (V[:, 2] > V[pl["t"], 2] + cfg["zygion_front_of_t_mm"]))[0]
+    zy = np.nonzero(not_ear & (V[:, 1] > V[pl["or"], 1] - cfg.zygion_below_or_mm)
+                    & (V[:, 1] < V[pl["or"], 1] + cfg.zygion_above_or_mm)
+                    & (V[:, 2] > V[pl["t"], 2] + cfg.zygion_front_of_t_mm))[0]
     pl["zy"] = int(zy[V[zy, 0].argmax()])
     # gonion: where the jaw angle's surface faces lateral-inferior-posterior (normal along gonion_normal), among
     # the side-of-jaw vertices between the gnathion and mouth-corner heights, in front of the tragion
-    d = np.array(cfg["gonion_normal"], np.float64)
+    d = np.array(cfg.gonion_normal, np.float64)
     d /= np.linalg.norm(d)
     N = vertex_normals(V, A.F)
     go = np.nonzero(not_ear & (V[:, 0] > 0) & (V[:, 1] > V[L["gn"], 1]) & (V[:, 1] < V[pl["ch"], 1])
-                    & (V[:, 2] > V[pl["t"], 2]) & (V[:, 2] < V[pl["t"], 2] + cfg["gonion_max_front_of_t_mm"]))[0]
+                    & (V[:, 2] > V[pl["t"], 2]) & (V[:, 2] < V[pl["t"], 2] + cfg.gonion_max_front_of_t_mm))[0]
     pl["go"] = int(go[np.argmax(N[go] @ d)])
 
     for k, i in pl.items():
@@ -296,21 +297,21 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     # clamped to en..ex), the upper contour lies brow_height_mm above it (tall medially, tapering laterally);
     # both are cast from the front, 5 columns
     brow_infl = A.influence(["eyebrows"])
-    brow = np.nonzero((brow_infl > cfg["brow_threshold"]) & (V[:, 0] > 0) & A.front_visible
-                      & (V[:, 1] < V[pl["ps"], 1] + cfg["brow_max_above_ps_mm"]) & (V[:, 1] > V[pl["ps"], 1] + 3))[0]
-    bx0, bx1 = np.percentile(V[brow, 0], cfg["brow_percentiles"])
-    h0, h1 = cfg["brow_height_mm"]
+    brow = np.nonzero((brow_infl > cfg.brow_threshold) & (V[:, 0] > 0) & A.front_visible
+                      & (V[:, 1] < V[pl["ps"], 1] + cfg.brow_max_above_ps_mm) & (V[:, 1] > V[pl["ps"], 1] + 3))[0]
+    bx0, bx1 = np.percentile(V[brow, 0], cfg.brow_percentiles)
+    h0, h1 = cfg.brow_height_mm
     lid_x = np.concatenate([[V[en, 0]], V[upper, 0], [V[ex, 0]]])
     lid_y = np.concatenate([[V[en, 1]], V[upper, 1], [V[ex, 1]]])
     o = np.argsort(lid_x)
     top, bot = [], []
     for f in np.linspace(0, 1, 5):
         x = bx0 + f * (bx1 - bx0)
-        yb = np.interp(x, lid_x[o], lid_y[o]) + cfg["brow_above_lid_mm"]
+        yb = np.interp(x, lid_x[o], lid_y[o]) + cfg.brow_above_lid_mm
         b = A.front(x, yb)
         t = A.front(x, yb + h0 + f * (h1 - h0))
         if t == b:  # the cast fell back onto the lower contour: take the next vertex up in the column
-            col = np.nonzero(A.front_visible & (np.abs(V[:, 0] - x) < cfg["brow_slab_mm"]) & (V[:, 1] > V[b, 1] + 1))[0]
+            col = np.nonzero(A.front_visible & (np.abs(V[:, 0] - x) < cfg.brow_slab_mm) & (V[:, 1] > V[b, 1] + 1))[0]
             t = int(col[V[col, 1].argmin()])
         top.append(int(t))
         bot.append(int(b))
@@ -347,7 +348,7 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     def inner(frac, top):
         x = frac * ch_x
         y_slit = sto_y + (V[pl["ch"], 1] - sto_y) * frac
-        cand = lips[(np.abs(V[lips, 0] - x) < cfg["lip_slab_mm"])]
+        cand = lips[(np.abs(V[lips, 0] - x) < cfg.lip_slab_mm)]
         cand = cand[(V[cand, 1] > y_slit) if top else (V[cand, 1] < y_slit)]
         cand = cand[V[cand, 2] > V[pl["ch"], 2] - 2]
         return int(cand[np.argmin(np.abs(V[cand, 1] - y_slit) - 0.2 * V[cand, 2])])
@@ -367,18 +368,18 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
     # face outline: 15 points, subject's right temple -> chin (gn) -> left temple, by angle around the mouth
     c = np.array([0.0, V[L["sn"], 1]])
     cand = np.nonzero(not_ear & ~np.isin(np.arange(len(V)), A.mirror[ear]) & (V[:, 1] > V[L["gn"], 1] + 0.5)
-                      & (V[:, 2] > V[pl["t"], 2] + cfg["outline_front_of_t_mm"]) & (V[:, 0] >= 0)
+                      & (V[:, 2] > V[pl["t"], 2] + cfg.outline_front_of_t_mm) & (V[:, 0] >= 0)
                       & (V[:, 0] <= V[pl["zy"], 0]))[0]  # nothing wider than the zygion (the ears are)
     # below the gonion keep only the jaw in front of the line go -> gn (top view), not the neck behind it
     u = (V[L["gn"]] - V[pl["go"]])[[0, 2]]
     w = V[cand][:, [0, 2]] - V[pl["go"]][[0, 2]]
-    behind = (u[0] * w[:, 1] - u[1] * w[:, 0]) / np.linalg.norm(u) > cfg["outline_jaw_tolerance_mm"]
+    behind = (u[0] * w[:, 1] - u[1] * w[:, 0]) / np.linalg.norm(u) > cfg.outline_jaw_tolerance_mm
     cand = cand[~(behind & (V[cand, 1] < V[pl["go"], 1] + 10))]
     ang = np.degrees(np.arctan2(V[cand, 1] - c[1], V[cand, 0] - c[0]))
     rad = np.hypot(V[cand, 0] - c[0], V[cand, 1] - c[1])
     left_outline = []
-    for a in np.linspace(-90, cfg["outline_top_deg"], 8)[1:]:
-        s = np.abs(ang - a) < cfg["outline_slab_deg"]
+    for a in np.linspace(-90, cfg.outline_top_deg, 8)[1:]:
+        s = np.abs(ang - a) < cfg.outline_slab_deg
         left_outline.append(int(cand[s][rad[s].argmax()]))
     outline = m(left_outline)[::-1] + [L["gn"]] + left_outline
     names = [f"outline_{k:02d}" for k in range(15)]
@@ -392,18 +393,18 @@ def build(cfg: dict) -> tuple[Annotator, dict]:
 
     brow_top = max(V[i, 1] for i in top)
     limits = {  # (lo, hi) box per region and axis (x as |x|), from the landmarks: the paper's Fig. 5 features
-        "eyes": {"ax": (None, V[ex, 0] + cfg["eyes_lateral_of_ex_mm"]),
-                 "y": (V[pl["or"], 1] - cfg["eyes_below_or_mm"], brow_top + cfg["eyes_above_brow_mm"])},
-        "chin": {"ax": (None, V[pl["ch"], 0] + cfg["chin_lateral_of_ch_mm"]),
-                 "y": (V[L["gn"], 1] - cfg["chin_below_gn_mm"], V[L["sl"], 1] + cfg["chin_above_sl_mm"]),
-                 "z": (V[L["gn"], 2] - cfg["chin_behind_gn_mm"], None)},
+        "eyes": {"ax": (None, V[ex, 0] + cfg.eyes_lateral_of_ex_mm),
+                 "y": (V[pl["or"], 1] - cfg.eyes_below_or_mm, brow_top + cfg.eyes_above_brow_mm)},
+        "chin": {"ax": (None, V[pl["ch"], 0] + cfg.chin_lateral_of_ch_mm),
+                 "y": (V[L["gn"], 1] - cfg.chin_below_gn_mm, V[L["sl"], 1] + cfg.chin_above_sl_mm),
+                 "z": (V[L["gn"], 2] - cfg.chin_behind_gn_mm, None)},
     }
-    regions = build_regions(A, cfg, floor_y=V[L["gn"], 1] - cfg["region_below_gn_mm"], limits=limits)
+    regions = build_regions(A, cfg, floor_y=V[L["gn"], 1] - cfg.region_below_gn_mm, limits=limits)
     return A, dict(landmarks=landmarks, feature_points=fp, groups=groups, ear_points=ears, ear_sets=ear_sets,
                    regions=regions)
 
 
-def ear_points(A: Annotator, ear: np.ndarray, cfg: dict) -> dict[str, int]:
+def ear_points(A: Annotator, ear: np.ndarray, cfg: AnnotationConfig) -> dict[str, int]:
     """14 points of the left ear from extreme points and positions in the ear's side-view box."""
     V = A.V
     P = V[ear]
@@ -423,7 +424,7 @@ def ear_points(A: Annotator, ear: np.ndarray, cfg: dict) -> dict[str, int]:
     out["obi"] = int(att[np.argmax(z[att] - y[att])])   # lower attachment of the lobule, anterior-inferior
     lo, hi = P.min(0), P.max(0)
     side = np.array([1.0, 0.0, 0.0])
-    for name, (fz, fy) in cfg["ear_box_points"].items():
+    for name, (fz, fy) in cfg.ear_box_points.items():
         o = np.array([[hi[0], lo[1] + fy * (hi[1] - lo[1]), lo[2] + fz * (hi[2] - lo[2])]])
         hit = int(A.cast(o, side)[0])
         if not np.isin(hit, ear):  # the ray missed the ear: take the nearest ear vertex in the side view
@@ -433,7 +434,7 @@ def ear_points(A: Annotator, ear: np.ndarray, cfg: dict) -> dict[str, int]:
     return {k: out[k] for k in EAR_POINT_NAMES}
 
 
-def build_regions(A: Annotator, cfg: dict, floor_y: float, limits: dict | None = None) -> dict[str, list[int]]:
+def build_regions(A: Annotator, cfg: AnnotationConfig, floor_y: float, limits: dict | None = None) -> dict[str, list[int]]:
     """eyes / nose / mouth / chin: each vertex goes to the feature whose targets move it most (relative),
     if that exceeds the region's threshold and the vertex is above floor_y (not the neck); a region with limits
     {"ax": (lo, hi) of |x|, "y": (lo, hi)} (None = open) is clipped to that box (the targets also move the
@@ -441,7 +442,7 @@ def build_regions(A: Annotator, cfg: dict, floor_y: float, limits: dict | None =
     names = list(REGION_FOLDERS)
     infl = np.stack([A.influence(REGION_FOLDERS[r]) for r in names], 1)
     best = infl.argmax(1)
-    thr = np.array([cfg["region_thresholds"][r] for r in names])
+    thr = np.array([cfg.region_thresholds[r] for r in names])
     strong = (infl > thr).any(1)
     limits = limits or {}
     above_floor = A.V[:, 1] > floor_y
@@ -562,7 +563,7 @@ def main(argv=None) -> int:
         for p in make_figures(Path(args.figures or "docs/figures")):
             print(p, file=sys.stderr)
         return 0
-    cfg = load_config()["annotation"]
+    cfg = section(load_config(), "annotation", AnnotationConfig)
     A, res = build(cfg)
     write(A, res, Path(args.out))
     print(f"wrote {len(res['landmarks'])} landmarks, {len(res['feature_points'])} feature points, "

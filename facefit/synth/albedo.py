@@ -8,13 +8,15 @@ decides them for scan points in 3D.
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 
 import numpy as np
 
 from .. import makehuman as mh
-from ..config import load_config
+from ..config import load_config, section
 from ..errors import FacefitError
+from .config import SynthConfig
 
 
 def triangulate_quads(quads: np.ndarray, quad_uv: np.ndarray | None = None):
@@ -137,9 +139,9 @@ def sample_mask(name: str, uv: np.ndarray) -> np.ndarray:
     return out.ravel()[:n].astype(np.float64)
 
 
-def skin_color(tone: float, cfg: dict) -> np.ndarray:
+def skin_color(tone: float, cfg: SynthConfig) -> np.ndarray:
     """(3,) RGB skin albedo for a tone in [0, 1] (light .. dark)."""
-    light, dark = np.asarray(cfg["skin_light"]), np.asarray(cfg["skin_dark"])
+    light, dark = np.asarray(cfg.skin_light), np.asarray(cfg.skin_dark)
     return (1 - tone) * light + tone * dark
 
 
@@ -151,7 +153,7 @@ def smooth_field(points: np.ndarray, rng: np.random.Generator, wavelength_mm: fl
     return np.sin(points @ k.T + ph).sum(1) / np.sqrt(terms / 2)
 
 
-def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: dict, phase: float = 0.0) -> np.ndarray:
+def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: SynthConfig, phase: float = 0.0) -> np.ndarray:
     """(n,) eyebrow density in [0, 1] for 3D points (n, 3) on the face, from the eyeball centres (2, 3).
 
     Each brow is an arch above its eye, thicker at the inner end, with hair-like strokes.
@@ -160,11 +162,11 @@ def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: dict, phase: float = 0.
     out = np.zeros(len(points))
     for eye in eyes:
         side = np.sign(eye[0]) or 1.0
-        t_all = (points[:, 0] - eye[0]) * (side / cfg["brow_half_width_mm"])  # > 0 towards the temple
+        t_all = (points[:, 0] - eye[0]) * (side / cfg.brow_half_width_mm)  # > 0 towards the temple
         sel = np.flatnonzero((np.abs(t_all) < 1.0) & (points[:, 2] > eye[2] - 5.0))
         t, y = t_all[sel], points[sel, 1]
-        arch = eye[1] + cfg["brow_height_mm"] + 3.0 * (1 - t**2) - 2.0 * np.clip(t, 0, 1)
-        thick = cfg["brow_thickness_mm"] * (1.15 - 0.45 * np.clip((t + 1) / 2, 0, 1))
+        arch = eye[1] + cfg.brow_height_mm + 3.0 * (1 - t**2) - 2.0 * np.clip(t, 0, 1)
+        thick = cfg.brow_thickness_mm * (1.15 - 0.45 * np.clip((t + 1) / 2, 0, 1))
         along = np.clip(1 - np.abs(t) ** 4, 0, 1)
         across = np.exp(-(((y - arch) / thick) ** 4))
         out[sel] = np.maximum(out[sel], along * across)
@@ -176,7 +178,7 @@ def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: dict, phase: float = 0.
     return out
 
 
-def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict, cfg: dict | None = None,
+def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict, cfg: SynthConfig | None = None,
               brow_height_mm: float | None = None, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(n, 3) RGB albedo in [0, 1] of skin points: subject-frame positions (n, 3) mm with MakeHuman uv (n, 2).
 
@@ -184,20 +186,20 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     so the scan image and the truth albedo agree. masks: the lips and eyelids masks (sample_mask) at uv,
     (n,) each, when the caller has them already.
     """
-    cfg = cfg if cfg is not None else load_config()["synth"]
+    cfg = cfg if cfg is not None else section(load_config(), "synth", SynthConfig)
     rng = np.random.default_rng(int(params["albedo_seed"]))
     skin = skin_color(float(params["skin_tone"]), cfg)
-    var = 1.0 + cfg["skin_variation"] * np.clip(smooth_field(points, rng), -1.5, 1.5)
+    var = 1.0 + cfg.skin_variation * np.clip(smooth_field(points, rng), -1.5, 1.5)
     img = skin[None, :] * var[:, None]
-    lo, hi = cfg["lip_mask_edges"]
+    lo, hi = cfg.lip_mask_edges
     lips_raw, lids_raw = masks if masks is not None else (sample_mask("lips", uv), sample_mask("eyelids", uv))
     lips = np.clip((lips_raw - lo) / (hi - lo), 0, 1)[:, None]  # a crisp vermilion border
     lids = np.asarray(lids_raw)[:, None]
-    img *= (1 - lips) + lips * np.asarray(cfg["lip_tint"])
-    img *= (1 - lids) + lids * np.asarray(cfg["eyelid_tint"])
-    bcfg = dict(cfg)
+    img *= (1 - lips) + lips * np.asarray(cfg.lip_tint)
+    img *= (1 - lids) + lids * np.asarray(cfg.eyelid_tint)
+    bcfg = cfg
     if brow_height_mm is not None:
-        bcfg["brow_height_mm"] = float(brow_height_mm)
+        bcfg = dataclasses.replace(cfg, brow_height_mm=float(brow_height_mm))
     brow = brow_mask(points, eyes, bcfg, phase=float(rng.uniform(0, 2 * np.pi))) * float(params["brow_darkness"])
     hair = np.asarray(params["hair_color"])
     img = img * (1 - brow[:, None]) + hair[None] * brow[:, None]
@@ -218,14 +220,14 @@ def brow_height(head_vertices: np.ndarray, eyes: np.ndarray) -> float | None:
     return float(head_vertices[idx, 1].mean() - eyes[:, 1].mean())
 
 
-def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = None, cfg: dict | None = None,
+def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = None, cfg: SynthConfig | None = None,
                  brow_height_mm: float | None = None) -> np.ndarray:
     """The subject's (size, size, 3) uint8 RGB albedo in MakeHuman UV space (row 0 is v = 1).
 
     base_vertices (19158, 3) mm: the subject (subject_base_vertices).
     """
-    cfg = cfg if cfg is not None else load_config()["synth"]
-    size = int(size or cfg["albedo_size"])
+    cfg = cfg if cfg is not None else section(load_config(), "synth", SynthConfig)
+    size = int(size or cfg.albedo_size)
     if size < 16:
         raise FacefitError(f"albedo size {size} is too small: give at least 16 texels")
     texels, weights, uv, lips, lids = texel_samples(size)  # per process: raster, uv and masks
@@ -233,7 +235,7 @@ def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = Non
     img = np.broadcast_to(skin_color(float(params["skin_tone"]), cfg), (size * size, 3)).copy()
     eyes = eye_centers(base_vertices)
     # only the head and neck are painted in detail (the scanner sees nothing else); the body is plain skin
-    head = np.flatnonzero(pos[:, 1] > eyes[:, 1].mean() - cfg["albedo_below_eyes_mm"])
+    head = np.flatnonzero(pos[:, 1] > eyes[:, 1].mean() - cfg.albedo_below_eyes_mm)
     img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, (lips[head], lids[head]))
     return (img.reshape(size, size, 3) * 255 + 0.5).astype(np.uint8)
 
@@ -256,11 +258,11 @@ def cap_hair_masks(points: np.ndarray, eyes: np.ndarray, params: dict) -> tuple[
     return cap, hair
 
 
-def eye_colors(points: np.ndarray, center: np.ndarray, params: dict, cfg: dict) -> np.ndarray:
+def eye_colors(points: np.ndarray, center: np.ndarray, params: dict, cfg: SynthConfig) -> np.ndarray:
     """(n, 3) RGB of eyeball points (subject frame): white, iris and pupil around the forward (+z) axis."""
     d = points - center
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    out = np.broadcast_to(np.asarray(cfg["eye_white"]), (len(points), 3)).copy()
+    out = np.broadcast_to(np.asarray(cfg.eye_white), (len(points), 3)).copy()
     iris = d[:, 2] > np.cos(np.radians(28))
     pupil = d[:, 2] > np.cos(np.radians(11))
     out[iris] = params["iris_color"]

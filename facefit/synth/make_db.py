@@ -85,6 +85,7 @@ def make_one(job: StageJob) -> dict:
     from ..pipeline.cache import atomic_write_bytes, atomic_write_json
     from ..pipeline.catalog import Catalog
     from . import albedo as alb
+    from .config import ScannerConfig, StructuredLightConfig, SynthConfig
     from .population import subject_base_vertices
     from .scanner import scan_subject
 
@@ -103,13 +104,15 @@ def make_one(job: StageJob) -> dict:
     t = time.perf_counter()
     eyes = alb.eye_centers(base)
     brow_h = alb.brow_height(head_v, eyes)
-    size = cfg["synth"]["albedo_size"] if task["resolution"] == "full" else cfg["synth"]["albedo_size_low"]
-    albedo = alb.paint_albedo(base, params, size, cfg["synth"], brow_h)
+    synth = section(cfg, "synth", SynthConfig)
+    size = synth.albedo_size if task["resolution"] == "full" else synth.albedo_size_low
+    albedo = alb.paint_albedo(base, params, size, synth, brow_h)
     timings["albedo"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    scan, scan_times = scan_subject(base, params, task["resolution"], cfg["scanner"], cfg["synth"], brow_h,
-                                    task["scanner"])
+    scan, scan_times = scan_subject(base, params, task["resolution"], section(cfg, "scanner", ScannerConfig), synth,
+                                    brow_h, task["scanner"],
+                                    section(cfg, "scanner.structured_light", StructuredLightConfig))
     timings["scan"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -123,7 +123,7 @@ def free_form_bumps(index: int, seed: int, cfg: dict) -> list[list[float]]:
     the base mesh, displacing by d * exp(-|v - c|^2 / (2 sigma^2)). Own random stream: adding this
     changed no other parameter.
     """
-    n = int(cfg.get("free_form_bumps", 0))
+    n = int(cfg["free_form_bumps"])
     if n <= 0:
         return []
     rng = np.random.default_rng([int(seed), int(index), 7002])

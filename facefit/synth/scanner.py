@@ -17,10 +17,11 @@ from functools import lru_cache
 import numpy as np
 
 from .. import makehuman as mh
-from ..config import load_config
+from ..config import load_config, section
 from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, face_normals
 from . import albedo as alb
+from .config import ScannerConfig, StructuredLightConfig, SynthConfig
 
 
 @dataclass
@@ -40,8 +41,8 @@ class Scan:
     info: dict
 
 
-def _scfg(cfg: dict | None) -> dict:
-    return cfg if cfg is not None else load_config()["scanner"]
+def _scfg(cfg: ScannerConfig | None) -> ScannerConfig:
+    return cfg if cfg is not None else section(load_config(), "scanner", ScannerConfig)
 
 
 def mouth_loop(vertices: np.ndarray, tris: np.ndarray, eyes: np.ndarray) -> np.ndarray:
@@ -152,24 +153,24 @@ def euler_xyz(ax: float, ay: float, az: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
-def scan_pose(eyes: np.ndarray, rng: np.random.Generator, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+def scan_pose(eyes: np.ndarray, rng: np.random.Generator, cfg: ScannerConfig) -> tuple[np.ndarray, np.ndarray]:
     """(scanner_from_subject, scan_from_scanner), two 4x4 rigid transforms.
 
     The first turns the head a little about the eyes' midpoint (near-upright in the scanner); the
     second moves the finished scan: a uniform rotation (pose "any") or a yaw only ("upright"), plus
     a translation.
     """
-    if cfg["pose"] not in ("any", "upright"):
-        raise FacefitError(f"scanner pose '{cfg['pose']}' is unknown: use \"any\" or \"upright\"")
+    if cfg.pose not in ("any", "upright"):
+        raise FacefitError(f"scanner pose '{cfg.pose}' is unknown: use \"any\" or \"upright\"")
     c = eyes.mean(0)
-    t, y = np.radians(cfg["tilt_deg"]), np.radians(cfg["yaw_deg"])
+    t, y = np.radians(cfg.tilt_deg), np.radians(cfg.yaw_deg)
     R0 = euler_xyz(rng.uniform(-t, t), rng.uniform(-y, y), rng.uniform(-t, t) * 0.5)
     T0 = np.eye(4)
     T0[:3, :3] = R0
     T0[:3, 3] = c - R0 @ c
     T1 = np.eye(4)
-    T1[:3, :3] = random_rotation(rng) if cfg["pose"] == "any" else euler_xyz(0, rng.uniform(-np.pi, np.pi), 0)
-    T1[:3, 3] = rng.uniform(-1, 1, 3) * cfg["translation_mm"]
+    T1[:3, :3] = random_rotation(rng) if cfg.pose == "any" else euler_xyz(0, rng.uniform(-np.pi, np.pi), 0)
+    T1[:3, 3] = rng.uniform(-1, 1, 3) * cfg.translation_mm
     return T0, T1
 
 
@@ -292,15 +293,15 @@ def _seen_from(scene, pts: np.ndarray, n: np.ndarray, to_sensor: np.ndarray, min
     return seen & ~scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.0, tfar=1.0).numpy()
 
 
-def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: dict, subj: np.ndarray,
-                part: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray, params: dict, scfg: dict,
+def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: ScannerConfig, subj: np.ndarray,
+                part: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray, params: dict, scfg: SynthConfig,
                 brow_height_mm: float | None, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The faults common to both scanners (grazing dropouts, hair and cap dropouts, range noise) and the
     colour image of one view. h: _view_samples' hits; seen: which hits the scanner's sensor sees (its
     own fault, _seen_from); subj: the hits in the subject frame. Returns (grid points (rows*cols, 3),
     grid valid (rows*cols,), image, the range noise's sd in mm)."""
     idx, prim, pts, d = h["idx"], h["prim"], h["pts"], h["d"]
-    lo, hi = cfg["grazing_cos"]
+    lo, hi = cfg.grazing_cos
     valid = (rng.random(len(idx)) >= np.clip((hi - h["cos_inc"]) / (hi - lo), 0, 1)) & seen
     pk = part[prim]
     is_eye = (pk == 1) | (pk == 2)
@@ -308,12 +309,12 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: di
     # the fan closing the mouth stands for the lips' contact line (it lies nearly edge-on to the
     # rays, in the mouth): always seen, so the scan shows a closed mouth, not a slit
     valid |= (pk == 3) | (pk == 4)
-    field = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
-    valid &= ~(hair & (field < cfg["hair_dropout"]))
+    field = alb.smooth_noise((rows, cols), cfg.patch_cells, rng).ravel()[idx]
+    valid &= ~(hair & (field < cfg.hair_dropout))
     back_cap = cap & (subj[:, 2] < eyes[:, 2].mean() - 60)
-    field2 = alb.smooth_noise((rows, cols), cfg["patch_cells"], rng).ravel()[idx]
-    valid &= ~(back_cap & (field2 < cfg["cap_back_dropout"]))
-    sigma = rng.uniform(*cfg["depth_noise_mm"])
+    field2 = alb.smooth_noise((rows, cols), cfg.patch_cells, rng).ravel()[idx]
+    valid &= ~(back_cap & (field2 < cfg.cap_back_dropout))
+    sigma = rng.uniform(*cfg.depth_noise_mm)
     pts = pts + (sigma * rng.standard_normal(len(pts)))[:, None] * d
 
     # colours: albedo under mild light from the scanner head, cap and hair painted over
@@ -323,14 +324,14 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: di
     bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
     mh_uv = np.einsum("ij,ijk->ik", bary[skin], tri_uv[prim[skin]])
     col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm)
-    col[skin & (pk == 3)] *= cfg["lip_line_shade"]  # where the lips meet: a shadowed line
+    col[skin & (pk == 3)] *= cfg.lip_line_shade  # where the lips meet: a shadowed line
     for k, eye in ((1, eyes[0]), (2, eyes[1])):
         m = valid & (pk == k)
         col[m] = alb.eye_colors(subj[m], eye, params, scfg)
     col[valid & cap & ~is_eye] = params["cap_color"]
     col[valid & hair & ~is_eye] = params["hair_color"]
-    light = cfg["light_ambient"] + cfg["light_diffuse"] * np.clip(h["cos_inc"], 0, 1)
-    col = np.clip(col * light[:, None] + cfg["color_noise"] * rng.standard_normal(col.shape), 0, 1)
+    light = cfg.light_ambient + cfg.light_diffuse * np.clip(h["cos_inc"], 0, 1)
+    col = np.clip(col * light[:, None] + cfg.color_noise * rng.standard_normal(col.shape), 0, 1)
     col[~valid] = 0.0
     image = np.zeros((rows * cols, 3), np.uint8)
     image[idx] = (col * 255 + 0.5).astype(np.uint8)
@@ -345,8 +346,9 @@ SCANNERS = ("cylindrical", "structured-light")
 
 
 def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "full",
-                 cfg: dict | None = None, synth_cfg: dict | None = None,
-                 brow_height_mm: float | None = None, kind: str | None = None) -> tuple[Scan, dict]:
+                 cfg: ScannerConfig | None = None, synth_cfg: SynthConfig | None = None,
+                 brow_height_mm: float | None = None, kind: str | None = None,
+                 structured_light: StructuredLightConfig | None = None) -> tuple[Scan, dict]:
     """Scan one subject. base_vertices (19158, 3) mm from subject_base_vertices.
 
     kind: "cylindrical" (a Cyberware-like 360-degree laser scan) or "structured-light" (one or more
@@ -358,25 +360,27 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
 
     import open3d as o3d
 
-    cfg, scfg = _scfg(cfg), synth_cfg if synth_cfg is not None else load_config()["synth"]
-    kind = kind or cfg["kind"]
+    cfg = _scfg(cfg)
+    scfg = synth_cfg if synth_cfg is not None else section(load_config(), "synth", SynthConfig)
+    sl = structured_light or section(load_config(), "scanner.structured_light", StructuredLightConfig)
+    kind = kind or cfg.kind
     if kind not in SCANNERS:
         raise FacefitError(f"scanner '{kind}' is unknown: use one of {', '.join(SCANNERS)}")
     if resolution not in ("full", "low"):
         raise FacefitError(f"resolution '{resolution}' is unknown: use full or low")
     # the structured-light section overrides the shared fault and pose settings
-    kcfg = cfg if kind == "cylindrical" else {**cfg, **cfg["structured_light"]}
-    rows, cols = (kcfg["rows"], kcfg["columns"]) if resolution == "full" else (kcfg["rows_low"], kcfg["columns_low"])
+    kcfg = cfg.for_kind(kind, sl)
+    rows, cols = (kcfg.rows, kcfg.columns) if resolution == "full" else (kcfg.rows_low, kcfg.columns_low)
     rng = np.random.default_rng(int(params["scan_seed"]))
     t0 = time.perf_counter()
     eyes = alb.eye_centers(base_vertices)
     T0, T1 = scan_pose(eyes, rng, kcfg)
     tris, tri_uv, part, mouth = _scene_topology()
     sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
-    y_top = eyes[:, 1].mean() + cfg["top_above_eyes_mm"]
-    y_bot = eyes[:, 1].mean() - cfg["bottom_below_eyes_mm"]
+    y_top = eyes[:, 1].mean() + cfg.top_above_eyes_mm
+    y_bot = eyes[:, 1].mean() - cfg.bottom_below_eyes_mm
     tri_y = sv[:, 1][tris]  # (t, 3) corner heights
-    near = (tri_y.max(1) > y_bot - cfg["scene_margin_mm"]) | (part > 0)
+    near = (tri_y.max(1) > y_bot - cfg.scene_margin_mm) | (part > 0)
     near &= tri_y.min(1) < y_top + 1.0
     tris, tri_uv, part, tri_y = tris[near], tri_uv[near], part[near], tri_y[near]
     scene = o3d.t.geometry.RaycastingScene()  # one scene per subject: the scan and the camera test
@@ -392,7 +396,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         head_pts = head_pts[head_pts[:, 1] > eyes[:, 1].mean() - 60]
         center = np.array([(head_pts[:, 0].min() + head_pts[:, 0].max()) / 2,
                            (head_pts[:, 2].min() + head_pts[:, 2].max()) / 2])
-        rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg["radius_mm"]).reshape(-1, 6)
+        rays = cylinder_rays(center, y_top, y_bot, rows, cols, cfg.radius_mm).reshape(-1, 6)
         # only rows within the scene's height can hit: the rest are misses without casting
         ys = rays[:, 1]
         h = _view_samples(scene, rays, sv, tris, np.nonzero((ys <= tri_y.max() + 1.0) & (ys >= tri_y.min() - 1.0))[0])
@@ -400,9 +404,9 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         times["ray_casting"] += t1 - t0
         # the triangulation camera sits above the laser: a point is seen when it faces the camera and
         # nothing lies between (under the chin and the nose is lost, the eyelids are not)
-        el = np.radians(cfg["camera_elevation_deg"])
+        el = np.radians(cfg.camera_elevation_deg)
         to_cam = -h["d"] * np.cos(el) + np.array([0.0, np.sin(el), 0.0])
-        seen = _seen_from(scene, h["pts"], h["n"], to_cam * cfg["radius_mm"], cfg["camera_min_cos"])
+        seen = _seen_from(scene, h["pts"], h["n"], to_cam * cfg.radius_mm, cfg.camera_min_cos)
         t2 = time.perf_counter()
         times["faults"] += t2 - t1
         pts, ok, image, sigma = _view_image(h, rows, cols, rng, cfg, apply_transform(subject_from_scanner, h["pts"]),
@@ -411,21 +415,21 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
         rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
         spacing = np.maximum((y_top - y_bot) / rows, 2 * np.pi / cols * rho)
-        views.append((pts, ok, image, cfg["max_edge_spacings"] * spacing, True))
+        views.append((pts, ok, image, cfg.max_edge_spacings * spacing, True))
     else:
         # cameras on a circle around the face's centre (below the eyes), each with its projector
         # beside it: a point is sampled when both see it
-        target = eyes.mean(0) - np.array([0.0, kcfg["aim_below_eyes_mm"], 0.0])
-        for yaw in kcfg["views_yaw_deg"]:
+        target = eyes.mean(0) - np.array([0.0, sl.aim_below_eyes_mm, 0.0])
+        for yaw in sl.views_yaw_deg:
             t1 = time.perf_counter()
             R = euler_xyz(0.0, np.radians(yaw), 0.0)
-            cam = target + R @ np.array([0.0, 0.0, kcfg["distance_mm"]])
-            projector = cam + R @ np.array([kcfg["baseline_mm"], 0.0, 0.0])
-            rays = camera_rays(cam, target, rows, cols, kcfg["field_mm"]).reshape(-1, 6)
+            cam = target + R @ np.array([0.0, 0.0, sl.distance_mm])
+            projector = cam + R @ np.array([sl.baseline_mm, 0.0, 0.0])
+            rays = camera_rays(cam, target, rows, cols, sl.field_mm).reshape(-1, 6)
             h = _view_samples(scene, rays, sv, tris)
             t2 = time.perf_counter()
             times["ray_casting"] += t2 - t1
-            seen = _seen_from(scene, h["pts"], h["n"], projector - h["pts"], kcfg["camera_min_cos"])
+            seen = _seen_from(scene, h["pts"], h["n"], projector - h["pts"], kcfg.camera_min_cos)
             t3 = time.perf_counter()
             times["faults"] += t3 - t2
             subj = apply_transform(subject_from_scanner, h["pts"])
@@ -435,8 +439,8 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
             # a depth jump: an edge much longer than a pixel's footprint at that range
             rng_mm = np.zeros(rows * cols)
             rng_mm[h["idx"]] = h["t"]
-            spacing = rng_mm * kcfg["field_mm"] / kcfg["distance_mm"] / rows
-            views.append((pts, ok, image, kcfg["max_edge_spacings"] * spacing, False))
+            spacing = rng_mm * sl.field_mm / sl.distance_mm / rows
+            views.append((pts, ok, image, kcfg.max_edge_spacings * spacing, False))
 
     t3 = time.perf_counter()
     parts_v, parts_f, parts_uv, grids = [], [], [], []
