@@ -5,7 +5,7 @@ $FACEFIT_HOME or, by default, the user cache ~/.cache/facefit. A user's FACEFIT_
 that every test sees configs/default.toml.
 
 small_db: a small simulated database (facefit make-db at low resolution), built once per session
-and only when a test asks for it.
+and only when a test asks for it; registered_db: a copy of it with every scan registered.
 """
 from __future__ import annotations
 
@@ -48,4 +48,17 @@ def small_db(facefit_home, tmp_path_factory) -> Path:
     db = tmp_path_factory.mktemp("small_db") / "db"
     rc = main(["make-db", "--out", str(db), "--n", str(SMALL_DB_SUBJECTS), "--resolution", "low", "--workers", "1"])
     assert rc == 0, f"make-db failed with status {rc}"
+    return db
+
+
+@pytest.fixture(scope="session")
+def registered_db(small_db, tmp_path_factory) -> Path:
+    """A copy of small_db with every scan registered (`facefit register`)."""
+    import shutil
+
+    from facefit.cli import main
+
+    db = tmp_path_factory.mktemp("registered") / "db"
+    shutil.copytree(small_db, db)
+    assert main(["register", str(db), "--workers", "1"]) == 0
     return db
