@@ -259,3 +259,28 @@ def test_only_the_requested_commands_module_is_imported():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip().splitlines()[-1] == "status []", out.stdout + out.stderr[-2000:]
+
+
+def test_the_package_ships_its_data_and_default_configuration():
+    """`pip install .` (not editable) must carry facefit/data (the default configuration, the
+    annotation files): every file there matches a package-data pattern, and configs/default.toml
+    is a link to the shipped file, so the two cannot drift apart."""
+    import fnmatch
+    import tomllib
+
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["facefit"]
+    data = sorted(p.relative_to(ROOT / "facefit").as_posix() for p in (ROOT / "facefit" / "data").iterdir())
+    assert "data/default.toml" in data and len(data) >= 5
+    assert [f for f in data if not any(fnmatch.fnmatch(f, pat) for pat in patterns)] == []
+    link = ROOT / "configs" / "default.toml"
+    assert link.is_symlink() and link.resolve() == (ROOT / "facefit" / "data" / "default.toml").resolve()
+
+
+def test_commands_run_from_any_folder_with_the_shipped_defaults(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("FACEFIT_CONFIG", raising=False)
+    from facefit.config import DEFAULT_CONFIG
+
+    assert DEFAULT_CONFIG.is_file() and DEFAULT_CONFIG.parent.name == "data"
+    assert main(["status", "nowhere"]) == 2  # reached the command: the configuration was found and valid
+    assert "nowhere" in _one_line_error(capsys, "status")

@@ -232,3 +232,41 @@ def test_bench_scores_the_truth_as_perfect_and_a_shifted_fit_by_the_shift(tiny_d
     assert run["landmark_mean"] == pytest.approx(5.0, abs=1e-3) and run["dense_face"]["mean"] == pytest.approx(5.0, abs=1e-3)
     assert run["fold_overs"] == bench.bench_scan(task)["truth_fold_overs"]  # a translation folds nothing new
     assert not run["failed"]
+
+
+def test_kill_9_during_register_then_the_rerun_resumes(small_db, tmp_path):
+    """A `kill -9` of a running `facefit register`: the catalog stays intact, the killed run's claim
+    and half-written fit folder do not block the rerun, which fits only what is not complete."""
+    import os
+    import signal
+    import sqlite3
+    import subprocess
+    import sys
+    import time
+
+    from facefit.pipeline.catalog import Catalog
+
+    db = _copy_db(small_db, tmp_path / "db")
+    scans = [s["scan_id"] for s in Catalog(db).scans()]
+    proc = subprocess.Popen([sys.executable, "-m", "facefit.cli", "register", str(db), "--workers", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not Catalog(db).results("register", "ok"):
+            time.sleep(0.2)  # until the first fit is recorded: the second is under way
+        assert Catalog(db).results("register", "ok"), "no fit was recorded in time"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    with sqlite3.connect(db / "catalog.sqlite") as con:
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    done_before = {r["scan_id"] for r in Catalog(db).results("register", "ok")}
+    assert 1 <= len(done_before) < len(scans)
+    from facefit.register.batch import register_database
+
+    summary = register_database(db, workers=1)
+    status = {r.scan_id: r.status for r in summary.records}
+    assert all(status[s] == "cached" for s in done_before)
+    assert sorted(s for s, st in status.items() if st == "ok") == sorted(set(scans) - done_before)
+    assert Catalog(db).claims() == []
+    assert not [p.name for p in (db / "fits").iterdir() if ".tmp." in p.name]

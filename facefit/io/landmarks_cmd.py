@@ -6,9 +6,11 @@ The picked vertex indices -> named landmarks step is `landmarks_from_picks` (tes
 """
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,8 +18,11 @@ from ..errors import FacefitError
 from .landmarks import landmarks_from_picks, read_landmark_groups, read_landmarks, write_landmarks
 from .units import UNIT_SCALE_MM
 
+if TYPE_CHECKING:
+    from ..mesh import Mesh
 
-def add_arguments(p) -> None:
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="landmarks_command", metavar="{edit,convert}")
     e = sub.add_parser("edit", help="pick named landmarks on a scan (needs a display)")
     e.add_argument("scan", help="scan file")
@@ -35,7 +40,7 @@ def add_arguments(p) -> None:
     c.add_argument("--to-units", choices=["mm", "cm", "m"], help="scale the coordinates to these units")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "landmarks_command", None)
     if cmd == "convert":
         return run_convert(args)
@@ -44,7 +49,7 @@ def run(args) -> int:
     raise FacefitError("landmarks needs a subcommand: `facefit landmarks edit ...` or `facefit landmarks convert ...`")
 
 
-def run_convert(args) -> int:
+def run_convert(args: argparse.Namespace) -> int:
     lm, units = read_landmarks(args.input, units=args.units)
     if units is None:
         raise FacefitError(f"{args.input} does not say its units: pass --units mm|cm|m")
@@ -71,7 +76,7 @@ def model_landmark_names() -> list[str]:
     return names
 
 
-def requested_names(args, init: dict | None) -> list[str]:
+def requested_names(args: argparse.Namespace, init: dict | None) -> list[str]:
     if args.names:
         names = [n.strip() for n in args.names.split(",") if n.strip()]
     elif args.model_names:
@@ -85,7 +90,7 @@ def requested_names(args, init: dict | None) -> list[str]:
     return names
 
 
-def run_edit(args) -> int:
+def run_edit(args: argparse.Namespace) -> int:
     from .meshes import read_scan
 
     if sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
@@ -107,7 +112,7 @@ def run_edit(args) -> int:
     return 0
 
 
-def pick_vertices(mesh, names: list[str]) -> list[int]:
+def pick_vertices(mesh: Mesh, names: list[str]) -> list[int]:
     """Open the picking window; returns the picked vertex indices (in pick order)."""
     import open3d as o3d
 

@@ -14,7 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from functools import partial
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from ..errors import FacefitError
 
@@ -63,7 +63,7 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 
 @contextmanager
-def worker_thread_limits(n_workers: int):
+def worker_thread_limits(n_workers: int) -> Iterator[None]:
     """Spawned workers share the cores: each gets cores // n_workers BLAS / OpenMP threads (unless the
     user set them). A pool of processes each running all-core BLAS thrashes: a 350 x 350 solve took
     0.24 s instead of 3 ms in a 2-worker batch on 2 cores."""

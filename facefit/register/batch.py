@@ -16,6 +16,7 @@ when present. DB/truth is ground truth for benchmarks and is never read here.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from ..errors import check
 from ..pipeline.layout import DatabaseLayout
 from ..pipeline.stage import StageJob, StageSummary, run_stage
 from .batch_config import METHODS, UNITS, RegisterBatchConfig
+
+if TYPE_CHECKING:
+    from .fit import FitResult
 
 STAGE = "register"
 
@@ -61,7 +65,7 @@ def annotation_files() -> list[Path]:
     return sorted(DATA_DIR.glob("*.json"))
 
 
-def fit_metrics(result) -> dict:
+def fit_metrics(result: FitResult) -> dict:
     """Catalog metrics of a FitResult: bound fraction (all / face), residual (mm) over bound vertices,
     fold-overs, confidence and the time of each step (from its report)."""
     bound = np.asarray(result.bound, bool)

@@ -20,15 +20,16 @@ def upright_scan(db: str | Path, sid: str):
     """(scan Mesh in the subject frame (mm), landmarks {name: (3,)} in the subject frame) of scan `sid`."""
     from ..io import read_scan
     from ..mesh import Mesh, apply_transform
+    from ..pipeline.layout import DatabaseLayout
 
-    db = Path(db)
-    pose_path = db / "truth" / sid / "pose.json"
+    layout = DatabaseLayout(db)
+    pose_path = layout.truth_dir(sid) / "pose.json"
     if not pose_path.is_file():
         raise FacefitError(f"{pose_path} is missing: give a database made by facefit make-db")
     T = np.array(json.loads(pose_path.read_text())["scan_from_subject"])
-    m, _ = read_scan(db / "scans" / sid / "scan.obj")
+    m, _ = read_scan(layout.scan_dir(sid) / "scan.obj")
     inv = np.linalg.inv(T)
-    lm = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
+    lm = json.loads((layout.truth_dir(sid) / "landmarks.json").read_text())["landmarks"]
     lm = {k: apply_transform(inv, np.array([v]))[0] for k, v in lm.items()}
     return Mesh(apply_transform(inv, m.vertices), m.faces, uv=m.uv, texture=m.texture), lm
 
@@ -90,7 +91,9 @@ def main(argv=None) -> int:
     p.add_argument("out_dir")
     p.add_argument("--ids", nargs="*", default=None)
     a = p.parse_args(argv)
-    ids = a.ids or sorted(d.name for d in (Path(a.db) / "scans").iterdir())[:6]
+    from ..pipeline.layout import DatabaseLayout
+
+    ids = a.ids or sorted(d.name for d in DatabaseLayout(a.db).scans.iterdir())[:6]
     out = Path(a.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figs = scan_figure(a.db, ids)

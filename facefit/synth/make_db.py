@@ -18,6 +18,7 @@ import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -146,7 +147,7 @@ def scan_meta(task: dict) -> dict:
 
 
 @contextmanager
-def single_threaded_blas(active: bool = True):
+def single_threaded_blas(active: bool = True) -> Iterator[None]:
     """While active, processes started here get one BLAS thread each (unless the user set a count).
 
     The synth products are tall-thin ((n, 3) @ (3, k)): a multi-threaded BLAS spins its threads for
