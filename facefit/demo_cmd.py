@@ -26,7 +26,8 @@ from .pipeline.layout import DatabaseLayout
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (database in OUT/db, pictures and summary in OUT)")
     p.add_argument("--n", type=int, default=None, help="number of simulated subjects (default: [demo] n_subjects)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: every CPU)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: [pipeline] workers, 0 there: every CPU)")
     p.add_argument("--dask-scheduler", metavar="ADDRESS", default=None,
                    help="run the batch stages on a dask.distributed cluster at ADDRESS")
     p.add_argument("--resolution", choices=("full", "low"), default="full",

@@ -171,7 +171,7 @@ def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, reso
     catalog) through the stage runner: a complete scan is skipped, every outcome is recorded.
 
     scanner: "cylindrical" or "structured-light" (facefit.synth.scanner.SCANNERS); default [scanner] kind.
-    Returns one dict per subject: {"id", "skipped", "key", "timings", "meta"}, or {"id", "error"}.
+    Returns one dict per subject: {"id", "skipped", "key", "timings", "meta", "worker"}, or {"id", "error"}.
     """
     from ..pipeline.cache import check_writable_folder
     from ..pipeline.catalog import Catalog
@@ -216,5 +216,6 @@ def make_db(out: str | Path, n: int = 186, seed: int = 0, workers: int = 1, reso
                              meta=rec.metrics.get("meta") or scan_meta(job.payload))
         report.append({"id": rec.scan_id, "skipped": rec.status == "cached", "key": rec.key,
                        "timings": rec.metrics.get("timings", {}) if rec.status == "ok" else {},
-                       "meta": rec.metrics.get("meta") or scan_meta(job.payload)})
+                       "meta": rec.metrics.get("meta") or scan_meta(job.payload),
+                       "worker": rec.metrics.get("worker") if rec.status == "ok" else None})
     return report
