@@ -39,6 +39,7 @@ SECTION_CLASSES: dict[str, str] = {
     "annotation": "facefit.head_config:AnnotationConfig",
     "io": "facefit.io.config:IoConfig",
     "register_batch": "facefit.register.batch_config:RegisterBatchConfig",
+    "scan_resolution": "facefit.register.decimate_config:ScanResolutionConfig",
     "bench_register": "facefit.register.batch_config:BenchRegisterConfig",
     "synth": "facefit.synth.config:SynthConfig",
     "synth.slider_sd": "facefit.synth.config:SliderSdConfig",

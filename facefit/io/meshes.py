@@ -69,7 +69,7 @@ def read_scan(
         )
     if not finite.any():
         raise FacefitError(f"{path} has no finite vertex coordinates: give a scan with geometry in it")
-    pts = mesh.vertices[finite]
+    pts = mesh.vertices if finite.all() else mesh.vertices[finite]  # no 60 MB copy of a 2.5M scan
     cfg = section(load_config(), "io", IoConfig)
     if units == "auto":
         if meta.get("units"):

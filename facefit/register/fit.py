@@ -279,6 +279,10 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     if not isinstance(scan, Mesh):
         raise FacefitError(f"fit_scan needs a facefit Mesh, got {type(scan).__name__}: read it with facefit.io.read_scan")
     check_finite(scan.vertices, "scan")
+    from .decimate import fit_decimated, needs_decimation  # scan_resolution hook: millions of vertices
+
+    if needs_decimation(scan, cfg):
+        return fit_decimated(scan, landmarks, cfg, method, head, initial_similarity, fit_scan)
     if scan.n_vertices < rc["min_scan_points"]:
         raise FacefitError(f"scan has only {scan.n_vertices} points: a face needs at least {rc['min_scan_points']}")
     report: dict = {"method": method, "scan_vertices": scan.n_vertices, "scan_faces": len(scan.faces)}

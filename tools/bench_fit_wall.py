@@ -1,0 +1,245 @@
+#!/usr/bin/env python
+"""Wall time of the whole `facefit fit` command (a fresh process: interpreter, imports, reading,
+fit, writing), the current code against a reference version, in ONE run, on a 150k-vertex scan and
+the same scan subdivided to ~2.5M vertices, and on the real scan james (and james subdivided).
+
+    python tools/bench_fit_wall.py --work /tmp/fitwall [--reference b3b5187] [--repeat 3] [--large-repeat 2]
+        [--modes given automatic] [--james ../shared/real-scans/james] [--out docs/fit_speed.md]
+
+The reference is a `git worktree` of the given commit (made in WORK/ref), run with PYTHONPATH pointing
+at it; the current code is this script's checkout. The two versions alternate run by run, so a
+shared machine's load weighs on both alike: the ratios are the figures to read, the seconds depend
+on the load (printed). For each scan and mode: the median wall seconds of each version, their
+ratio, the large/small ratio of each version, and the fitted landmarks (every model landmark of
+landmarks.json) compared: the current fit of the dense scan (decimated inside) against the
+reference's fit of the same dense scan (full resolution) and against the current fit of the
+original scan; on the simulated scan, each fit's mean distance to the truth landmarks.
+Given mode passes 8 points (eye corners, mouth corners, nose tip, stomion): from the simulation's
+truth, or james' 68-point markup matched to those Farkas names.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+GIVEN = ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "prn", "sto")
+
+
+def git(*args: str) -> str:
+    return subprocess.run(["git", "-C", str(REPO), *args], check=True, capture_output=True, text=True).stdout.strip()
+
+
+def reference_tree(work: Path, commit: str) -> Path:
+    """WORK/ref: a detached git worktree of commit (made once, checked to be at that commit)."""
+    ref = work / "ref"
+    full = git("rev-parse", commit)
+    if ref.is_dir():
+        have = subprocess.run(["git", "-C", str(ref), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        if have != full:
+            raise SystemExit(f"bench_fit_wall: {ref} is at {have[:7]}, not {full[:7]}: remove it "
+                             f"(git worktree remove {ref}) or give another --work")
+        return ref
+    git("worktree", "add", "--detach", str(ref), full)
+    return ref
+
+
+def make_scans(work: Path, james: Path | None, large_times: int, james_times: int) -> dict:
+    """{label: {"scan", "truth" (landmarks dict or None), "given" (landmarks file)}} in WORK/scans."""
+    from facefit.io import read_scan, write_mesh
+    from facefit.mesh import Mesh
+    from facefit.pipeline.cache import atomic_write_json
+    from facefit.register.decimate import subdivide_midpoint
+
+    out = work / "scans"
+    out.mkdir(parents=True, exist_ok=True)
+    db = work / "db"
+    if not (db / "scans" / "s0000").is_dir():
+        subprocess.run([sys.executable, "-m", "facefit.cli", "make-db", "--out", str(db), "--n", "1", "--workers", "1"],
+                       check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    truth = json.loads((db / "truth" / "s0000" / "landmarks.json").read_text())["landmarks"]
+    truth = {k: np.asarray(v, float) for k, v in truth.items()}
+    sim_given = out / "sim_given.json"
+    atomic_write_json(sim_given, {"units": "mm", "landmarks": {n: truth[n].tolist() for n in GIVEN}})
+    small = next(p for p in (db / "scans" / "s0000").glob("scan.*") if p.suffix in (".obj", ".ply"))
+    scans = {"sim": {"scan": small, "truth": truth, "given": sim_given}}
+
+    def dense(src: Path, dst: Path, times: int) -> Path:
+        if not dst.is_file():
+            mesh, _ = read_scan(src)
+            V, F, T = subdivide_midpoint(mesh.vertices, mesh.faces, mesh.uv, times)
+            write_mesh(dst, Mesh(V, F, uv=T, texture=mesh.texture), units="mm")  # binary PLY, uv, TextureFile
+        return dst
+
+    scans["sim_dense"] = {"scan": dense(small, out / "sim_dense.ply", large_times), "truth": truth, "given": sim_given}
+    if james is not None:
+        pts = np.asarray(json.loads((james / "james.ljson").read_text())["groups"]["LJSON"]["landmarks"]["points"], float)
+        j_given = out / "james_given.json"
+        atomic_write_json(j_given, {"units": "mm", "landmarks": {n: p.tolist() for n, p in james_markup(pts).items()}})
+        scans["james"] = {"scan": james / "james.obj", "truth": None, "given": j_given}
+        if james_times:
+            scans["james_dense"] = {"scan": dense(james / "james.obj", out / "james_dense.ply", james_times),
+                                    "truth": None, "given": j_given}
+    return scans
+
+
+def james_markup(points: np.ndarray) -> dict:
+    """The GIVEN Farkas points from james' 68 markup points (68, 3), menpo's order: eye groups 17-22
+    and 23-28 (corners at 0 and 3 of each), outer mouth corners 48 and 54, nose tip 37, stomion the
+    mean of the inner lip midpoints 62 and 66. Sides from the geometry: the subject's left is up x forward."""
+    eyes = [points[17:23], points[23:29]]
+    mouth = points[48:68].mean(0)
+    eye_mid = (eyes[0].mean(0) + eyes[1].mean(0)) / 2
+    up = eye_mid - mouth
+    fwd = np.cross(eyes[0].mean(0) - eyes[1].mean(0), up)
+    if (points[37] - (eye_mid + mouth) / 2) @ fwd < 0:
+        fwd = -fwd
+    left = np.cross(up, fwd)
+    out = {"prn": points[37], "sto": points[[62, 66]].mean(0)}
+    for e in eyes:
+        side = "l" if (e.mean(0) - eye_mid) @ left > 0 else "r"
+        inner = min((0, 3), key=lambda k: np.linalg.norm(e[k] - eye_mid))
+        out[f"en_{side}"], out[f"ex_{side}"] = e[inner], e[3 - inner]
+    for i in (48, 54):
+        out[f"ch_{'l' if (points[i] - mouth) @ left > 0 else 'r'}"] = points[i]
+    return out
+
+
+def run_fit(tree: Path, scan: Path, out: Path, given: Path | None) -> tuple[float, float, dict, dict]:
+    """`python -m facefit.cli fit scan --out out [--landmarks given]` with PYTHONPATH=tree: (wall s,
+    CPU s (user + system of the process: less dependent on the machine's load), landmarks
+    {name: (3,)}, report)."""
+    cmd = [sys.executable, "-m", "facefit.cli", "fit", str(scan), "--out", str(out)]
+    if given is not None:
+        cmd += ["--landmarks", str(given)]
+    env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1"}
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(tree))
+    wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_fit_wall: {' '.join(cmd)} (PYTHONPATH={tree}) failed: {proc.stderr.strip()[-400:]}")
+    lm = json.loads((out / "landmarks.json").read_text())
+    k = {"mm": 1.0, "cm": 10.0, "m": 1000.0}[lm["units"]]
+    return wall, cpu, {n: np.asarray(p) * k for n, p in lm["landmarks"].items()}, json.loads((out / "report.json").read_text())
+
+
+def landmark_distance(a: dict, b: dict, names=None) -> tuple[float, float]:
+    """(mean, max) mm over the landmarks both have (or names)."""
+    names = [n for n in (names or a) if n in a and n in b]
+    d = np.array([np.linalg.norm(a[n] - b[n]) for n in names])
+    return float(d.mean()), float(d.max())
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--work", type=Path, required=True, help="work folder (database, dense scans, reference worktree, fits)")
+    p.add_argument("--reference", default="b3b5187", help="commit of the reference version (default: b3b5187)")
+    p.add_argument("--repeat", type=int, default=3, help="runs per version on the small scans (median)")
+    p.add_argument("--large-repeat", type=int, default=2, help="runs per version on the dense scans (median)")
+    p.add_argument("--modes", nargs="+", default=["given", "automatic"], choices=["given", "automatic"])
+    p.add_argument("--subdivide", type=int, default=2, help="midpoint subdivisions of the simulated scan (2: 158k -> 2.5M vertices)")
+    p.add_argument("--james", type=Path, default=None, help="the real scan's folder (james.obj, james.ljson)")
+    p.add_argument("--james-subdivide", type=int, default=4, help="midpoint subdivisions of james (4: 6.4k -> 1.6M vertices; 0: none)")
+    p.add_argument("--out", type=Path, help="write the markdown table here")
+    args = p.parse_args(argv)
+
+    work = args.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    ref = reference_tree(work, args.reference)
+    head = git("rev-parse", "--short", "HEAD")
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    scans = make_scans(work, args.james.resolve() if args.james else None, args.subdivide, args.james_subdivide)
+    load_start = os.getloadavg()
+    versions = {"current": REPO, "reference": ref}
+    rows = {}
+    for label, s in scans.items():
+        n_vertices = None
+        for mode in args.modes:
+            given = s["given"] if mode == "given" else None
+            repeat = args.large_repeat if "dense" in label else args.repeat
+            walls = {v: [] for v in versions}
+            cpus = {v: [] for v in versions}
+            fits = {}
+            for r in range(repeat):
+                order = list(versions) if r % 2 == 0 else list(versions)[::-1]  # alternate who runs first
+                for v in order:
+                    wall, cpu, lms, rep = run_fit(versions[v], s["scan"], work / "fits" / f"{label}_{mode}_{v}", given)
+                    walls[v].append(wall)
+                    cpus[v].append(cpu)
+                    fits[v] = (lms, rep)
+                    n_vertices = rep.get("scan_vertices", n_vertices)
+            row = {"vertices": n_vertices, "wall": {v: float(np.median(w)) for v, w in walls.items()},
+                   "cpu": {v: float(np.median(c)) for v, c in cpus.items()}, "walls": walls, "landmarks": {v: f[0] for v, f in fits.items()},
+                   "seconds": {v: f[1].get("seconds", {}) for v, f in fits.items()},
+                   "scan_resolution": fits["current"][1].get("scan_resolution")}
+            if s["truth"] is not None:
+                row["truth_mm"] = {v: landmark_distance(f[0], s["truth"])[0] for v, f in fits.items()}
+            rows[(label, mode)] = row
+            print(f"{label} {mode}: current {row['wall']['current']:.2f} s, reference {row['wall']['reference']:.2f} s "
+                  f"(x{row['wall']['reference'] / row['wall']['current']:.2f}), load {os.getloadavg()[0]:.1f}",
+                  file=sys.stderr)
+    load_end = os.getloadavg()
+
+    L = ["# `facefit fit` wall time, start-up included", "",
+         f"Measured by `{' '.join(['python', 'tools/bench_fit_wall.py'] + [shlex.quote(a) for a in (argv or sys.argv[1:])])}`: "
+         f"current {head}{' + uncommitted changes' if dirty else ''} against reference {args.reference}, "
+         f"{platform.machine()}, {os.cpu_count()} cores shared with other work; load average "
+         f"{load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end. Medians of {args.repeat} runs per version "
+         f"({args.large_repeat} on the dense scans), the versions alternating.", "",
+         "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | current landmarks vs truth mm | reference vs truth mm |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for (label, mode), r in rows.items():
+        t = r.get("truth_mm") or {}
+        cur, ref_t = (f"{t[v]:.3f}" if v in t else "" for v in ("current", "reference"))
+        L.append(f"| {label} | {mode} | {r['vertices']} | {r['wall']['current']:.2f} | {r['wall']['reference']:.2f} | "
+                 f"{r['wall']['reference'] / r['wall']['current']:.2f} | {r['cpu']['current']:.2f} / {r['cpu']['reference']:.2f} | "
+                 f"{cur} | {ref_t} |")
+    L += ["", "Dense scan against the original (large / small wall time of each version; landmark distances, "
+          "mean / max over every model landmark, mm):", "",
+          "| scan | mode | current large/small (CPU) | reference large/small (CPU) | current dense vs reference dense (full resolution) | current dense vs current original | reference dense vs reference original |",
+          "|---|---|---|---|---|---|---|"]
+    for (label, mode), r in rows.items():
+        if not label.endswith("_dense") or (label[:-6], mode) not in rows:
+            continue
+        s = rows[(label[:-6], mode)]
+        a = landmark_distance(r["landmarks"]["current"], r["landmarks"]["reference"])
+        b = landmark_distance(r["landmarks"]["current"], s["landmarks"]["current"])
+        c = landmark_distance(r["landmarks"]["reference"], s["landmarks"]["reference"])
+        L.append(f"| {label} | {mode} | {r['wall']['current'] / s['wall']['current']:.2f} "
+                 f"({r['cpu']['current'] / s['cpu']['current']:.2f}) | {r['wall']['reference'] / s['wall']['reference']:.2f} "
+                 f"({r['cpu']['reference'] / s['cpu']['reference']:.2f}) | {a[0]:.3f} / {a[1]:.3f} | "
+                 f"{b[0]:.3f} / {b[1]:.3f} | {c[0]:.3f} / {c[1]:.3f} |")
+    L += ["", "Steps of the current version (report.json seconds of the last run):", ""]
+    keys = ["imports", "read", "decimate", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points",
+            "local_deformation", "full_resolution", "write"]
+    L += ["| scan | mode | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+    for (label, mode), r in rows.items():
+        sec = r["seconds"]["current"]
+        L.append(f"| {label} | {mode} | " + " | ".join(f"{sec[k]:.2f}" if k in sec else "" for k in keys) + " |")
+    text = "\n".join(L) + "\n"
+    print(text)
+    if args.out:
+        from facefit.pipeline.cache import atomic_write_text
+
+        atomic_write_text(args.out, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
