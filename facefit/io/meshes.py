@@ -47,12 +47,14 @@ def read_scan(
     *,
     check_size: bool = True,
     allow_nonfinite: bool = False,
+    texture: bool = True,
 ) -> tuple[Mesh, dict]:
     """Read a scan (mesh or point cloud) and return it in millimetres.
 
     units: "auto" (the units the file declares, e.g. a facefit-written file, else detected from
     the head's size) or "mm" | "cm" | "m" (checked against the size unless check_size is False).
     allow_nonfinite: keep NaN/inf vertices (for `facefit clean`); otherwise they are an error.
+    texture: False leaves the texture image unread (OBJ and PLY; mesh.texture None, uv kept).
 
     Returns (mesh, info) with info = {"units", "scale_to_mm", "units_detected", "units_source"
     ("given" | "file" | "detected"), "format", "path", "n_vertices", "n_faces", "warnings"}.
@@ -60,7 +62,7 @@ def read_scan(
     path = Path(path)
     if units != "auto":
         check_units(units, "--units")
-    mesh, meta = read_mesh_raw(path)
+    mesh, meta = read_mesh_raw(path, texture=texture)
     finite = np.isfinite(mesh.vertices).all(axis=1)
     if not finite.all() and not allow_nonfinite:
         raise FacefitError(
@@ -147,8 +149,9 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, units: str = "mm") -> list[P
 # reading
 
 
-def read_mesh_raw(path: Path) -> tuple[Mesh, dict]:
-    """The file's mesh in its own units, and {"format", "units" (declared or None), "warnings"}."""
+def read_mesh_raw(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+    """The file's mesh in its own units, and {"format", "units" (declared or None), "warnings"};
+    texture=False: OBJ and PLY texture images are not read."""
     path = Path(path)
     if not path.exists():
         raise FacefitError(f"{path} not found: give the path of an existing scan file")
@@ -161,9 +164,9 @@ def read_mesh_raw(path: Path) -> tuple[Mesh, dict]:
         raise FacefitError(f"{path} is empty: give a file with geometry in it")
     try:
         if ext == ".obj":
-            mesh, meta = read_obj(path)
+            mesh, meta = read_obj(path, texture=texture)
         elif ext == ".ply":
-            mesh, meta = read_ply(path)
+            mesh, meta = read_ply(path, texture=texture)
         elif ext in CLOUD_FORMATS:
             mesh, meta = read_o3d_cloud(path), {}
         elif ext == ".glb" and (got := read_glb(path)) is not None:

@@ -135,7 +135,9 @@ def _parse_obj_faces(blocks: dict, n_v: int, n_vt: int) -> tuple[np.ndarray, np.
     return _parse_obj_faces_slow(_lines(chunks, b"f"), n_v, n_vt)
 
 
-def read_obj(path: Path) -> tuple[Mesh, dict]:
+def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+    """texture=False: the texture image is not decoded (a fit needs the uv only: james' 2400 x 1600 JPEG
+    and OpenCV's import cost 0.1-0.2 s of a command)."""
     data = path.read_bytes()
     units = declared_units(data[:4096])
     blocks = _line_blocks(data)
@@ -175,11 +177,11 @@ def read_obj(path: Path) -> tuple[Mesh, dict]:
         meta["uv_seam_vertices"] = int(len(np.unique(fv.ravel()[seam])))
     elif VT is not None and len(VT) == len(vertices):
         uv = VT.copy()  # a textured point set: vt in vertex order
-    texture = None
-    if uv is not None:
+    image = None
+    if uv is not None and texture:
         mtllibs = [s.strip() for s in _lines(blocks[b"mtllib"], b"mtllib")]
-        texture = read_obj_texture(path, mtllibs, warnings)
-    return Mesh(vertices, fv, uv=uv, vertex_colors=colors, texture=texture), meta
+        image = read_obj_texture(path, mtllibs, warnings)
+    return Mesh(vertices, fv, uv=uv, vertex_colors=colors, texture=image), meta
 
 
 def read_obj_texture(path: Path, mtllibs: list[str], warnings: list[str]) -> np.ndarray | None:

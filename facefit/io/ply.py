@@ -63,8 +63,9 @@ def _fields(records: np.ndarray, names: tuple[str, ...], dtype) -> np.ndarray:
     return np.ascontiguousarray(recfunctions.structured_to_unstructured(records[list(names)]), dtype=dtype)
 
 
-def read_ply(path: Path) -> tuple[Mesh, dict]:
-    """Binary little-endian PLY with numpy (triangle faces); anything else through Open3D."""
+def read_ply(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+    """Binary little-endian PLY with numpy (triangle faces); anything else through Open3D.
+    texture=False: the TextureFile image is not read."""
     data = path.read_bytes()
     fmt, elements, body, comments = parse_ply_header(data, path)
     units = None
@@ -118,14 +119,14 @@ def read_ply(path: Path) -> tuple[Mesh, dict]:
             if "face" in arrays:
                 lists = [p for p in next(e for e in elements if e["name"] == "face")["props"] if p[1] == "list"]
                 faces = np.ascontiguousarray(arrays["face"][lists[0][0]]).astype(np.int64)
-            texture = None
-            if uv is not None and texture_file:
+            image = None
+            if uv is not None and texture_file and texture:
                 tp = path.parent / texture_file
                 if tp.is_file():
-                    texture = read_image_rgb(tp)
+                    image = read_image_rgb(tp)
                 else:
                     meta["warnings"].append(f"texture {texture_file} not found beside {path.name}")
-            return Mesh(vertices, faces, uv=uv, vertex_colors=colors, texture=texture), meta
+            return Mesh(vertices, faces, uv=uv, vertex_colors=colors, texture=image), meta
     has_faces = any(e["name"] == "face" and e["count"] > 0 for e in elements)
     mesh = read_o3d_mesh(path) if has_faces else read_o3d_cloud(path)
     return mesh, meta

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     t_imports = t0 - t_imports
-    scan, info = read_scan(args.scan, units=args.units)
+    scan, info = read_scan(args.scan, units=args.units, texture=False)  # the fit writes uv, never the image
     t_read = time.perf_counter() - t0
     landmarks = None
     if args.landmarks:

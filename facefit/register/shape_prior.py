@@ -56,18 +56,20 @@ class ShapePrior:
         return self.mean + (self.basis @ coefficients).reshape(-1, 3)
 
     def save(self, path) -> None:
-        from ..pipeline.cache import atomic_path
+        """A folder of .npy files (facefit.array_cache): memory-mapped by load. The bases are kept at
+        float32 precision (as the compressed cache was) in the float64 the fit computes with."""
+        from ..array_cache import save_arrays
 
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, mean=self.mean, basis=self.basis.astype(np.float32), folders=np.array(self.folders),
-                         free_basis=self.similarity_free_basis().astype(np.float32))
+        save_arrays(path, {"mean": self.mean, "basis": self.basis.astype(np.float32).astype(np.float64),
+                           "free_basis": self.similarity_free_basis().astype(np.float32).astype(np.float64),
+                           "folders": np.array(self.folders)})
 
     @classmethod
     def load(cls, path) -> "ShapePrior":
-        z = np.load(path, allow_pickle=False)
-        free = z["free_basis"].astype(np.float64) if "free_basis" in z.files else None
-        return cls(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]), free)
+        from ..array_cache import load_arrays
+
+        z = load_arrays(path, ("mean", "basis", "free_basis", "folders"))
+        return cls(z["mean"], z["basis"], tuple(str(f) for f in z["folders"]), z["free_basis"])
 
     @classmethod
     def build(cls, head, folders: list[str], components: int, energy: float) -> "ShapePrior":
@@ -112,7 +114,7 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
 
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, cfg["prior_folders"], cfg["prior_components"], cfg["prior_energy"],
                                      head.n_vertices, float(head.vertices.sum()), facefit.__version__]).encode())
-    path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}.npz"
+    path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"  # a folder of .npy (array_cache)
     if path not in _LOADED:  # a batch worker fits many scans with one prior
         _LOADED.clear()
         _LOADED[path] = _read_or_build(path, head, cfg)
@@ -120,11 +122,20 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
 
 
 def _read_or_build(path, head, cfg: dict) -> ShapePrior:
-    if path.is_file():
+    if path.is_dir():
         try:
             return ShapePrior.load(path)
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is rebuilt
+    old = path.with_name(path.name + ".npz")  # the compressed cache of earlier versions: converted once
+    if old.is_file():
+        try:
+            z = np.load(old, allow_pickle=False)
+            ShapePrior(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]),
+                       z["free_basis"].astype(np.float64)).save(path)
+            return ShapePrior.load(path)
+        except (OSError, ValueError, KeyError):
+            pass
     prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"])
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
