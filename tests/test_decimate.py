@@ -119,6 +119,7 @@ def test_decimated_fit_is_close_to_the_full_resolution_fit(dense_fits):
     assert sr["fitted_vertices"] < dense.n_vertices / 2 and sr["full_vertices"] == dense.n_vertices
     assert dec.report["scan_vertices"] == dense.n_vertices
     assert sr["moved_to_full_resolution"] > 0.9 * dec.bound.sum() - len(given)
+    assert dec.report["foldovers"] <= full.report["foldovers"]  # the move onto the dense surface folds nothing
     names = sorted(full.landmarks)
     d = np.array([np.linalg.norm(full.landmarks[n] - dec.landmarks[n]) for n in names])
     # a low-resolution scan (17k vertices, ~2 mm apart) doubled and decimated to about its own size: the

@@ -10,7 +10,7 @@ The reference is a `git worktree` of the given commit (made in WORK/ref), run wi
 at it; the current code is this script's checkout. The two versions alternate run by run, so a
 shared machine's load weighs on both alike: the ratios are the figures to read, the seconds depend
 on the load (printed). For each scan and mode: the median wall seconds of each version, their
-ratio, the large/small ratio of each version, and the fitted landmarks (every model landmark of
+ratio, the CPU seconds (user + system: less dependent on the load), the large/small ratio of each version, and the fitted landmarks (every model landmark of
 landmarks.json) compared: the current fit of the dense scan (decimated inside) against the
 reference's fit of the same dense scan (full resolution) and against the current fit of the
 original scan; on the simulated scan, each fit's mean distance to the truth landmarks.
@@ -126,6 +126,9 @@ def run_fit(tree: Path, scan: Path, out: Path, given: Path | None) -> tuple[floa
     if given is not None:
         cmd += ["--landmarks", str(given)]
     env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1"}
+    # as a user's install: compiled modules cached (with PYTHONDONTWRITEBYTECODE set, every start
+    # compiles facefit's ~50 modules again, 0.2 s); the untimed warm-up run writes them
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(tree))
@@ -167,6 +170,9 @@ def main(argv=None) -> int:
     scans = make_scans(work, args.james.resolve() if args.james else None, args.subdivide, args.james_subdivide)
     load_start = os.getloadavg()
     versions = {"current": REPO, "reference": ref}
+    first = next(iter(scans.values()))
+    for v, tree in versions.items():  # untimed: compiles the modules, builds the caches (shape prior)
+        run_fit(tree, first["scan"], work / "fits" / f"warmup_{v}", None)
     rows = {}
     for label, s in scans.items():
         n_vertices = None
@@ -201,7 +207,8 @@ def main(argv=None) -> int:
          f"current {head}{' + uncommitted changes' if dirty else ''} against reference {args.reference}, "
          f"{platform.machine()}, {os.cpu_count()} cores shared with other work; load average "
          f"{load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end. Medians of {args.repeat} runs per version "
-         f"({args.large_repeat} on the dense scans), the versions alternating.", "",
+         f"({args.large_repeat} on the dense scans), the versions alternating, after an untimed run of each "
+         f"(compiled modules and caches in place, as in a user's install).", "",
          "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | current landmarks vs truth mm | reference vs truth mm |",
          "|---|---|---|---|---|---|---|---|---|"]
     for (label, mode), r in rows.items():

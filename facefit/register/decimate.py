@@ -211,11 +211,27 @@ def fit_decimated(scan: Mesh, landmarks: dict | None, cfg: dict, method: str, he
     idx = np.flatnonzero(movable)
     c = full_resolution_closest(dec.full, dec.grid, res.vertices[idx], sc.reach_cells * dec.cell)
     take = c["within"]
+    moved = np.zeros(len(res.vertices), bool)
+    moved[idx[take]] = True
     V = res.vertices.copy()
     V[idx[take]] = c["point"][take]
     uv = res.uv.copy()
     if c["uv"] is not None:
         uv[idx[take]] = c["uv"][take]
+    # the generic head's normals after its best rotation onto the fit: fold-overs as the fit counts them
+    ref_n = face_normals(head.vertices, head.faces) @ procrustes(res.vertices, head.vertices)[:3, :3]
+    reverted = np.zeros(len(V), bool)
+    for _ in range(8):
+        # a sub-mm move onto the dense surface can turn a small triangle in a crease (eyelid, nostril):
+        # its corners go back to their place on the copy, which had no fold-overs of its own
+        flipped = (face_normals(V, head.faces) * ref_n).sum(1) < 0
+        back = np.zeros(len(V), bool)
+        back[head.faces[flipped].ravel()] = True
+        back &= moved & ~reverted
+        if not back.any():
+            break
+        V[back], uv[back], reverted[back] = res.vertices[back], res.uv[back], True
+    take[np.isin(idx, np.flatnonzero(reverted))] = False
     shift = c["distance"][take]
     H = procrustes(V, head.vertices)
     folds = int(((face_normals(V, head.faces) * (face_normals(head.vertices, head.faces) @ H[:3, :3])).sum(1) < 0).sum())
@@ -226,7 +242,8 @@ def fit_decimated(scan: Mesh, landmarks: dict | None, cfg: dict, method: str, he
     rep["scan_resolution"] = {
         "full_vertices": scan.n_vertices, "full_faces": len(scan.faces), "fitted_vertices": dec.mesh.n_vertices,
         "fitted_faces": len(dec.mesh.faces), "cell_mm": round(dec.cell, 4), "quadric": sc.quadric,
-        "moved_to_full_resolution": int(take.sum()), "not_taken": int((~take).sum()),
+        "moved_to_full_resolution": int(take.sum()), "not_within_reach": int((~c["within"]).sum()),
+        "kept_on_copy_against_foldovers": int(reverted.sum()),
         "shift_mm": {"mean": round(float(shift.mean()), 4) if len(shift) else 0.0,
                      "max": round(float(shift.max()), 4) if len(shift) else 0.0},
         "crop_faces": c["crop_faces"], "foldovers_on_copy": rep.get("foldovers")}
