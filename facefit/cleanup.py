@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .config import load_config
+from .config import load_config, section
 from .errors import FacefitError
+from .register.config import CleanupConfig
 from .mesh import Mesh, connected_components, edges_unique, take_vertices, triangle_areas
 
 # -------------------------------------------------------------------------------------------
@@ -218,17 +220,54 @@ def keep_faces(mesh: Mesh, keep: np.ndarray) -> Mesh:
     return mesh.copy(faces=mesh.faces[np.asarray(keep, bool)])
 
 
-def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
+@dataclass(frozen=True)
+class CleanedScan:
+    """clean_scan's result: the cleaned mesh; large_faces (m,) bool, the faces of its pieces of at least
+    min_piece_area_fraction of the largest, or None when that is all of them (or a point cloud): the
+    smaller pieces kept near the face (an ear seen apart) serve the fit, but must not decide the scan's
+    orientation or take the pose search's nose-tip candidates; report: what each step removed (output)."""
+
+    mesh: Mesh
+    large_faces: np.ndarray | None
+    report: dict
+
+
+def cleanup_config(cfg: CleanupConfig | dict | None = None) -> CleanupConfig:
+    """The CleanupConfig of cfg: a CleanupConfig as is, a dict of [cleanup] keys over the configuration's
+    (unknown keys refused), None the configuration's."""
+    if isinstance(cfg, CleanupConfig):
+        return cfg
+    if cfg is not None and isinstance(cfg.get("cleanup"), dict):
+        raise FacefitError("clean_scan takes the [cleanup] section, not the whole config: pass cfg['cleanup']")
+    base = load_config()
+    return CleanupConfig.from_dict({**base["cleanup"], **(cfg or {})}, "cleanup") if cfg else \
+        section(base, "cleanup", CleanupConfig)
+
+
+def large_piece_faces(mesh: Mesh, min_piece_area_fraction: float) -> np.ndarray | None:
+    """(m,) bool: the faces of the mesh's connected pieces of at least min_piece_area_fraction of the
+    largest piece's area, or None when that is all of them (or a point cloud, or the fraction is 0)."""
+    if mesh.is_point_cloud or not min_piece_area_fraction:
+        return None
+    small, _, _ = small_piece_triangles(mesh.vertices, mesh.faces, float(min_piece_area_fraction))
+    return ~small if small.any() else None
+
+
+def clean_scan(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> tuple[Mesh, dict]:
     """Clean a scan (mm). Returns (mesh, report) where report counts what each step removed.
 
     mesh: vertices (n, 3) float (may hold NaN/inf), faces (m, 3) int (or none: a point cloud).
-    cfg: the [cleanup] section (defaults from configs/default.toml).
+    cfg: the [cleanup] section (a CleanupConfig, or a dict of keys over the configuration's).
     """
+    result = clean(mesh, cfg)
+    return result.mesh, result.report
+
+
+def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
+    """clean_scan's steps, as a CleanedScan (the mesh, its large pieces' faces, the report)."""
     if not isinstance(mesh, Mesh):
         raise FacefitError(f"clean_scan needs a facefit Mesh, got {type(mesh).__name__}")
-    if cfg is not None and isinstance(cfg.get("cleanup"), dict):
-        raise FacefitError("clean_scan takes the [cleanup] section, not the whole config: pass cfg['cleanup']")
-    cfg = {**load_config().get("cleanup", {}), **(cfg or {})}
+    cfg = cleanup_config(cfg)
     if mesh.n_vertices == 0:
         raise FacefitError("the scan has no vertices: nothing to clean; give a scan with geometry")
     if len(mesh.faces) and (mesh.faces.min() < 0 or mesh.faces.max() >= mesh.n_vertices):
@@ -248,7 +287,7 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
 
     # duplicate vertices: faces re-pointed to the first copy, the copies become unreferenced
     attrs = [a for a in (mesh.uv, mesh.vertex_colors) if a is not None]
-    first = duplicate_vertex_map(mesh.vertices, attrs, float(cfg.get("duplicate_vertex_tol_mm", 0.0)))
+    first = duplicate_vertex_map(mesh.vertices, attrs, float(cfg.duplicate_vertex_tol_mm))
     dup = first != np.arange(mesh.n_vertices)
     removed["duplicate_vertices"] = int(dup.sum())
     if dup.any():
@@ -257,8 +296,7 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         mesh, _ = keep_vertices(mesh, ~dup)  # first copies are kept, so no face is lost
 
     if is_cloud:
-        out = cloud_outliers(mesh.vertices, int(cfg.get("cloud_outlier_neighbors", 20)),
-                             float(cfg.get("cloud_outlier_std_ratio", 3.0)))
+        out = cloud_outliers(mesh.vertices, int(cfg.cloud_outlier_neighbors), float(cfg.cloud_outlier_std_ratio))
         mesh, _ = keep_vertices(mesh, ~out)
         removed["outlier_vertices"] = int(out.sum())
     else:
@@ -266,7 +304,7 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         # test below reads them
         L, area = triangle_geometry(mesh.vertices, mesh.faces)
         med = median_edge_length(mesh.vertices, mesh.faces, L)
-        deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.get("degenerate_area_rel", 1e-12)) * med**2, area)
+        deg = degenerate_triangles(mesh.vertices, mesh.faces, float(cfg.degenerate_area_rel) * med**2, area)
         if deg.any():
             mesh, L, area = keep_faces(mesh, ~deg), L[~deg], area[~deg]
         removed["degenerate_triangles"] = int(deg.sum())
@@ -279,7 +317,7 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         if deg.any() or dt.any():  # the edge set changed
             med = median_edge_length(mesh.vertices, mesh.faces, L)
         report["median_edge_mm"] = med
-        iso = isolated_vertices(mesh.vertices, mesh.faces, float(cfg.get("outlier_edge_factor", 6.0)) * med, L)
+        iso = isolated_vertices(mesh.vertices, mesh.faces, float(cfg.outlier_edge_factor) * med, L)
         nf = 0
         if iso.any():
             face_ok = ~iso[mesh.faces].any(axis=1)
@@ -288,13 +326,13 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
         removed["outlier_vertices"] = int(iso.sum())
         removed["outlier_faces"] = nf
 
-        spike = triangle_max_edge(mesh.vertices, mesh.faces, L) > float(cfg.get("spike_edge_factor", 8.0)) * med
+        spike = triangle_max_edge(mesh.vertices, mesh.faces, L) > float(cfg.spike_edge_factor) * med
         if spike.any():
             mesh, L, area = keep_faces(mesh, ~spike), L[~spike], area[~spike]
         removed["spike_triangles"] = int(spike.sum())
 
-        small, pieces, near = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg["min_piece_area_fraction"]), area,
-                                              float(cfg["near_piece_area_fraction"]), float(cfg["near_piece_gap_mm"]))
+        small, pieces, near = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg.min_piece_area_fraction), area,
+                                                    float(cfg.near_piece_area_fraction), float(cfg.near_piece_gap_mm))
         if small.any():
             mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())
@@ -310,7 +348,10 @@ def clean_scan(mesh: Mesh, cfg: dict | None = None) -> tuple[Mesh, dict]:
     if mesh.n_vertices == 0 or (not is_cloud and len(mesh.faces) == 0):
         raise FacefitError("cleanup removed the whole scan: loosen the [cleanup] thresholds in the config")
     report["output"] = {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}
-    return mesh, report
+    # the pieces kept only for being near a large one: the rest of the scan, without them, is what
+    # decides its orientation (none kept: nothing to find, 50 ms of connected components spared)
+    large = large_piece_faces(mesh, cfg.min_piece_area_fraction) if report.get("near_pieces_kept", 0) else None
+    return CleanedScan(mesh, large, report)
 
 
 def format_report(report: dict) -> str:

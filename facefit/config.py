@@ -33,7 +33,21 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "default.toml"
 
 # dotted section path -> "module:Class" of its frozen dataclass (modules import nothing heavy);
 # load_config builds each one, so a bad value is refused when the file is read
-SECTION_CLASSES: dict[str, str] = {}
+SECTION_CLASSES: dict[str, str] = {
+    "register": "facefit.register.config:RegisterConfig",
+    "register.surface": "facefit.register.config:SurfaceConfig",
+    "register.rigid": "facefit.register.config:RigidConfig",
+    "register.prior": "facefit.register.config:PriorConfig",
+    "register.profile": "facefit.register.config:ProfileConfig",
+    "register.features": "facefit.register.config:FeaturesConfig",
+    "register.nonrigid": "facefit.register.config:NonrigidConfig",
+    "register.warp": "facefit.register.config:WarpConfig",
+    "register.local": "facefit.register.config:LocalConfig",
+    "register.unfold": "facefit.register.config:UnfoldConfig",
+    "register.quality": "facefit.register.config:QualityConfig",
+    "cleanup": "facefit.register.config:CleanupConfig",
+    "rbf": "facefit.register.config:RBFConfig",
+}
 
 T = TypeVar("T", bound="Section")
 

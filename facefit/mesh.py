@@ -256,6 +256,21 @@ def check_finite(points: np.ndarray, what: str) -> None:
         raise FacefitError(f"{what} has NaN or infinite coordinates: clean the file or run facefit's cleanup")
 
 
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices of rotation vectors (Rodrigues): w (3,) -> (3, 3), or w (h, 3) -> (h, 3, 3).
+    The one conversion of the toolkit (the ICP steps, the pose hypotheses, the prior's similarity step)."""
+    W = np.asarray(w, np.float64)
+    single = W.ndim == 1
+    W = W.reshape(-1, 3)
+    th = np.linalg.norm(W, axis=1)
+    k = W / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(W), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    R = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+    return R[0] if single else R
+
+
 def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,
                weights: np.ndarray | None = None) -> np.ndarray:
     """4x4 least-squares transform taking source (k, 3) onto target (k, 3), k >= 3 (Umeyama):

@@ -203,13 +203,12 @@ class RBFInterpolator:
         return out
 
 
-def rbf_from_config(cfg: dict | None = None, **overrides) -> RBFInterpolator:
-    """An RBFInterpolator with the [rbf] section of the configuration (keyword arguments override)."""
+def rbf_from_config(cfg=None, affine: bool | None = None) -> RBFInterpolator:
+    """An RBFInterpolator of the [rbf] section (a register.config.RBFConfig; None: the configuration's);
+    affine, when given, replaces the section's."""
     if cfg is None:
-        from .config import load_config
+        from .config import load_config, section
+        from .register.config import RBFConfig
 
-        cfg = load_config()["rbf"]
-    args = {"kernel": cfg.get("kernel", "multiquadric"), "affine": cfg.get("affine", True),
-            "smoothing": cfg.get("smoothing", 0.0)}
-    args.update(overrides)
-    return RBFInterpolator(**args)
+        cfg = section(load_config(), "rbf", RBFConfig)
+    return RBFInterpolator(kernel=cfg.kernel, affine=cfg.affine if affine is None else affine, smoothing=cfg.smoothing)

@@ -191,7 +191,7 @@ def test_small_junk_wound_the_other_way_does_not_turn_the_scan_inside_out():
     """The convex-hull winding test is area weighted over the hull's faces, and a scan's own hull faces
     are few: a flipped junk patch of 1 % of the area in front of the face outvotes them. The fit decides
     the winding on the large pieces (and the cleanup keeps such a patch when it is near the face)."""
-    from facefit.register.fit import large_piece_faces
+    from facefit.cleanup import clean, large_piece_faces
     from facefit.register.local import ScanSurface
 
     good = good_mesh()
@@ -201,6 +201,11 @@ def test_small_junk_wound_the_other_way_does_not_turn_the_scan_inside_out():
     mesh = Mesh(np.vstack([good.vertices, P]), np.vstack([good.faces, F + n]))
     assert ScanSurface.build(good).outward
     assert not ScanSurface.build(mesh).outward  # the junk alone decides
-    large = large_piece_faces(mesh, {"min_piece_area_fraction": 0.05})
+    large = large_piece_faces(mesh, 0.05)
     assert large is not None and large.sum() == len(good.faces) and not large[len(good.faces):].any()
     assert ScanSurface.build(mesh, winding_faces=large).outward
+    # the cleanup keeps the patch (near the face) and says which faces are the large pieces'
+    cleaned = clean(mesh)
+    assert cleaned.report["near_pieces_kept"] == 1
+    np.testing.assert_array_equal(cleaned.large_faces, large_piece_faces(cleaned.mesh, 0.05))
+    assert clean(good).large_faces is None  # nothing kept for being near: no second look

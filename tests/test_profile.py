@@ -11,9 +11,9 @@ from facefit.mesh import apply_transform, procrustes
 
 @pytest.fixture(scope="module")
 def rc():
-    from facefit.config import load_config
+    from facefit.config import load_config, section
 
-    return load_config()["register"]
+    return section(load_config(), "register.profile")
 
 
 def test_plane_section_lies_on_the_plane_and_the_sphere():
@@ -131,29 +131,36 @@ def test_scan_profile_landmarks_match_the_truth(full_scan, rc):
     assert np.linalg.norm(found["sto"] - t["sto"]) < 4.0
 
 
-def test_feature_refit_pulls_a_slid_fit_back(full_scan, rc):
-    from facefit.register.fit import _feature_refit
-    from facefit.register.local import ScanSurface
-    from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
+def test_feature_refit_pulls_a_slid_fit_back(full_scan):
+    from dataclasses import replace
 
+    from facefit.config import load_config
+    from facefit.register.config import fit_config
+    from facefit.register.fit import fit_prior, profile_refit
+    from facefit.register.local import ScanSurface
+    from facefit.register.shape_prior import load_shape_prior
+
+    fc = fit_config(load_config())
     scan, head, S, truth = full_scan
     surface = ScanSurface.build(scan)
-    prior = load_shape_prior(head, rc)
-    base, coef, S1, _ = fit_shape_prior(prior, head.faces, S, surface, rc)
+    prior = load_shape_prior(head, fc.prior)
+    vw = np.ones(head.n_vertices)
+    first = fit_prior(prior, head, surface, S, fc, 1.0, None, None, vw)
     lm = head.points("landmarks")
     # the same fit slid 12 mm down the face (its nose tip near the upper lip, its mouth on the chin)
     down = np.eye(4)
-    down[:3, 3] = S1[:3, :3] @ [0.0, -12.0, 0.0]
-    slid = apply_transform(down, base)
-    before = np.linalg.norm(slid[lm["sto"]] - truth["sto"])
+    down[:3, 3] = first.similarity[:3, :3] @ [0.0, -12.0, 0.0]
+    slid = replace(first, vertices=apply_transform(down, first.vertices), similarity=down @ first.similarity,
+                   mean_mm=np.inf)
+    before = np.linalg.norm(slid.vertices[lm["sto"]] - truth["sto"])
     assert before > 8.0
-    new, _, _, rep = _feature_refit(prior, head, scan, surface, slid, coef, down @ S1, np.inf, rc)
-    assert rep["refit"], rep
-    assert np.linalg.norm(new[lm["sto"]] - truth["sto"]) < 3.0
-    assert np.linalg.norm(new[lm["prn"]] - truth["prn"]) < 3.0
+    new, rep = profile_refit(prior, head, scan, surface, slid, fc, None, vw)
+    assert rep.refit, rep
+    assert np.linalg.norm(new.vertices[lm["sto"]] - truth["sto"]) < 3.0
+    assert np.linalg.norm(new.vertices[lm["prn"]] - truth["prn"]) < 3.0
     # a re-fit that fits the scan worse than the fit it would replace is not kept
-    kept, _, _, rep = _feature_refit(prior, head, scan, surface, slid, coef, down @ S1, 0.0, rc)
-    assert rep["tried"] and not rep["refit"] and np.array_equal(kept, slid)
+    kept, rep = profile_refit(prior, head, scan, surface, replace(slid, mean_mm=0.0), fc, None, vw)
+    assert rep.check.off and not rep.refit and np.array_equal(kept.vertices, slid.vertices)
     # a fit that agrees with the profile is left alone
-    same, _, _, rep = _feature_refit(prior, head, scan, surface, base, coef, S1, np.inf, rc)
-    assert not rep["refit"] and np.array_equal(same, base)
+    same, rep = profile_refit(prior, head, scan, surface, first, fc, None, vw)
+    assert not rep.refit and not rep.check.anchor_sets and same is first

@@ -112,13 +112,14 @@ def _landmark_errors(result, truth, head):
 
 
 def test_rigid_alignment_any_pose(head):
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.register.rigid import decompose_similarity, rigid_align
 
-    rc = load_config()["register"]
+    rc = section(load_config(), "register.rigid")
     for seed in (11, 12):
         scan, truth, T = make_case(seed, n_theta=120, n_height=130)
-        S, rep = rigid_align(scan, head, rc)
+        pose = rigid_align(scan, head, rc)
+        S, rep = pose.similarity, pose.report()
         s, R, _ = decompose_similarity(S)
         angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ T[:3, :3]) - 1) / 2, -1, 1)))
         assert angle < 6.0, (seed, angle, rep)
@@ -291,10 +292,10 @@ def _face_mask(head):
 
 
 def test_shape_prior_spans_a_makehuman_subject(head):
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.register.shape_prior import load_shape_prior
 
-    prior = load_shape_prior(head, load_config()["register"])
+    prior = load_shape_prior(head, section(load_config(), "register.prior"))
     assert prior.basis.shape[0] == 3 * head.n_vertices and prior.n_components > 100
     truth = make_subject(5)  # base + random face targets, in the generic head's frame
     c = np.linalg.lstsq(prior.basis, (truth - prior.mean).ravel(), rcond=None)[0]
@@ -305,7 +306,7 @@ def test_shape_prior_spans_a_makehuman_subject(head):
 
 def test_make_db_fit_from_true_pose_with_feature_points(small_db, head):
     from facefit.io import read_scan
-    from facefit.register.features import similarity_from_points
+    from facefit.mesh import procrustes
     from facefit.register.fit import fit_scan
 
     fm = _face_mask(head)
@@ -313,10 +314,10 @@ def test_make_db_fit_from_true_pose_with_feature_points(small_db, head):
     for sid in sorted(p.name for p in (small_db / "scans").iterdir()):
         scan, _ = read_scan(small_db / "scans" / sid / "scan.obj")
         truth, tl = _read_truth(small_db, sid)
-        S = similarity_from_points(head.vertices[fm], truth[fm])
+        S = procrustes(head.vertices[fm], truth[fm], scale=True)
         fps = {n: np.array(tl["landmarks"][n]) for n in tl["groups"]["feature_points"]}
         r = fit_scan(scan, fps, initial_similarity=S)
-        assert r.report["rigid"].get("from_initial_similarity") and "shape_prior" in r.report
+        assert r.report["rigid"]["source"] == "initial" and "shape_prior" in r.report
         assert r.report["foldovers"] == 0
         errs.append(np.linalg.norm(r.vertices - truth, axis=1)[fm].mean())
         lm_errs.append(np.mean([np.linalg.norm(r.landmarks[n] - np.array(tl["landmarks"][n]))
@@ -381,7 +382,7 @@ def test_similarity_step_matches_its_jacobian_and_is_projected_out(head):
 def test_shape_prior_fit_recovers_a_wrong_scale(head):
     """The rigid stage's uniform scale 8% off: the joint similarity step takes it up (S), the
     alternation with Umeyama traded it against the coefficients (about 15 mm off, measured)."""
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.register.local import ScanSurface
     from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
 
@@ -393,9 +394,10 @@ def test_shape_prior_fit_recovers_a_wrong_scale(head):
     scan = Mesh(apply_transform(T, truth), head.faces)
     S0 = T.copy()
     S0[:3, :3] /= 1.08
-    rc = load_config()["register"]
-    assert rc["prior_joint_similarity"] and rc["prior_remove_similarity"]
-    V, _, S, _ = fit_shape_prior(load_shape_prior(head, rc), head.faces, S0, ScanSurface.build(scan), rc)
+    rc = section(load_config(), "register.prior")
+    assert rc.joint_similarity and rc.remove_similarity
+    V, _, S, _ = fit_shape_prior(load_shape_prior(head, rc), head.faces, S0, ScanSurface.build(scan), rc,
+                                 section(load_config(), "register.surface").bind_normal_deg)
     fm = _face_mask(head)
     # measured 0.33 mm inner face, 0.51 mm whole head; S scale 1.073 (the subject's own size is in S now)
     assert np.linalg.norm(V - scan.vertices, axis=1)[fm].mean() < 1.0
@@ -408,7 +410,7 @@ def test_fit_cleans_the_scan_with_its_own_cleanup_section(case, head):
     takes effect (it was merged as a whole config, and the defaults won)."""
     import copy
 
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
 
@@ -427,13 +429,13 @@ def test_fit_cleans_the_scan_with_its_own_cleanup_section(case, head):
 def test_prior_is_stiffer_only_on_coarse_partial_scans():
     """prior_lambda_scale: (spacing / prior_coarse_spacing_mm)^2 on a coarse scan that shows little of
     the head, 1 on a fine one or one that shows all of it, blended in between."""
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.mesh import Mesh
     from facefit.register.fit import prior_lambda_scale
     from facefit.register.local import ScanSurface
     from facefit.synth.scanner import grid_mesh
 
-    rc = load_config()["register"]
+    rc = section(load_config(), "register.prior")
 
     def plane(step):
         u, v = np.meshgrid(np.arange(0.0, 200.0 + 1e-9, step), np.arange(0.0, 200.0 + 1e-9, step), indexing="ij")
@@ -444,7 +446,7 @@ def test_prior_is_stiffer_only_on_coarse_partial_scans():
     on = np.column_stack([rng.uniform(20, 180, (400, 2)), rng.uniform(-2, 2, 400)])   # near the plane
     off = on + [0.0, 0.0, 60.0]                                                        # 60 mm above it
     coarse, fine = plane(3.6), plane(0.8)
-    expected = (float(np.median(coarse.spacing)) / rc["prior_coarse_spacing_mm"]) ** 2
+    expected = (float(np.median(coarse.spacing)) / rc.coarse_spacing_mm) ** 2
     assert expected > 4.0
     half = np.empty((800, 3)); half[0::2], half[1::2] = on, off  # [::2] is what it reads: all near
     assert prior_lambda_scale(half, coarse, rc) == 1.0            # a scan that shows all of the head
@@ -461,6 +463,7 @@ def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(c
     poses and keeps the one binding the most. Here the search is made to pick the face upside down,
     with the true pose second among the alternatives."""
     from facefit.register import fit as fit_mod
+    from facefit.register.rigid import PoseAlternative, RigidPose
 
     scan, truth, T = case
     turn = np.eye(4)
@@ -468,8 +471,8 @@ def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(c
     wrong, other = T @ turn, T @ np.diag([1.0, -1.0, -1.0, 1.0])
 
     def fake_rigid_align(scan, head, cfg, outward=None, face_normal=None):
-        return wrong, {"score": 0.3, "runner_up_score": 0.25, "scale": 1.0,
-                       "alternatives": [{"pose": other.tolist(), "score": 0.2}, {"pose": T.tolist(), "score": 0.2}]}
+        alts = (PoseAlternative(other, 0.2), PoseAlternative(T, 0.2))
+        return RigidPose(wrong, 0.3, 0.25, "search", alts, {"winner": "tip"})
 
     monkeypatch.setattr(fit_mod, "rigid_align", fake_rigid_align)
     r = fit_mod.fit_scan(scan)
@@ -481,27 +484,28 @@ def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(c
     assert np.abs(r.scan_from_head[:3, :3] - T[:3, :3]).max() < 0.2  # the right way up
     assert _landmark_errors(r, truth, head).mean() < 3.0
     # the rigid report is the chosen pose's, with the search's first pick as the runner-up
-    assert r.report["rigid"]["retried"] and r.report["rigid"]["score"] == 0.2
+    assert r.report["rigid"]["source"] == "alternative 2" and r.report["rigid"]["score"] == 0.2
     assert r.report["rigid"]["runner_up_score"] == 0.3
+    assert np.isclose(r.report["rigid"]["scale"], np.cbrt(np.linalg.det(T[:3, :3])))  # the chosen pose's own
 
 
 def test_a_noisy_scan_is_aligned_on_averaged_normals(head):
     """0.5 mm of noise along the normals of a 1 mm scan scatters its triangles' normals by about 40
     degrees: the pose search on them finds nothing that scores like a face. fit_scan then searches on
     the normals averaged over normal_scale_mm, and the fit is right."""
-    from facefit.config import load_config
+    from facefit.config import load_config, section
     from facefit.errors import FacefitError
     from facefit.mesh import vertex_normals
     from facefit.register.fit import fit_scan
     from facefit.register.local import ScanSurface
     from facefit.register.rigid import rigid_align
 
-    rc = load_config()["register"]
+    rc = section(load_config(), "register.rigid")
     scan, truth, _ = make_case(3, n_theta=360, n_height=400)
     rng = np.random.default_rng(5)
     noisy = Mesh(scan.vertices + vertex_normals(scan.vertices, scan.faces) * rng.normal(0, 0.5, (scan.n_vertices, 1)),
                  scan.faces, uv=scan.uv)
-    own = ScanSurface.build(noisy).outward_face_normals(rc["rigid_normal_scale_mm"])
+    own = ScanSurface.build(noisy).outward_face_normals(section(load_config(), "register.surface").rigid_normal_scale_mm)
     with pytest.raises(FacefitError, match="does not look like a face"):
         rigid_align(noisy, head, rc, face_normal=own)
     r = fit_scan(noisy)

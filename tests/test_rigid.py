@@ -23,9 +23,10 @@ def head():
 
 @pytest.fixture(scope="module")
 def rc():
-    from facefit.config import load_config
+    from facefit.config import load_config, section
+    from facefit.register.config import RigidConfig
 
-    return load_config()["register"]
+    return section(load_config(), "register.rigid", RigidConfig)
 
 
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
@@ -35,10 +36,10 @@ def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
 
 
 def rotation(axis, deg: float) -> np.ndarray:
-    from facefit.register.rigid import rodrigues
+    from facefit.mesh import rotation_from_vector
 
     a = np.asarray(axis, float)
-    return rodrigues(a / np.linalg.norm(a) * np.radians(deg))
+    return rotation_from_vector(a / np.linalg.norm(a) * np.radians(deg))
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +86,8 @@ def test_forced_poses_align_to_truth(cases, head, rc, kind):
 
     for scan, T_true in cases:
         s2, T2 = forced_pose(scan, T_true, kind)
-        S, rep = rigid_align(s2, head, rc)
+        pose = rigid_align(s2, head, rc)
+        S, rep = pose.similarity, pose.report()
         err = rotation_error_deg(S, T2)
         assert err < 6.0, (kind, err, rep)
         assert abs(decompose_similarity(S)[0] / decompose_similarity(T2)[0] - 1) < 0.12, rep
@@ -100,7 +102,8 @@ def test_frontal_face_only_scan(cases, head, rc):
     for scan, T_true in cases[:2]:
         cut = frontal_cut(scan, T_true)
         assert cut.n_vertices < 0.8 * scan.n_vertices  # the cut really removed the sides, neck and back
-        S, rep = rigid_align(cut, head, rc)
+        pose = rigid_align(cut, head, rc)
+        S, rep = pose.similarity, pose.report()
         assert rotation_error_deg(S, T_true) < 6.0, rep
 
 
@@ -114,7 +117,8 @@ def test_face_mask_scan(cases, head, rc):
         near = np.linalg.norm(scan.vertices - prn, axis=1) <= 90.0
         cut = submesh(scan, near[scan.faces].all(1))[0]
         assert cut.n_vertices < 0.5 * scan.n_vertices
-        S, rep = rigid_align(cut, head, rc)
+        pose = rigid_align(cut, head, rc)
+        S, rep = pose.similarity, pose.report()
         assert rotation_error_deg(S, T_true) < 6.0, rep
 
 
@@ -123,7 +127,8 @@ def test_point_cloud_scan(cases, head, rc):
 
     scan, T_true = cases[0]
     s2, T2 = forced_pose(scan, T_true, "upside_down")
-    S, rep = rigid_align(Mesh(s2.vertices), head, rc)
+    pose = rigid_align(Mesh(s2.vertices), head, rc)
+    S, rep = pose.similarity, pose.report()
     assert rotation_error_deg(S, T2) < 6.0, rep
 
 
@@ -152,26 +157,29 @@ def test_non_faces_are_rejected(head, rc, shape):
         rigid_align(m, head, rc)
 
 
-def test_wrong_units_are_rejected(cases, head, rc):
-    from facefit.register.rigid import rigid_align
+def test_wrong_units_are_rejected(cases, head):
+    """A scan in metres given to fit_scan as millimetres is refused by the one head-size check
+    (io.units.check_extent_matches), which names the unit that fits."""
+    from facefit.register.fit import fit_scan
 
     scan, _ = cases[0]
-    with pytest.raises(FacefitError, match="too small|too large"):
-        rigid_align(scan.copy(vertices=scan.vertices / 1000.0), head, rc)
+    with pytest.raises(FacefitError, match="pass --units m"):
+        fit_scan(scan.copy(vertices=scan.vertices / 1000.0), head=head)
 
 
 def test_batch_icp_recovers_a_small_offset(head, rc):
     """The batched ICP moves each of several perturbed poses of the face template back onto itself."""
-    from facefit.register.rigid import batch_icp_rigid, batch_rodrigues, rigid_templates
+    from facefit.mesh import rotation_from_vector
+    from facefit.register.rigid import batch_icp_rigid, rigid_templates
 
     T = rigid_templates(head, rc)
     rng = np.random.default_rng(0)
     W = rng.normal(size=(5, 3))
     W *= np.radians(8.0) / np.linalg.norm(W, axis=1, keepdims=True)
-    Rs = batch_rodrigues(W)
+    Rs = rotation_from_vector(W)
     c = T.face.points.mean(0)  # turned about the face (the MakeHuman origin is at the feet)
     ts = c - Rs @ c + rng.normal(0, 4.0, size=(5, 3))
-    R2, t2 = batch_icp_rigid(T.coarse, T.face, Rs, ts, 12, 20.0, 60.0)
+    R2, t2 = batch_icp_rigid(T.coarse, T.face, Rs, ts, 12, 20.0, rc)
     for R, t in zip(R2, t2):
         assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 1.0
         assert np.linalg.norm(R @ c + t - c) < 1.5
@@ -196,10 +204,12 @@ def test_half_face_scans_align(cases, head, rc):
         for deg in (-70.0, -60.0, 60.0, 70.0):
             cut = side_cut(scan, T_true, deg)
             assert cut.n_vertices < 0.6 * scan.n_vertices  # the far side of the face is gone
-            S, rep = rigid_align(cut, head, rc)
+            pose = rigid_align(cut, head, rc)
+            S, rep = pose.similarity, pose.report()
             assert rotation_error_deg(S, T_true) < 10.0, (deg, rotation_error_deg(S, T_true), rep)
             assert rep["one_sided"], rep
-    S, rep = rigid_align(cases[0][0], head, rc)
+    pose = rigid_align(cases[0][0], head, rc)
+    S, rep = pose.similarity, pose.report()
     assert not rep["one_sided"], rep  # a whole head scan
 
 
@@ -212,7 +222,7 @@ def test_nearest_grid_lookup(rc):
     p = rng.normal(size=(2000, 3))
     p = 100.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # a sphere's surface, radius 100 mm
     ps = PointSet(p, p / 100.0)
-    cell, reach = float(rc["rigid_grid_mm"]), 20.0
+    cell, reach = float(rc.grid_mm), 20.0
     g = nearest_grid(ps, cell, reach)
     q = rng.uniform(-150.0, 150.0, size=(20000, 3))
     d_true, _ = ps.tree.query(q)

@@ -106,7 +106,9 @@ def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     """From the true pose, the prior fit of a frontal scan with and without the scan -> model rows: without
     them the model slides and shrinks over the partial face (a smaller face further forward fits as well)."""
     from facefit.cleanup import clean_scan
-    from facefit.config import load_config
+    from dataclasses import replace
+
+    from facefit.config import load_config, section
     from facefit.generic import load_generic_head
     from facefit.mesh import procrustes
     from facefit.register.local import ScanSurface
@@ -114,18 +116,19 @@ def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
 
     cfg = load_config()
-    rc = cfg["register"]
+    rc = section(cfg, "register.prior")
+    bind_deg = section(cfg, "register.surface").bind_normal_deg
     head = load_generic_head()
     lm = np.array(list(head.points("landmarks").values()))
     prior = load_shape_prior(head, rc)
-    scan, _ = clean_scan(_scan(sl_db, "s0001"), cfg["cleanup"])
+    scan, _ = clean_scan(_scan(sl_db, "s0001"), section(cfg, "cleanup"))
     surface = ScanSurface.build(scan)
     truth, _ = _truth(sl_db, "s0001")
     S = procrustes(head.vertices, truth, scale=True)
-    points = sample_surface(scan, rc["prior_symmetric_points"], seed=3, outward=surface.outward)
+    points = sample_surface(scan, rc.symmetric_points, seed=3, outward=surface.outward)
     errors = {}
-    for label, weights in (("with", rc["prior_symmetric_weights"]), ("without", [0.0] * len(rc["prior_lambdas"]))):
-        V, _, _, _ = fit_shape_prior(prior, head.faces, S, surface, {**rc, "prior_symmetric_weights": weights},
+    for label, weights in (("with", rc.symmetric_weights), ("without", (0.0,) * len(rc.lambdas))):
+        V, _, _, _ = fit_shape_prior(prior, head.faces, S, surface, replace(rc, symmetric_weights=weights), bind_deg,
                                      scan_points=points)
         errors[label] = float(np.linalg.norm(V[lm] - truth[lm], axis=1).mean())
     assert errors["with"] < 3.5, errors
@@ -134,19 +137,15 @@ def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     assert errors["with"] < errors["without"] - 0.5, errors
 
 
-def test_round_lists_must_match(sl_db):
+def test_round_lists_must_match(tmp_path):
+    """Per-round lists of unequal length are refused when the configuration is read."""
     from facefit.config import load_config
     from facefit.errors import FacefitError
-    from facefit.generic import load_generic_head
-    from facefit.register.local import ScanSurface
-    from facefit.register.shape_prior import fit_shape_prior, load_shape_prior
 
-    rc = load_config()["register"]
-    head = load_generic_head()
-    scan = _scan(sl_db, "s0000")
+    user = tmp_path / "rounds.toml"
+    user.write_text("[register.prior]\nsymmetric_weights = [1.0]\n")
     with pytest.raises(FacefitError, match="one value per round"):
-        fit_shape_prior(load_shape_prior(head, rc), head.faces, np.eye(4), ScanSurface.build(scan),
-                        {**rc, "prior_symmetric_weights": [1.0]})
+        load_config(user)
 
 
 
@@ -168,7 +167,7 @@ def test_rim_points_do_not_bind(cloud):
     remap[keep] = np.arange(len(keep))
     verts = np.c_[g[keep], np.random.default_rng(0).normal(0, 0.02, len(keep))]  # scanner noise
     mesh = Mesh(verts, remap[faces]) if not cloud else Mesh(verts, np.zeros((0, 3), np.int64))
-    surface = ScanSurface.build(mesh, rim_spacings=1.5)
+    surface = ScanSurface.build(mesh)  # the configuration's rim_spacings (1.5)
     q = np.array([[20.3, 20.6, 3.0], [0.4, 39.6, 3.0], [46.0, 20.0, 3.0], [-5.0, 30.0, 1.0], [10.0, 10.0, 1.0]])
     border = surface.closest(q)["border"]
     np.testing.assert_array_equal(border, [False, False, True, True, True])

@@ -26,7 +26,7 @@ def _flipped(V, ref, faces):
 def test_unfold_turns_every_triangle_back_and_moves_only_the_offenders():
     ref, faces, V, pushed = _creased_grid()
     assert _flipped(V, ref, faces).sum() >= 4
-    out, moved = unfold_triangles(V, ref, faces, 0.1, 300)
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, 0.25, 2.0)
     assert not _flipped(out, ref, faces).any()
     # only corners of the offending triangles move (all within two cells of a pushed vertex); the rest
     # of the surface is untouched, bit for bit
@@ -40,10 +40,10 @@ def test_unfold_turns_every_triangle_back_and_moves_only_the_offenders():
 
 def test_unfold_keeps_fixed_vertices_and_is_a_no_op_on_a_clean_mesh():
     ref, faces, V, pushed = _creased_grid()
-    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, fixed=pushed[:1])
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, 0.25, 2.0, fixed=pushed[:1])
     assert np.array_equal(out[pushed[0]], V[pushed[0]]) and not moved[pushed[0]]
     assert not _flipped(out, ref, faces).any()
-    same, none = unfold_triangles(ref + [3.0, -1.0, 2.0], ref, faces, 0.1, 300)
+    same, none = unfold_triangles(ref + [3.0, -1.0, 2.0], ref, faces, 0.1, 300, 0.25, 2.0)
     assert not none.any() and np.array_equal(same, ref + [3.0, -1.0, 2.0])
 
 
@@ -59,7 +59,7 @@ def test_unfold_moves_a_corner_at_most_its_reach_even_where_fixed_corners_keep_f
     V = ref + rng.normal(0.0, 0.5, ref.shape) * [1.0, 1.0, 0.3]
     fixed = rng.choice(len(V), 40, replace=False)
     before = _flipped(V, ref, faces).sum()
-    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, fixed=fixed, step_edges=0.25, reach_edges=2.0)
+    out, moved = unfold_triangles(V, ref, faces, 0.1, 300, step_edges=0.25, reach_edges=2.0, fixed=fixed)
     longest_edge = np.sqrt(2.0)  # the grid's diagonals: every vertex's mean edge is shorter
     assert np.linalg.norm(out - V, axis=1).max() <= 2.0 * longest_edge
     assert np.array_equal(out[fixed], V[fixed])
@@ -76,9 +76,9 @@ def test_folds_pinned_by_fixed_corners_are_undone_when_they_may_slide_a_fraction
     rng = np.random.default_rng(197)
     V = ref + rng.normal(0.0, 0.5, ref.shape) * [1.0, 1.0, 0.3]
     fixed = rng.choice(len(V), 40, replace=False)
-    pinned, _ = unfold_triangles(V, ref, faces, 0.1, 300, fixed=fixed)
+    pinned, _ = unfold_triangles(V, ref, faces, 0.1, 300, 0.25, 2.0, fixed=fixed)
     assert _flipped(pinned, ref, faces).sum() > 0  # the fixed corners hold some folds
-    out, moved = unfold_triangles(pinned, ref, faces, 0.1, 300, fixed=fixed, fixed_reach_edges=0.25)
+    out, moved = unfold_triangles(pinned, ref, faces, 0.1, 300, 0.25, 2.0, fixed=fixed, fixed_reach_edges=0.25)
     assert not _flipped(out, ref, faces).any()
     slid = np.linalg.norm(out[fixed] - pinned[fixed], axis=1)
     assert 0 < slid.max() <= 0.25 * np.sqrt(2.0) + 1e-9

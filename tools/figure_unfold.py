@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     for label, passes in (("without unfolding", 0), ("with unfolding", None)):
         cfg = copy.deepcopy(load_config())
         if passes is not None:
-            cfg["register"]["unfold_max_passes"] = passes
+            cfg["register"]["unfold"]["max_passes"] = passes
         r = fit_scan(scan, None, cfg=cfg, head=head)
         folded = fold_over_faces(r.vertices, head.vertices, head.faces)
         fit = Mesh(r.head_frame_vertices, head.faces)  # the fit turned into the generic head's frame

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import FacefitError
-from ..mesh import procrustes
+from .config import FeaturesConfig
 
 
 def model_points(head) -> dict[str, int]:
@@ -50,7 +50,7 @@ def match_landmarks(landmarks: dict, head) -> tuple[list[str], np.ndarray, np.nd
 
 
 def check_on_surface(names: list[str], positions: np.ndarray, surface, max_mm: float,
-                     max_far_fraction: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+                     max_far_fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """Distances (k,) of given landmarks (k, 3) to the scan surface and a keep mask (k,) bool.
 
     A landmark farther than max_mm is dropped (it may sit in a scan hole, e.g. the vertex `v` on an
@@ -65,11 +65,6 @@ def check_on_surface(names: list[str], positions: np.ndarray, surface, max_mm: f
     return d, ~far
 
 
-def similarity_from_points(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 least-squares similarity (Umeyama) taking source (k, 3) onto target (k, 3), k >= 3."""
-    return procrustes(source, target, scale=True)
-
-
 def refine_prominence(point: np.ndarray, scan_points: np.ndarray, forward: np.ndarray, radius: float) -> np.ndarray:
     """The scan point within radius of point (3,) that sticks out farthest along forward (3,) (nose tip)."""
     near = np.einsum("ij,ij->i", scan_points - point, scan_points - point) <= radius * radius
@@ -79,7 +74,7 @@ def refine_prominence(point: np.ndarray, scan_points: np.ndarray, forward: np.nd
     return cand[int(np.argmax(cand @ forward))]
 
 
-def automatic_feature_points(fitted: np.ndarray, head, surface, forward: np.ndarray, cfg: dict) -> dict:
+def automatic_feature_points(fitted: np.ndarray, head, surface, forward: np.ndarray, cfg: FeaturesConfig) -> dict:
     """{name: (3,)} for every model point, read from a fitted generic head (n, 3) in the scan frame,
     snapped to the scan surface; the nose tip is refined to the most prominent nearby scan point."""
     from scipy.spatial import cKDTree
@@ -88,12 +83,12 @@ def automatic_feature_points(fitted: np.ndarray, head, surface, forward: np.ndar
     names = list(pts)
     P = fitted[[pts[n] for n in names]]
     c = surface.closest(P)
-    snap = np.where((c["distance"] < cfg["snap_max_mm"])[:, None], c["point"], P)
+    snap = np.where((c["distance"] < cfg.snap_max_mm)[:, None], c["point"], P)
     # points snapped onto one spot (nearest vertices of a sparse cloud) would make the warp singular
-    pairs = cKDTree(snap).query_pairs(cfg["snap_min_separation_mm"], output_type="ndarray")
+    pairs = cKDTree(snap).query_pairs(cfg.snap_min_separation_mm, output_type="ndarray")
     if len(pairs):
         snap[np.unique(pairs)] = P[np.unique(pairs)]
     out = dict(zip(names, snap))
-    if "prn" in out and cfg["prn_refine_mm"] > 0:
-        out["prn"] = refine_prominence(out["prn"], surface.mesh.vertices, forward, cfg["prn_refine_mm"])
+    if "prn" in out and cfg.prn_refine_mm > 0:
+        out["prn"] = refine_prominence(out["prn"], surface.mesh.vertices, forward, cfg.prn_refine_mm)
     return out

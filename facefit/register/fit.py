@@ -1,18 +1,30 @@
-"""Fit the generic head to one scan (paper section 4): rigid normalisation, feature points, RBF warp,
-local deformation. `fit_scan` is the Python API, `FitResult` its saved form (fit.ply, landmarks.json,
-report.json, fit.npz).
+"""Fit the generic head to one scan (paper section 4): `fit_scan` is the Python API and the
+orchestrator, `FitResult` its saved form (fit.ply, landmarks.json, report.json, fit.npz).
 
-method="paper": RBF warp from the feature points (Eq. 1-4), then every vertex to its closest scan point.
-method="facefit" (default): a fit of the shape prior (register/shape_prior.py: the generic head plus the
-span of MakeHuman's morph targets, with the similarity) to the scan and the given feature points; the
-automatic feature points are read off it; the RBF warp (Eq. 1-4) from the prior fit's feature points to
-the feature points; then the local deformation with binding (holes, distance, normals) and a harmonic
-fill of the unbound vertices' displacements. Given points are pinned: the fit passes through them
-(the RBF interpolates them, the local deformation and the fold-over repair keep them). With prior_enabled = false: the RBF warp from the
-similarity, a Laplacian-regularised non-rigid refinement, then the local deformation.
+The steps, each a function returning a small frozen result that the orchestrator reads its decisions
+from (the report is assembled once from them at the end, output only):
+
+    cleanup.clean             -> CleanedScan   (the cleaned mesh, its large pieces' faces)
+    given_points              -> GivenPoints   (a user's landmarks matched to the model, off-surface ones dropped)
+    rigid pose                -> RigidPose     (search, landmarks or initial similarity; runner-up poses)
+    shape prior fit           -> PriorFit      (method facefit: the span of MakeHuman's targets + the similarity)
+    profile check / re-fit    -> ProfileRefit  (automatic fits: nose tip, lips' line, chin on the midline)
+    feature points            -> FeaturePoints (given, or read off the prior fit / the non-rigid fit)
+    RBF warp (Eq. 1-4)        -> Warp
+    local deformation         -> LocalFit      (binding, harmonic fill, fold-over repair, unfolding)
+    quality                   -> Quality       (face bound fraction, residuals, fold-overs, confidence)
+
+method="paper": the RBF warp from the feature points, then every vertex to its closest scan point.
+method="facefit" (default): the shape prior fit to the scan (and the given points, which are pinned:
+the RBF interpolates them, the local deformation and the unfolding keep them), the automatic feature
+points read off it, the RBF warp, the local deformation. With [register.prior] enabled = false: an
+affine ICP and a Laplacian-regularised refinement take the prior fit's place.
+An automatic fit from the pose search that binds under [register] retry_face_bound of the inner face
+(or fails) is redone from each of the search's runner-up poses; the one binding most wins.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -24,14 +36,15 @@ import numpy as np
 from ..config import load_config
 from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
-from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points, \
-    similarity_from_points
+from .config import METHODS, FitConfig, PriorConfig, ProfileConfig, QualityConfig, fit_config
+from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points
 from .local import ScanSurface, affine_refine, bind_vertices, local_deform, nonrigid_refine, repair_foldovers, \
     unfold_triangles
-from .rigid import decompose_similarity, icp_similarity, pose_score, rigid_align, sample_surface, face_template
+from .rigid import RigidPose, decompose_similarity, face_template, icp_similarity, inner_face_vertices, \
+    pose_score, rigid_align, sample_surface
 from .warp import rbf_warp
 
-METHODS = ("facefit", "paper")
+__all__ = ["FitResult", "fit_scan", "METHODS"]
 
 
 @dataclass
@@ -99,9 +112,171 @@ class FitResult:
                    z["head_frame_vertices"], {n: np.asarray(p) * k for n, p in lm["landmarks"].items()}, report)
 
 
-def _rigid_onto(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 least-squares rigid transform (no scale) taking source (n, 3) onto target (n, 3)."""
-    return procrustes(source, target)
+# -------------------------------------------------------------------------------------------
+# the steps' results
+
+
+@dataclass(frozen=True)
+class GivenPoints:
+    """A user's landmarks matched to the model: names (k,), head vertex indices (k,) int, scan-frame
+    positions (k, 3) mm; unknown: names the model does not have; dropped_mm: {name: distance} of those
+    dropped for lying off the scan surface."""
+
+    names: tuple[str, ...]
+    vertices: np.ndarray
+    positions: np.ndarray
+    unknown: tuple[str, ...]
+    dropped_mm: dict
+
+    def anchors(self) -> dict[int, np.ndarray]:
+        """{head vertex: (3,) scan position}: the points the fit is pinned to."""
+        return dict(zip(self.vertices.tolist(), self.positions))
+
+
+@dataclass(frozen=True)
+class PriorFit:
+    """The shape prior fit: vertices (n, 3) scan frame, coefficients (k,), similarity (4, 4) scan_from_head,
+    mean_mm the last round's mean closest-point distance (inf without rounds), lambda_scale the factor
+    its ridge schedule ran with, report its rounds (output)."""
+
+    vertices: np.ndarray
+    coefficients: np.ndarray
+    similarity: np.ndarray
+    mean_mm: float
+    lambda_scale: float
+    report: dict
+
+
+@dataclass(frozen=True)
+class ProfileCheck:
+    """The features found on the scan's midline profile against a fit: offsets_mm {name: mm} of each
+    feature found (prn, sto, pg), off the names off by more than refit_mm, anchor_sets one
+    {head vertex: (3,) scan position} per set of points to re-fit from (one per lips'-line candidate)."""
+
+    offsets_mm: dict
+    off: tuple[str, ...]
+    anchor_sets: tuple[dict, ...]
+
+
+@dataclass(frozen=True)
+class ProfileRefit:
+    """One profile check and its re-fit: refit names the features of a kept re-fit (empty: the fit stays);
+    mean_mm_before / after the fit's and the best re-fit's mean closest-point distances (None: no
+    re-fit tried), candidates_mean_mm every re-fit's."""
+
+    check: ProfileCheck
+    refit: tuple[str, ...] = ()
+    mean_mm_before: float | None = None
+    mean_mm_after: float | None = None
+    candidates_mean_mm: tuple[float, ...] = ()
+
+    def report(self) -> dict:
+        out = {"profile_offset_mm": {n: round(v, 2) for n, v in self.check.offsets_mm.items()},
+               "tried": list(self.check.off), "refit": list(self.refit)}
+        if self.mean_mm_before is not None:
+            out.update(mean_mm_before=round(self.mean_mm_before, 4), mean_mm_after=round(self.mean_mm_after, 4))
+        if len(self.candidates_mean_mm) > 1:
+            out["candidates_mean_mm"] = [round(a, 4) for a in self.candidates_mean_mm]
+        return out
+
+
+@dataclass(frozen=True)
+class FeaturePoints:
+    """The feature points the warp runs from: names (k,), head vertex indices (k,) int, scan-frame
+    positions (k, 3); source "file" (given) or "automatic"."""
+
+    names: tuple[str, ...]
+    vertices: np.ndarray
+    positions: np.ndarray
+    source: str
+
+
+@dataclass(frozen=True)
+class NonrigidFit:
+    """The older path's automatic fit (no prior): vertices (n, 3), the affine ICP's 4x4 (or None) and
+    the refinement's rounds (report, output)."""
+
+    vertices: np.ndarray
+    affine: np.ndarray | None
+    report: dict
+
+
+@dataclass(frozen=True)
+class Warp:
+    """The RBF warp's result: vertices (n, 3); affine whether it had its affine part; skipped whether
+    there was no warp at all (too few points); note why (or why no affine part), None otherwise."""
+
+    vertices: np.ndarray
+    affine: bool
+    note: str | None = None
+    skipped: bool = False
+
+
+@dataclass(frozen=True)
+class LocalFit:
+    """The local deformation's result: vertices (n, 3), uv (n, 2) (NaN where unbound), bound (n,) bool,
+    distance (n,) mm; refinement the Laplacian refinement's rounds (or None); unfolded and
+    foldover_repaired the vertices moved by each repair; given_slid_mm how far given points slid to
+    undo a fold pinned by them (None: they did not)."""
+
+    vertices: np.ndarray
+    uv: np.ndarray
+    bound: np.ndarray
+    distance: np.ndarray
+    refinement: dict | None = None
+    unfolded: int = 0
+    foldover_repaired: int = 0
+    given_slid_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class Quality:
+    """The fit's quality: face_bound_fraction (inner-face vertices bound), median_face_mm (their median
+    distance before projection), mean_bound_mm / p95_bound_mm over the bound vertices, foldovers
+    (against the generic head after its best rigid motion onto the fit), observed / predicted
+    landmarks, confidence {value, level, reasons}; head_from_fit (4, 4) the rigid motion fit -> head."""
+
+    face_bound_fraction: float
+    median_face_mm: float
+    mean_bound_mm: float | None
+    p95_bound_mm: float | None
+    foldovers: int
+    observed: tuple[str, ...]
+    predicted: tuple[str, ...]
+    confidence: dict
+    head_from_fit: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """Steps 3-5 and the quality from one rigid pose: what a fit from that pose is."""
+
+    pose: RigidPose
+    scan_from_head: np.ndarray
+    prior: PriorFit | None
+    profile: tuple[ProfileRefit, ...]
+    nonrigid: NonrigidFit | None
+    features: FeaturePoints
+    warp: Warp
+    local: LocalFit
+    quality: Quality
+    seconds: dict
+
+
+@dataclass(frozen=True)
+class PoseRetry:
+    """The retry over the search's runner-up poses: first_failed the first fit's error (None: it bound
+    too little), face_bound_fractions per pose (None: failed), chosen the index of the winner (0 the
+    first pose), seconds the retry's time."""
+
+    first_failed: str | None
+    face_bound_fractions: tuple
+    chosen: int
+    seconds: float
+
+
+# -------------------------------------------------------------------------------------------
+# the steps
 
 
 def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -114,101 +289,154 @@ def _one_point_per_vertex(points: dict, head) -> tuple[list[str], np.ndarray, np
     return names, np.array([pts[n] for n in names]), np.array([points[n] for n in names])
 
 
-def _feature_checks(head, scan: Mesh, base: np.ndarray, S: np.ndarray, rc: dict) -> tuple[list[dict], dict]:
+def given_points(landmarks: dict, head, surface: ScanSurface, cfg) -> GivenPoints:
+    """A user's landmarks {name: (3,)} matched to the model's points, those farther than
+    cfg.landmark_max_off_mm ([register]) from the scan surface dropped (too many: FacefitError)."""
+    names, idx, pos, unknown = match_landmarks(landmarks, head)
+    dist, keep = check_on_surface(names, pos, surface, cfg.landmark_max_off_mm, cfg.landmark_max_far_fraction)
+    dropped = {n: round(float(d), 2) for n, d, k in zip(names, dist, keep) if not k}
+    return GivenPoints(tuple(n for n, k in zip(names, keep) if k), idx[keep], pos[keep], tuple(unknown), dropped)
+
+
+def _check_scale(S: np.ndarray, fc: FitConfig, what: str) -> None:
+    s = decompose_similarity(S)[0]
+    if not np.isfinite(S).all() or not (fc.rigid.scale_min <= s <= fc.rigid.scale_max):
+        raise FacefitError(f"{what} {s:.3g} times the generic one: check their names, sides (_l is the "
+                           f"subject's left) and units (expected {fc.rigid.scale_min}-{fc.rigid.scale_max})")
+
+
+def pose_from_similarity(scan: Mesh, surface: ScanSurface, head, S: np.ndarray, fc: FitConfig,
+                         source: str, iterations: int = 0) -> RigidPose:
+    """The RigidPose of a similarity S (4, 4) scan_from_head given from outside (source "initial") or
+    from given landmarks (source "landmarks"), after `iterations` of the face template's ICP."""
+    scan_ps = sample_surface(scan, fc.rigid.scan_points, face_normal=surface.face_normal)
+    tmpl = face_template(head, fc.rigid, fc.rigid.template_points)
+    if iterations:
+        S = icp_similarity(tmpl, scan_ps, S, iterations, fc.rigid, fc.rigid.trim)
+    return RigidPose(S, pose_score(tmpl, scan_ps, S, fc.rigid), 0.0, source)
+
+
+def search_pose(scan: Mesh, surface: ScanSurface, head, large_faces: np.ndarray | None, fc: FitConfig) -> RigidPose:
+    """The pose search (rigid.rigid_align) on the scan's large pieces. It was tuned on the triangles'
+    own normals: they are averaged (over rigid_normal_scale_mm) only on dense scans; when no pose
+    scores like a face with them (a noisy scan: its triangles' normals scatter by 40 degrees), the
+    surface's normals (averaged over normal_scale_mm) are tried."""
+    rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(fc.surface.rigid_normal_scale_mm)
+    smooth_n = None if scan.is_point_cloud else surface.face_normal
+    rigid_scan = scan
+    if large_faces is not None:  # small pieces kept near the face must not take the nose-tip candidates
+        rigid_scan, rigid_n, smooth_n = Mesh(scan.vertices, scan.faces[large_faces]), rigid_n[large_faces], \
+            smooth_n[large_faces]
+    try:
+        return rigid_align(rigid_scan, head, fc.rigid, face_normal=rigid_n)
+    except FacefitError:
+        if smooth_n is None:
+            raise
+        pose = rigid_align(rigid_scan, head, fc.rigid, face_normal=smooth_n)
+        note = f"averaged over {fc.surface.normal_scale_mm} mm (the scan's own did not align)"
+        return dataclasses.replace(pose, search={**pose.search, "normals": note})
+
+
+def prior_lambda_scale(generic_on_scan: np.ndarray, surface, cfg: PriorConfig) -> float:
+    """The factor on [register.prior] lambdas for a scan that is both coarse and partial: (spacing /
+    coarse_spacing_mm)^2, at least 1, blended in as the share of the generic head (brought onto the
+    scan by the rigid stage, (n, 3)) within coverage_mm of the scan falls from coverage_full to
+    coverage_partial. The ridge then grows with the scan's sample area: on a frontal 3 mm scan the
+    loose last rounds let components that barely move the face throw the unseen crown and ears 10-40 mm
+    off; a coarse all-round scan shows them and keeps its loose fit."""
+    spacing = float(np.median(surface.spacing))
+    coarse = max(1.0, (spacing / float(cfg.coarse_spacing_mm)) ** 2)
+    if coarse == 1.0:
+        return 1.0
+    near = surface.closest(generic_on_scan[::2])["distance"] < float(cfg.coverage_mm)
+    full, partial = float(cfg.coverage_full), float(cfg.coverage_partial)
+    share = float(np.clip((full - near.mean()) / max(full - partial, 1e-9), 0.0, 1.0))
+    return 1.0 + (coarse - 1.0) * share
+
+
+def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, fc: FitConfig, lambda_scale: float,
+              anchors: dict | None, scan_points, vertex_weight: np.ndarray, coefficients: np.ndarray | None = None,
+              first_round: int = 0, anchor_weight: float | None = None) -> PriorFit:
+    """shape_prior.fit_shape_prior as a PriorFit."""
+    from .shape_prior import fit_shape_prior
+
+    V, c, S2, rep = fit_shape_prior(prior, head.faces, S, surface, fc.prior, fc.surface.bind_normal_deg,
+                                    anchors=anchors, vertex_weight=vertex_weight, coefficients=coefficients,
+                                    first_round=first_round, anchor_weight=anchor_weight, scan_points=scan_points,
+                                    lambda_scale=lambda_scale)
+    mean_mm = rep["rounds"][-1]["mean_mm"] if rep["rounds"] else float("inf")
+    return PriorFit(V, c, S2, mean_mm, lambda_scale, rep)
+
+
+def profile_check(head, scan: Mesh, base: np.ndarray, S: np.ndarray, cfg: ProfileConfig) -> ProfileCheck:
     """Features found on the scan against the prior fit base (n, 3) (scan frame, S head -> scan): the
-    nose tip, lips' line and chin on the midline profile (register/profile.py). Returns (anchor sets
-    to re-fit from, each {head vertex: (3,) scan-frame position} of the features off by more than
-    profile_refit_mm, one set per lips'-line candidate off that far when the deepest is, each with the
-    chin found below its candidate; report)."""
+    nose tip, lips' line and chin on the midline profile (register/profile.py). The anchor sets re-fit
+    the features off by more than refit_mm, one set per lips'-line candidate off that far when the
+    deepest is, each with the chin found below its candidate."""
     from .profile import scan_profile_landmarks
 
     lm = head.points("landmarks")
     Sinv = np.linalg.inv(S)
     B = apply_transform(Sinv, base)
     model = {n: B[lm[n]] for n in ("n", "gn", "prn", "sto", "pg") if n in lm}
-    found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, rc)
+    found = scan_profile_landmarks(scan.vertices, None if scan.is_point_cloud else scan.faces, Sinv, model, cfg)
     off = {n: float(np.linalg.norm(found[n] - model[n])) for n in ("prn", "sto", "pg") if n in found and n in model}
-    wrong = sorted(n for n, d in off.items() if d > rc["profile_refit_mm"])
-    rep = {"profile_offset_mm": {n: round(v, 2) for n, v in off.items()}, "tried": wrong}
+    wrong = tuple(sorted(n for n, d in off.items() if d > cfg.refit_mm))
     if not wrong:
-        return [], rep
+        return ProfileCheck(off, wrong, ())
     on_scan = {n: apply_transform(S, found[n][None])[0] for n in wrong}
     sets = [{lm[n]: p for n, p in on_scan.items()}]
     if "sto" in wrong:
         # each other lips'-line candidate, with the chin found below it in place of the first's
         chins = found.get("pg_candidates") or [None] * len(found["sto_candidates"])
         for c, chin in zip(found["sto_candidates"][1:], chins[1:]):
-            if np.linalg.norm(c - model["sto"]) <= rc["profile_refit_mm"]:
+            if np.linalg.norm(c - model["sto"]) <= cfg.refit_mm:
                 continue
             other = {n: p for n, p in on_scan.items() if n != "pg"}
             other["sto"] = apply_transform(S, c[None])[0]
-            if chin is not None and "pg" in model and np.linalg.norm(chin - model["pg"]) > rc["profile_refit_mm"]:
+            if chin is not None and "pg" in model and np.linalg.norm(chin - model["pg"]) > cfg.refit_mm:
                 other["pg"] = apply_transform(S, chin[None])[0]
             sets.append({lm[n]: p for n, p in other.items()})
-    return sets, rep
+    return ProfileCheck(off, wrong, tuple(sets))
 
 
-def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
-                   residual_mm: float, rc: dict, scan_points=None,
-                   vertex_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """The prior fit checked against features found on the scan (_feature_checks): where one is off, the
+def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, fc: FitConfig, scan_points,
+                  vertex_weight: np.ndarray) -> tuple[PriorFit, ProfileRefit]:
+    """The prior fit checked against features found on the scan (profile_check): where one is off, the
     prior is fitted again from there with those points as anchors (once per lips'-line candidate), and
-    the re-fit closest to the scan replaces the first when its mean closest-point distance is not above
-    the first's (residual_mm) by more than profile_accept_worse. Returns (base, coefficients, S,
-    report; report["refit"] names the features of a kept re-fit)."""
-    from .shape_prior import fit_shape_prior
-
-    anchor_sets, rep = _feature_checks(head, scan, base, S, rc)
-    rep["refit"] = []
-    if not anchor_sets:
-        return base, coefficients, S, rep
-    fits = [fit_shape_prior(prior, head.faces, S, surface, rc, anchors=anchors, coefficients=coefficients,
-                            first_round=rc["profile_refit_first_round"], anchor_weight=rc["profile_anchor_weight"],
-                            scan_points=scan_points, vertex_weight=vertex_weight) for anchors in anchor_sets]
-    after = [f[3]["rounds"][-1]["mean_mm"] for f in fits]
+    the re-fit closest to the scan replaces the fit when its mean closest-point distance is not above
+    the fit's by more than profile accept_worse. Returns (the fit kept, the check and re-fit)."""
+    pc = fc.profile
+    check = profile_check(head, scan, fit.vertices, fit.similarity, pc)
+    if not check.anchor_sets:
+        return fit, ProfileRefit(check)
+    fits = [fit_prior(prior, head, surface, fit.similarity, fc, fit.lambda_scale, anchors, scan_points, vertex_weight,
+                      coefficients=fit.coefficients, first_round=pc.refit_first_round, anchor_weight=pc.anchor_weight)
+            for anchors in check.anchor_sets]
+    after = [f.mean_mm for f in fits]
     k = int(np.argmin(after))
-    rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after[k], 4))
-    if len(fits) > 1:
-        rep["candidates_mean_mm"] = [round(a, 4) for a in after]
     # a feature found on the scan can be wrong too (a lip that juts out past a small nose): the re-fit is
     # kept only when it fits the scan about as well or better
-    if after[k] > residual_mm * (1.0 + rc["profile_accept_worse"]):
-        return base, coefficients, S, rep
-    rep["refit"] = rep["tried"]
-    base2, coef2, S2, _ = fits[k]
-    return base2, coef2, S2, rep
+    better = after[k] <= fit.mean_mm * (1.0 + pc.accept_worse)
+    result = ProfileRefit(check, check.off if better else (), fit.mean_mm, after[k], tuple(after))
+    if not better:
+        return fit, result
+    # the re-fit's coefficients and similarity continue; its report stays the first fit's
+    return dataclasses.replace(fits[k], report=fit.report, mean_mm=after[k]), result
 
 
-def large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | None = None) -> np.ndarray | None:
-    """(m,) bool: the faces of the scan's pieces of at least [cleanup] min_piece_area_fraction of the
-    largest, or None when that is all of them (or a point cloud). The smaller pieces the cleanup keeps
-    near the face (an ear seen apart) serve the fit; junk among them must not decide the scan's
-    orientation or take the pose search's nose-tip candidates. cleanup_report: clean_scan's, whose
-    near_pieces_kept = 0 spares the 50 ms of connected components."""
-    fraction = cleanup_cfg.get("min_piece_area_fraction")
-    if scan.is_point_cloud or not fraction or (cleanup_report or {}).get("near_pieces_kept", -1) == 0:
-        return None
-    from ..cleanup import small_piece_triangles
-
-    small, _, _ = small_piece_triangles(scan.vertices, scan.faces, float(fraction))
-    return ~small if small.any() else None
-
-
-def prior_lambda_scale(generic_on_scan: np.ndarray, surface, rc: dict) -> float:
-    """The factor on prior_lambdas for a scan that is both coarse and partial: (spacing /
-    prior_coarse_spacing_mm)^2, at least 1, blended in as the share of the generic head (brought onto
-    the scan by the rigid stage, (n, 3)) within prior_coverage_mm of the scan falls from
-    prior_coverage_full to prior_coverage_partial. The ridge then grows with the scan's sample area:
-    on a frontal 3 mm scan the loose last rounds let components that barely move the face throw the
-    unseen crown and ears 10-40 mm off; a coarse all-round scan shows them and keeps its loose fit."""
-    spacing = float(np.median(surface.spacing))
-    coarse = max(1.0, (spacing / float(rc["prior_coarse_spacing_mm"])) ** 2)
-    if coarse == 1.0:
-        return 1.0
-    near = surface.closest(generic_on_scan[::2])["distance"] < float(rc["prior_coverage_mm"])
-    full, partial = float(rc["prior_coverage_full"]), float(rc["prior_coverage_partial"])
-    share = float(np.clip((full - near.mean()) / max(full - partial, 1e-9), 0.0, 1.0))
-    return 1.0 + (coarse - 1.0) * share
+def warp_to_points(base: np.ndarray, features: FeaturePoints, fc: FitConfig) -> Warp:
+    """The RBF warp (Eq. 1-4) of base (n, 3) taking its feature-point vertices onto the feature points;
+    without the affine part when the points are (nearly) coplanar (e.g. midline landmarks only: an
+    affine part is undetermined across the plane; the similarity already aligned the head, so the
+    radial part alone carries the warp); no warp with fewer than [register.warp] min_points."""
+    if len(features.names) < fc.warp.min_points:
+        return Warp(base.copy(), False, f"only {len(features.names)} feature points", skipped=True)
+    src = base[features.vertices]
+    sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
+    flat = bool(sv[-1] < fc.warp.affine_min_spread * sv[0])
+    W, _ = rbf_warp(base, src, features.positions, fc.rbf, names=list(features.names), affine=False if flat else None)
+    return Warp(W, fc.rbf.affine and not flat, "off: the feature points are (nearly) coplanar" if flat else None)
 
 
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
@@ -217,339 +445,340 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
     return int(((fn * reference_normals).sum(1) < 0).sum())
 
 
-def _face_vertex_mask(head, cfg: dict) -> np.ndarray:
-    """(n,) bool: generic-head vertices of the inner face (the eyes, nose, mouth and chin regions,
-    which every face scan shows), or of the rigid template's region without region annotations."""
-    try:
-        idx = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
-        mask = np.zeros(head.n_vertices, bool)
-        mask[idx] = True
+def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
+              fc: FitConfig) -> LocalFit:
+    """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
+    harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
+    there is one: a re-fill against the generic head would flatten the prior's creases over a whole
+    patch), then the remaining folds unfolded against the generic head brought onto the fit by its best
+    similarity (as fold-overs are counted). Given points (anchors) stay put; where a fold is pinned by
+    them (between two mouth corners where the scan itself folds) they slide a fraction of an edge."""
+    faces = head.faces
+    out = local_deform(start, faces, surface, fc.local, fc.surface.bind_normal_deg,
+                       reference_normals=face_normals(fold_ref, faces), anchors=anchors)
+    V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
+    fixed = None if anchors is None else np.fromiter(anchors, np.int64)
+    V, touched = repair_foldovers(V, fold_ref, faces, fc.local.foldover_rings, fc.local.foldover_passes, fixed=fixed)
+    generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
+    u = fc.unfold
+    unfold = dict(area_fraction=u.area_fraction, max_passes=u.max_passes, step_edges=u.step_edges,
+                  reach_edges=u.reach_edges)
+    V, unfolded = unfold_triangles(V, generic_on_fit, faces, fixed=fixed, **unfold)
+    slid = None
+    if fixed is not None and count_foldovers(V, faces, face_normals(generic_on_fit, faces)):
+        pinned = V[fixed]
+        V, again = unfold_triangles(V, generic_on_fit, faces, fixed=fixed, fixed_reach_edges=u.given_reach_edges,
+                                    **unfold)
+        unfolded |= again
+        slid = round(float(np.linalg.norm(V[fixed] - pinned, axis=1).max()), 3)
+    if unfolded.any():  # the moved corners read the scan where they now are
+        c = surface.closest(V[unfolded])
+        distance[unfolded] = c["distance"]
+        if c["uv"] is not None:
+            uv[unfolded & bound] = c["uv"][bound[unfolded]]
+    bound &= ~touched
+    uv[touched] = np.nan
+    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid)
+
+
+def face_vertex_mask(head, fc: FitConfig) -> np.ndarray:
+    """(n,) bool: the inner face (rigid.inner_face_vertices), or without region annotations the face
+    template's part of the head (in front of face_min_z_frac of its depth, above face_min_y_frac)."""
+    mask = inner_face_vertices(head)
+    if mask is not None:
         return mask
-    except FacefitError:
-        pass
     v = head.vertices
     lo, hi = v.min(0), v.max(0)
-    return (v[:, 2] > lo[2] + cfg["face_min_z_frac"] * (hi[2] - lo[2])) & \
-           (v[:, 1] > lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1]))
+    return (v[:, 2] > lo[2] + fc.rigid.face_min_z_frac * (hi[2] - lo[2])) & \
+           (v[:, 1] > lo[1] + fc.rigid.face_min_y_frac * (hi[1] - lo[1]))
 
 
-def _confidence(rc: dict, rigid_rep: dict, face_bound: float, face_resid: float, foldovers: int) -> dict:
+def confidence(cfg: QualityConfig, pose: RigidPose, face_bound: float, face_resid: float, foldovers: int) -> dict:
     """A confidence in [0, 1] with the reasons that lowered it."""
     reasons = []
     c = 1.0
-    if face_bound < rc["confidence_face_bound"]:
-        c *= face_bound / rc["confidence_face_bound"]
+    if face_bound < cfg.face_bound:
+        c *= face_bound / cfg.face_bound
         reasons.append(f"only {100 * face_bound:.0f}% of the face bound to the scan (partial scan, holes?)")
-    if rigid_rep.get("score", 1.0) < rc["confidence_rigid_score"]:
-        c *= rigid_rep["score"] / rc["confidence_rigid_score"]
-        reasons.append(f"weak rigid alignment (score {rigid_rep['score']:.2f})")
-    if rigid_rep.get("runner_up_score", 0.0) > rc["confidence_ambiguity"] * rigid_rep.get("score", 1.0):
-        c *= 0.5
+    if pose.score < cfg.rigid_score:
+        c *= pose.score / cfg.rigid_score
+        reasons.append(f"weak rigid alignment (score {pose.score:.2f})")
+    if pose.runner_up_score > cfg.ambiguity * pose.score:
+        c *= cfg.penalty
         reasons.append("another pose scored almost as well (ambiguous alignment)")
-    if face_resid > rc["confidence_residual_mm"]:
-        c *= rc["confidence_residual_mm"] / face_resid
+    if face_resid > cfg.residual_mm:
+        c *= cfg.residual_mm / face_resid
         reasons.append(f"large residual before projection ({face_resid:.1f} mm)")
     if foldovers:
-        c *= 0.5
+        c *= cfg.penalty
         reasons.append(f"{foldovers} folded-over triangles")
     return {"value": round(float(np.clip(c, 0, 1)), 3),
-            "level": "high" if c >= 0.75 else "medium" if c >= 0.4 else "low", "reasons": reasons}
+            "level": "high" if c >= cfg.high else "medium" if c >= cfg.medium else "low", "reasons": reasons}
+
+
+def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, fc: FitConfig) -> Quality:
+    """The quality of a local fit, measured against the generic head after its best rigid motion onto
+    the fit (the benchmark's definition). A landmark whose vertex binds to the scan (near, normals
+    agreeing) is observed; one the scan does not show (under a cap, behind a frontal camera's view) is
+    the model's prediction, less certain."""
+    V, bound, distance = local.vertices, local.bound, local.distance
+    H = procrustes(V, head.vertices)  # fit -> generic head; its inverse turn takes the head onto the fit
+    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
+    face_mask = face_vertex_mask(head, fc)
+    face_bound = float(bound[face_mask].mean())
+    resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
+    lm_idx = head.points("landmarks")
+    li = np.fromiter(lm_idx.values(), np.int64)
+    near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], fc.quality.landmark_observed_mm,
+                         fc.surface.bind_normal_deg)["bound"]
+    seen = dict(zip(lm_idx, near.tolist()))
+    return Quality(face_bound, resid, float(distance[bound].mean()) if bound.any() else None,
+                   float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
+                   tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
+                   confidence(fc.quality, pose, face_bound, resid, folds), H)
+
+
+def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
+                  head, method: str) -> PoseFit:
+    """Steps 3-5 and the quality from a rigid pose."""
+    seconds: dict[str, float] = {}
+    S = pose.similarity
+    s, R, _ = decompose_similarity(S)
+    G = apply_transform(S, head.vertices)
+    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
+    forward = R @ np.array([0.0, 0.0, 1.0])
+    bind_deg = fc.surface.bind_normal_deg
+    nr = fc.nonrigid
+
+    # 3. feature points ---------------------------------------------------------------
+    t0 = time.perf_counter()
+    scan_samples = (sample_surface(scan, nr.symmetric_points, seed=2, face_normal=surface.face_normal)
+                    if nr.symmetric_weight > 0 else None)  # only the scan -> model term needs them
+    anchors = None if given is None else given.anchors()
+    use_prior = method == "facefit" and fc.prior.enabled
+    base = G  # the shape the RBF warp starts from
+    prior_fit, checks, nonrigid, features = None, (), None, None
+    if given is not None:
+        features = FeaturePoints(given.names, given.vertices, given.positions, "file")
+    if use_prior:
+        # a fit inside the span of MakeHuman's targets: right along the surface, not only near it
+        from .shape_prior import load_shape_prior
+
+        t1 = time.perf_counter()
+        prior = load_shape_prior(head, fc.prior)
+        seconds["shape_prior_load"] = time.perf_counter() - t1
+        prior_points = (sample_surface(scan, fc.prior.symmetric_points, seed=3, face_normal=surface.face_normal)
+                        if max(fc.prior.symmetric_weights) > 0 else None)
+        # a coarse partial scan: stiffer rounds (prior_lambda_scale); not with given points, which hold
+        # the face themselves
+        lam_scale = prior_lambda_scale(G, surface, fc.prior) if given is None else 1.0
+        # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
+        vw = np.ones(head.n_vertices)
+        vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = fc.prior.ear_weight
+        prior_fit = fit_prior(prior, head, surface, S, fc, lam_scale, anchors, prior_points, vw)
+        if given is None:
+            for _ in range(fc.profile.passes if fc.profile.enabled else 0):
+                prior_fit, check = profile_refit(prior, head, scan, surface, prior_fit, fc, prior_points, vw)
+                checks += (check,)
+                if not check.refit:
+                    break  # the fit agrees with the profile (or the re-fit was no better)
+        base = prior_fit.vertices
+        if given is None:
+            auto = automatic_feature_points(base, head, surface, forward, fc.features)
+            features = FeaturePoints(*map(_as_tuple, _one_point_per_vertex(auto, head)), "automatic")
+    elif given is None:
+        G0, A = G, None
+        if nr.affine_iterations > 0:
+            G0, A = affine_refine(G, head.faces, surface, nr, bind_deg)
+        auto_fit, nr_rep = nonrigid_refine(G0, head.faces, surface, nr, bind_deg, reference_normals=ref_n,
+                                           scan_samples=scan_samples)
+        nonrigid = NonrigidFit(auto_fit, A, nr_rep)
+        auto = automatic_feature_points(auto_fit, head, surface, forward, fc.features)
+        features = FeaturePoints(*map(_as_tuple, _one_point_per_vertex(auto, head)), "automatic")
+    seconds["feature_points"] = time.perf_counter() - t0
+
+    # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
+    t0 = time.perf_counter()
+    warp = warp_to_points(base, features, fc)
+    seconds["rbf_warp"] = time.perf_counter() - t0
+
+    # 5. local deformation ------------------------------------------------------------
+    t0 = time.perf_counter()
+    W = warp.vertices
+    if method == "paper":
+        c = surface.closest(W)
+        uv = c["uv"] if c["uv"] is not None else np.full((len(W), 2), np.nan)
+        local = LocalFit(c["point"], uv, np.ones(len(W), bool), c["distance"])
+    else:
+        start = W if nonrigid is None else nonrigid.vertices
+        refinement = None
+        if (not use_prior and (nonrigid is None or nr.refine_after_rbf)) or (use_prior and fc.prior.refine):
+            start, refinement = nonrigid_refine(W, head.faces, surface, nr, bind_deg, anchors=anchors,
+                                                reference_normals=ref_n, scan_samples=scan_samples)
+        local = local_fit(start, base if use_prior else G, head, surface, anchors, fc)
+        local = dataclasses.replace(local, refinement=refinement)
+    seconds["local_deformation"] = time.perf_counter() - t0
+
+    quality = fit_quality(local, pose, head, surface, fc)
+    scan_from_head = prior_fit.similarity if prior_fit is not None else S
+    return PoseFit(pose, scan_from_head, prior_fit, checks, nonrigid, features, warp, local, quality, seconds)
+
+
+def _as_tuple(x):
+    return tuple(x) if isinstance(x, list) else x
+
+
+def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tuple[PoseFit, PoseRetry]:
+    """The fit binding the most of the face among the first (a PoseFit, or the FacefitError it raised)
+    and the fits from each of the search's clearly different runner-up poses (pose.alternatives;
+    fit_one(RigidPose) -> PoseFit). On a one-sided scan the search can prefer a half turn whose fit
+    binds next to nothing (or fails), while the right pose among the runners-up binds 40 % of the face
+    and more."""
+    t0 = time.perf_counter()
+    fits = {} if isinstance(first, FacefitError) else {0: first}
+    for k, alt in enumerate(pose.alternatives, 1):
+        alt_pose = RigidPose(alt.similarity, alt.score, pose.score, f"alternative {k}", (), pose.search)
+        try:
+            fits[k] = fit_one(alt_pose)
+        except FacefitError:
+            continue
+    if not fits:
+        raise first
+    bound = [fits[k].quality.face_bound_fraction if k in fits else None for k in range(len(pose.alternatives) + 1)]
+    chosen = max(fits, key=lambda k: bound[k])
+    retry = PoseRetry(str(first) if isinstance(first, FacefitError) else None,
+                      tuple(None if b is None else round(b, 3) for b in bound), chosen, time.perf_counter() - t0)
+    return fits[chosen], retry
+
+
+# -------------------------------------------------------------------------------------------
+# the orchestrator
 
 
 def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
     """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
     model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit.
+    cfg: a configuration dict (load_config()'s; None: the default one).
 
     initial_similarity: an optional 4x4 similarity scan_from_head (generic head frame -> scan frame, mm)
     that replaces the rigid normalisation (step 2). A debugging / benchmark hook (start from the true
     pose to measure the later steps alone), also useful for scans that are already aligned.
 
     An automatic fit from the pose search that binds under retry_face_bound of the inner face (or
-    fails) is redone from the search's runner-up poses (_best_of_poses; report "pose_retry")."""
+    fails) is redone from the search's runner-up poses (retry_poses; report "pose_retry")."""
+    from ..cleanup import CleanedScan, clean, large_piece_faces
     from ..generic import load_generic_head
+    from ..io.units import check_extent_matches
 
-    times = {}
+    seconds: dict[str, float] = {}
     t_all = t0 = time.perf_counter()
     if method not in METHODS:
         raise FacefitError(f"unknown fit method '{method}': expected one of {', '.join(METHODS)}")
-    cfg = cfg or load_config()
-    rc = cfg["register"]
+    fc = fit_config(cfg or load_config())
     head = head or load_generic_head()
     if not isinstance(scan, Mesh):
         raise FacefitError(f"fit_scan needs a facefit Mesh, got {type(scan).__name__}: read it with facefit.io.read_scan")
     check_finite(scan.vertices, "scan")
-    if scan.n_vertices < rc["min_scan_points"]:
-        raise FacefitError(f"scan has only {scan.n_vertices} points: a face needs at least {rc['min_scan_points']}")
-    report: dict = {"method": method, "scan_vertices": scan.n_vertices, "scan_faces": len(scan.faces)}
+    if scan.n_vertices < fc.register.min_scan_points:
+        raise FacefitError(f"scan has only {scan.n_vertices} points: a face needs at least {fc.register.min_scan_points}")
+    if initial_similarity is not None:
+        S0 = np.asarray(initial_similarity, np.float64)
+        if S0.shape != (4, 4) or not np.isfinite(S0).all() or not np.allclose(S0[3], [0, 0, 0, 1]):
+            raise FacefitError("initial_similarity must be a finite 4x4 similarity matrix (last row 0 0 0 1)")
+        _check_scale(S0, fc, "initial_similarity scales the generic head by")
 
-    if rc["cleanup"]:
-        try:
-            from ..cleanup import clean_scan
-        except ImportError:
-            clean_scan = None
-        if clean_scan is not None:
-            scan, clean_rep = clean_scan(scan, cfg.get("cleanup"))
-            report["cleanup"] = clean_rep
-            check_finite(scan.vertices, "cleaned scan")
-    times["cleanup"] = time.perf_counter() - t0
-
+    # 1. cleanup ----------------------------------------------------------------------
+    if fc.register.cleanup:
+        cleaned = clean(scan, fc.cleanup)
+        check_finite(cleaned.mesh.vertices, "cleaned scan")
+    else:
+        cleaned = CleanedScan(scan, large_piece_faces(scan, fc.cleanup.min_piece_area_fraction), {})
+    mesh = cleaned.mesh
+    check_extent_matches(mesh.vertices, "mm")  # the one head-size check (io.units)
+    seconds["cleanup"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    large = large_piece_faces(scan, cfg.get("cleanup") or {}, report.get("cleanup"))
-    surface = ScanSurface.build(scan, rc["bind_rim_spacings"], rc["normal_scale_mm"], winding_faces=large)
-    times["surface"] = time.perf_counter() - t0
+    surface = ScanSurface.build(mesh, fc.surface, winding_faces=cleaned.large_faces)
+    seconds["surface"] = time.perf_counter() - t0
 
     # 2. rigid normalisation ----------------------------------------------------------
     t0 = time.perf_counter()
-    given = None
-    if landmarks:
-        names, idx, pos, unknown = match_landmarks(landmarks, head)
-        report["landmarks_unknown"] = unknown
-        report["landmarks_used"] = names
-        dist, keep = check_on_surface(names, pos, surface, rc["landmark_max_off_mm"], rc["landmark_max_far_fraction"])
-        report["landmarks_dropped_off_surface"] = {n: round(float(d), 2) for n, d, k in zip(names, dist, keep) if not k}
-        names = [n for n, k in zip(names, keep) if k]
-        report["landmarks_used"] = names
-        given = (names, idx[keep], pos[keep])
+    given = given_points(landmarks, head, surface, fc.register) if landmarks else None
     if initial_similarity is not None:
-        S = np.asarray(initial_similarity, np.float64)
-        if S.shape != (4, 4) or not np.isfinite(S).all() or not np.allclose(S[3], [0, 0, 0, 1]):
-            raise FacefitError("initial_similarity must be a finite 4x4 similarity matrix (last row 0 0 0 1)")
-        s = decompose_similarity(S)[0]
-        if not (rc["scale_min"] <= s <= rc["scale_max"]):
-            raise FacefitError(f"initial_similarity scales the generic head by {s:.3g}: give it in mm "
-                               f"(expected {rc['scale_min']}-{rc['scale_max']})")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], face_normal=surface.face_normal)
-        tmpl = face_template(head, rc, rc["rigid_template_points"])
-        rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0, "scale": s,
-                     "from_initial_similarity": True}
-    elif given is not None and len(given[0]) >= 3:
-        S = similarity_from_points(head.vertices[given[1]], given[2])
-        s = decompose_similarity(S)[0]
-        if not np.isfinite(S).all() or not (rc["scale_min"] <= s <= rc["scale_max"]):
-            raise FacefitError(f"the landmarks imply a head {s:.2g} times the generic one: check their names, "
-                               "sides (_l is the subject's left) and units")
-        scan_ps = sample_surface(scan, rc["rigid_scan_points"], face_normal=surface.face_normal)
-        tmpl = face_template(head, rc, rc["rigid_template_points"])
-        S = icp_similarity(tmpl, scan_ps, S, rc["rigid_fine_iterations"] // 2, rc)
-        rigid_rep = {"score": pose_score(tmpl, scan_ps, S, rc), "runner_up_score": 0.0,
-                     "scale": decompose_similarity(S)[0], "from_landmarks": True}
+        pose = pose_from_similarity(mesh, surface, head, S0, fc, "initial")
+    elif given is not None and len(given.names) >= 3:
+        S = procrustes(head.vertices[given.vertices], given.positions, scale=True)
+        _check_scale(S, fc, "the landmarks imply a head")
+        pose = pose_from_similarity(mesh, surface, head, S, fc, "landmarks", fc.rigid.landmark_iterations)
     else:
-        # the rigid search was tuned on the triangles' own normals: they are averaged only on dense scans
-        rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(rc["rigid_normal_scale_mm"])
-        smooth_n = None if scan.is_point_cloud else surface.face_normal
-        rigid_scan = scan
-        if large is not None:  # the pose search sees the large pieces only (see large_piece_faces)
-            rigid_scan, rigid_n, smooth_n = Mesh(scan.vertices, scan.faces[large]), rigid_n[large], smooth_n[large]
+        pose = search_pose(mesh, surface, head, cleaned.large_faces, fc)
+    seconds["rigid"] = time.perf_counter() - t0
+
+    def fit_one(p: RigidPose) -> PoseFit:
+        return fit_from_pose(p, mesh, surface, given, fc, head, method)
+
+    retry = None
+    if given is None and method == "facefit" and pose.alternatives:
         try:
-            S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=rigid_n)
-        except FacefitError:
-            if smooth_n is None:
-                raise
-            # a noisy scan (0.5 mm along the normals on 1 mm triangles): its triangles' normals scatter by
-            # 40 degrees and no pose scores like a face; the normals averaged over normal_scale_mm do
-            S, rigid_rep = rigid_align(rigid_scan, head, rc, face_normal=smooth_n)
-            rigid_rep["normals"] = f"averaged over {rc['normal_scale_mm']} mm (the scan's own did not align)"
-    times["rigid"] = time.perf_counter() - t0
-    fit = dict(scan=scan, surface=surface, given=given, cfg=cfg, head=head, method=method, t_all=t_all)
-    others = rigid_rep.get("alternatives") if given is None and method == "facefit" else None
-    if not others:
-        return _fit_from_pose(S, rigid_rep, dict(report), dict(times), **fit)
-    # an automatic fit from a searched pose: when it binds too little of the face (or fails), the
-    # search's runner-up poses are tried too (see _best_of_poses)
-    try:
-        first = _fit_from_pose(S, rigid_rep, dict(report), dict(times), **fit)
-        if first.report["face_bound_fraction"] >= rc["retry_face_bound"]:
-            return first
-    except FacefitError as e:
-        first = e
-    return _best_of_poses(first, others, rigid_rep, report, times, fit)
-
-
-def _best_of_poses(first: FitResult | FacefitError, others: list[dict], rigid_rep: dict, report: dict,
-                   times: dict, fit: dict) -> FitResult:
-    """The fit binding the most of the face among the first (a FitResult, or the FacefitError it
-    raised) and the fits from each of the rigid search's clearly different runner-up poses (others:
-    [{"pose": 4x4 list, "score": inner-face score}]). On a one-sided scan the search can prefer a half
-    turn whose fit binds next to nothing (or fails), while the right pose among the runners-up binds
-    40 % of the face and more (186 half-face cuts: 6 of 7 failures mended)."""
-    t0 = time.perf_counter()
-    # index (0 the first pose, k the k-th alternative) -> its fit, where it did not fail
-    fits = {} if isinstance(first, FacefitError) else {0: first}
-    for k, alt in enumerate(others, 1):
-        rep = {**rigid_rep, "score": alt["score"], "runner_up_score": rigid_rep["score"], "retried": True}
-        try:
-            fits[k] = _fit_from_pose(np.asarray(alt["pose"]), rep, dict(report), dict(times), **fit)
-        except FacefitError:
-            continue
-    if not fits:
-        raise first
-    bound = [fits[k].report["face_bound_fraction"] if k in fits else None for k in range(len(others) + 1)]
-    chosen = max(fits, key=lambda k: bound[k])
-    best = fits[chosen]
-    best.report["pose_retry"] = {"first_failed": str(first) if isinstance(first, FacefitError) else None,
-                                 "face_bound_fractions": [None if b is None else round(b, 3) for b in bound],
-                                 "chosen": chosen}
-    best.report["seconds"]["pose_retry"] = round(time.perf_counter() - t0, 4)
-    best.report["seconds"]["total"] = round(time.perf_counter() - fit["t_all"], 4)
-    return best
-
-
-def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *, scan: Mesh, surface, given,
-                   cfg: dict, head, method: str, t_all: float) -> FitResult:
-    """Steps 3-5 of fit_scan and the fit's quality from the similarity S (4x4 scan_from_head) that step
-    2 found; report and times: those of steps 1-2, completed here."""
-    rc, rbf_cfg = cfg["register"], cfg.get("rbf", {})
-    report["rigid"] = rigid_rep
-    s, R, _ = decompose_similarity(S)
-    G = apply_transform(S, head.vertices)
-    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
-
-    # 3. feature points ---------------------------------------------------------------
-    t0 = time.perf_counter()
-    scan_samples = (sample_surface(scan, rc["symmetric_points"], seed=2, face_normal=surface.face_normal)
-                    if rc["symmetric_weight"] > 0 else None)  # only the scan -> model term needs them
-    anchors = None
-    use_prior = method == "facefit" and rc["prior_enabled"]
-    base = G  # the shape the RBF warp starts from
-    if given is not None:
-        fp_names, fp_idx, fp_pos = given
-        anchors = dict(zip(fp_idx.tolist(), fp_pos))
-        auto_fit = None
-    if use_prior:
-        # a fit inside the span of MakeHuman's targets: right along the surface, not only near it
-        from .shape_prior import fit_shape_prior, load_shape_prior
-
-        t1 = time.perf_counter()
-        prior = load_shape_prior(head, rc)
-        times["shape_prior_load"] = time.perf_counter() - t1
-        prior_points = (sample_surface(scan, rc["prior_symmetric_points"], seed=3, face_normal=surface.face_normal)
-                        if max(rc["prior_symmetric_weights"]) > 0 else None)
-        # a coarse partial scan: stiffer rounds (see prior_lambda_scale); not with given points, which
-        # hold the face themselves (20 coarse structured-light scans: dense face 0.77 -> 0.87 mm if so)
-        lam_scale = prior_lambda_scale(G, surface, rc) if given is None else 1.0
-        report["shape_prior_lambda_scale"] = round(lam_scale, 3)
-        prior_rc = {**rc, "prior_lambdas": [lam_scale * float(v) for v in rc["prior_lambdas"]]}
-        # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
-        vw = np.ones(head.n_vertices)
-        vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = rc["prior_ear_weight"]
-        base, coef, S, prior_rep = fit_shape_prior(prior, head.faces, S, surface, prior_rc, anchors=anchors,
-                                                   scan_points=prior_points, vertex_weight=vw)
-        report["shape_prior"] = prior_rep
-        auto_fit = None
-        if given is None:
-            report["feature_checks"] = []
-            prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
-            for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
-                base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, prior_rc,
-                                                         prior_points, vertex_weight=vw)
-                report["feature_checks"].append(prof_rep)
-                if not prof_rep["refit"]:
-                    break  # the fit agrees with the profile (or the re-fit was no better)
-                prior_mm = prof_rep["mean_mm_after"]
-            auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
-            fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
-    elif given is None:
-        G0 = G
-        if rc["affine_iterations"] > 0:
-            G0, A = affine_refine(G, head.faces, surface, rc, rc["affine_iterations"])
-            report["affine"] = A[:3, :3].round(4).tolist()
-        auto_fit, nr_rep = nonrigid_refine(G0, head.faces, surface, rc, reference_normals=ref_n,
-                                           scan_samples=scan_samples)
-        report["automatic_fit"] = nr_rep
-        auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
-        fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
-    report["feature_points"] = {"source": "file" if given is not None else "automatic", "count": len(fp_names)}
-    times["feature_points"] = time.perf_counter() - t0
-
-    # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
-    t0 = time.perf_counter()
-    if len(fp_names) >= 4:
-        src = base[fp_idx]
-        sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
-        overrides = {}
-        if sv[-1] < rc["affine_min_spread"] * sv[0]:
-            # e.g. midline landmarks only: an affine part is undetermined across the plane; the
-            # similarity already aligned the head, so the radial part alone carries the warp
-            overrides["affine"] = False
-            report["rbf_affine"] = "off: the feature points are (nearly) coplanar"
-        W, _ = rbf_warp(base, src, fp_pos, rbf_cfg, names=fp_names, **overrides)
+            first = fit_one(pose)
+            fit = first if first.quality.face_bound_fraction >= fc.register.retry_face_bound else None
+        except FacefitError as e:
+            first, fit = e, None
+        if fit is None:
+            fit, retry = retry_poses(first, pose, fit_one)
     else:
-        W = base.copy()  # too few points for an affine RBF: the similarity is the warp
-        report["rbf_skipped"] = f"only {len(fp_names)} feature points"
-    times["rbf_warp"] = time.perf_counter() - t0
-
-    # 5. local deformation ------------------------------------------------------------
-    t0 = time.perf_counter()
-    if method == "paper":
-        c = surface.closest(W)
-        V = c["point"]
-        uv = c["uv"] if c["uv"] is not None else np.full((len(V), 2), np.nan)
-        bound = np.ones(len(V), bool)
-        distance = c["distance"]
-    else:
-        start = W if auto_fit is None else auto_fit
-        if (not use_prior and (auto_fit is None or rc["refine_after_rbf"])) or (use_prior and rc["prior_refine"]):
-            start, nr_rep = nonrigid_refine(W, head.faces, surface, rc, anchors=anchors, reference_normals=ref_n,
-                                            scan_samples=scan_samples)
-            report["refinement"] = nr_rep
-        # the projection's fold-overs are re-filled against the prior fit where there is one: a harmonic
-        # re-fill against the generic head would flatten the prior's creases over a whole patch
-        fold_ref = base if use_prior else G
-        out = local_deform(start, head.faces, surface, rc, reference_normals=face_normals(fold_ref, head.faces),
-                           anchors=anchors)
-        V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
-        fixed = None if anchors is None else np.fromiter(anchors, np.int64)  # given points stay put
-        V, touched = repair_foldovers(V, fold_ref, head.faces, rc["foldover_ring"], rc["foldover_passes"], fixed=fixed)
-        # the prior's span and the projection both turn a few triangles in tight creases (eyelids,
-        # mouth corners, nostrils, ear folds) against the generic head: slide their corners back
-        # against the generic head brought onto the fit by its best similarity, as fold-overs are counted
-        generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
-        unfold = dict(area_fraction=rc["unfold_area_fraction"], max_passes=rc["unfold_max_passes"],
-                      step_edges=rc["unfold_step_edges"], reach_edges=rc["unfold_reach_edges"])
-        V, unfolded = unfold_triangles(V, generic_on_fit, head.faces, fixed=fixed, **unfold)
-        if fixed is not None and count_foldovers(V, head.faces, face_normals(generic_on_fit, head.faces)):
-            # a fold pinned by given points (between two mouth corners where the scan itself folds): they
-            # slide a fraction of an edge, well inside a person's placement error
-            pinned = V[fixed]
-            V, again = unfold_triangles(V, generic_on_fit, head.faces, fixed=fixed,
-                                        fixed_reach_edges=rc["unfold_given_reach_edges"], **unfold)
-            unfolded |= again
-            report["given_points_slid_mm"] = round(float(np.linalg.norm(V[fixed] - pinned, axis=1).max()), 3)
-        if unfolded.any():  # the moved corners read the scan where they now are
-            c = surface.closest(V[unfolded])
-            distance[unfolded] = c["distance"]
-            if c["uv"] is not None:
-                uv[unfolded & bound] = c["uv"][bound[unfolded]]
-        report["unfolded_vertices"] = int(unfolded.sum())
-        bound &= ~touched
-        uv[touched] = np.nan
-        report["foldover_repaired_vertices"] = int(touched.sum())
-    times["local_deformation"] = time.perf_counter() - t0
-
-    # quality ---------------------------------------------------------------------------
-    H = _rigid_onto(V, head.vertices)  # fit -> generic head; its inverse turn takes the head onto the fit
-    # against the generic head after its best similarity onto the fit (the benchmark's definition)
-    folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
-    face_mask = _face_vertex_mask(head, rc)
-    face_bound = float(bound[face_mask].mean())
-    resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
+        fit = fit_one(pose)
+    seconds.update(fit.seconds)
+    if retry is not None:
+        seconds["pose_retry"] = retry.seconds
+    seconds["total"] = time.perf_counter() - t_all
+    report = fit_report(method, scan, cleaned, given, fit, retry, seconds)
     lm_idx = head.points("landmarks")
-    lms = {n: V[i].copy() for n, i in lm_idx.items()}
-    # a landmark whose vertex binds to the scan (near, normals agreeing) is measured; one the scan does
-    # not show (under a cap, behind a frontal camera's view) is the model's prediction, less certain
-    li = np.fromiter(lm_idx.values(), np.int64)
-    near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], rc["landmark_observed_mm"],
-                         rc["bind_normal_deg"])["bound"]
-    seen = dict(zip(lm_idx, near.tolist()))
+    V = fit.local.vertices
+    return FitResult(V, head.faces.copy(), fit.local.uv, fit.local.bound, fit.local.distance, fit.scan_from_head,
+                     apply_transform(fit.quality.head_from_fit, V), {n: V[i].copy() for n, i in lm_idx.items()},
+                     report)
+
+
+def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit: PoseFit, retry: PoseRetry | None,
+               seconds: dict) -> dict:
+    """report.json of a fit, assembled once from the steps' results (output only)."""
+    report: dict = {"method": method, "scan_vertices": scan.n_vertices, "scan_faces": len(scan.faces)}
+    if cleaned.report:
+        report["cleanup"] = cleaned.report
+    if given is not None:
+        report.update(landmarks_unknown=list(given.unknown), landmarks_used=list(given.names),
+                      landmarks_dropped_off_surface=dict(given.dropped_mm))
+    report["rigid"] = fit.pose.report()
+    if fit.prior is not None:
+        report["shape_prior_lambda_scale"] = round(fit.prior.lambda_scale, 3)
+        report["shape_prior"] = fit.prior.report
+        if given is None:
+            report["feature_checks"] = [c.report() for c in fit.profile]
+    if fit.nonrigid is not None:
+        if fit.nonrigid.affine is not None:
+            report["affine"] = fit.nonrigid.affine[:3, :3].round(4).tolist()
+        report["automatic_fit"] = fit.nonrigid.report
+    report["feature_points"] = {"source": fit.features.source, "count": len(fit.features.names)}
+    if fit.warp.note is not None:
+        report["rbf_skipped" if fit.warp.skipped else "rbf_affine"] = fit.warp.note
+    loc = fit.local
+    if method != "paper":
+        if loc.refinement is not None:
+            report["refinement"] = loc.refinement
+        if loc.given_slid_mm is not None:
+            report["given_points_slid_mm"] = loc.given_slid_mm
+        report["unfolded_vertices"] = loc.unfolded
+        report["foldover_repaired_vertices"] = loc.foldover_repaired
+    q = fit.quality
     report.update({
-        "bound": int(bound.sum()), "vertices": len(V), "face_bound_fraction": face_bound,
-        "residual_mm": {"median_face": resid, "mean_bound": float(distance[bound].mean()) if bound.any() else None,
-                        "p95_bound": float(np.quantile(distance[bound], 0.95)) if bound.any() else None},
-        "foldovers": folds, "scale": s,
-        "landmarks_observed": [n for n in lm_idx if seen[n]], "landmarks_predicted": [n for n in lm_idx if not seen[n]],
-        "confidence": _confidence(rc, rigid_rep, face_bound, resid, folds),
+        "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,
+        "residual_mm": {"median_face": q.median_face_mm, "mean_bound": q.mean_bound_mm, "p95_bound": q.p95_bound_mm},
+        "foldovers": q.foldovers, "scale": fit.pose.scale,
+        "landmarks_observed": list(q.observed), "landmarks_predicted": list(q.predicted), "confidence": q.confidence,
     })
-    times["total"] = time.perf_counter() - t_all
-    report["seconds"] = {k: round(v, 4) for k, v in times.items()}
-    return FitResult(V, head.faces.copy(), uv, bound, distance, S, apply_transform(H, V), lms, report)
+    report["seconds"] = {k: round(v, 4) for k, v in seconds.items()}
+    if retry is not None:
+        report["pose_retry"] = {"first_failed": retry.first_failed,
+                                "face_bound_fractions": list(retry.face_bound_fractions), "chosen": retry.chosen}
+    return report

@@ -16,6 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
+from .config import LocalConfig, NonrigidConfig, SurfaceConfig
 from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, sampled_median_edge, \
     smoothed_face_normals, vertex_adjacency, vertex_normals, winding_points_outward
 
@@ -42,17 +43,16 @@ class ScanSurface:
     outward: bool | None = None  # the mesh's own face orientation points outward
 
     @classmethod
-    def build(cls, mesh: Mesh, rim_spacings: float | None = None,
-              normal_scale_mm: float | None = None, winding_faces: np.ndarray | None = None) -> "ScanSurface":
-        """rim_spacings, normal_scale_mm: default [register] bind_rim_spacings, normal_scale_mm.
+    def build(cls, mesh: Mesh, cfg: SurfaceConfig | None = None,
+              winding_faces: np.ndarray | None = None) -> "ScanSurface":
+        """cfg: the [register.surface] section (rim_spacings, normal_scale_mm; None: the configuration's).
         winding_faces (m,) bool: the faces whose winding decides which way is out (default all; the
         large pieces: a small piece of junk wound the other way on the convex hull can outvote a face)."""
-        if rim_spacings is None or normal_scale_mm is None:
-            from ..config import load_config
+        if cfg is None:
+            from ..config import load_config, section
 
-            rc = load_config()["register"]
-            rim_spacings = float(rc["bind_rim_spacings"]) if rim_spacings is None else rim_spacings
-            normal_scale_mm = float(rc["normal_scale_mm"]) if normal_scale_mm is None else normal_scale_mm
+            cfg = section(load_config(), "register.surface", SurfaceConfig)
+        rim_spacings, normal_scale_mm = float(cfg.rim_spacings), float(cfg.normal_scale_mm)
         if mesh.is_point_cloud:
             import open3d as o3d
             from scipy.spatial import cKDTree
@@ -152,10 +152,11 @@ def harmonic_fill(n_vertices: int, faces: np.ndarray, values: np.ndarray, known:
     return out
 
 
-def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                 smooth_unbound: bool = True, reference_normals: np.ndarray | None = None,
+def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: LocalConfig,
+                 bind_normal_deg: float, smooth_unbound: bool = True, reference_normals: np.ndarray | None = None,
                  anchors: dict[int, np.ndarray] | None = None) -> dict:
-    """Move every vertex (n, 3) to its closest scan point where it binds (paper section 4).
+    """Move every vertex (n, 3) to its closest scan point where it binds (within cfg.bind_max_mm, normals
+    within bind_normal_deg; paper section 4).
 
     Unbound vertices get the harmonic interpolation of the bound displacements (smooth_unbound) or keep
     their position. Triangles whose normal turns against reference_normals (m, 3) (default: the input
@@ -164,7 +165,7 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
     Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
     distance (n,) from the input position to its closest scan point)."""
     vn = vertex_normals(vertices, faces)
-    c = bind_vertices(surface, vertices, vn, cfg["bind_max_mm"], cfg["bind_normal_deg"])
+    c = bind_vertices(surface, vertices, vn, cfg.bind_max_mm, bind_normal_deg)
     bound = c["bound"].copy()
     target = c["point"].copy()
     pinned = np.zeros(len(vertices), bool)
@@ -174,7 +175,7 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
         target[a_idx] = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
         pinned[a_idx] = True
     ref = face_normals(vertices, faces) if reference_normals is None else reference_normals
-    for _ in range(cfg["foldover_passes"] + 1):
+    for _ in range(cfg.foldover_passes + 1):
         known = bound | pinned
         disp = np.where(known[:, None], target - vertices, 0.0)
         if smooth_unbound:
@@ -194,8 +195,8 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
     return {"vertices": vertices + disp, "uv": uv, "bound": bound | pinned, "distance": c["distance"]}
 
 
-def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                    anchors: dict[int, np.ndarray] | None = None,
+def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: NonrigidConfig,
+                    bind_normal_deg: float, anchors: dict[int, np.ndarray] | None = None,
                     reference_normals: np.ndarray | None = None, scan_samples=None) -> tuple[np.ndarray, dict]:
     """Regularised non-rigid fit (beyond the paper): a few rounds of closest-point correspondences,
     each solved for the vertices (n, 3) minimising  sum_bound |v_i - c_i|^2 + alpha |L (V - V0)|^2
@@ -221,36 +222,36 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
     frozen = np.zeros(n, bool)  # corners of triangles that flipped: no data term from then on
     wa = np.zeros(n)
     if len(a_idx):
-        np.add.at(wa, a_idx, cfg["anchor_weight"])
+        np.add.at(wa, a_idx, cfg.anchor_weight)
     rounds = []
-    for alpha, dmax in zip(cfg["nonrigid_alphas"], cfg["nonrigid_max_mm"]):
-        for _ in range(cfg["nonrigid_inner"]):
+    for alpha, dmax in zip(cfg.alphas, cfg.max_mm):
+        for _ in range(cfg.inner):
             vn = vertex_normals(V, faces)
-            c = bind_vertices(surface, V, vn, dmax, cfg["bind_normal_deg"])
+            c = bind_vertices(surface, V, vn, dmax, bind_normal_deg)
             w = (c["bound"] & ~frozen).astype(np.float64)
             rhs = w[:, None] * c["point"] + alpha * LtLV0
-            if scan_samples is not None and cfg["symmetric_weight"] > 0:
+            if scan_samples is not None and cfg.symmetric_weight > 0:
                 # scan -> model pairs too: pulls the model onto scan features it would slide past
                 from scipy.spatial import cKDTree
 
                 d, i = cKDTree(V).query(scan_samples.points)
-                ok = (d < dmax) & ((vn[i] * scan_samples.normals).sum(1) > np.cos(np.radians(cfg["bind_normal_deg"])))
+                ok = (d < dmax) & ((vn[i] * scan_samples.normals).sum(1) > np.cos(np.radians(bind_normal_deg)))
                 ok &= ~frozen[i]
-                ws = cfg["symmetric_weight"] * len(V) / max(len(scan_samples.points), 1)
+                ws = cfg.symmetric_weight * len(V) / max(len(scan_samples.points), 1)
                 w = w + np.bincount(i[ok], minlength=n) * ws
                 for k in range(3):
                     rhs[:, k] += np.bincount(i[ok], weights=scan_samples.points[ok, k], minlength=n) * ws
             if len(a_idx):
-                rhs[a_idx] += cfg["anchor_weight"] * a_pos
+                rhs[a_idx] += cfg.anchor_weight * a_pos
             A = (sp.diags(w + wa) + alpha * LtL).tocsr()
             # SPD system, warm-started from the previous shape: a few CG steps per coordinate suffice
-            V = np.stack([sp.linalg.cg(A, rhs[:, k], x0=V[:, k], rtol=1e-7, maxiter=cfg["nonrigid_cg_iterations"])[0]
+            V = np.stack([sp.linalg.cg(A, rhs[:, k], x0=V[:, k], rtol=1e-7, maxiter=cfg.cg_iterations)[0]
                           for k in range(3)], 1)
             flipped = (face_normals(V, faces) * ref).sum(1) < 0
             if flipped.any():
                 hit = np.zeros(n, bool)
                 hit[faces[flipped].ravel()] = True
-                for _ in range(cfg["foldover_ring"]):  # and their neighbours: a fold is pulled from around it
+                for _ in range(cfg.freeze_rings):  # and their neighbours: a fold is pulled from around it
                     hit |= (adj @ hit.astype(np.float64)) > 0
                 frozen |= hit
         rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()), "frozen": int(frozen.sum()),
@@ -260,8 +261,8 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
     return V, {"rounds": rounds}
 
 
-def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, rings: int = 2,
-                     passes: int = 6, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, rings: int,
+                     passes: int, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Unfold flipped triangles: where a triangle of vertices (n, 3) points against the same triangle
     of reference (n, 3) (the generic head after the similarity), its corners and `rings` rings around
     them take the harmonic interpolation of the surrounding displacement (vertices - reference).
@@ -288,9 +289,9 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     return V, touched
 
 
-def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float = 0.1,
-                     max_passes: int = 300, fixed: np.ndarray | None = None, step_edges: float = 0.25,
-                     reach_edges: float = 2.0, fixed_reach_edges: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float,
+                     max_passes: int, step_edges: float, reach_edges: float, fixed: np.ndarray | None = None,
+                     fixed_reach_edges: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Turn every triangle of vertices (n, 3) that is flipped (or nearly flat) against the same triangle
     of reference (n, 3) (the generic head brought onto the fit) back to the reference's side, moving
     only its corners and only as far as needed.
@@ -359,26 +360,26 @@ def _clamp_rows(x: np.ndarray, limit: np.ndarray) -> np.ndarray:
     return x * np.minimum(1.0, limit / np.maximum(np.linalg.norm(x, axis=1), 1e-300))[:, None]
 
 
-def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: dict,
-                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
+def affine_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: NonrigidConfig,
+                  bind_normal_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed affine ICP of vertices (n, 3) onto the scan: head proportions (width, height, depth)
     differ between people more than a uniform scale allows. Returns (vertices (n, 3), 4x4 affine).
 
     Least squares  sum_bound |A v_i + t - c_i|^2 + lam |A - I|^2 (lam = affine_reg * bound count)."""
     V = np.asarray(vertices, np.float64).copy()
     total = np.eye(4)
-    for _ in range(iterations):
+    for _ in range(cfg.affine_iterations):
         vn = vertex_normals(V, faces)
-        c = bind_vertices(surface, V, vn, cfg["affine_max_mm"], cfg["bind_normal_deg"])
+        c = bind_vertices(surface, V, vn, cfg.affine_max_mm, bind_normal_deg)
         ok = c["bound"]
-        if ok.sum() < 50:
+        if ok.sum() < cfg.affine_min_bound:
             break
         d = c["distance"][ok]
-        ok[np.nonzero(ok)[0][d > np.quantile(d, cfg["icp_trim"])]] = False
+        ok[np.nonzero(ok)[0][d > np.quantile(d, cfg.affine_trim)]] = False
         mu = V[ok].mean(0)
         P = V[ok] - mu
         Q = c["point"][ok] - mu
-        lam = cfg["affine_reg"] * ok.sum() * float((P * P).sum(1).mean())
+        lam = cfg.affine_reg * ok.sum() * float((P * P).sum(1).mean())
         # normal equations for A (3x3) with translation eliminated by centring, ridge towards I
         PtP = P.T @ P - np.outer(P.sum(0), P.sum(0)) / len(P)
         QtP = Q.T @ P - np.outer(Q.sum(0), P.sum(0)) / len(P)

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d
 
 from ..mesh import apply_transform
+from .config import ProfileConfig
 
 def plane_section(vertices: np.ndarray, faces: np.ndarray, normal: np.ndarray, offset: float = 0.0) -> np.ndarray:
     """(k, 3) points where the triangle mesh (vertices (n, 3), faces (m, 3)) crosses the plane
@@ -84,7 +85,7 @@ def bins_within(y: np.ndarray, mm: float) -> int:
     return max(1, int(round(mm / bin_mm)))
 
 
-def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: float, cfg: dict) -> list[tuple]:
+def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: float, cfg: ProfileConfig) -> list[tuple]:
     """[(y, z)] the creases of the profile (y (b,) top to bottom, z (b,), valid (b,)) that may be the
     lips' line, deepest first: local maxima of notch_depth (at profile_notch_mm) from
     profile_sto_below_prn_mm[0] to [1] below the nose tip's height y_prn, profile_sto_separation_mm
@@ -93,33 +94,33 @@ def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: fl
     crease about as deep as between the lips, and the lips' line is narrow: a cut a fraction of a
     millimetre aside halves its depth (one scan: 0.41 and 0.16 mm, as rounding moved the fit). So the
     fit tries the others too, and the scan decides."""
-    d = notch_depth(z, valid, bins_within(y, cfg["profile_notch_mm"]))
-    lo, hi = cfg["profile_sto_below_prn_mm"]
+    d = notch_depth(z, valid, bins_within(y, cfg.notch_mm))
+    lo, hi = cfg.sto_below_prn_mm
     below = y_prn - y
     cand = np.where((below >= lo) & (below <= hi), d, 0.0)
     left, right = np.r_[-np.inf, cand[:-1]], np.r_[cand[1:], -np.inf]
-    peaks = np.nonzero((cand >= left) & (cand > right) & (cand >= cfg["profile_sto_other_min_mm"]))[0]
+    peaks = np.nonzero((cand >= left) & (cand > right) & (cand >= cfg.sto_other_min_mm))[0]
     peaks = peaks[np.argsort(-cand[peaks], kind="stable")]
-    if not len(peaks) or cand[peaks[0]] < cfg["profile_notch_min_mm"]:
+    if not len(peaks) or cand[peaks[0]] < cfg.notch_min_mm:
         return []
     out: list[int] = []
     for i in peaks:
-        if len(out) == int(cfg["profile_sto_candidates"]):
+        if len(out) == int(cfg.sto_candidates):
             break
-        if all(abs(y[i] - y[j]) >= cfg["profile_sto_separation_mm"] for j in out):
+        if all(abs(y[i] - y[j]) >= cfg.sto_separation_mm for j in out):
             out.append(int(i))
     return [(float(y[i]), float(z[i])) for i in out]
 
 
-def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess_y: float, cfg: dict) -> dict:
+def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess_y: float, cfg: ProfileConfig) -> dict:
     """{name: (y, z)} found on the profile (y (b,) top to bottom, z (b,), valid (b,)): prn, the
     front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease below it
     (crease_candidates' first; an open mouth or a hole there gives none), and sto_candidates, all of
     them [(y, z)]; with profile_pg_enabled, pg_candidates, the chin below each (chin_point, or None),
     and pg, the first's."""
-    if valid.sum() < 10:
+    if valid.sum() < cfg.min_points:
         return {}
-    win = valid & (np.abs(y - prn_guess_y) <= cfg["profile_prn_window_mm"])
+    win = valid & (np.abs(y - prn_guess_y) <= cfg.prn_window_mm)
     if not win.any():
         return {}
     i_prn = int(np.argmax(np.where(win, z, -np.inf)))
@@ -127,7 +128,7 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
     creases = crease_candidates(y, z, valid, float(y[i_prn]), cfg)
     if creases:
         out["sto"], out["sto_candidates"] = creases[0], creases
-    if cfg["profile_pg_enabled"] and creases:
+    if cfg.pg_enabled and creases:
         # the chin below each candidate lips' line (below a wrong one it can be the lower lip)
         out["pg_candidates"] = [chin_point(y, z, valid, c[0], cfg) for c in creases]
         if out["pg_candidates"][0] is not None:
@@ -135,18 +136,18 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
     return out
 
 
-def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cfg: dict) -> tuple | None:
+def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cfg: ProfileConfig) -> tuple | None:
     """(y, z) the chin's front-most profile point (the pogonion) below the lips' line at height y_sto:
     the chin-lip fold is the first point from profile_pg_below_sto_mm[0] down that lies deepest within
     profile_pg_fold_mm above and below; the pogonion the front-most point from there down to [1],
     when it bulges profile_pg_bulge_mm in front of the fold and is not the window's lower edge (the
     profile ends there, or the chin is cut off); else None."""
-    lo, hi = cfg["profile_pg_below_sto_mm"]
+    lo, hi = cfg.pg_below_sto_mm
     below = y_sto - y
     win = np.nonzero(valid & (below >= lo) & (below <= hi))[0]
     if len(win) < 3:
         return None
-    k = bins_within(y, cfg["profile_pg_fold_mm"])
+    k = bins_within(y, cfg.pg_fold_mm)
     zw = np.where(valid, z, np.inf)
     deepest = win[zw[win] <= minimum_filter1d(zw, 2 * k + 1, mode="constant", cval=np.inf)[win]]
     if not len(deepest):
@@ -156,13 +157,13 @@ def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cf
     if len(rest) < 2:
         return None
     i = rest[int(np.argmax(z[rest]))]
-    if i == rest[-1] or not valid[i + 1] or z[i] - z[fold] < cfg["profile_pg_bulge_mm"]:
+    if i == rest[-1] or not valid[i + 1] or z[i] - z[fold] < cfg.pg_bulge_mm:
         return None
     return float(y[i]), float(z[i])
 
 
 def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | None, head_from_scan: np.ndarray,
-                           model_landmarks: dict, cfg: dict) -> dict:
+                           model_landmarks: dict, cfg: ProfileConfig) -> dict:
     """{name: (3,) head-frame position} of the profile landmarks of a scan (vertices (n, 3) and faces
     (m, 3), or None for a point cloud) mapped into the head frame by head_from_scan (4x4); the profile
     spans the model's nasion to its gnathion (model_landmarks {name: (3,)} head frame) with a margin.
@@ -172,15 +173,15 @@ def scan_profile_landmarks(scan_vertices: np.ndarray, scan_faces: np.ndarray | N
     if scan_faces is not None and len(scan_faces):
         P = plane_section(V, scan_faces, np.array([1.0, 0.0, 0.0]))
     else:
-        P = V[np.abs(V[:, 0]) < cfg["profile_cloud_halfwidth_mm"]]
-    if len(P) < 10 or not {"n", "gn", "prn"} <= set(model_landmarks):
+        P = V[np.abs(V[:, 0]) < cfg.cloud_halfwidth_mm]
+    if len(P) < cfg.min_points or not {"n", "gn", "prn"} <= set(model_landmarks):
         return {}
-    m = cfg["profile_margin_mm"]
-    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - cfg["profile_margin_below_mm"]
+    m = cfg.margin_mm
+    y_top, y_bottom = model_landmarks["n"][1] + m, model_landmarks["gn"][1] - cfg.margin_below_mm
     # only the face's front: behind the nasion-gnathion depth the cut runs through the cheeks' shadow
-    front = P[:, 2] > min(model_landmarks["n"][2], model_landmarks["gn"][2]) - cfg["profile_depth_mm"]
-    y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg["profile_bin_mm"],
-                                  cfg["profile_max_gap_mm"], cfg["profile_smooth_mm"])
+    front = P[:, 2] > min(model_landmarks["n"][2], model_landmarks["gn"][2]) - cfg.depth_mm
+    y, z, valid = midline_profile(P[front][:, 1:], (y_bottom, y_top), cfg.bin_mm,
+                                  cfg.max_gap_mm, cfg.smooth_mm)
     found = profile_landmarks(y, z, valid, float(model_landmarks["prn"][1]), cfg)
     out = {n: np.array([0.0, *found[n]]) for n in ("prn", "sto", "pg") if n in found}
     if "sto_candidates" in found:

@@ -24,13 +24,14 @@ best score under `rigid_min_score` means the scan is not a face: FacefitError.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, orient_normals_outward, winding_points_outward
+from ..mesh import Mesh, apply_transform, orient_normals_outward, rotation_from_vector, winding_points_outward
+from .config import RigidConfig
 
 
 @dataclass
@@ -56,16 +57,6 @@ def decompose_similarity(T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """(scale, R (3, 3), t (3,)) of a 4x4 similarity."""
     s = float(np.cbrt(np.linalg.det(T[:3, :3])))
     return s, T[:3, :3] / s, T[:3, 3].copy()
-
-
-def rodrigues(w: np.ndarray) -> np.ndarray:
-    """3x3 rotation of the rotation vector w (3,)."""
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
 def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None,
@@ -102,35 +93,48 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
     return PointSet(pts, nrm)
 
 
-def face_template(head, cfg: dict, n: int) -> PointSet:
+def face_template(head, cfg: RigidConfig, n: int) -> PointSet:
     """Points and normals of the generic head's face part (front, above the chin line)."""
     v, f = head.vertices, head.faces
     lo, hi = v.min(0), v.max(0)
     fc = v[f].mean(1)
-    keep = (fc[:, 2] > lo[2] + cfg["face_min_z_frac"] * (hi[2] - lo[2])) & \
-           (fc[:, 1] > lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1]))
+    keep = (fc[:, 2] > lo[2] + cfg.face_min_z_frac * (hi[2] - lo[2])) & \
+           (fc[:, 1] > lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1]))
     sub = Mesh(v, f[keep])
     return sample_surface(sub, n, seed=1)
 
 
-def inner_face_template(head, n: int) -> PointSet | None:
-    """Points and normals of the generic head's inner face (regions eyes, nose, mouth, chin), or None
-    when the head has no region annotations."""
+INNER_FACE_REGIONS = ("eyes", "nose", "mouth", "chin")  # what every face scan shows
+
+
+def inner_face_vertices(head) -> np.ndarray | None:
+    """(n,) bool: the generic head's inner-face vertices (regions eyes, nose, mouth, chin), or None when
+    the head has no region annotations. THE face mask: the pose search's fine template and the fit's
+    quality figures (face_bound_fraction) both read it."""
     try:
-        idx = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
+        idx = np.concatenate([head.region(r) for r in INNER_FACE_REGIONS])
     except FacefitError:
         return None
     mask = np.zeros(len(head.vertices), bool)
     mask[idx] = True
+    return mask
+
+
+def inner_face_template(head, n: int, min_triangles: int) -> PointSet | None:
+    """Points and normals of the generic head's inner face (inner_face_vertices), or None when the head
+    has no region annotations or fewer than min_triangles triangles there."""
+    mask = inner_face_vertices(head)
+    if mask is None:
+        return None
     keep = mask[head.faces].all(1)
-    if keep.sum() < 50:
+    if keep.sum() < min_triangles:
         return None
     return sample_surface(Mesh(head.vertices, head.faces[keep]), n, seed=3)
 
 
-def _align_step(p, pn, q, qn, w, with_scale: bool = True):
+def _align_step(p, pn, q, qn, w, with_scale: bool, max_scale_step: float, max_rotation_rad: float):
     """One linearised point-to-plane step (with uniform scale unless with_scale is False) about the
-    centroid of p (m, 3).
+    centroid of p (m, 3), its scale change capped at max_scale_step and its turn at max_rotation_rad.
 
     Returns a 4x4 similarity A (applied after the current transform)."""
     c = (p * w[:, None]).sum(0) / w.sum()
@@ -147,26 +151,27 @@ def _align_step(p, pn, q, qn, w, with_scale: bool = True):
         x = np.zeros(7)
         x[1:], *_ = np.linalg.lstsq(J[:, 1:] * sw, -r * sw[:, 0], rcond=None)
     # a linearised step is only trusted near zero: limit it (the next iteration continues)
-    sigma = float(np.clip(x[0], -0.1, 0.1))
+    sigma = float(np.clip(x[0], -max_scale_step, max_scale_step))
     omega, tau = x[1:4], x[4:7]
     th = np.linalg.norm(omega)
-    if th > 0.3:
-        omega = omega * (0.3 / th)
-    R = rodrigues(omega)
+    if th > max_rotation_rad:
+        omega = omega * (max_rotation_rad / th)
+    R = rotation_from_vector(omega)
     A = np.eye(4)
     A[:3, :3] = (1 + sigma) * R
     A[:3, 3] = c - (1 + sigma) * R @ c + tau
     return A
 
 
-def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iterations: int, cfg: dict,
-                   with_scale: bool = True, max_mm: float | None = None) -> np.ndarray:
+def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iterations: int, cfg: RigidConfig,
+                   trim: float, with_scale: bool = True, max_mm: float | None = None) -> np.ndarray:
     """Trimmed point-to-plane ICP (template -> scan) with uniform scale, from the 4x4 T0. Returns 4x4.
-    max_mm: correspondences farther than this are dropped before the trim (a partial scan: the
-    template's unscanned part would otherwise pull towards the scan's edge)."""
+    trim: the fraction of closest correspondences kept; max_mm: correspondences farther than this are
+    dropped before the trim (a partial scan: the template's unscanned part would otherwise pull
+    towards the scan's edge)."""
     T = T0.copy()
-    cos_min = np.cos(np.radians(cfg["icp_normal_deg"]))
-    s_lo, s_hi = cfg["scale_min"], cfg["scale_max"]
+    cos_min = np.cos(np.radians(cfg.icp_normal_deg))
+    s_lo, s_hi = cfg.scale_min, cfg.scale_max
     for _ in range(iterations):
         s, R, _ = decompose_similarity(T)
         p = apply_transform(T, template.points)
@@ -176,12 +181,13 @@ def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iteration
         ok = (pn * qn).sum(1) > cos_min
         if max_mm is not None:
             ok &= dist <= max_mm
-        if ok.sum() < 20:
+        if ok.sum() < cfg.min_correspondences:
             ok = np.ones(len(p), bool)
         dk = dist[ok]
-        cut = np.partition(dk, int(cfg["icp_trim"] * (len(dk) - 1)))[int(cfg["icp_trim"] * (len(dk) - 1))]
+        cut = np.partition(dk, int(trim * (len(dk) - 1)))[int(trim * (len(dk) - 1))]
         ok &= dist <= cut
-        A = _align_step(p[ok], pn[ok], q[ok], qn[ok], np.ones(ok.sum()), with_scale)
+        A = _align_step(p[ok], pn[ok], q[ok], qn[ok], np.ones(ok.sum()), with_scale, cfg.step_scale_max,
+                        cfg.step_rotation_max_rad)
         T = A @ T
         s_new = decompose_similarity(T)[0]
         if not (s_lo <= s_new <= s_hi):  # keep the head size plausible
@@ -194,16 +200,16 @@ def icp_similarity(template: PointSet, scan: PointSet, T0: np.ndarray, iteration
     return T
 
 
-def pose_inliers(template: PointSet, scan: PointSet, T: np.ndarray, cfg: dict) -> np.ndarray:
+def pose_inliers(template: PointSet, scan: PointSet, T: np.ndarray, cfg: RigidConfig) -> np.ndarray:
     """(n,) bool: template points with a scan point within the inlier distance and an agreeing normal."""
     s, R, _ = decompose_similarity(T)
     p = apply_transform(T, template.points)
     pn = template.normals @ R.T
     dist, j = scan.tree.query(p)
-    return (dist < cfg["inlier_mm"] * s) & ((pn * scan.normals[j]).sum(1) > np.cos(np.radians(cfg["score_normal_deg"])))
+    return (dist < cfg.inlier_mm * s) & ((pn * scan.normals[j]).sum(1) > np.cos(np.radians(cfg.score_normal_deg)))
 
 
-def pose_score(template: PointSet, scan: PointSet, T: np.ndarray, cfg: dict) -> float:
+def pose_score(template: PointSet, scan: PointSet, T: np.ndarray, cfg: RigidConfig) -> float:
     """Fraction of template points with a scan point within the inlier distance and an agreeing normal."""
     return float(pose_inliers(template, scan, T, cfg).mean())
 
@@ -234,12 +240,12 @@ def _principal_axes(points: np.ndarray) -> np.ndarray:
 _FPFH_TEMPLATE: dict = {}
 
 
-def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float) -> np.ndarray | None:
+def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: RigidConfig, scale: float) -> np.ndarray | None:
     """Open3D FPFH + RANSAC global registration (rigid, at the given template scale), or None."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    voxel = cfg["fpfh_voxel_mm"]
+    voxel = cfg.fpfh_voxel_mm
 
     def prep(ps: PointSet, s: float):
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ps.points * s))
@@ -260,7 +266,7 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float
         res = reg.registration_ransac_based_on_feature_matching(
             src, dst, fs, fd, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-            reg.RANSACConvergenceCriteria(cfg["fpfh_ransac_iterations"], 0.999))
+            reg.RANSACConvergenceCriteria(cfg.fpfh_ransac_iterations, 0.999))
     except RuntimeError:
         return None
     finally:
@@ -270,20 +276,6 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: dict, scale: float
         return None
     T[:3, :3] = T[:3, :3] * scale
     return T
-
-
-def check_scan_size(scan: Mesh, cfg: dict) -> float:
-    """The scan's robust extent in mm; FacefitError when it cannot be a head (wrong units, empty)."""
-    v = scan.vertices
-    lo, hi = np.quantile(v, 0.01, axis=0), np.quantile(v, 0.99, axis=0)
-    ext = float(np.linalg.norm(hi - lo))
-    if ext < cfg["head_extent_min_mm"]:
-        raise FacefitError(f"scan is only {ext:.3g} mm across, too small for a head: give --units "
-                           "(m or cm?) or check the file's units")
-    if ext > cfg["head_extent_max_mm"]:
-        raise FacefitError(f"scan is {ext:.3g} mm across, too large for a head: give --units "
-                           "(mm given as m?) or crop the scan to the head")
-    return ext
 
 
 # -------------------------------------------------------------------------------------------
@@ -321,18 +313,8 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if c > 0:
             return np.eye(3)
         p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        return rodrigues(np.pi * p / np.linalg.norm(p))
-    return rodrigues(v / sv * np.arctan2(sv, c))
-
-
-def batch_rodrigues(W: np.ndarray) -> np.ndarray:
-    """(h, 3, 3) rotations of the rotation vectors W (h, 3)."""
-    th = np.linalg.norm(W, axis=1)
-    k = W / np.maximum(th, 1e-12)[:, None]
-    K = np.zeros((len(W), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    return np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+        return rotation_from_vector(np.pi * p / np.linalg.norm(p))
+    return rotation_from_vector(v / sv * np.arctan2(sv, c))
 
 
 @dataclass
@@ -395,15 +377,16 @@ def _batch_matches(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.nd
 
 
 def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
-              max_mm: float, normal_deg: float, scales: np.ndarray | None = None,
-              scale_range: tuple[float, float] = (0.7, 1.45), workers: int = 1,
+              max_mm: float, cfg: RigidConfig, scales: np.ndarray | None = None, workers: int = 1,
               grid: NearestGrid | None = None, trim: float = 1.0, fit_scale: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Point-to-plane ICP of h poses x -> s R x + t at once (template -> scan): Rs (h, 3, 3), ts (h, 3),
     scales (h,) or None (rigid) in; refined (Rs, ts, scales) out (fit_scale False: the scales stay).
-    Correspondences farther than max_mm or with normals differing more than normal_deg are dropped,
-    and with trim < 1 all but that fraction of each pose's closest ones; one batched small solve per
-    iteration."""
+    Correspondences farther than max_mm or with normals differing more than cfg.icp_normal_deg are
+    dropped, and with trim < 1 all but that fraction of each pose's closest ones; one batched small
+    solve per iteration, its steps capped (cfg.step_*), the scales kept within cfg.scale_min..max."""
+    normal_deg, scale_range = cfg.icp_normal_deg, (cfg.scale_min, cfg.scale_max)
+    max_dw, max_ds = cfg.step_rotation_max_rad, cfg.step_scale_max
     cos_min = np.cos(np.radians(normal_deg))
     for _ in range(iterations):
         P, N, j, d = _batch_matches(template, scan, Rs, ts, max_mm, scales, workers, grid)
@@ -423,9 +406,9 @@ def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray
         x = np.linalg.solve(Jw @ J + 1e-6 * np.eye(J.shape[-1]), -(Jw @ r[..., None]))[..., 0]
         om = x[:, :3]
         th = np.linalg.norm(om, axis=1, keepdims=True)
-        om = np.where(th > 0.3, om * (0.3 / np.maximum(th, 1e-12)), om)  # a linearised step is trusted near 0
-        dR = batch_rodrigues(om)
-        f = 1.0 + np.clip(x[:, 6], -0.1, 0.1) if with_scale else np.ones(len(Rs))
+        om = np.where(th > max_dw, om * (max_dw / np.maximum(th, 1e-12)), om)  # a linearised step is trusted near 0
+        dR = rotation_from_vector(om)
+        f = 1.0 + np.clip(x[:, 6], -max_ds, max_ds) if with_scale else np.ones(len(Rs))
         if with_scale:
             f = np.clip(scales * f, *scale_range) / scales  # keep the head size plausible
             scales = scales * f
@@ -435,11 +418,10 @@ def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray
 
 
 def batch_icp_rigid(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
-                    max_mm: float, normal_deg: float, workers: int = 1, grid: NearestGrid | None = None,
+                    max_mm: float, cfg: RigidConfig, workers: int = 1, grid: NearestGrid | None = None,
                     trim: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Rigid batch_icp: refined (Rs (h, 3, 3), ts (h, 3))."""
-    Rs, ts, _ = batch_icp(template, scan, Rs, ts, iterations, max_mm, normal_deg, workers=workers, grid=grid,
-                          trim=trim)
+    Rs, ts, _ = batch_icp(template, scan, Rs, ts, iterations, max_mm, cfg, workers=workers, grid=grid, trim=trim)
     return Rs, ts
 
 
@@ -469,7 +451,7 @@ def nose_tip_hypotheses(scan: PointSet, neighbours: np.ndarray, tip: np.ndarray,
     A = np.stack([rotation_between(tip_normal, n) for n in ns])  # (2c, 3, 3)
     roll = np.linspace(0.0, 2 * np.pi, n_rolls, endpoint=False)
     W = (ns[:, None, :] * roll[None, :, None]).reshape(-1, 3)
-    Rs = batch_rodrigues(W) @ np.repeat(A, n_rolls, axis=0)
+    Rs = rotation_from_vector(W) @ np.repeat(A, n_rolls, axis=0)
     ts = np.repeat(at, n_rolls, axis=0) - np.einsum("hij,j->hi", Rs, tip)
     return Rs, ts
 
@@ -506,38 +488,38 @@ class RigidTemplates:
 _TEMPLATES: dict = {}
 
 
-def rigid_templates(head, cfg: dict) -> RigidTemplates:
+def rigid_templates(head, cfg: RigidConfig) -> RigidTemplates:
     """The RigidTemplates of head under cfg (cached: the sampling is the same every call)."""
-    key = (id(head), cfg["rigid_template_points"], cfg["rigid_coarse_points"], cfg["rigid_first_points"],
-           cfg["face_min_z_frac"], cfg["face_min_y_frac"], cfg["rigid_tip_radius_mm"], cfg["rigid_head_points"])
+    key = (id(head), cfg.template_points, cfg.coarse_points, cfg.first_points, cfg.face_min_z_frac,
+           cfg.face_min_y_frac, cfg.tip_radius_mm, cfg.head_points, cfg.inner_face_min_triangles)
     if key in _TEMPLATES and _TEMPLATES[key][0] is head:
         return _TEMPLATES[key][1]
-    face = face_template(head, cfg, cfg["rigid_template_points"])
-    step = max(1, len(face.points) // cfg["rigid_coarse_points"])
+    face = face_template(head, cfg, cfg.template_points)
+    step = max(1, len(face.points) // cfg.coarse_points)
     coarse = PointSet(face.points[::step], face.normals[::step])
-    step = max(1, len(coarse.points) // cfg["rigid_first_points"])
+    step = max(1, len(coarse.points) // cfg.first_points)
     first = PointSet(coarse.points[::step], coarse.normals[::step])
-    inner = inner_face_template(head, cfg["rigid_template_points"])
+    inner = inner_face_template(head, cfg.template_points, cfg.inner_face_min_triangles)
     try:
         tip = head.vertices[head.points("landmarks")["prn"]]
     except (FacefitError, KeyError, AttributeError):
         tip = face.points[np.argmax(face.points[:, 2])]  # MakeHuman frame: z forward
-    near = np.linalg.norm(face.points - tip, axis=1) < cfg["rigid_tip_radius_mm"]
+    near = np.linalg.norm(face.points - tip, axis=1) < cfg.tip_radius_mm
     n = face.normals[near].mean(0) if near.any() else np.array([0.0, 0.0, 1.0])
     inner_coarse = None
     if inner is not None:
-        k = max(1, len(inner.points) // cfg["rigid_coarse_points"])
+        k = max(1, len(inner.points) // cfg.coarse_points)
         inner_coarse = PointSet(inner.points[::k], inner.normals[::k])
     lo, hi = head.vertices.min(0), head.vertices.max(0)
     out = RigidTemplates(face, coarse, first, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n),
-                         sample_surface(Mesh(head.vertices, head.faces), int(cfg["rigid_head_points"]), seed=4),
-                         float(lo[1] + cfg["face_min_y_frac"] * (hi[1] - lo[1])))
+                         sample_surface(Mesh(head.vertices, head.faces), int(cfg.head_points), seed=4),
+                         float(lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1])))
     _TEMPLATES.clear()  # one head at a time: keep the cache small
     _TEMPLATES[key] = (head, out)
     return out
 
 
-def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: dict) -> list[np.ndarray]:
+def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: RigidConfig) -> list[np.ndarray]:
     """The fallback hypotheses (4x4): the 24 matchings of principal axes at two anchors, and FPFH + RANSAC."""
     E_s = _principal_axes(scan_ps.points)
     E_t = _principal_axes(head.vertices)
@@ -547,67 +529,71 @@ def _axes_and_fpfh_hypotheses(tmpl: PointSet, head, scan_ps: PointSet, cfg: dict
         R = E_s @ P @ E_t.T
         for a in (tmpl.points.mean(0), head.vertices.mean(0)):  # face-only or full-head scans
             hyps.append(similarity_matrix(1.0, R, c_scan - R @ a))
-    if cfg["use_fpfh"]:
+    if cfg.use_fpfh:
         T = _fpfh_hypothesis(tmpl, scan_ps, cfg, 1.0)
         if T is not None:
             hyps.append(T)
     return hyps
 
 
-def scan_coverage(head_surface: PointSet, neck_y: float, scan: PointSet, T: np.ndarray, inlier_mm: float) -> float:
+def scan_coverage(head_surface: PointSet, neck_y: float, scan: PointSet, T: np.ndarray, inlier_mm: float,
+                  min_points: int) -> float:
     """Fraction of the scan's points above the neck (head-frame height neck_y) that lie within
     inlier_mm of the generic head under the 4x4 similarity T (head -> scan). The scan is a subset of
     a head: under the right pose nearly all of it is near the head, whatever part was scanned; a
-    wrong pose leaves much of it in the air (a half-face scan cannot fake this as the face score can)."""
+    wrong pose leaves much of it in the air (a half-face scan cannot fake this as the face score can).
+    Fewer than min_points scan points above the neck: 0."""
     s, R, t = decompose_similarity(T)
     p = (scan.points - t) @ R / s
     above = p[:, 1] > neck_y
-    if above.sum() < 20:
+    if above.sum() < min_points:
         return 0.0
     d, _ = head_surface.tree.query(p[above], distance_upper_bound=inlier_mm)
     return float(np.isfinite(d).mean())
 
 
 def tip_pose_candidates(scan_ps: PointSet, scan_coarse: PointSet, neighbours: np.ndarray, T: RigidTemplates,
-                        cfg: dict, n_candidates: int, n_rolls: int, workers: int = 1,
+                        cfg: RigidConfig, n_candidates: int, n_rolls: int, workers: int = 1,
                         grid: NearestGrid | None = None):
     """The nose-tip hypotheses (n_candidates prominent points x 2 normals x n_rolls) after the batched
     ICP: a short rigid pass on all of them with a few template points, then, on the best
     rigid_batch_keep, a longer pass with uniform scale. Returns (Rs, ts, scales, hypotheses tried)."""
     Rs, ts = nose_tip_hypotheses(scan_ps, neighbours, T.tip, T.tip_normal, n_candidates, n_rolls,
-                                 float(cfg["rigid_tip_separation_mm"]))
+                                 float(cfg.tip_separation_mm))
     n_hyp = len(Rs)
     first = T.first
-    far = float(cfg["rigid_batch_max_mm"])
-    it = cfg["rigid_batch_iterations"]
-    Rs, ts = batch_icp_rigid(first, scan_coarse, Rs, ts, int(it[0]), far, cfg["icp_normal_deg"], workers, grid)
-    sc = batch_pose_score(first, scan_coarse, Rs, ts, far / 4, cfg["score_normal_deg"] + 15.0, workers=workers,
-                          grid=grid)
-    top = np.argsort(-sc)[: int(cfg["rigid_batch_keep"])]
+    far = float(cfg.batch_max_mm)
+    it = cfg.batch_iterations
+    Rs, ts = batch_icp_rigid(first, scan_coarse, Rs, ts, int(it[0]), far, cfg, workers, grid)
+    sc = batch_pose_score(first, scan_coarse, Rs, ts, far * cfg.first_score_fraction,
+                          cfg.score_normal_deg + cfg.coarse_score_extra_deg, workers=workers, grid=grid)
+    top = np.argsort(-sc)[: int(cfg.batch_keep)]
     # the second batch with uniform scale: an unscaled generic face misfits a small or large subject
     # so much that the inner-face score below would not tell the right pose from an upside-down one
-    Rs, ts, ss = batch_icp(T.coarse, scan_coarse, Rs[top], ts[top], int(it[1]), 0.75 * far, cfg["icp_normal_deg"],
-                           np.ones(len(top)), (cfg["scale_min"], cfg["scale_max"]), workers, grid)
+    Rs, ts, ss = batch_icp(T.coarse, scan_coarse, Rs[top], ts[top], int(it[1]), cfg.second_batch_fraction * far, cfg,
+                           np.ones(len(top)), workers, grid)
     return Rs, ts, ss, n_hyp
 
 
 def pick_starts(Rs: np.ndarray, ts: np.ndarray, ss: np.ndarray, T: RigidTemplates, scan_ps: PointSet,
-                scan_coarse: PointSet, cfg: dict, n_starts: int, workers: int = 1) -> list[np.ndarray]:
+                scan_coarse: PointSet, cfg: RigidConfig, n_starts: int, workers: int = 1) -> list[np.ndarray]:
     """Up to n_starts distinct poses (4x4) of the batched hypotheses, for the fine fit."""
     # the pick by the inner face's score: an upside-down face template still matches a capped scan's
     # forehead and neck, but a wrong pose cannot put nose, eyes and mouth onto matching geometry
     sel = T.inner_coarse if T.inner_coarse is not None else T.coarse
-    sc = batch_pose_score(sel, scan_ps, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], ss, workers)
+    sc = batch_pose_score(sel, scan_ps, Rs, ts, cfg.inlier_mm, cfg.score_normal_deg, ss, workers)
     # ... but before the fine fit the inner face can also prefer a wrong pose whose scale collapsed:
     # the starts alternate between the best by the inner face and the best by the whole face
-    far = float(cfg["rigid_batch_max_mm"])
-    sc_face = batch_pose_score(T.coarse, scan_coarse, Rs, ts, far / 5, cfg["score_normal_deg"] + 15.0, ss, workers)
+    far = float(cfg.batch_max_mm)
+    sc_face = batch_pose_score(T.coarse, scan_coarse, Rs, ts, far * cfg.start_score_fraction,
+                               cfg.score_normal_deg + cfg.coarse_score_extra_deg, ss, workers)
     order = np.stack([np.argsort(-sc), np.argsort(-sc_face)], 1).ravel()
-    return [similarity_matrix(ss[h], Rs[h], ts[h]) for h in distinct_poses(Rs, ts, order, n_starts, 15.0, 10.0)]
+    picked = distinct_poses(Rs, ts, order, n_starts, cfg.distinct_deg, cfg.distinct_mm)
+    return [similarity_matrix(ss[h], Rs[h], ts[h]) for h in picked]
 
 
 def refine_starts(starts: list[np.ndarray], T: RigidTemplates, scan_ps: PointSet, scan_coarse: PointSet,
-                  cfg: dict, origin: str = "") -> list[tuple[float, np.ndarray, float, str]]:
+                  cfg: RigidConfig, origin: str = "") -> list[tuple[float, np.ndarray, float, str]]:
     """(pick value, pose 4x4, inner-face score, origin) per start after a short trimmed ICP on (a
     subset of) the inner face, all starts in one batch, without correspondences beyond
     rigid_fine_max_mm; best first by the pick value: the face score (side_face_score) times how much
@@ -615,25 +601,25 @@ def refine_starts(starts: list[np.ndarray], T: RigidTemplates, scan_ps: PointSet
     alone scale and depth trade off (a smaller face further forward fits about as well) and a free
     scale drifts."""
     fine = T.inner if T.inner is not None else T.face
-    step = max(1, len(fine.points) // int(cfg["rigid_refine_points"]))
+    step = max(1, len(fine.points) // int(cfg.refine_points))
     sub = PointSet(fine.points[::step], fine.normals[::step])
-    cov_w = float(cfg["rigid_coverage_weight"])
-    cap = cfg["rigid_fine_max_mm"] or None
-    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
-    sw = float(cfg["rigid_side_weight"])
+    cov_w = float(cfg.coverage_weight)
+    cap = cfg.fine_max_mm or None
+    sides = face_sides(fine, T, float(cfg.side_band_mm))
+    sw = float(cfg.side_weight)
     out = []
     if not starts:
         return out
     ss = np.array([decompose_similarity(T0)[0] for T0 in starts])
     Rs = np.stack([T0[:3, :3] for T0 in starts]) / ss[:, None, None]
     ts = np.stack([T0[:3, 3] for T0 in starts])
-    Rs, ts, _ = batch_icp(sub, scan_ps, Rs, ts, cfg["rigid_coarse_iterations"], cap or np.inf, cfg["icp_normal_deg"],
-                          ss, trim=cfg["rigid_fine_trim"], fit_scale=False)
+    Rs, ts, _ = batch_icp(sub, scan_ps, Rs, ts, cfg.icp_iterations, cap or np.inf, cfg, ss, trim=cfg.fine_trim,
+                          fit_scale=False)
     for R, t, sc in zip(Rs, ts, ss):
         S = similarity_matrix(sc, R, t)
         face = pose_inliers(fine, scan_ps, S, cfg)
         face_score = float(face.mean())
-        cov = scan_coverage(T.head_surface, T.neck_y, scan_coarse, S, cfg["rigid_coverage_mm"])
+        cov = scan_coverage(T.head_surface, T.neck_y, scan_coarse, S, cfg.coverage_mm, cfg.coverage_min_points)
         out.append((side_face_score(face, sides, sw) * (1 - cov_w + cov_w * cov), S, face_score, origin))
     return sorted(out, key=lambda st: -st[0])
 
@@ -653,45 +639,81 @@ def side_face_score(inliers: np.ndarray, sides: np.ndarray, weight: float) -> fl
     return max(float(inliers.mean()), weight * max(float(inliers[m].mean()) for m in sides))
 
 
-def clearly_different(A: np.ndarray, B: np.ndarray) -> bool:
-    """Two 4x4 poses differ clearly: over 20 degrees of rotation or 20 mm of translation apart."""
-    return rotation_angle_deg(A, B) > 20 or float(np.linalg.norm(A[:3, 3] - B[:3, 3])) > 20
+def clearly_different(A: np.ndarray, B: np.ndarray, cfg: RigidConfig) -> bool:
+    """Two 4x4 poses differ clearly: over alternative_min_deg of rotation or alternative_min_mm of
+    translation apart."""
+    return (rotation_angle_deg(A, B) > cfg.alternative_min_deg
+            or float(np.linalg.norm(A[:3, 3] - B[:3, 3])) > cfg.alternative_min_mm)
 
 
-def other_poses(finals: list[tuple], best: np.ndarray, k: int) -> list[dict]:
+@dataclass(frozen=True)
+class PoseAlternative:
+    """A runner-up pose of the search: similarity (4, 4) scan_from_head and its inner-face score."""
+
+    similarity: np.ndarray
+    score: float
+
+
+def other_poses(finals: list[tuple], best: np.ndarray, k: int, cfg: RigidConfig) -> tuple[PoseAlternative, ...]:
     """Up to k entries of finals (value, pose, score, origin; best first) whose poses differ clearly
-    (clearly_different) from the 4x4 best and from each other, in finals' order, as
-    {"pose": 4x4 list, "score": inner-face score}."""
+    (clearly_different) from the 4x4 best and from each other, in finals' order."""
     out, poses = [], [best]
     for f in finals:
         if len(out) == k:
             break
-        if all(clearly_different(o, f[1]) for o in poses):
+        if all(clearly_different(o, f[1], cfg) for o in poses):
             poses.append(f[1])
-            out.append({"pose": f[1].tolist(), "score": float(f[2])})
-    return out
+            out.append(PoseAlternative(np.array(f[1]), float(f[2])))
+    return tuple(out)
 
 
-def best_other(finals: list[tuple], best: np.ndarray, index: int) -> float:
+def best_other(finals: list[tuple], best: np.ndarray, index: int, cfg: RigidConfig) -> float:
     """The largest entry `index` of finals (value, pose, score, origin) whose pose differs clearly
     (clearly_different) from the 4x4 best; 0 when there is none."""
     out = 0.0
     for f in finals:
-        if clearly_different(best, f[1]):
+        if clearly_different(best, f[1], cfg):
             out = max(out, f[index])
     return out
 
 
-def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
-                face_normal: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """4x4 similarity scan_from_head (generic head frame -> scan frame) and a report dict: score (the
-    winner's inner-face score), runner_up_score (a clearly different pose's), scale, scan_on_head,
-    hypotheses (tried), fallback (the principal-axes / FPFH hypotheses ran), wide (the cascade's
-    second stage ran), one_sided (the winner's better half outscored its whole face), winner (which
-    stage found it: tip, wide, fallback) and seconds (per stage).
+@dataclass(frozen=True)
+class RigidPose:
+    """Step 2's result: the similarity scan_from_head (4, 4) (generic head frame -> scan frame), its
+    inner-face score and the best clearly different pose's (runner_up_score), where it came from
+    (source: "search", "landmarks", "initial" or "alternative k"), the search's clearly different
+    runner-up poses (alternatives, best first: a fit that binds too little is retried from them) and
+    the search's account for the report (search: hypotheses, stages, seconds; output only)."""
 
-    scan: a Mesh or point cloud in mm, any pose; head: the GenericHead; cfg: the [register] section.
-    FacefitError when the scan cannot be a head (size) or nothing scores like a face."""
+    similarity: np.ndarray
+    score: float
+    runner_up_score: float
+    source: str
+    alternatives: tuple[PoseAlternative, ...] = ()
+    search: dict = field(default_factory=dict)
+
+    @property
+    def scale(self) -> float:
+        return decompose_similarity(self.similarity)[0]
+
+    def report(self) -> dict:
+        """The pose as report.json gives it."""
+        out = {"score": self.score, "runner_up_score": self.runner_up_score, "scale": self.scale,
+               "source": self.source, **self.search}
+        if self.alternatives:
+            out["alternatives"] = [{"pose": a.similarity.tolist(), "score": a.score} for a in self.alternatives]
+        return out
+
+
+def rigid_align(scan: Mesh, head, cfg: RigidConfig, outward: bool | None = None,
+                face_normal: np.ndarray | None = None) -> RigidPose:
+    """The RigidPose of a scan found by the search (source "search"): its search account holds
+    scan_on_head, hypotheses (tried), fallback (the principal-axes / FPFH hypotheses ran), wide (the
+    cascade's second stage ran), one_sided (the winner's better half outscored its whole face), winner
+    (which stage found it: tip, wide, fallback) and seconds (per stage).
+
+    scan: a Mesh or point cloud in mm, any pose (head-sized: io.units.check_extent_matches);
+    head: the GenericHead; cfg: the [register.rigid] section. FacefitError when nothing scores like a face."""
     clock = [time.perf_counter()]
     seconds: dict[str, float] = {}
 
@@ -700,25 +722,23 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
         seconds[name] = seconds.get(name, 0.0) + now - clock[0]
         clock[0] = now
 
-    check_scan_size(scan, cfg)
-    scan_ps = sample_surface(scan, cfg["rigid_scan_points"], outward=outward, face_normal=face_normal)
+    scan_ps = sample_surface(scan, cfg.scan_points, outward=outward, face_normal=face_normal)
     T = rigid_templates(head, cfg)
-    step_s = max(1, len(scan_ps.points) // cfg["rigid_coarse_scan_points"])
+    step_s = max(1, len(scan_ps.points) // cfg.coarse_scan_points)
     scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
     fine = T.inner if T.inner is not None else T.face
-    fine_cfg = {**cfg, "icp_trim": cfg["rigid_fine_trim"]}
-    workers = int(cfg["rigid_query_workers"])
-    k = min(int(cfg["rigid_tip_neighbours"]), len(scan_ps.points))
+    workers = int(cfg.query_workers)
+    k = min(int(cfg.tip_neighbours), len(scan_ps.points))
     _, nbr = scan_ps.tree.query(scan_ps.points, k, workers=workers)
     grid = None
-    if cfg["rigid_grid_mm"] > 0:
-        grid = nearest_grid(scan_coarse, float(cfg["rigid_grid_mm"]), float(cfg["rigid_batch_max_mm"]), workers)
+    if cfg.grid_mm > 0:
+        grid = nearest_grid(scan_coarse, float(cfg.grid_mm), float(cfg.batch_max_mm), workers)
     lap("sample")
 
     # 1. nose-tip hypotheses, batched ICP, the best few distinct poses refined on the inner face
-    n_first, n_wide = int(cfg["rigid_keep_best"]) + int(cfg["rigid_extra_starts"]), int(cfg["rigid_wide_starts"])
-    Rs, ts, ss, n_hyp = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg["rigid_tip_candidates"]),
-                                            int(cfg["rigid_rolls"]), workers, grid)
+    n_first, n_wide = int(cfg.keep_best) + int(cfg.extra_starts), int(cfg.wide_starts)
+    Rs, ts, ss, n_hyp = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg.tip_candidates),
+                                            int(cfg.rolls), workers, grid)
     lap("batch")
     starts = pick_starts(Rs, ts, ss, T, scan_ps, scan_coarse, cfg, max(n_first, n_wide), workers)
     finals = refine_starts(starts[:n_first], T, scan_ps, scan_coarse, cfg, "tip")
@@ -726,12 +746,12 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
     # a cascade: a weak or ambiguous pick refines more of these starts, and the wider set of
     # candidates and rolls (on a one-sided scan the right pose is often not among the first few)
     top = finals[0][2] if finals else 0.0
-    wide = int(cfg["rigid_wide_candidates"]) > 0 and (
-        top < cfg["rigid_cascade_score"] or best_other(finals, finals[0][1], 2) >= cfg["rigid_cascade_ambiguity"] * top)
+    wide = int(cfg.wide_candidates) > 0 and (
+        top < cfg.cascade_score or best_other(finals, finals[0][1], 2, cfg) >= cfg.cascade_ambiguity * top)
     if wide:
         finals += refine_starts(starts[n_first:], T, scan_ps, scan_coarse, cfg, "tip")
-        Rs, ts, ss, n = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg["rigid_wide_candidates"]),
-                                            int(cfg["rigid_wide_rolls"]), workers, grid)
+        Rs, ts, ss, n = tip_pose_candidates(scan_ps, scan_coarse, nbr, T, cfg, int(cfg.wide_candidates),
+                                            int(cfg.wide_rolls), workers, grid)
         n_hyp += n
         lap("batch")
         finals += refine_starts(pick_starts(Rs, ts, ss, T, scan_ps, scan_coarse, cfg, n_wide, workers), T, scan_ps,
@@ -741,30 +761,30 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
     # the winner to convergence; with the distance cap only when it looks one-sided (its better half
     # scores over the whole face): a whole face needs no cap, and a capped fit locks onto any
     # face-sized curved patch (a ball) well enough to pass for a face
-    sides = face_sides(fine, T, float(cfg["rigid_side_band_mm"]))
+    sides = face_sides(fine, T, float(cfg.side_band_mm))
 
     def converge(start: np.ndarray) -> tuple[np.ndarray, float, bool]:
         inl = pose_inliers(fine, scan_ps, start, cfg)
-        one_sided = side_face_score(inl, sides, float(cfg["rigid_side_weight"])) > inl.mean()
-        pose = icp_similarity(fine, scan_ps, start, cfg["rigid_fine_iterations"], fine_cfg, with_scale=False,
-                              max_mm=(cfg["rigid_fine_max_mm"] or None) if one_sided else None)
+        one_sided = side_face_score(inl, sides, float(cfg.side_weight)) > inl.mean()
+        pose = icp_similarity(fine, scan_ps, start, cfg.fine_iterations, cfg, cfg.fine_trim, with_scale=False,
+                              max_mm=(cfg.fine_max_mm or None) if one_sided else None)
         return pose, pose_score(fine, scan_ps, pose, cfg), bool(one_sided)
 
     converged = converge(finals[0][1]) if finals else None
     lap("final")
     fallback = False
     # judged on the converged winner: a partial scan's short refinement scores low at the right pose
-    if converged is None or converged[1] < cfg["rigid_fallback_score"]:
+    if converged is None or converged[1] < cfg.fallback_score:
         # no nose-like point led to a face (a scan without its nose?): the older, slower hypotheses
         fallback = True
         hyps = np.stack(_axes_and_fpfh_hypotheses(T.face, head, scan_coarse, cfg))
         n_hyp += len(hyps)
         # far starts (the centroids of different parts): trimmed, without a distance cap, on the tree,
         # with the first batch's few template points
-        Rs, ts = batch_icp_rigid(T.first, scan_coarse, hyps[:, :3, :3], hyps[:, :3, 3], cfg["rigid_coarse_iterations"],
-                                 np.inf, cfg["icp_normal_deg"], workers, trim=cfg["icp_trim"])
-        sc = batch_pose_score(T.coarse, scan_coarse, Rs, ts, cfg["inlier_mm"], cfg["score_normal_deg"], workers=workers)
-        extra = [similarity_matrix(1.0, Rs[h], ts[h]) for h in np.argsort(-sc)[: cfg["rigid_keep_best"]]]
+        Rs, ts = batch_icp_rigid(T.first, scan_coarse, hyps[:, :3, :3], hyps[:, :3, 3], cfg.icp_iterations,
+                                 np.inf, cfg, workers, trim=cfg.trim)
+        sc = batch_pose_score(T.coarse, scan_coarse, Rs, ts, cfg.inlier_mm, cfg.score_normal_deg, workers=workers)
+        extra = [similarity_matrix(1.0, Rs[h], ts[h]) for h in np.argsort(-sc)[: cfg.keep_best]]
         winner = finals[0][1] if finals else None
         finals = sorted(finals + refine_starts(extra, T, scan_ps, scan_coarse, cfg, "fallback"), key=lambda st: -st[0])
         lap("fallback")
@@ -772,18 +792,15 @@ def rigid_align(scan: Mesh, head, cfg: dict, outward: bool | None = None,
             converged = converge(finals[0][1])
     best, best_score, one_sided = converged
     # the best pose clearly different from the winner, to say how ambiguous the alignment was
-    runner = best_other(finals[1:], best, 2)
-    s = decompose_similarity(best)[0]
-    coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg["rigid_coverage_mm"])
+    runner = best_other(finals[1:], best, 2, cfg)
+    coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg.coverage_mm, cfg.coverage_min_points)
     lap("final")
-    report = {"score": best_score, "runner_up_score": runner, "scale": s, "scan_on_head": coverage,
-              "hypotheses": n_hyp, "fallback": fallback, "wide": wide, "one_sided": bool(one_sided),
-              "winner": finals[0][3], "seconds": seconds,
-              "alternatives": other_poses(finals, best, int(cfg["rigid_alternatives"]))}
-    if best_score < cfg["rigid_min_score"]:
+    if best_score < cfg.min_score:
         raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
-    return best, report
+    search = {"scan_on_head": coverage, "hypotheses": n_hyp, "fallback": fallback, "wide": wide,
+              "one_sided": bool(one_sided), "winner": finals[0][3], "seconds": seconds}
+    return RigidPose(best, best_score, runner, "search", other_poses(finals, best, int(cfg.alternatives), cfg), search)
 
 
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> float:

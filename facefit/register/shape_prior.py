@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FacefitError
-from ..mesh import apply_transform, procrustes, vertex_normals
+from ..mesh import apply_transform, procrustes, rotation_from_vector, vertex_normals
+from .config import PriorConfig
 
 
 @dataclass
@@ -70,14 +71,17 @@ class ShapePrior:
         return cls(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]), free)
 
     @classmethod
-    def build(cls, head, folders: list[str], components: int, energy: float) -> "ShapePrior":
+    def build(cls, head, folders: list[str], components: int, energy: float, targets_half: str = "all",
+              targets_split_seed: int = 0) -> "ShapePrior":
         """The prior of the targets in folders (MakeHuman target folders), at most `components` SVD
-        components and no more than needed for `energy` of the deltas' squared norm."""
+        components and no more than needed for `energy` of the deltas' squared norm. targets_half
+        "a" / "b": one of two disjoint halves of them (makehuman.split_targets, by targets_split_seed)."""
         from .. import makehuman as mh
 
         names = [t for f in folders for t in mh.list_targets(f)]
+        names = list(mh.split_targets(names, targets_half, targets_split_seed))
         if not names:
-            raise FacefitError(f"no MakeHuman targets in {folders}: run `facefit assets`, or fix [register] prior_folders")
+            raise FacefitError(f"no MakeHuman targets in {folders}: run `facefit assets`, or fix [register.prior] folders")
         n_base = head.weights.shape[1]
         cols = []
         for name in names:
@@ -105,13 +109,15 @@ _PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are the
 _LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
 
 
-def load_shape_prior(head, cfg: dict) -> ShapePrior:
-    """The shape prior for [register] prior_* settings, built once and cached in FACEFIT_HOME/cache."""
+def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
+    """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
     from ..assets import facefit_home
     import facefit
 
-    key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, cfg["prior_folders"], cfg["prior_components"], cfg["prior_energy"],
-                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__]).encode())
+    # a half of the targets is its own prior ("all" keeps the key of the full prior's cache file)
+    half = [] if cfg.targets_half == "all" else [cfg.targets_half, cfg.targets_split_seed]
+    key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, list(cfg.folders), cfg.components, cfg.energy,
+                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__, *half]).encode())
     path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}.npz"
     if path not in _LOADED:  # a batch worker fits many scans with one prior
         _LOADED.clear()
@@ -119,13 +125,14 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
     return _LOADED[path]
 
 
-def _read_or_build(path, head, cfg: dict) -> ShapePrior:
+def _read_or_build(path, head, cfg: PriorConfig) -> ShapePrior:
     if path.is_file():
         try:
             return ShapePrior.load(path)
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is rebuilt
-    prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"])
+    prior = ShapePrior.build(head, list(cfg.folders), cfg.components, cfg.energy, cfg.targets_half,
+                             cfg.targets_split_seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
     return prior
@@ -148,9 +155,7 @@ def similarity_jacobian(X: np.ndarray, center: np.ndarray) -> np.ndarray:
 def similarity_step(params: np.ndarray, center: np.ndarray) -> np.ndarray:
     """4x4 similarity X -> mu + (1 + ds) Rot(w) (X - mu) + t for params (7,) = (t, w, ds), center (3,) mu."""
     t, w, ds = params[:3], params[3:6], float(params[6])
-    th = float(np.linalg.norm(w))
-    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    R = np.eye(3) if th < 1e-12 else np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
+    R = rotation_from_vector(w)
     T = np.eye(4)
     T[:3, :3] = (1.0 + ds) * R
     T[:3, 3] = center + t - (1.0 + ds) * R @ center
@@ -194,15 +199,15 @@ def nearest_vertex_planes(vertices: np.ndarray, vertex_normal: np.ndarray, point
     return uq, Nm, Pm, cnt
 
 
-def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: dict,
-                    anchors: dict[int, np.ndarray] | None = None, vertex_weight: np.ndarray | None = None,
-                    coefficients: np.ndarray | None = None, first_round: int = 0,
-                    anchor_weight: float | None = None,
-                    scan_points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: PriorConfig,
+                    bind_normal_deg: float, anchors: dict[int, np.ndarray] | None = None,
+                    vertex_weight: np.ndarray | None = None, coefficients: np.ndarray | None = None,
+                    first_round: int = 0, anchor_weight: float | None = None, scan_points=None,
+                    lambda_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
-    Rounds (prior_lambdas, prior_max_mm): closest points of the current model (bound: not on a border,
-    near, normals agreeing), then the coefficients c minimising
+    Rounds (cfg.lambdas x lambda_scale, cfg.max_mm): closest points of the current model (bound: not on
+    a border, near, normals agreeing within bind_normal_deg), then the coefficients c minimising
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
         + prior_anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
         + prior_symmetric_weights sum_q (m_q . (S x_j(q)(c) - q))^2   (scan points q, nearest vertex j(q))
@@ -220,7 +225,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
 
     n = len(prior.mean)
     # float32: the fit reads the (3n, k) basis a few times per update, and memory traffic is its cost
-    B = prior.basis32(cfg["prior_remove_similarity"]).reshape(n, 3, -1)
+    B = prior.basis32(cfg.remove_similarity).reshape(n, 3, -1)
     B2 = B.reshape(3 * n, -1)
 
     def shape(coef: np.ndarray) -> np.ndarray:
@@ -229,35 +234,33 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     k = prior.n_components
     c = np.zeros(k) if coefficients is None else np.asarray(coefficients, np.float64).copy()
     vw = np.ones(n) if vertex_weight is None else np.asarray(vertex_weight, np.float64)
-    if cfg["prior_vertices"] and cfg["prior_vertices"] < n:
+    if cfg.vertices and cfg.vertices < n:
         # a fixed random subset carries the data term: k coefficients need a few thousand rows, not all
         keep = np.zeros(n, bool)
-        keep[np.random.default_rng(0).choice(n, cfg["prior_vertices"], replace=False)] = True
+        keep[np.random.default_rng(0).choice(n, cfg.vertices, replace=False)] = True
         vw = np.where(keep, vw, 0.0)
     sel = np.nonzero(vw > 0)[0]
     Bs = B[sel]
     anchors = anchors or {}
     # the given points are the user's: much heavier than one closest-point row, so the span places the
     # face around them (the RBF warp and the pinning then make them exact)
-    aw = cfg["prior_anchor_weight"] if anchor_weight is None else float(anchor_weight)
+    aw = cfg.anchor_weight if anchor_weight is None else float(anchor_weight)
     a_idx = np.array(list(anchors), np.int64)
     a_pos = np.array([anchors[i] for i in a_idx]).reshape(-1, 3)
-    joint = bool(cfg["prior_joint_similarity"])
-    max_ds = float(cfg["prior_scale_step_max"])
-    max_dw = np.deg2rad(float(cfg["prior_rotation_step_max_deg"]))
+    joint = bool(cfg.joint_similarity)
+    max_ds = float(cfg.scale_step_max)
+    max_dw = np.deg2rad(float(cfg.rotation_step_max_deg))
     rounds = []
-    per_round = ("prior_lambdas", "prior_max_mm", "prior_symmetric_weights")
-    if len({len(cfg[key]) for key in per_round}) != 1:
-        raise FacefitError(f"{', '.join(per_round)} in [register] give one value per round: make them the same length")
-    schedule = list(zip(*(cfg[key] for key in per_round)))
+    # a coarse partial scan's stiffer schedule is lambda_scale x the configured one
+    schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights))
     for lam, dmax, sym_w in schedule[first_round:]:
-        for _ in range(cfg["prior_inner"]):
+        for _ in range(cfg.inner):
             X = shape(c)
             V = apply_transform(S, X)
             vn = vertex_normals(V, faces)
-            c_ = bind_vertices(surface, V[sel], vn[sel], dmax, cfg["bind_normal_deg"])
+            c_ = bind_vertices(surface, V[sel], vn[sel], dmax, bind_normal_deg)
             ok = c_["bound"]
-            if ok.sum() < 50 and not len(a_idx):
+            if ok.sum() < cfg.min_bound_vertices and not len(a_idx):
                 raise FacefitError(f"only {int(ok.sum())} generic-head vertices are near the scan: "
                                    "the alignment is wrong or the scan is not a face")
             s = float(np.cbrt(np.linalg.det(S[:3, :3])))
@@ -284,7 +287,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 # partial (frontal) scan the model -> scan rows alone let the model shrink or slide
                 # (a smaller face further forward fits as well); the scan's own extent forbids it
                 uq, Nm, Pm, cnt = nearest_vertex_planes(X, vn @ R, apply_transform(Sinv, scan_points.points),
-                                                        scan_points.normals @ R, dmax / s, cfg["bind_normal_deg"])
+                                                        scan_points.normals @ R, dmax / s, bind_normal_deg)
                 As = np.einsum("mj,mjk->mk", Nm, B[uq])
                 if joint:
                     As = np.concatenate([As, np.einsum("mj,mjk->mk", Nm, similarity_jacobian(X[uq], mu))], 1)
@@ -293,7 +296,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 Ms, rs = weighted_normal_equations(As, ws, bs)
                 M += Ms
                 rhs += rs
-            pw = cfg["prior_point_weight"]
+            pw = cfg.point_weight
             if pw > 0:
                 Bf = Bi.reshape(-1, k)
                 if joint:

@@ -8,9 +8,10 @@ from ..errors import FacefitError
 from ..rbf import RBFInterpolator, rbf_from_config
 
 
-def rbf_warp(vertices: np.ndarray, source: np.ndarray, target: np.ndarray, rbf_cfg: dict | None = None,
-             names: list[str] | None = None, **rbf_overrides) -> tuple[np.ndarray, RBFInterpolator]:
-    """vertices (n, 3) + f(vertices), f the RBF with f(s_j) = t_j - s_j (Eq. 3).
+def rbf_warp(vertices: np.ndarray, source: np.ndarray, target: np.ndarray, rbf_cfg=None,
+             names: list[str] | None = None, affine: bool | None = None) -> tuple[np.ndarray, RBFInterpolator]:
+    """vertices (n, 3) + f(vertices), f the RBF with f(s_j) = t_j - s_j (Eq. 3); rbf_cfg the [rbf]
+    section (RBFConfig; None: the configuration's), affine (when given) replacing its affine switch.
 
     source, target (k, 3) float. Returns (warped vertices (n, 3), the fitted RBFInterpolator).
     Duplicate or coplanar source points raise FacefitError (naming the points when names are given)."""
@@ -32,5 +33,5 @@ def rbf_warp(vertices: np.ndarray, source: np.ndarray, target: np.ndarray, rbf_c
         which = (names[i], names[k]) if names else (i, k)
         raise FacefitError(f"feature points {which[0]} and {which[1]} are at the same spot: "
                            "move one of them (the warp would be singular)")
-    rbf = rbf_from_config(rbf_cfg, **rbf_overrides).fit(source, target - source)
+    rbf = rbf_from_config(rbf_cfg, affine).fit(source, target - source)
     return vertices + rbf(vertices), rbf
