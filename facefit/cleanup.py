@@ -275,6 +275,7 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
     report: dict = {"input": {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}, "removed": {}}
     removed = report["removed"]
     is_cloud = mesh.is_point_cloud
+    kept_near = 0  # pieces kept for being near a large one (meshes only)
 
     bad = nonfinite_vertices(mesh.vertices)
     nf = 0
@@ -337,7 +338,7 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
             mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())
         removed["small_pieces"] = pieces
-        report["near_pieces_kept"] = near  # smaller than min_piece_area_fraction, near a large piece
+        report["near_pieces_kept"] = kept_near = near  # smaller than min_piece_area_fraction, near a large piece
 
         used = np.zeros(mesh.n_vertices, bool)
         used[mesh.faces.ravel()] = True
@@ -350,7 +351,7 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
     report["output"] = {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}
     # the pieces kept only for being near a large one: the rest of the scan, without them, is what
     # decides its orientation (none kept: nothing to find, 50 ms of connected components spared)
-    large = large_piece_faces(mesh, cfg.min_piece_area_fraction) if report.get("near_pieces_kept", 0) else None
+    large = large_piece_faces(mesh, cfg.min_piece_area_fraction) if kept_near else None
     return CleanedScan(mesh, large, report)
 
 

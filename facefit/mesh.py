@@ -260,15 +260,19 @@ def rotation_from_vector(w: np.ndarray) -> np.ndarray:
     """Rotation matrices of rotation vectors (Rodrigues): w (3,) -> (3, 3), or w (h, 3) -> (h, 3, 3).
     The one conversion of the toolkit (the ICP steps, the pose hypotheses, the prior's similarity step)."""
     W = np.asarray(w, np.float64)
-    single = W.ndim == 1
-    W = W.reshape(-1, 3)
+    if W.ndim == 1:  # one vector: the same formula on a single 3x3 (no batch axis to broadcast over)
+        th = float(np.linalg.norm(W))
+        if th < 1e-12:
+            return np.eye(3)
+        k = W / th
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
     th = np.linalg.norm(W, axis=1)
     k = W / np.maximum(th, 1e-12)[:, None]
     K = np.zeros((len(W), 3, 3))
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    R = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
-    return R[0] if single else R
+    return np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
 
 
 def procrustes(source: np.ndarray, target: np.ndarray, scale: bool = False,

@@ -511,3 +511,43 @@ def test_a_noisy_scan_is_aligned_on_averaged_normals(head):
     r = fit_scan(noisy)
     assert "normals" in r.report["rigid"]
     assert _landmark_errors(r, truth, head).mean() < 1.5
+
+
+@pytest.mark.parametrize("text,message", [
+    ("[register.rigid]\nicp_iter = 10\n", "unknown key register.rigid.icp_iter: did you mean icp_iterations?"),
+    ("[register]\nprior_lambdas = [1.0]\n", "unknown key register.prior_lambdas"),   # the old flat name
+    ("[rbf]\nkernel = \"cubic\"\n", "rbf.kernel = 'cubic' is not one of multiquadric"),
+    ("[register.rigid]\nkeep_best = -3\n", "register.rigid.keep_best = -3 is outside"),
+    ("[register.unfold]\nmax_passes = 2.5\n", "register.unfold.max_passes must be int"),
+])
+def test_a_bad_user_config_is_refused_before_any_work(tmp_path, capsys, text, message):
+    """`facefit --config FILE fit ...` with a misspelt key, an old flat key, a kernel that does not exist,
+    a negative count or a wrong type: one line naming the key (and the closest valid name), exit 2,
+    and nothing written (the scan is not even read: it does not exist)."""
+    from facefit.cli import main
+
+    user = tmp_path / "user.toml"
+    user.write_text(text)
+    out = tmp_path / "fit"
+    rc = main(["--config", str(user), "fit", str(tmp_path / "no_such_scan.obj"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_every_registration_section_is_typed():
+    """The shipped [register.*], [cleanup] and [rbf] sections are exactly the typed ones (a key in the
+    TOML that no class declares, or a field without a value, would fail here), and the kernel choices
+    are rbf.KERNELS."""
+    from facefit import rbf
+    from facefit.config import SECTION_CLASSES, load_config
+    from facefit.register.config import KERNELS, SECTIONS, fit_config
+
+    cfg = load_config()
+    subsections = {f"register.{k}" for k, v in cfg["register"].items() if isinstance(v, dict)}
+    assert subsections | {"register", "cleanup", "rbf"} == set(SECTIONS)
+    assert all(path in SECTION_CLASSES for path in SECTIONS)
+    assert KERNELS == rbf.KERNELS
+    fc = fit_config(cfg)
+    assert fc.rigid.icp_iterations == cfg["register"]["rigid"]["icp_iterations"]

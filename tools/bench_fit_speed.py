@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"read..write {rows[-1]['fit']:.2f} s", flush=True)
 
     head = "| scan | points | command s | read..write s | " + " | ".join(STEPS) + " | peak MB |"
-    lines = [f"Measured by `python tools/bench_fit_speed.py --db {args.db} --limit {args.limit} --repeat {args.repeat}` "
+    lines = [f"Measured by `python tools/bench_fit_speed.py --db DB --limit {args.limit} --repeat {args.repeat}` "
              f"on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
              f"{os.getloadavg()[0]:.1f} at the end.", "", head, "|" + "---|" * (5 + len(STEPS))]
     for r in rows:

@@ -39,8 +39,9 @@ if str(REPO) not in sys.path:
 from facefit.config import load_config  # noqa: E402
 from facefit.errors import FacefitError, check  # noqa: E402
 from facefit.mesh import Mesh, apply_transform, face_normals, procrustes  # noqa: E402
+from facefit.register.config import METHODS as FIT_METHODS  # noqa: E402
 
-METHODS = ("facefit", "paper", "nricp")
+METHODS = (*FIT_METHODS, "nricp")  # fit_scan's methods and the peer
 MODES = ("given", "auto")  # report order
 PAPER_TIMINGS = "RBF + warp 2 s, local deformation 14 s (140k points), on a 2.4 GHz Pentium 4"
 
@@ -406,6 +407,21 @@ def compare_figure(result: dict, scan: Mesh, faces: np.ndarray, size: int = 320)
 
 
 # ------------------------------------------------------------------------------------------
+def portable_args(argv: list[str]) -> list[str]:
+    """argv as the docs quote it: the --db value as DB, other paths outside the repository by their
+    file name (a command in docs must run as written, on any machine)."""
+    out, after_db = [], False
+    for a in argv:
+        p = Path(a)
+        if after_db:
+            a = "DB"
+        elif p.is_absolute() and REPO not in p.resolve().parents:
+            a = p.name
+        out.append(a)
+        after_db = a == "--db"
+    return out
+
+
 def make_database(db: Path, n: int, resolution: str) -> None:
     """`facefit make-db --out DB --n N --resolution R` (the synth stage's command)."""
     from facefit.cli import main as facefit_main
@@ -430,7 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="also write every per-scan measure as JSON")
     p.add_argument("--from-json", type=Path, help="re-render the report and figure from a --json file (no fitting)")
     args = p.parse_args(argv)
-    command = "python tools/bench_register.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = "python tools/bench_register.py " + " ".join(shlex.quote(a) for a in portable_args(
+        argv if argv is not None else sys.argv[1:]))
 
     from facefit.generic import load_generic_head
     from facefit.io import read_scan
@@ -484,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     # other jobs on the machine slow every timing: say how busy it was
     load = f"load average {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
     meta = {"when": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores, workers={args.workers}, {load}",
-            "n_scans": len(results), "db": "made by make-db, " + args.resolution if args.db is None else str(args.db),
+            "n_scans": len(results), "db": "made by make-db, " + args.resolution if args.db is None else "DB",
             "scan_vertices": float(np.mean([r["n_scan_vertices"] for r in results])),
             "head_vertices": head.n_vertices, "head_faces": len(head.faces), "coverage_mm": cfg["coverage_mm"],
             "given_mm": cfg["given_max_off_mm"], "given_points": float(np.mean([r["given_points"] for r in results])),

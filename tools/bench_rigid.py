@@ -40,15 +40,17 @@ from facefit.synth.scanner import visible_part
 
 
 def inner_face_indices(head) -> np.ndarray:
-    """Generic-head vertex indices (k,) of the eyes, nose, mouth and chin regions."""
-    return np.unique(np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")]))
+    """Generic-head vertex indices (k,) of the inner face (register.rigid.inner_face_vertices)."""
+    from facefit.register.rigid import inner_face_vertices
+
+    return np.nonzero(inner_face_vertices(head))[0]
 
 
 def rotate_about(axis: np.ndarray, deg: float) -> np.ndarray:
-    from facefit.register.rigid import rodrigues
+    from facefit.mesh import rotation_from_vector
 
     a = np.asarray(axis, float)
-    return rodrigues(a / np.linalg.norm(a) * np.radians(deg))
+    return rotation_from_vector(a / np.linalg.norm(a) * np.radians(deg))
 
 
 def variant_scan(scan, truth_T: np.ndarray, variant: str, rng: np.random.Generator, nose_tip: np.ndarray | None = None,
@@ -92,16 +94,20 @@ def _cpu() -> float:
 
 def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: int, fit: bool = False,
               shown_mm: float = 3.0, mask_mm: tuple = (80.0, 100.0)) -> list[dict]:
-    from facefit.cleanup import clean_scan
+    """Each variant's cut of one scan through fit_scan's own first steps (register.fit.prepare_scan:
+    cleanup, head-size check, surface; register.fit.search_pose: the search on the large pieces, with
+    the averaged normals where the scan's own do not align), timed and compared with the truth."""
+    from facefit.cleanup import clean
     from facefit.errors import FacefitError
     from facefit.io import read_mesh, read_scan
     from facefit.mesh import apply_transform
-    from facefit.mesh import Mesh
-    from facefit.register.fit import large_piece_faces
-    from facefit.register.rigid import decompose_similarity, rigid_align
+    from facefit.register.config import fit_config
+    from facefit.register.fit import prepare_scan, search_pose
+    from facefit.register.rigid import decompose_similarity
 
+    fc = fit_config(cfg)
     scan, _ = read_scan(db / "scans" / sid / "scan.obj", units="mm")
-    scan, _ = clean_scan(scan, cfg.get("cleanup"))
+    scan = clean(scan, fc.cleanup).mesh  # the cuts are of the cleaned scan (fit_scan cleans each cut again)
     tv = read_mesh(db / "truth" / sid / "head.ply").vertices
     idx = inner_face_indices(head)
     T_true = procrustes(head.vertices[idx], tv[idx], scale=True)
@@ -111,27 +117,28 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
         # a fresh generator per variant: a variant's cut does not depend on which others are listed
         whole = variant_scan(scan, T_true, var, np.random.default_rng([seed, int(sid.lstrip("s") or 0)]),
                              tv[head.points("landmarks")["prn"]], mask_mm)
-        large = large_piece_faces(whole, cfg["cleanup"])
-        # as fit_scan: the pose search sees the large pieces only
-        cut = whole if large is None else Mesh(whole.vertices, whole.faces[large])
-        row = {"scan": sid, "variant": var, "points": int(cut.n_vertices)}
+        row = {"scan": sid, "variant": var, "points": int(whole.n_vertices)}
         if fit:
             row.update(fit_row(whole, db, sid, cfg, shown_mm))
         w0, c0 = time.perf_counter(), _cpu()
         try:
-            S, rep = rigid_align(cut, head, cfg["register"])
+            cleaned, surface = prepare_scan(whole, fc)
+            w0, c0 = time.perf_counter(), _cpu()  # the search's time alone (report "seconds" rigid)
+            pose = search_pose(cleaned.mesh, surface, head, cleaned.large_faces, fc)
         except FacefitError as e:
             row.update(error=str(e), wall_s=time.perf_counter() - w0, cpu_s=_cpu() - c0)
             rows.append(row)
             continue
         row["wall_s"], row["cpu_s"] = time.perf_counter() - w0, _cpu() - c0
+        S, rep = pose.similarity, pose.search
         p = head.vertices[idx]
         row["rot_deg"] = rotation_error_deg(S, T_true)
         row["trans_mm"] = float(np.linalg.norm(apply_transform(S, p) - apply_transform(T_true, p), axis=1).mean())
-        row["scale_pct"] = 100.0 * (decompose_similarity(S)[0] / s_true - 1.0)
-        row["score"] = float(rep.get("score", np.nan))
-        row["runner_up"] = float(rep.get("runner_up_score", np.nan))
+        row["scale_pct"] = 100.0 * (pose.scale / s_true - 1.0)
+        row["score"] = pose.score
+        row["runner_up"] = pose.runner_up_score
         row.update({k: bool(rep[k]) for k in ("fallback", "wide", "one_sided") if k in rep})
+        row["averaged_normals"] = "normals" in rep
         rows.append(row)
     return rows
 
@@ -193,7 +200,8 @@ def summarise(rows: list[dict], fail_deg: float) -> str:
         wall = np.array([r["wall_s"] for r in rs])
         cpu = np.array([r["cpu_s"] for r in rs])
         fails = int((rot > fail_deg).sum()) + (len(rs) - len(ok))
-        stages = "  ".join(f"{k} {sum(r.get(k, False) for r in rs)}" for k in ("wide", "fallback", "one_sided")
+        stages = "  ".join(f"{k} {sum(r.get(k, False) for r in rs)}" for k in ("wide", "fallback", "one_sided",
+                                                                              "averaged_normals")
                            if any(k in r for r in rs))
         lines.append(
             f"{var:8s} n={len(rs):3d}  failures(>{fail_deg:g} deg or error)={fails}  "

@@ -4,7 +4,8 @@
 A refactor that must not change behaviour is checked with it: the same scans (cylindrical and
 structured light, made by `facefit make-db` with fixed seeds), each fitted automatically and with given
 points (8 truth landmarks a user would click, with 1 mm of noise from a fixed seed), every fit's
-vertices, uv, bound and landmarks saved to one .npz; a later run compares against it.
+vertices, uv, bound and landmarks saved to one .npz; a later run compares against it. --real adds
+real scans (fitted automatically).
 
     OPENBLAS_NUM_THREADS=1 python tools/compare_fits.py --work /tmp/compare --save /tmp/compare/before.npz
     OPENBLAS_NUM_THREADS=1 python tools/compare_fits.py --work /tmp/compare --compare /tmp/compare/before.npz
@@ -60,28 +61,70 @@ def given_points(db: Path, scan_id: str, rng: np.random.Generator) -> dict:
     return {n: np.asarray(lms[n], np.float64) + rng.normal(0.0, GIVEN_NOISE_MM, 3) for n in GIVEN_NAMES}
 
 
-def run_fits(work: Path) -> dict[str, np.ndarray]:
-    """{"<db>/<id>/<mode>/<array>": array} of every fit (mode auto or given)."""
+def run_fits(work: Path, real: list[Path]) -> dict[str, np.ndarray]:
+    """{"<db>/<id>/<mode>/<array>": array} of every fit (mode auto or given), and "real/<name>/auto/..."
+    of each real scan in `real` (automatic: its own markup is not the model's names)."""
     from facefit.io import read_scan
     from facefit.register.fit import fit_scan
 
     out: dict[str, np.ndarray] = {}
+
+    def keep(key: str, res) -> None:
+        out[f"{key}/vertices"] = np.asarray(res.vertices, np.float64)
+        out[f"{key}/uv"] = np.asarray(res.uv, np.float64)
+        out[f"{key}/bound"] = np.asarray(res.bound, bool)
+        out[f"{key}/landmarks"] = np.stack([res.landmarks[n] for n in sorted(res.landmarks)])
+        out[f"{key}/landmark_names"] = np.array(sorted(res.landmarks))
+        print(f"{key}: {int(res.bound.sum())} bound, face {res.report['face_bound_fraction']:.3f}, "
+              f"{res.report['seconds']['total']:.2f} s", file=sys.stderr)
+
     rng = np.random.default_rng(GIVEN_SEED)
+    no_prior = _without_prior()
     for name, db in make_databases(work).items():
-        for scan_dir in sorted((db / "scans").iterdir()):
+        for i, scan_dir in enumerate(sorted((db / "scans").iterdir())):
             scan, _ = read_scan(scan_dir / "scan.obj", units="mm")
             given = given_points(db, scan_dir.name, rng)
             for mode, landmarks in (("auto", None), ("given", given)):
-                key = f"{name}/{scan_dir.name}/{mode}"
-                res = fit_scan(scan, landmarks)
-                out[f"{key}/vertices"] = np.asarray(res.vertices, np.float64)
-                out[f"{key}/uv"] = np.asarray(res.uv, np.float64)
-                out[f"{key}/bound"] = np.asarray(res.bound, bool)
-                out[f"{key}/landmarks"] = np.stack([res.landmarks[n] for n in sorted(res.landmarks)])
-                out[f"{key}/landmark_names"] = np.array(sorted(res.landmarks))
-                print(f"{key}: {int(res.bound.sum())} bound, face {res.report['face_bound_fraction']:.3f}, "
-                      f"{res.report['seconds']['total']:.2f} s", file=sys.stderr)
+                keep(f"{name}/{scan_dir.name}/{mode}", fit_scan(scan, landmarks))
+            if i == 0:  # the other paths on one scan of each kind: the paper's method, no shape prior
+                keep(f"{name}/{scan_dir.name}/paper", fit_scan(scan, None, method="paper"))
+                keep(f"{name}/{scan_dir.name}/paper-given", fit_scan(scan, given, method="paper"))
+                keep(f"{name}/{scan_dir.name}/noprior", fit_scan(scan, None, cfg=no_prior))
+            if i < 2 and name == "cyl":  # a one-sided cut (the search's one-sided handling, maybe the retry)
+                keep(f"{name}/{scan_dir.name}/half", fit_scan(half_face(db, scan_dir.name, scan)))
+    for path in real:
+        scan, _ = read_scan(path)  # in mm
+        keep(f"real/{path.stem}/auto", fit_scan(scan))
     return out
+
+
+def _without_prior() -> dict:
+    """The configuration with the shape prior off (its key in either layout: flat or per step)."""
+    from facefit.config import load_config
+
+    cfg = load_config()
+    if "prior_enabled" in cfg["register"]:
+        cfg["register"]["prior_enabled"] = False
+    else:
+        cfg["register"]["prior"]["enabled"] = False
+    return cfg
+
+
+def half_face(db: Path, scan_id: str, scan):
+    """What a camera 65 degrees to the subject's left sees of the scan (the truth pose gives the face's
+    forward and up directions)."""
+    from facefit.io import read_mesh
+    from facefit.mesh import procrustes
+    from facefit.synth.scanner import visible_part
+    from facefit.generic import load_generic_head
+
+    head = load_generic_head()
+    T = procrustes(head.vertices, read_mesh(db / "truth" / scan_id / "head.ply").vertices, scale=True)
+    R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+    fwd, up = R @ [0.0, 0.0, 1.0], R @ [0.0, 1.0, 0.0]
+    a = np.radians(65.0)
+    d = np.cos(a) * fwd + np.sin(a) * np.cross(up, fwd)
+    return visible_part(scan, d, 0.1)
 
 
 def max_difference(a: np.ndarray, b: np.ndarray) -> float:
@@ -125,11 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--save", type=Path, help="write every fit's arrays to this .npz")
     g.add_argument("--compare", type=Path, help="fit again and compare with this .npz")
     p.add_argument("--tol", type=float, default=1e-9, help="largest allowed absolute difference")
+    p.add_argument("--real", type=Path, action="append", default=[],
+                   help="a real scan to fit automatically too (repeatable), e.g. shared/real-scans/james/james.obj")
     args = p.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     if args.compare is not None and not args.compare.is_file():
         p.error(f"{args.compare} not found: make it first with --save")
-    fits = run_fits(args.work)
+    fits = run_fits(args.work, args.real)
     if args.save is not None:
         from facefit.pipeline.cache import atomic_path
 

@@ -3,7 +3,7 @@
 
     python tools/figure_unfold.py --db DB --scan s0007 [--out docs/figures/unfold.png]
 
-Fits the scan automatically twice, without the unfolding (`unfold_max_passes = 0`) and with it,
+Fits the scan automatically twice, without the unfolding (`[register.unfold] max_passes = 0`) and with it,
 and renders both in the head frame, triangles flipped against the generic head (after its best
 similarity onto the fit) in red: the whole head from the side, the ear and the eye close up.
 """

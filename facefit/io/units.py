@@ -1,4 +1,8 @@
-"""Length units of scans and landmark files: names, scale factors, detection from a head's size."""
+"""Length units of scans and landmark files: names, scale factors, detection from a head's size.
+
+The one head-size check of the toolkit: a scan is head-sized when its robust extent (robust_extent)
+lies within [io] head_extent_min_mm .. head_extent_max_mm. Reading a scan detects or checks its units
+with it, and fit_scan checks its (cleaned) scan with check_extent_matches(points, "mm")."""
 from __future__ import annotations
 
 import numpy as np
@@ -21,14 +25,15 @@ def robust_extent(points: np.ndarray) -> float:
     """The largest axis extent between the low and high percentiles of (n, 3) points
     (a few stray points do not change it)."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
-    q = float(load_config().get("io", {}).get("extent_percentile", 1.0))
+    q = float(load_config()["io"]["extent_percentile"])
     lo, hi = np.percentile(points, [q, 100.0 - q], axis=0)
     return float(np.max(hi - lo))
 
 
 def head_extent_range_mm() -> tuple[float, float]:
-    cfg = load_config().get("io", {})
-    return float(cfg.get("head_extent_min_mm", 100.0)), float(cfg.get("head_extent_max_mm", 600.0))
+    """[io] (head_extent_min_mm, head_extent_max_mm): the extents a head or face scan can have."""
+    cfg = load_config()["io"]
+    return float(cfg["head_extent_min_mm"]), float(cfg["head_extent_max_mm"])
 
 
 def units_from_extent(extent: float) -> str | None:

@@ -538,6 +538,28 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, fc
                    confidence(fc.quality, pose, face_bound, resid, folds), H)
 
 
+def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
+    """Step 1: the scan cleaned ([register] cleanup; else only its large pieces found), checked to be
+    head-sized in mm (io.units: the one head-size check), and its ScanSurface (the winding decided on
+    the large pieces). Returns (cleanup.CleanedScan, ScanSurface); seconds, when given, gets the
+    steps' times ("cleanup", "surface")."""
+    from ..cleanup import CleanedScan, clean, large_piece_faces
+    from ..io.units import check_extent_matches
+
+    t0 = time.perf_counter()
+    if fc.register.cleanup:
+        cleaned = clean(scan, fc.cleanup)
+        check_finite(cleaned.mesh.vertices, "cleaned scan")
+    else:
+        cleaned = CleanedScan(scan, large_piece_faces(scan, fc.cleanup.min_piece_area_fraction), {})
+    check_extent_matches(cleaned.mesh.vertices, "mm")
+    t1 = time.perf_counter()
+    surface = ScanSurface.build(cleaned.mesh, fc.surface, winding_faces=cleaned.large_faces)
+    if seconds is not None:
+        seconds["cleanup"], seconds["surface"] = t1 - t0, time.perf_counter() - t1
+    return cleaned, surface
+
+
 def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
                   head, method: str) -> PoseFit:
     """Steps 3-5 and the quality from a rigid pose."""
@@ -667,9 +689,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
 
     An automatic fit from the pose search that binds under retry_face_bound of the inner face (or
     fails) is redone from the search's runner-up poses (retry_poses; report "pose_retry")."""
-    from ..cleanup import CleanedScan, clean, large_piece_faces
     from ..generic import load_generic_head
-    from ..io.units import check_extent_matches
 
     seconds: dict[str, float] = {}
     t_all = t0 = time.perf_counter()
@@ -688,18 +708,9 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             raise FacefitError("initial_similarity must be a finite 4x4 similarity matrix (last row 0 0 0 1)")
         _check_scale(S0, fc, "initial_similarity scales the generic head by")
 
-    # 1. cleanup ----------------------------------------------------------------------
-    if fc.register.cleanup:
-        cleaned = clean(scan, fc.cleanup)
-        check_finite(cleaned.mesh.vertices, "cleaned scan")
-    else:
-        cleaned = CleanedScan(scan, large_piece_faces(scan, fc.cleanup.min_piece_area_fraction), {})
+    # 1. cleanup and the scan surface ----------------------------------------------------
+    cleaned, surface = prepare_scan(scan, fc, seconds)
     mesh = cleaned.mesh
-    check_extent_matches(mesh.vertices, "mm")  # the one head-size check (io.units)
-    seconds["cleanup"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    surface = ScanSurface.build(mesh, fc.surface, winding_faces=cleaned.large_faces)
-    seconds["surface"] = time.perf_counter() - t0
 
     # 2. rigid normalisation ----------------------------------------------------------
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ surface distance is small either way. On the profile the nose tip is the front-m
 closed lips' line the sharpest crease below it: both are found on the scan whatever the model's error,
 and `fit_scan` re-fits the prior to them when the model disagrees by more than a few millimetres.
 
+The keys are those of [register.profile] (ProfileConfig).
 Frames: "head frame" is the generic head's (MakeHuman: x to the subject's left, y up, z forward)
 under the current similarity; the functions take scan geometry already mapped into it.
 """
@@ -87,10 +88,10 @@ def bins_within(y: np.ndarray, mm: float) -> int:
 
 def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: float, cfg: ProfileConfig) -> list[tuple]:
     """[(y, z)] the creases of the profile (y (b,) top to bottom, z (b,), valid (b,)) that may be the
-    lips' line, deepest first: local maxima of notch_depth (at profile_notch_mm) from
-    profile_sto_below_prn_mm[0] to [1] below the nose tip's height y_prn, profile_sto_separation_mm
-    apart, at most profile_sto_candidates; none unless the deepest is profile_notch_min_mm deep, the
-    others at least profile_sto_other_min_mm. Where the columella meets the upper lip the profile can
+    lips' line, deepest first: local maxima of notch_depth (at notch_mm) from
+    sto_below_prn_mm[0] to [1] below the nose tip's height y_prn, sto_separation_mm
+    apart, at most sto_candidates; none unless the deepest is notch_min_mm deep, the
+    others at least sto_other_min_mm. Where the columella meets the upper lip the profile can
     crease about as deep as between the lips, and the lips' line is narrow: a cut a fraction of a
     millimetre aside halves its depth (one scan: 0.41 and 0.16 mm, as rounding moved the fit). So the
     fit tries the others too, and the scan decides."""
@@ -114,9 +115,9 @@ def crease_candidates(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_prn: fl
 
 def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess_y: float, cfg: ProfileConfig) -> dict:
     """{name: (y, z)} found on the profile (y (b,) top to bottom, z (b,), valid (b,)): prn, the
-    front-most point within profile_prn_window_mm of prn_guess_y; sto, the deepest crease below it
+    front-most point within prn_window_mm of prn_guess_y; sto, the deepest crease below it
     (crease_candidates' first; an open mouth or a hole there gives none), and sto_candidates, all of
-    them [(y, z)]; with profile_pg_enabled, pg_candidates, the chin below each (chin_point, or None),
+    them [(y, z)]; with pg_enabled, pg_candidates, the chin below each (chin_point, or None),
     and pg, the first's."""
     if valid.sum() < cfg.min_points:
         return {}
@@ -138,9 +139,9 @@ def profile_landmarks(y: np.ndarray, z: np.ndarray, valid: np.ndarray, prn_guess
 
 def chin_point(y: np.ndarray, z: np.ndarray, valid: np.ndarray, y_sto: float, cfg: ProfileConfig) -> tuple | None:
     """(y, z) the chin's front-most profile point (the pogonion) below the lips' line at height y_sto:
-    the chin-lip fold is the first point from profile_pg_below_sto_mm[0] down that lies deepest within
-    profile_pg_fold_mm above and below; the pogonion the front-most point from there down to [1],
-    when it bulges profile_pg_bulge_mm in front of the fold and is not the window's lower edge (the
+    the chin-lip fold is the first point from pg_below_sto_mm[0] down that lies deepest within
+    pg_fold_mm above and below; the pogonion the front-most point from there down to [1],
+    when it bulges pg_bulge_mm in front of the fold and is not the window's lower edge (the
     profile ends there, or the chin is cut off); else None."""
     lo, hi = cfg.pg_below_sto_mm
     below = y_sto - y

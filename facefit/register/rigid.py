@@ -11,15 +11,16 @@ point-to-plane ICP on a few face-template points, whose nearest scan points come
 normal agrees; a second batched pass on the best adds uniform scale. The best few distinct poses (by
 the inner face's score and by the whole face's, alternating) get a short batched, trimmed ICP on the
 inner face (eyes, nose, mouth, chin: caps, hair, neck and shoulders do not pull it) that drops
-correspondences beyond `rigid_fine_max_mm` (on a one-sided scan the template's unscanned half would
+correspondences beyond `fine_max_mm` (on a one-sided scan the template's unscanned half would
 pull towards the scan's edge), and are ranked by the face score times the fraction of the scan
 (above the neck) lying on the generic head (`scan_coverage`: a wrong pose leaves much of the scan in
-the air). The face score is the whole inner face's or, when larger, `rigid_side_weight` times its
+the air). The face score is the whole inner face's or, when larger, `side_weight` times its
 better half's (`side_face_score`): a one-sided scan shows only half a face. A cascade keeps the
 common case cheap: only when the best inner-face score is weak or another pose scores nearly as
-well are more starts refined and the wider set of candidates and rolls tried (`rigid_wide_*`). When
+well are more starts refined and the wider set of candidates and rolls tried (`wide_*`). When
 even that scores low, principal-axes and FPFH + RANSAC hypotheses are tried as well (`use_fpfh`). A
-best score under `rigid_min_score` means the scan is not a face: FacefitError.
+best score under `min_score` means the scan is not a face: FacefitError. The keys are those of
+[register.rigid] (RigidConfig).
 """
 from __future__ import annotations
 
@@ -251,11 +252,12 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: RigidConfig, scale
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ps.points * s))
         pc.normals = o3d.utility.Vector3dVector(ps.normals)
         pc = pc.voxel_down_sample(voxel)
-        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_voxels * voxel,
+                                                                                max_nn=cfg.fpfh_max_neighbours))
         return pc, f
 
     # the template's features are the same every call: made once (a third of the cost)
-    key = (id(template), scale, voxel)
+    key = (id(template), scale, voxel, cfg.fpfh_radius_voxels, cfg.fpfh_max_neighbours)
     if _FPFH_TEMPLATE.get("key") != key or _FPFH_TEMPLATE.get("points") is not template.points:
         _FPFH_TEMPLATE.update(key=key, points=template.points, features=prep(template, scale))
     src, fs = _FPFH_TEMPLATE["features"]
@@ -264,9 +266,10 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: RigidConfig, scale
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its "too few correspondences" is noise here
     try:
         res = reg.registration_ransac_based_on_feature_matching(
-            src, dst, fs, fd, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-            reg.RANSACConvergenceCriteria(cfg.fpfh_ransac_iterations, 0.999))
+            src, dst, fs, fd, True, cfg.fpfh_match_voxels * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.fpfh_edge_similarity),
+             reg.CorrespondenceCheckerBasedOnDistance(cfg.fpfh_match_voxels * voxel)],
+            reg.RANSACConvergenceCriteria(cfg.fpfh_ransac_iterations, cfg.fpfh_confidence))
     except RuntimeError:
         return None
     finally:
@@ -474,13 +477,13 @@ def distinct_poses(Rs: np.ndarray, ts: np.ndarray, order: np.ndarray, n: int, mi
 class RigidTemplates:
     """The generic head's point sets for the alignment (made once per head and configuration)."""
 
-    face: PointSet            # the face part (rigid_template_points)
-    coarse: PointSet          # every k-th face point (rigid_coarse_points) for the batched ICP
-    first: PointSet           # every k-th coarse point (rigid_first_points) for its first pass on all hypotheses
+    face: PointSet            # the face part (template_points)
+    coarse: PointSet          # every k-th face point (coarse_points) for the batched ICP
+    first: PointSet           # every k-th coarse point (first_points) for its first pass on all hypotheses
     inner: PointSet | None    # the inner face (regions), or None without region annotations
-    inner_coarse: PointSet | None  # every k-th inner-face point (rigid_coarse_points), to rank hypotheses
+    inner_coarse: PointSet | None  # every k-th inner-face point (coarse_points), to rank hypotheses
     tip: np.ndarray           # (3,) the nose tip (pronasale), or the face's most forward point
-    tip_normal: np.ndarray    # (3,) the mean face normal within rigid_tip_radius_mm of it
+    tip_normal: np.ndarray    # (3,) the mean face normal within tip_radius_mm of it
     head_surface: PointSet    # the whole generic head (scan -> head distances)
     neck_y: float             # scan points below this height (head frame) are neck and shoulders
 
@@ -557,7 +560,7 @@ def tip_pose_candidates(scan_ps: PointSet, scan_coarse: PointSet, neighbours: np
                         grid: NearestGrid | None = None):
     """The nose-tip hypotheses (n_candidates prominent points x 2 normals x n_rolls) after the batched
     ICP: a short rigid pass on all of them with a few template points, then, on the best
-    rigid_batch_keep, a longer pass with uniform scale. Returns (Rs, ts, scales, hypotheses tried)."""
+    batch_keep, a longer pass with uniform scale. Returns (Rs, ts, scales, hypotheses tried)."""
     Rs, ts = nose_tip_hypotheses(scan_ps, neighbours, T.tip, T.tip_normal, n_candidates, n_rolls,
                                  float(cfg.tip_separation_mm))
     n_hyp = len(Rs)
@@ -596,7 +599,7 @@ def refine_starts(starts: list[np.ndarray], T: RigidTemplates, scan_ps: PointSet
                   cfg: RigidConfig, origin: str = "") -> list[tuple[float, np.ndarray, float, str]]:
     """(pick value, pose 4x4, inner-face score, origin) per start after a short trimmed ICP on (a
     subset of) the inner face, all starts in one batch, without correspondences beyond
-    rigid_fine_max_mm; best first by the pick value: the face score (side_face_score) times how much
+    fine_max_mm; best first by the pick value: the face score (side_face_score) times how much
     of the scan lies on the head. Rigid, at the scale the face template found: on the inner face
     alone scale and depth trade off (a smaller face further forward fits about as well) and a free
     scale drifts."""

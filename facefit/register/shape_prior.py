@@ -209,16 +209,16 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     Rounds (cfg.lambdas x lambda_scale, cfg.max_mm): closest points of the current model (bound: not on
     a border, near, normals agreeing within bind_normal_deg), then the coefficients c minimising
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
-        + prior_anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
-        + prior_symmetric_weights sum_q (m_q . (S x_j(q)(c) - q))^2   (scan points q, nearest vertex j(q))
+        + anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
+        + symmetric_weights sum_q (m_q . (S x_j(q)(c) - q))^2   (scan points q, nearest vertex j(q))
     (point-to-plane: the model slides along the surface as its span dictates), then S by Umeyama.
-    With prior_joint_similarity, a small similarity step of S (shift, turn, uniform scale; capped by
-    prior_scale_step_max / prior_rotation_step_max_deg) is solved with c in the same linear system,
-    unpenalised, and (prior_remove_similarity) the basis has the mean's similarity motions projected
+    With joint_similarity, a small similarity step of S (shift, turn, uniform scale; capped by
+    scale_step_max / rotation_step_max_deg) is solved with c in the same linear system,
+    unpenalised, and (remove_similarity) the basis has the mean's similarity motions projected
     out, so a scale the rigid stage got wrong goes to S instead of being traded against c.
     anchors {head vertex: (3,) scan position}; vertex_weight (n,) down-weights vertices (neck).
     coefficients (k,) and first_round continue an earlier fit (its coefficients, from that round of
-    prior_lambdas on); anchor_weight overrides prior_anchor_weight (points found on the scan, not given).
+    lambdas on); anchor_weight overrides cfg.anchor_weight (points found on the scan, not given).
     scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
     Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
     from .local import bind_vertices
