@@ -232,3 +232,20 @@ def test_nearest_grid_lookup(rc):
     assert (d <= d_true[found] + np.sqrt(3) * cell + 1e-9).all()
     assert found[d_true < reach - np.sqrt(3) * cell].all()  # well within reach: always an answer
     assert not found[d_true > reach + 2 * np.sqrt(3) * cell].any()  # far outside: none
+
+
+def test_one_rotation_conversion():
+    """mesh.rotation_from_vector: a vector and a batch give the same rotations, proper and orthonormal,
+    turning by |w| about w (the axis stays put); the zero vector is the identity."""
+    from facefit.mesh import rotation_from_vector
+
+    W = np.random.default_rng(2).normal(size=(6, 3))
+    Rs = rotation_from_vector(W)
+    for w, R in zip(W, Rs):
+        np.testing.assert_allclose(rotation_from_vector(w), R, atol=1e-14)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(R), 1.0)
+        np.testing.assert_allclose(R @ w, w, atol=1e-12)
+        assert np.isclose(np.degrees(np.arccos((np.trace(R) - 1) / 2)), np.degrees(np.linalg.norm(w) % (2 * np.pi))
+                          if np.linalg.norm(w) <= np.pi else 360 - np.degrees(np.linalg.norm(w)))
+    np.testing.assert_array_equal(rotation_from_vector(np.zeros(3)), np.eye(3))

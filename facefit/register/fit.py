@@ -9,7 +9,8 @@ from (the report is assembled once from them at the end, output only):
     rigid pose                -> RigidPose     (search, landmarks or initial similarity; runner-up poses)
     shape prior fit           -> PriorFit      (method facefit: the span of MakeHuman's targets + the similarity)
     profile check / re-fit    -> ProfileRefit  (automatic fits: nose tip, lips' line, chin on the midline)
-    feature points            -> FeaturePoints (given, or read off the prior fit / the non-rigid fit)
+    feature points            -> FeaturePoints (given, or read off the prior fit / the non-rigid fit);
+                                 step 3 as a whole -> FeatureStep
     RBF warp (Eq. 1-4)        -> Warp
     local deformation         -> LocalFit      (binding, harmonic fill, fold-over repair, unfolding)
     quality                   -> Quality       (face bound fraction, residuals, fold-overs, confidence)
@@ -560,29 +561,36 @@ def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
     return cleaned, surface
 
 
-def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
-                  head, method: str) -> PoseFit:
-    """Steps 3-5 and the quality from a rigid pose."""
-    seconds: dict[str, float] = {}
-    S = pose.similarity
-    s, R, _ = decompose_similarity(S)
-    G = apply_transform(S, head.vertices)
-    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
-    forward = R @ np.array([0.0, 0.0, 1.0])
-    bind_deg = fc.surface.bind_normal_deg
-    nr = fc.nonrigid
+@dataclass(frozen=True)
+class FeatureStep:
+    """Step 3's results: base (n, 3) the shape the RBF warp starts from (the prior fit, or the generic
+    head after the similarity), the prior fit and its profile checks (method facefit), the no-prior
+    path's automatic fit, and the feature points."""
 
-    # 3. feature points ---------------------------------------------------------------
-    t0 = time.perf_counter()
-    scan_samples = (sample_surface(scan, nr.symmetric_points, seed=2, face_normal=surface.face_normal)
-                    if nr.symmetric_weight > 0 else None)  # only the scan -> model term needs them
+    base: np.ndarray
+    prior: PriorFit | None
+    profile: tuple[ProfileRefit, ...]
+    nonrigid: NonrigidFit | None
+    features: FeaturePoints
+
+
+def _automatic(points: dict, head) -> FeaturePoints:
+    names, idx, pos = _one_point_per_vertex(points, head)
+    return FeaturePoints(tuple(names), idx, pos, "automatic")
+
+
+def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
+                 head, method: str, scan_samples, seconds: dict) -> FeatureStep:
+    """Step 3 from a rigid pose: the shape prior fit (method facefit; with the profile re-fits on
+    automatic fits) or, without the prior, the affine ICP and Laplacian refinement of automatic fits;
+    the feature points given, or read off that fit. seconds gets "shape_prior_load"."""
+    S = pose.similarity
+    _, R, _ = decompose_similarity(S)
+    G = apply_transform(S, head.vertices)
+    forward = R @ np.array([0.0, 0.0, 1.0])
     anchors = None if given is None else given.anchors()
-    use_prior = method == "facefit" and fc.prior.enabled
-    base = G  # the shape the RBF warp starts from
-    prior_fit, checks, nonrigid, features = None, (), None, None
-    if given is not None:
-        features = FeaturePoints(given.names, given.vertices, given.positions, "file")
-    if use_prior:
+    features = None if given is None else FeaturePoints(given.names, given.vertices, given.positions, "file")
+    if method == "facefit" and fc.prior.enabled:
         # a fit inside the span of MakeHuman's targets: right along the surface, not only near it
         from .shape_prior import load_shape_prior
 
@@ -597,34 +605,50 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
         vw = np.ones(head.n_vertices)
         vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = fc.prior.ear_weight
-        prior_fit = fit_prior(prior, head, surface, S, fc, lam_scale, anchors, prior_points, vw)
+        fit = fit_prior(prior, head, surface, S, fc, lam_scale, anchors, prior_points, vw)
+        checks: tuple[ProfileRefit, ...] = ()
         if given is None:
             for _ in range(fc.profile.passes if fc.profile.enabled else 0):
-                prior_fit, check = profile_refit(prior, head, scan, surface, prior_fit, fc, prior_points, vw)
+                fit, check = profile_refit(prior, head, scan, surface, fit, fc, prior_points, vw)
                 checks += (check,)
                 if not check.refit:
                     break  # the fit agrees with the profile (or the re-fit was no better)
-        base = prior_fit.vertices
-        if given is None:
-            auto = automatic_feature_points(base, head, surface, forward, fc.features)
-            features = FeaturePoints(*map(_as_tuple, _one_point_per_vertex(auto, head)), "automatic")
-    elif given is None:
-        G0, A = G, None
-        if nr.affine_iterations > 0:
-            G0, A = affine_refine(G, head.faces, surface, nr, bind_deg)
-        auto_fit, nr_rep = nonrigid_refine(G0, head.faces, surface, nr, bind_deg, reference_normals=ref_n,
-                                           scan_samples=scan_samples)
-        nonrigid = NonrigidFit(auto_fit, A, nr_rep)
-        auto = automatic_feature_points(auto_fit, head, surface, forward, fc.features)
-        features = FeaturePoints(*map(_as_tuple, _one_point_per_vertex(auto, head)), "automatic")
+            features = _automatic(automatic_feature_points(fit.vertices, head, surface, forward, fc.features), head)
+        return FeatureStep(fit.vertices, fit, checks, None, features)
+    if given is not None:
+        return FeatureStep(G, None, (), None, features)
+    nr, bind_deg = fc.nonrigid, fc.surface.bind_normal_deg
+    G0, A = G, None
+    if nr.affine_iterations > 0:
+        G0, A = affine_refine(G, head.faces, surface, nr, bind_deg)
+    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
+    auto_fit, nr_rep = nonrigid_refine(G0, head.faces, surface, nr, bind_deg, reference_normals=ref_n,
+                                       scan_samples=scan_samples)
+    features = _automatic(automatic_feature_points(auto_fit, head, surface, forward, fc.features), head)
+    return FeatureStep(G, None, (), NonrigidFit(auto_fit, A, nr_rep), features)
+
+
+def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
+                  head, method: str) -> PoseFit:
+    """Steps 3-5 and the quality from a rigid pose."""
+    seconds: dict[str, float] = {}
+    S = pose.similarity
+    _, R, _ = decompose_similarity(S)
+    G = apply_transform(S, head.vertices)
+    ref_n = face_normals(head.vertices, head.faces) @ R.T  # the generic head's normals after the similarity
+    nr = fc.nonrigid
+    use_prior = method == "facefit" and fc.prior.enabled
+
+    t0 = time.perf_counter()
+    scan_samples = (sample_surface(scan, nr.symmetric_points, seed=2, face_normal=surface.face_normal)
+                    if nr.symmetric_weight > 0 else None)  # only the refinement's scan -> model term needs them
+    step = feature_step(pose, scan, surface, given, fc, head, method, scan_samples, seconds)
     seconds["feature_points"] = time.perf_counter() - t0
 
-    # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------
     t0 = time.perf_counter()
-    warp = warp_to_points(base, features, fc)
+    warp = warp_to_points(step.base, step.features, fc)
     seconds["rbf_warp"] = time.perf_counter() - t0
 
-    # 5. local deformation ------------------------------------------------------------
     t0 = time.perf_counter()
     W = warp.vertices
     if method == "paper":
@@ -632,22 +656,20 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         uv = c["uv"] if c["uv"] is not None else np.full((len(W), 2), np.nan)
         local = LocalFit(c["point"], uv, np.ones(len(W), bool), c["distance"])
     else:
-        start = W if nonrigid is None else nonrigid.vertices
+        anchors = None if given is None else given.anchors()
+        start = W if step.nonrigid is None else step.nonrigid.vertices
         refinement = None
-        if (not use_prior and (nonrigid is None or nr.refine_after_rbf)) or (use_prior and fc.prior.refine):
-            start, refinement = nonrigid_refine(W, head.faces, surface, nr, bind_deg, anchors=anchors,
-                                                reference_normals=ref_n, scan_samples=scan_samples)
-        local = local_fit(start, base if use_prior else G, head, surface, anchors, fc)
-        local = dataclasses.replace(local, refinement=refinement)
+        if (not use_prior and (step.nonrigid is None or nr.refine_after_rbf)) or (use_prior and fc.prior.refine):
+            start, refinement = nonrigid_refine(W, head.faces, surface, nr, fc.surface.bind_normal_deg,
+                                                anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
+        local = dataclasses.replace(local_fit(start, step.base if use_prior else G, head, surface, anchors, fc),
+                                    refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
     quality = fit_quality(local, pose, head, surface, fc)
-    scan_from_head = prior_fit.similarity if prior_fit is not None else S
-    return PoseFit(pose, scan_from_head, prior_fit, checks, nonrigid, features, warp, local, quality, seconds)
-
-
-def _as_tuple(x):
-    return tuple(x) if isinstance(x, list) else x
+    scan_from_head = step.prior.similarity if step.prior is not None else S
+    return PoseFit(pose, scan_from_head, step.prior, step.profile, step.nonrigid, step.features, warp, local,
+                   quality, seconds)
 
 
 def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tuple[PoseFit, PoseRetry]:
