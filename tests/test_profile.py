@@ -145,7 +145,8 @@ def test_feature_refit_pulls_a_slid_fit_back(full_scan):
     surface = ScanSurface.build(scan)
     prior = load_shape_prior(head, fc.prior)
     vw = np.ones(head.n_vertices)
-    first = fit_prior(prior, head, surface, S, fc, 1.0, None, None, vw)
+    sections = (fc.profile, fc.prior, fc.surface.bind_normal_deg)
+    first = fit_prior(prior, head, surface, S, fc.prior, fc.surface.bind_normal_deg, 1.0, None, None, vw)
     lm = head.points("landmarks")
     # the same fit slid 12 mm down the face (its nose tip near the upper lip, its mouth on the chin)
     down = np.eye(4)
@@ -154,13 +155,13 @@ def test_feature_refit_pulls_a_slid_fit_back(full_scan):
                    mean_mm=np.inf)
     before = np.linalg.norm(slid.vertices[lm["sto"]] - truth["sto"])
     assert before > 8.0
-    new, rep = profile_refit(prior, head, scan, surface, slid, fc, None, vw)
+    new, rep = profile_refit(prior, head, scan, surface, slid, *sections, None, vw)
     assert rep.refit, rep
     assert np.linalg.norm(new.vertices[lm["sto"]] - truth["sto"]) < 3.0
     assert np.linalg.norm(new.vertices[lm["prn"]] - truth["prn"]) < 3.0
     # a re-fit that fits the scan worse than the fit it would replace is not kept
-    kept, rep = profile_refit(prior, head, scan, surface, replace(slid, mean_mm=0.0), fc, None, vw)
+    kept, rep = profile_refit(prior, head, scan, surface, replace(slid, mean_mm=0.0), *sections, None, vw)
     assert rep.check.off and not rep.refit and np.array_equal(kept.vertices, slid.vertices)
     # a fit that agrees with the profile is left alone
-    same, rep = profile_refit(prior, head, scan, surface, first, fc, None, vw)
+    same, rep = profile_refit(prior, head, scan, surface, first, *sections, None, vw)
     assert not rep.refit and not rep.check.anchor_sets and same is first

@@ -124,7 +124,7 @@ def bench_one(db: Path, sid: str, variants: list[str], head, cfg: dict, seed: in
         try:
             cleaned, surface = prepare_scan(whole, fc)
             w0, c0 = time.perf_counter(), _cpu()  # the search's time alone (report "seconds" rigid)
-            pose = search_pose(cleaned.mesh, surface, head, cleaned.large_faces, fc)
+            pose = search_pose(cleaned.mesh, surface, head, cleaned.large_faces, fc.rigid, fc.surface)
         except FacefitError as e:
             row.update(error=str(e), wall_s=time.perf_counter() - w0, cpu_s=_cpu() - c0)
             rows.append(row)

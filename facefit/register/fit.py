@@ -37,7 +37,8 @@ import numpy as np
 from ..config import load_config
 from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
-from .config import METHODS, FitConfig, PriorConfig, ProfileConfig, QualityConfig, fit_config
+from .config import METHODS, FitConfig, LocalConfig, PriorConfig, ProfileConfig, QualityConfig, RBFConfig, \
+    RigidConfig, SurfaceConfig, UnfoldConfig, WarpConfig, fit_config
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points
 from .local import ScanSurface, affine_refine, bind_vertices, local_deform, nonrigid_refine, repair_foldovers, \
     unfold_triangles
@@ -299,42 +300,44 @@ def given_points(landmarks: dict, head, surface: ScanSurface, cfg) -> GivenPoint
     return GivenPoints(tuple(n for n, k in zip(names, keep) if k), idx[keep], pos[keep], tuple(unknown), dropped)
 
 
-def _check_scale(S: np.ndarray, fc: FitConfig, what: str) -> None:
+def check_scale(S: np.ndarray, cfg: RigidConfig, what: str, fix: str) -> None:
+    """FacefitError unless the similarity S (4, 4) is finite and scales the generic head within
+    cfg.scale_min .. scale_max; the message is "{what} {scale} times the generic one: {fix}"."""
     s = decompose_similarity(S)[0]
-    if not np.isfinite(S).all() or not (fc.rigid.scale_min <= s <= fc.rigid.scale_max):
-        raise FacefitError(f"{what} {s:.3g} times the generic one: check their names, sides (_l is the "
-                           f"subject's left) and units (expected {fc.rigid.scale_min}-{fc.rigid.scale_max})")
+    if not np.isfinite(S).all() or not (cfg.scale_min <= s <= cfg.scale_max):
+        raise FacefitError(f"{what} {s:.3g} times the generic one (expected {cfg.scale_min}-{cfg.scale_max}): {fix}")
 
 
-def pose_from_similarity(scan: Mesh, surface: ScanSurface, head, S: np.ndarray, fc: FitConfig,
+def pose_from_similarity(scan: Mesh, surface: ScanSurface, head, S: np.ndarray, cfg: RigidConfig,
                          source: str, iterations: int = 0) -> RigidPose:
     """The RigidPose of a similarity S (4, 4) scan_from_head given from outside (source "initial") or
     from given landmarks (source "landmarks"), after `iterations` of the face template's ICP."""
-    scan_ps = sample_surface(scan, fc.rigid.scan_points, face_normal=surface.face_normal)
-    tmpl = face_template(head, fc.rigid, fc.rigid.template_points)
+    scan_ps = sample_surface(scan, cfg.scan_points, face_normal=surface.face_normal)
+    tmpl = face_template(head, cfg, cfg.template_points)
     if iterations:
-        S = icp_similarity(tmpl, scan_ps, S, iterations, fc.rigid, fc.rigid.trim)
-    return RigidPose(S, pose_score(tmpl, scan_ps, S, fc.rigid), 0.0, source)
+        S = icp_similarity(tmpl, scan_ps, S, iterations, cfg, cfg.trim)
+    return RigidPose(S, pose_score(tmpl, scan_ps, S, cfg), 0.0, source)
 
 
-def search_pose(scan: Mesh, surface: ScanSurface, head, large_faces: np.ndarray | None, fc: FitConfig) -> RigidPose:
+def search_pose(scan: Mesh, surface: ScanSurface, head, large_faces: np.ndarray | None, cfg: RigidConfig,
+                surface_cfg: SurfaceConfig) -> RigidPose:
     """The pose search (rigid.rigid_align) on the scan's large pieces. It was tuned on the triangles'
     own normals: they are averaged (over rigid_normal_scale_mm) only on dense scans; when no pose
     scores like a face with them (a noisy scan: its triangles' normals scatter by 40 degrees), the
     surface's normals (averaged over normal_scale_mm) are tried."""
-    rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(fc.surface.rigid_normal_scale_mm)
+    rigid_n = None if scan.is_point_cloud else surface.outward_face_normals(surface_cfg.rigid_normal_scale_mm)
     smooth_n = None if scan.is_point_cloud else surface.face_normal
     rigid_scan = scan
     if large_faces is not None:  # small pieces kept near the face must not take the nose-tip candidates
         rigid_scan, rigid_n, smooth_n = Mesh(scan.vertices, scan.faces[large_faces]), rigid_n[large_faces], \
             smooth_n[large_faces]
     try:
-        return rigid_align(rigid_scan, head, fc.rigid, face_normal=rigid_n)
+        return rigid_align(rigid_scan, head, cfg, face_normal=rigid_n)
     except FacefitError:
         if smooth_n is None:
             raise
-        pose = rigid_align(rigid_scan, head, fc.rigid, face_normal=smooth_n)
-        note = f"averaged over {fc.surface.normal_scale_mm} mm (the scan's own did not align)"
+        pose = rigid_align(rigid_scan, head, cfg, face_normal=smooth_n)
+        note = f"averaged over {surface_cfg.normal_scale_mm} mm (the scan's own did not align)"
         return dataclasses.replace(pose, search={**pose.search, "normals": note})
 
 
@@ -355,13 +358,14 @@ def prior_lambda_scale(generic_on_scan: np.ndarray, surface, cfg: PriorConfig) -
     return 1.0 + (coarse - 1.0) * share
 
 
-def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, fc: FitConfig, lambda_scale: float,
-              anchors: dict | None, scan_points, vertex_weight: np.ndarray, coefficients: np.ndarray | None = None,
-              first_round: int = 0, anchor_weight: float | None = None) -> PriorFit:
+def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, cfg: PriorConfig, bind_normal_deg: float,
+              lambda_scale: float, anchors: dict | None, scan_points, vertex_weight: np.ndarray,
+              coefficients: np.ndarray | None = None, first_round: int = 0,
+              anchor_weight: float | None = None) -> PriorFit:
     """shape_prior.fit_shape_prior as a PriorFit."""
     from .shape_prior import fit_shape_prior
 
-    V, c, S2, rep = fit_shape_prior(prior, head.faces, S, surface, fc.prior, fc.surface.bind_normal_deg,
+    V, c, S2, rep = fit_shape_prior(prior, head.faces, S, surface, cfg, bind_normal_deg,
                                     anchors=anchors, vertex_weight=vertex_weight, coefficients=coefficients,
                                     first_round=first_round, anchor_weight=anchor_weight, scan_points=scan_points,
                                     lambda_scale=lambda_scale)
@@ -401,18 +405,20 @@ def profile_check(head, scan: Mesh, base: np.ndarray, S: np.ndarray, cfg: Profil
     return ProfileCheck(off, wrong, tuple(sets))
 
 
-def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, fc: FitConfig, scan_points,
+def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, cfg: ProfileConfig,
+                  prior_cfg: PriorConfig, bind_normal_deg: float, scan_points,
                   vertex_weight: np.ndarray) -> tuple[PriorFit, ProfileRefit]:
     """The prior fit checked against features found on the scan (profile_check): where one is off, the
     prior is fitted again from there with those points as anchors (once per lips'-line candidate), and
     the re-fit closest to the scan replaces the fit when its mean closest-point distance is not above
-    the fit's by more than profile accept_worse. Returns (the fit kept, the check and re-fit)."""
-    pc = fc.profile
+    the fit's by more than cfg.accept_worse. Returns (the fit kept, the check and re-fit)."""
+    pc = cfg
     check = profile_check(head, scan, fit.vertices, fit.similarity, pc)
     if not check.anchor_sets:
         return fit, ProfileRefit(check)
-    fits = [fit_prior(prior, head, surface, fit.similarity, fc, fit.lambda_scale, anchors, scan_points, vertex_weight,
-                      coefficients=fit.coefficients, first_round=pc.refit_first_round, anchor_weight=pc.anchor_weight)
+    fits = [fit_prior(prior, head, surface, fit.similarity, prior_cfg, bind_normal_deg, fit.lambda_scale, anchors,
+                      scan_points, vertex_weight, coefficients=fit.coefficients, first_round=pc.refit_first_round,
+                      anchor_weight=pc.anchor_weight)
             for anchors in check.anchor_sets]
     after = [f.mean_mm for f in fits]
     k = int(np.argmin(after))
@@ -426,18 +432,18 @@ def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, 
     return dataclasses.replace(fits[k], report=fit.report, mean_mm=after[k]), result
 
 
-def warp_to_points(base: np.ndarray, features: FeaturePoints, fc: FitConfig) -> Warp:
+def warp_to_points(base: np.ndarray, features: FeaturePoints, cfg: WarpConfig, rbf_cfg: RBFConfig) -> Warp:
     """The RBF warp (Eq. 1-4) of base (n, 3) taking its feature-point vertices onto the feature points;
     without the affine part when the points are (nearly) coplanar (e.g. midline landmarks only: an
     affine part is undetermined across the plane; the similarity already aligned the head, so the
-    radial part alone carries the warp); no warp with fewer than [register.warp] min_points."""
-    if len(features.names) < fc.warp.min_points:
+    radial part alone carries the warp); no warp with fewer than cfg.min_points."""
+    if len(features.names) < cfg.min_points:
         return Warp(base.copy(), False, f"only {len(features.names)} feature points", skipped=True)
     src = base[features.vertices]
     sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
-    flat = bool(sv[-1] < fc.warp.affine_min_spread * sv[0])
-    W, _ = rbf_warp(base, src, features.positions, fc.rbf, names=list(features.names), affine=False if flat else None)
-    return Warp(W, fc.rbf.affine and not flat, "off: the feature points are (nearly) coplanar" if flat else None)
+    flat = bool(sv[-1] < cfg.affine_min_spread * sv[0])
+    W, _ = rbf_warp(base, src, features.positions, rbf_cfg, names=list(features.names), affine=False if flat else None)
+    return Warp(W, rbf_cfg.affine and not flat, "off: the feature points are (nearly) coplanar" if flat else None)
 
 
 def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray) -> int:
@@ -447,7 +453,7 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
 
 
 def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
-              fc: FitConfig) -> LocalFit:
+              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float) -> LocalFit:
     """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
     harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
     there is one: a re-fill against the generic head would flatten the prior's creases over a whole
@@ -455,13 +461,13 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
     similarity (as fold-overs are counted). Given points (anchors) stay put; where a fold is pinned by
     them (between two mouth corners where the scan itself folds) they slide a fraction of an edge."""
     faces = head.faces
-    out = local_deform(start, faces, surface, fc.local, fc.surface.bind_normal_deg,
+    out = local_deform(start, faces, surface, cfg, bind_normal_deg,
                        reference_normals=face_normals(fold_ref, faces), anchors=anchors)
     V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
     fixed = None if anchors is None else np.fromiter(anchors, np.int64)
-    V, touched = repair_foldovers(V, fold_ref, faces, fc.local.foldover_rings, fc.local.foldover_passes, fixed=fixed)
+    V, touched = repair_foldovers(V, fold_ref, faces, cfg.foldover_rings, cfg.foldover_passes, fixed=fixed)
     generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
-    u = fc.unfold
+    u = unfold_cfg
     unfold = dict(area_fraction=u.area_fraction, max_passes=u.max_passes, step_edges=u.step_edges,
                   reach_edges=u.reach_edges)
     V, unfolded = unfold_triangles(V, generic_on_fit, faces, fixed=fixed, **unfold)
@@ -482,7 +488,7 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
     return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid)
 
 
-def face_vertex_mask(head, fc: FitConfig) -> np.ndarray:
+def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
     """(n,) bool: the inner face (rigid.inner_face_vertices), or without region annotations the face
     template's part of the head (in front of face_min_z_frac of its depth, above face_min_y_frac)."""
     mask = inner_face_vertices(head)
@@ -490,8 +496,8 @@ def face_vertex_mask(head, fc: FitConfig) -> np.ndarray:
         return mask
     v = head.vertices
     lo, hi = v.min(0), v.max(0)
-    return (v[:, 2] > lo[2] + fc.rigid.face_min_z_frac * (hi[2] - lo[2])) & \
-           (v[:, 1] > lo[1] + fc.rigid.face_min_y_frac * (hi[1] - lo[1]))
+    return (v[:, 2] > lo[2] + cfg.face_min_z_frac * (hi[2] - lo[2])) & \
+           (v[:, 1] > lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1]))
 
 
 def confidence(cfg: QualityConfig, pose: RigidPose, face_bound: float, face_resid: float, foldovers: int) -> dict:
@@ -517,7 +523,8 @@ def confidence(cfg: QualityConfig, pose: RigidPose, face_bound: float, face_resi
             "level": "high" if c >= cfg.high else "medium" if c >= cfg.medium else "low", "reasons": reasons}
 
 
-def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, fc: FitConfig) -> Quality:
+def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cfg: QualityConfig,
+                rigid_cfg: RigidConfig, bind_normal_deg: float) -> Quality:
     """The quality of a local fit, measured against the generic head after its best rigid motion onto
     the fit (the benchmark's definition). A landmark whose vertex binds to the scan (near, normals
     agreeing) is observed; one the scan does not show (under a cap, behind a frontal camera's view) is
@@ -525,18 +532,18 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, fc
     V, bound, distance = local.vertices, local.bound, local.distance
     H = procrustes(V, head.vertices)  # fit -> generic head; its inverse turn takes the head onto the fit
     folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
-    face_mask = face_vertex_mask(head, fc)
+    face_mask = face_vertex_mask(head, rigid_cfg)
     face_bound = float(bound[face_mask].mean())
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
     lm_idx = head.points("landmarks")
     li = np.fromiter(lm_idx.values(), np.int64)
-    near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], fc.quality.landmark_observed_mm,
-                         fc.surface.bind_normal_deg)["bound"]
+    near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], cfg.landmark_observed_mm,
+                         bind_normal_deg)["bound"]
     seen = dict(zip(lm_idx, near.tolist()))
     return Quality(face_bound, resid, float(distance[bound].mean()) if bound.any() else None,
                    float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
                    tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
-                   confidence(fc.quality, pose, face_bound, resid, folds), H)
+                   confidence(cfg, pose, face_bound, resid, folds), H)
 
 
 def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
@@ -605,11 +612,13 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
         # the ears: thin and folded, their closest points bend the span's ear targets into fold-overs
         vw = np.ones(head.n_vertices)
         vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = fc.prior.ear_weight
-        fit = fit_prior(prior, head, surface, S, fc, lam_scale, anchors, prior_points, vw)
+        bind_deg = fc.surface.bind_normal_deg
+        fit = fit_prior(prior, head, surface, S, fc.prior, bind_deg, lam_scale, anchors, prior_points, vw)
         checks: tuple[ProfileRefit, ...] = ()
         if given is None:
             for _ in range(fc.profile.passes if fc.profile.enabled else 0):
-                fit, check = profile_refit(prior, head, scan, surface, fit, fc, prior_points, vw)
+                fit, check = profile_refit(prior, head, scan, surface, fit, fc.profile, fc.prior, bind_deg, prior_points,
+                                           vw)
                 checks += (check,)
                 if not check.refit:
                     break  # the fit agrees with the profile (or the re-fit was no better)
@@ -646,7 +655,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
     seconds["feature_points"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    warp = warp_to_points(step.base, step.features, fc)
+    warp = warp_to_points(step.base, step.features, fc.warp, fc.rbf)
     seconds["rbf_warp"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -662,11 +671,12 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         if (not use_prior and (step.nonrigid is None or nr.refine_after_rbf)) or (use_prior and fc.prior.refine):
             start, refinement = nonrigid_refine(W, head.faces, surface, nr, fc.surface.bind_normal_deg,
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
-        local = dataclasses.replace(local_fit(start, step.base if use_prior else G, head, surface, anchors, fc),
-                                    refinement=refinement)
+        local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
+                          fc.surface.bind_normal_deg)
+        local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
-    quality = fit_quality(local, pose, head, surface, fc)
+    quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg)
     scan_from_head = step.prior.similarity if step.prior is not None else S
     return PoseFit(pose, scan_from_head, step.prior, step.profile, step.nonrigid, step.features, warp, local,
                    quality, seconds)
@@ -728,7 +738,7 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
         S0 = np.asarray(initial_similarity, np.float64)
         if S0.shape != (4, 4) or not np.isfinite(S0).all() or not np.allclose(S0[3], [0, 0, 0, 1]):
             raise FacefitError("initial_similarity must be a finite 4x4 similarity matrix (last row 0 0 0 1)")
-        _check_scale(S0, fc, "initial_similarity scales the generic head by")
+        check_scale(S0, fc.rigid, "initial_similarity scales the generic head by", "give it in mm, head -> scan")
 
     # 1. cleanup and the scan surface ----------------------------------------------------
     cleaned, surface = prepare_scan(scan, fc, seconds)
@@ -738,13 +748,14 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     t0 = time.perf_counter()
     given = given_points(landmarks, head, surface, fc.register) if landmarks else None
     if initial_similarity is not None:
-        pose = pose_from_similarity(mesh, surface, head, S0, fc, "initial")
+        pose = pose_from_similarity(mesh, surface, head, S0, fc.rigid, "initial")
     elif given is not None and len(given.names) >= 3:
         S = procrustes(head.vertices[given.vertices], given.positions, scale=True)
-        _check_scale(S, fc, "the landmarks imply a head")
-        pose = pose_from_similarity(mesh, surface, head, S, fc, "landmarks", fc.rigid.landmark_iterations)
+        check_scale(S, fc.rigid, "the landmarks imply a head",
+                    "check their names, sides (_l is the subject's left) and units")
+        pose = pose_from_similarity(mesh, surface, head, S, fc.rigid, "landmarks", fc.rigid.landmark_iterations)
     else:
-        pose = search_pose(mesh, surface, head, cleaned.large_faces, fc)
+        pose = search_pose(mesh, surface, head, cleaned.large_faces, fc.rigid, fc.surface)
     seconds["rigid"] = time.perf_counter() - t0
 
     def fit_one(p: RigidPose) -> PoseFit:
