@@ -31,8 +31,10 @@ STEPS = ["imports", "read", "cleanup", "surface", "rigid", "shape_prior_load", "
 def time_one(scan: Path, out: Path) -> dict:
     """Run `facefit fit scan --out out` in a fresh process; wall seconds, its peak RSS (MB), report."""
     t0 = time.perf_counter()
+    # this checkout's facefit, not whichever one is installed
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run([sys.executable, "-m", "facefit.cli", "fit", str(scan), "--out", str(out)],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"bench_fit_speed: facefit fit {scan} failed ({proc.returncode}): {proc.stderr.strip()}")

@@ -17,6 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
+
 
 def junk_patches(scan_vertices: np.ndarray, pieces: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (k, 3), faces (t, 3)) of `pieces` noisy square patches around (n, 3) scan vertices;

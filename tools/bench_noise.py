@@ -18,6 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
+
 
 def noisy_vertices(vertices: np.ndarray, faces: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) vertices moved along their normals by N(0, sigma) mm each."""

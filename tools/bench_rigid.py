@@ -35,8 +35,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from facefit.mesh import procrustes
-from facefit.synth.scanner import visible_part
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
+from facefit.mesh import procrustes  # noqa: E402
+from facefit.synth.scanner import visible_part  # noqa: E402
 
 
 def inner_face_indices(head) -> np.ndarray:

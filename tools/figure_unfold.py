@@ -16,6 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
