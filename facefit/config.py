@@ -49,6 +49,10 @@ SECTION_CLASSES: dict[str, str] = {
     "rbf": "facefit.register.config:RBFConfig",
 }
 
+# "module:NAME" of dicts {old dotted key: its new dotted key}: a user file with a key that moved is told
+# where it is now
+MOVED_KEY_TABLES: tuple[str, ...] = ("facefit.register.config:MOVED_KEYS",)
+
 T = TypeVar("T", bound="Section")
 
 
@@ -164,6 +168,10 @@ def check_overlay(defaults: dict, over: dict, where: str = "") -> None:
         path = f"{where}.{key}" if where else key
         if key not in defaults:
             kind = "section" if isinstance(value, dict) else "key"
+            moved = _moved_keys().get(path)
+            if moved is not None:
+                section_name, name = moved.rsplit(".", 1)
+                raise FacefitError(f"unknown {kind} {path}: it moved to [{section_name}] {name}")
             raise FacefitError(f"unknown {kind} {path}{_did_you_mean(key, defaults)}")
         d = defaults[key]
         if isinstance(d, dict):
@@ -173,6 +181,15 @@ def check_overlay(defaults: dict, over: dict, where: str = "") -> None:
         elif not _same_kind(d, value):
             raise FacefitError(f"{path} must be {type(d).__name__} like its default {d!r}, got {value!r}: "
                                "fix the configuration")
+
+
+@lru_cache(maxsize=1)
+def _moved_keys() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for spec_ in MOVED_KEY_TABLES:
+        module, name = spec_.split(":")
+        out.update(getattr(importlib.import_module(module), name))
+    return out
 
 
 @lru_cache(maxsize=8)

@@ -515,7 +515,7 @@ def test_a_noisy_scan_is_aligned_on_averaged_normals(head):
 
 @pytest.mark.parametrize("text,message", [
     ("[register.rigid]\nicp_iter = 10\n", "unknown key register.rigid.icp_iter: did you mean icp_iterations?"),
-    ("[register]\nprior_lambdas = [1.0]\n", "unknown key register.prior_lambdas"),   # the old flat name
+    ("[register]\nprior_lambdas = [1.0]\n", "unknown key register.prior_lambdas: it moved to [register.prior] lambdas"),
     ("[rbf]\nkernel = \"cubic\"\n", "rbf.kernel = 'cubic' is not one of multiquadric"),
     ("[register.rigid]\nkeep_best = -3\n", "register.rigid.keep_best = -3 is outside"),
     ("[register.unfold]\nmax_passes = 2.5\n", "register.unfold.max_passes must be int"),
@@ -551,3 +551,11 @@ def test_every_registration_section_is_typed():
     assert KERNELS == rbf.KERNELS
     fc = fit_config(cfg)
     assert fc.rigid.icp_iterations == cfg["register"]["rigid"]["icp_iterations"]
+    # every old flat key's new place exists
+    from facefit.register.config import MOVED_KEYS
+
+    for old, new in MOVED_KEYS.items():
+        node = cfg
+        for part in new.split("."):
+            node = node[part]
+        assert old.split(".")[-1] not in cfg["register"], old
