@@ -396,8 +396,9 @@ def test_shape_prior_fit_recovers_a_wrong_scale(head):
     S0[:3, :3] /= 1.08
     rc = section(load_config(), "register.prior")
     assert rc.joint_similarity and rc.remove_similarity
-    V, _, S, _ = fit_shape_prior(load_shape_prior(head, rc), head.faces, S0, ScanSurface.build(scan), rc,
-                                 section(load_config(), "register.surface").bind_normal_deg)
+    pf = fit_shape_prior(load_shape_prior(head, rc), head.faces, S0, ScanSurface.build(scan), rc,
+                         section(load_config(), "register.surface").bind_normal_deg)
+    V, S = pf.vertices, pf.similarity
     fm = _face_mask(head)
     # measured 0.33 mm inner face, 0.51 mm whole head; S scale 1.073 (the subject's own size is in S now)
     assert np.linalg.norm(V - scan.vertices, axis=1)[fm].mean() < 1.0

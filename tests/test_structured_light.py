@@ -128,8 +128,8 @@ def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     points = sample_surface(scan, rc.symmetric_points, seed=3, outward=surface.outward)
     errors = {}
     for label, weights in (("with", rc.symmetric_weights), ("without", (0.0,) * len(rc.lambdas))):
-        V, _, _, _ = fit_shape_prior(prior, head.faces, S, surface, replace(rc, symmetric_weights=weights), bind_deg,
-                                     scan_points=points)
+        V = fit_shape_prior(prior, head.faces, S, surface, replace(rc, symmetric_weights=weights), bind_deg,
+                            scan_points=points).vertices
         errors[label] = float(np.linalg.norm(V[lm] - truth[lm], axis=1).mean())
     assert errors["with"] < 3.5, errors
     # measured 1.86 with, 2.83 without (the first round's 10 mm correspondence cap also holds the face

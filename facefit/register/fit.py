@@ -44,6 +44,7 @@ from .local import ScanSurface, affine_refine, bind_vertices, local_deform, nonr
     unfold_triangles
 from .rigid import RigidPose, decompose_similarity, face_template, icp_similarity, inner_face_vertices, \
     pose_score, rigid_align, sample_surface
+from .shape_prior import PriorFit
 from .warp import rbf_warp
 
 __all__ = ["FitResult", "fit_scan", "METHODS"]
@@ -133,20 +134,6 @@ class GivenPoints:
     def anchors(self) -> dict[int, np.ndarray]:
         """{head vertex: (3,) scan position}: the points the fit is pinned to."""
         return dict(zip(self.vertices.tolist(), self.positions))
-
-
-@dataclass(frozen=True)
-class PriorFit:
-    """The shape prior fit: vertices (n, 3) scan frame, coefficients (k,), similarity (4, 4) scan_from_head,
-    mean_mm the last round's mean closest-point distance (inf without rounds), lambda_scale the factor
-    its ridge schedule ran with, report its rounds (output)."""
-
-    vertices: np.ndarray
-    coefficients: np.ndarray
-    similarity: np.ndarray
-    mean_mm: float
-    lambda_scale: float
-    report: dict
 
 
 @dataclass(frozen=True)
@@ -362,15 +349,12 @@ def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, cfg: PriorConfig
               lambda_scale: float, anchors: dict | None, scan_points, vertex_weight: np.ndarray,
               coefficients: np.ndarray | None = None, first_round: int = 0,
               anchor_weight: float | None = None) -> PriorFit:
-    """shape_prior.fit_shape_prior as a PriorFit."""
+    """shape_prior.fit_shape_prior of the generic head's faces (arguments as there)."""
     from .shape_prior import fit_shape_prior
 
-    V, c, S2, rep = fit_shape_prior(prior, head.faces, S, surface, cfg, bind_normal_deg,
-                                    anchors=anchors, vertex_weight=vertex_weight, coefficients=coefficients,
-                                    first_round=first_round, anchor_weight=anchor_weight, scan_points=scan_points,
-                                    lambda_scale=lambda_scale)
-    mean_mm = rep["rounds"][-1]["mean_mm"] if rep["rounds"] else float("inf")
-    return PriorFit(V, c, S2, mean_mm, lambda_scale, rep)
+    return fit_shape_prior(prior, head.faces, S, surface, cfg, bind_normal_deg, anchors=anchors,
+                           vertex_weight=vertex_weight, coefficients=coefficients, first_round=first_round,
+                           anchor_weight=anchor_weight, scan_points=scan_points, lambda_scale=lambda_scale)
 
 
 def profile_check(head, scan: Mesh, base: np.ndarray, S: np.ndarray, cfg: ProfileConfig) -> ProfileCheck:

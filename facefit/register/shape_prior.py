@@ -8,7 +8,8 @@ lips and the eye corners are), so the coarse fit is right along the surface too;
 refinement and the local deformation then take up whatever the span does not cover.
 
 ShapePrior.build(head, folders, ...) -> prior (cached under FACEFIT_HOME/cache, atomic write);
-fit_shape_prior(prior, vertices_head, S, surface, cfg, anchors) -> coefficients and the fitted head.
+fit_shape_prior(prior, faces, S, surface, cfg, bind_normal_deg, anchors=...) -> PriorFit (the fitted head,
+its coefficients and similarity, the last round's mean distance to the scan).
 """
 from __future__ import annotations
 
@@ -101,6 +102,20 @@ class ShapePrior:
         keep = min(keep, int((s > 1e-6 * s[0]).sum()))  # the rank: no directions of numerical noise
         keep = max(1, min(keep, components))
         return cls(head.vertices.copy(), U[:, :keep] * s[:keep], tuple(folders))
+
+
+@dataclass(frozen=True)
+class PriorFit:
+    """A shape prior fit: vertices (n, 3) scan frame, coefficients (k,), similarity (4, 4) scan_from_head,
+    mean_mm the last round's mean closest-point distance of the bound vertices (inf without rounds),
+    lambda_scale the factor its ridge schedule ran with, report its rounds (output)."""
+
+    vertices: np.ndarray
+    coefficients: np.ndarray
+    similarity: np.ndarray
+    mean_mm: float
+    lambda_scale: float
+    report: dict
 
 
 _PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are then ignored
@@ -203,7 +218,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                     bind_normal_deg: float, anchors: dict[int, np.ndarray] | None = None,
                     vertex_weight: np.ndarray | None = None, coefficients: np.ndarray | None = None,
                     first_round: int = 0, anchor_weight: float | None = None, scan_points=None,
-                    lambda_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    lambda_scale: float = 1.0) -> PriorFit:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
     Rounds (cfg.lambdas x lambda_scale, cfg.max_mm): closest points of the current model (bound: not on
@@ -220,7 +235,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     coefficients (k,) and first_round continue an earlier fit (its coefficients, from that round of
     lambdas on); anchor_weight overrides cfg.anchor_weight (points found on the scan, not given).
     scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
-    Returns (vertices (n, 3) scan frame, coefficients (k,), S (4, 4), report)."""
+    Returns the PriorFit."""
     from .local import bind_vertices
 
     n = len(prior.mean)
@@ -251,6 +266,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     max_ds = float(cfg.scale_step_max)
     max_dw = np.deg2rad(float(cfg.rotation_step_max_deg))
     rounds = []
+    mean_mm = float("inf")
     # a coarse partial scan's stiffer schedule is lambda_scale x the configured one
     schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights))
     for lam, dmax, sym_w in schedule[first_round:]:
@@ -331,9 +347,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             dst = np.concatenate([c_["point"][ok], a_pos]) if len(a_idx) else c_["point"][ok]
             ww = np.concatenate([w, np.full(len(a_idx), aw)]) if len(a_idx) else w
             S = procrustes(src, dst, scale=True, weights=ww)
-        rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)),
-                       "mean_mm": float(c_["distance"][ok].mean())})
+        mean_mm = float(c_["distance"][ok].mean())
+        rounds.append({"lambda": lam, "bound": int(ok.sum()), "norm": float(np.linalg.norm(c)), "mean_mm": mean_mm})
     V = apply_transform(S, shape(c))
     if not np.isfinite(V).all():
         raise FacefitError("the shape-prior fit diverged (NaN): check the scan for degenerate geometry")
-    return V, c, S, {"rounds": rounds, "components": k}
+    return PriorFit(V, c, S, mean_mm, lambda_scale, {"rounds": rounds, "components": k})
