@@ -293,6 +293,8 @@ SECTIONS = {
 # the flat [register] keys of facefit before the per-step sections: "register.<old>" -> where it is now
 # (load_config names the new place instead of guessing)
 MOVED_KEYS = {
+    "register.prior_targets_half": "register.prior.targets_half",
+    "register.prior_targets_split_seed": "register.prior.targets_split_seed",
     "register.face_min_z_frac": "register.rigid.face_min_z_frac",
     "register.face_min_y_frac": "register.rigid.face_min_y_frac",
     "register.rigid_scan_points": "register.rigid.scan_points",
