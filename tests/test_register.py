@@ -560,3 +560,18 @@ def test_every_registration_section_is_typed():
         for part in new.split("."):
             node = node[part]
         assert old.split(".")[-1] not in cfg["register"], old
+
+
+def test_prior_of_half_the_targets(head):
+    """[register.prior] targets_half "a" / "b": the prior spans one of two disjoint halves of the targets
+    (makehuman.split_targets), a smaller span than all of them, cached apart from the full prior."""
+    from dataclasses import replace
+
+    from facefit.config import load_config, section
+    from facefit.register.shape_prior import load_shape_prior
+
+    cfg = section(load_config(), "register.prior")
+    full = load_shape_prior(head, cfg).n_components
+    a = load_shape_prior(head, replace(cfg, targets_half="a")).n_components
+    b = load_shape_prior(head, replace(cfg, targets_half="b")).n_components
+    assert 0 < a < full and 0 < b < full and a + b >= full - 5
