@@ -31,15 +31,14 @@ class ScanSurface:
     """
 
     mesh: Mesh
+    rim_spacings: float  # a closest point this many spacings aside (in the surface's tangent plane) is beyond a rim
     scene: object = None
     tree: object = None
     border_face: np.ndarray | None = None
     face_normal: np.ndarray | None = None
     vertex_normal: np.ndarray | None = None
-    # sample spacing: a mesh's median edge (float), a cloud's mean distance from each point to its 4
-    # nearest (n,); a closest point this many spacings aside (in the surface's tangent plane) is beyond a rim
+    # sample spacing: a mesh's median edge (float), a cloud's mean distance from each point to its 4 nearest (n,)
     spacing: np.ndarray | float = 1.0
-    rim_spacings: float = 1.5
     outward: bool | None = None  # the mesh's own face orientation points outward
 
     @classmethod
@@ -62,7 +61,7 @@ class ScanSurface:
             vn = orient_normals_outward(mesh.vertices, np.asarray(pc.normals))
             tree = cKDTree(mesh.vertices)
             d, _ = tree.query(mesh.vertices, 5)
-            return cls(mesh, tree=tree, vertex_normal=vn, spacing=d[:, 1:].mean(1), rim_spacings=rim_spacings)
+            return cls(mesh, rim_spacings, tree=tree, vertex_normal=vn, spacing=d[:, 1:].mean(1))
         import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()
@@ -70,8 +69,8 @@ class ScanSurface:
         border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
         edge = sampled_median_edge(mesh.vertices, mesh.faces)
         outward = winding_points_outward(mesh.vertices, mesh.faces if winding_faces is None else mesh.faces[winding_faces])
-        surface = cls(mesh, scene=scene, border_face=border_v[mesh.faces].any(1), outward=outward, spacing=edge,
-                      rim_spacings=rim_spacings)
+        surface = cls(mesh, rim_spacings, scene=scene, border_face=border_v[mesh.faces].any(1), outward=outward,
+                      spacing=edge)
         surface.face_normal = surface.outward_face_normals(normal_scale_mm)
         return surface
 
