@@ -43,9 +43,9 @@ def git(*args: str) -> str:
     return subprocess.run(["git", "-C", str(REPO), *args], check=True, capture_output=True, text=True).stdout.strip()
 
 
-def reference_tree(work: Path, commit: str) -> Path:
-    """WORK/ref: a detached git worktree of commit (made once, checked to be at that commit)."""
-    ref = work / "ref"
+def reference_tree(work: Path, commit: str, name: str = "ref") -> Path:
+    """WORK/name: a detached git worktree of commit (made once, checked to be at that commit)."""
+    ref = work / name
     full = git("rev-parse", commit)
     if ref.is_dir():
         have = subprocess.run(["git", "-C", str(ref), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
@@ -153,6 +153,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, required=True, help="work folder (database, dense scans, reference worktree, fits)")
     p.add_argument("--reference", default="b3b5187", help="commit of the reference version (default: b3b5187)")
+    p.add_argument("--current", help="run this commit (a worktree in WORK/cur) as the current version instead of this "
+                                     "checkout, which can then change while the benchmark runs")
     p.add_argument("--repeat", type=int, default=3, help="runs per version on the small scans (median)")
     p.add_argument("--large-repeat", type=int, default=2, help="runs per version on the dense scans (median)")
     p.add_argument("--modes", nargs="+", default=["given", "automatic"], choices=["given", "automatic"])
@@ -165,11 +167,12 @@ def main(argv=None) -> int:
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     ref = reference_tree(work, args.reference)
-    head = git("rev-parse", "--short", "HEAD")
-    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    current = reference_tree(work, args.current, "cur") if args.current else REPO
+    head = git("rev-parse", "--short", args.current or "HEAD")
+    dirty = not args.current and bool(git("status", "--porcelain", "--untracked-files=no"))
     scans = make_scans(work, args.james.resolve() if args.james else None, args.subdivide, args.james_subdivide)
     load_start = os.getloadavg()
-    versions = {"current": REPO, "reference": ref}
+    versions = {"current": current, "reference": ref}
     first = next(iter(scans.values()))
     for v, tree in versions.items():  # untimed: compiles the modules, builds the caches (shape prior)
         run_fit(tree, first["scan"], work / "fits" / f"warmup_{v}", None)
