@@ -37,6 +37,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 GIVEN = ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "prn", "sto")
+# the head's sides and top: a frontal or hairy scan leaves them to the model, and the fit moves them
+# by millimetres between two resolutions of one scan whatever the method; the rest is the inner face
+OUTER = ("t_l", "t_r", "v", "zy_l", "zy_r", "go_l", "go_r")
 
 
 def git(*args: str) -> str:
@@ -221,20 +224,21 @@ def main(argv=None) -> int:
                  f"{r['wall']['reference'] / r['wall']['current']:.2f} | {r['cpu']['current']:.2f} / {r['cpu']['reference']:.2f} | "
                  f"{cur} | {ref_t} |")
     L += ["", "Dense scan against the original (large / small wall time of each version; landmark distances, "
-          "mean / max over every model landmark, mm):", "",
-          "| scan | mode | current large/small (CPU) | reference large/small (CPU) | current dense vs reference dense (full resolution) | current dense vs current original | reference dense vs reference original |",
-          "|---|---|---|---|---|---|---|"]
+          "mean / max over every model landmark, and over the inner face: all but " + ", ".join(OUTER) + "; mm):", "",
+          "| scan | mode | current large/small (CPU) | reference large/small (CPU) | current dense vs reference dense (full resolution) | inner face | current dense vs current original | inner face | reference dense vs reference original | inner face |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for (label, mode), r in rows.items():
         if not label.endswith("_dense") or (label[:-6], mode) not in rows:
             continue
         s = rows[(label[:-6], mode)]
-        a = landmark_distance(r["landmarks"]["current"], r["landmarks"]["reference"])
-        b = landmark_distance(r["landmarks"]["current"], s["landmarks"]["current"])
-        c = landmark_distance(r["landmarks"]["reference"], s["landmarks"]["reference"])
+        inner = [n for n in r["landmarks"]["current"] if n not in OUTER]
+        pairs = [(r["landmarks"]["current"], r["landmarks"]["reference"]), (r["landmarks"]["current"], s["landmarks"]["current"]),
+                 (r["landmarks"]["reference"], s["landmarks"]["reference"])]
+        cells = " | ".join(f"{x[0]:.3f} / {x[1]:.3f} | {y[0]:.3f} / {y[1]:.3f}"
+                           for x, y in ((landmark_distance(p, q), landmark_distance(p, q, inner)) for p, q in pairs))
         L.append(f"| {label} | {mode} | {r['wall']['current'] / s['wall']['current']:.2f} "
                  f"({r['cpu']['current'] / s['cpu']['current']:.2f}) | {r['wall']['reference'] / s['wall']['reference']:.2f} "
-                 f"({r['cpu']['reference'] / s['cpu']['reference']:.2f}) | {a[0]:.3f} / {a[1]:.3f} | "
-                 f"{b[0]:.3f} / {b[1]:.3f} | {c[0]:.3f} / {c[1]:.3f} |")
+                 f"({r['cpu']['reference'] / s['cpu']['reference']:.2f}) | {cells} |")
     L += ["", "Steps of the current version (report.json seconds of the last run):", ""]
     keys = ["imports", "read", "decimate", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points",
             "local_deformation", "full_resolution", "write"]
