@@ -47,14 +47,13 @@ def git(*args: str) -> str:
 
 
 def reference_tree(work: Path, commit: str, name: str = "ref") -> Path:
-    """WORK/name: a detached git worktree of commit (made once, checked to be at that commit)."""
+    """WORK/name: a detached git worktree of commit (made once, moved to commit when it is elsewhere)."""
     ref = work / name
     full = git("rev-parse", commit)
     if ref.is_dir():
         have = subprocess.run(["git", "-C", str(ref), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
         if have != full:
-            raise SystemExit(f"bench_fit_wall: {ref} is at {have[:7]}, not {full[:7]}: remove it "
-                             f"(git worktree remove {ref}) or give another --work")
+            subprocess.run(["git", "-C", str(ref), "checkout", "-q", "--detach", full], check=True)
         return ref
     git("worktree", "add", "--detach", str(ref), full)
     return ref
@@ -165,15 +164,24 @@ def main(argv=None) -> int:
     p.add_argument("--james", type=Path, default=None, help="the real scan's folder (james.obj, james.ljson)")
     p.add_argument("--james-subdivide", type=int, default=4, help="midpoint subdivisions of james (4: 6.4k -> 1.6M vertices; 0: none)")
     p.add_argument("--out", type=Path, help="write the markdown table here")
+    p.add_argument("--only-make-scans", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
-    ref = reference_tree(work, args.reference)
-    current = reference_tree(work, args.current, "cur") if args.current else REPO
+    ref = None if args.only_make_scans else reference_tree(work, args.reference)
+    current = reference_tree(work, args.current, "cur") if args.current and not args.only_make_scans else REPO
     head = git("rev-parse", "--short", args.current or "HEAD")
     dirty = not args.current and bool(git("status", "--porcelain", "--untracked-files=no"))
-    scans = make_scans(work, args.james.resolve() if args.james else None, args.subdivide, args.james_subdivide)
+    james = args.james.resolve() if args.james else None
+    if not args.only_make_scans:
+        # the scans are made in a process of their own: a child's peak memory (ru_maxrss, in report.json)
+        # starts from its parent's, which would otherwise hold the dense scans
+        subprocess.run([sys.executable, __file__, "--only-make-scans", *(argv if argv is not None else sys.argv[1:])],
+                       check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    scans = make_scans(work, james, args.subdivide, args.james_subdivide)  # made: only looked up
+    if args.only_make_scans:
+        return 0
     load_start = os.getloadavg()
     versions = {"current": current, "reference": ref}
     first = next(iter(scans.values()))
@@ -199,7 +207,8 @@ def main(argv=None) -> int:
             row = {"vertices": n_vertices, "wall": {v: float(np.median(w)) for v, w in walls.items()},
                    "cpu": {v: float(np.median(c)) for v, c in cpus.items()}, "walls": walls, "landmarks": {v: f[0] for v, f in fits.items()},
                    "seconds": {v: f[1].get("seconds", {}) for v, f in fits.items()},
-                   "scan_resolution": fits["current"][1].get("scan_resolution")}
+                   "scan_resolution": fits["current"][1].get("scan_resolution"),
+                   "peak_mb": {v: f[1].get("peak_memory_mb") for v, f in fits.items()}}
             if s["truth"] is not None:
                 row["truth_mm"] = {v: landmark_distance(f[0], s["truth"])[0] for v, f in fits.items()}
             rows[(label, mode)] = row
@@ -215,14 +224,14 @@ def main(argv=None) -> int:
          f"{load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end. Medians of {args.repeat} runs per version "
          f"({args.large_repeat} on the dense scans), the versions alternating, after an untimed run of each "
          f"(compiled modules and caches in place, as in a user's install).", "",
-         "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | current landmarks vs truth mm | reference vs truth mm |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | peak MB current / reference | current landmarks vs truth mm | reference vs truth mm |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for (label, mode), r in rows.items():
         t = r.get("truth_mm") or {}
         cur, ref_t = (f"{t[v]:.3f}" if v in t else "" for v in ("current", "reference"))
         L.append(f"| {label} | {mode} | {r['vertices']} | {r['wall']['current']:.2f} | {r['wall']['reference']:.2f} | "
                  f"{r['wall']['reference'] / r['wall']['current']:.2f} | {r['cpu']['current']:.2f} / {r['cpu']['reference']:.2f} | "
-                 f"{cur} | {ref_t} |")
+                 f"{r['peak_mb']['current']:.0f} / {r['peak_mb']['reference']:.0f} | {cur} | {ref_t} |")
     L += ["", "Dense scan against the original (large / small wall time of each version; landmark distances, "
           "mean / max over every model landmark, and over the inner face: all but " + ", ".join(OUTER) + "; mm):", "",
           "| scan | mode | current large/small (CPU) | reference large/small (CPU) | current dense vs reference dense (full resolution) | inner face | current dense vs current original | inner face | reference dense vs reference original | inner face |",
