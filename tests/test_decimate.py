@@ -177,3 +177,20 @@ def test_dense_scan_through_the_command_keeps_the_contract(tmp_path, small_db):
     rep = json.loads((out / "report.json").read_text())
     assert rep["scan_resolution"]["full_vertices"] == len(V)
     assert rep["seconds"]["decimate"] > 0 and (out / "fit.ply").is_file()
+
+
+def test_truncated_dense_ply_exits_2(tmp_path, capsys):
+    """A binary PLY cut short (a copy interrupted mid-way) is refused in one line before any work."""
+    from facefit.cli import main
+    from facefit.io import write_mesh
+
+    V, F = _sphere()
+    V, F, T = subdivide_midpoint(V, F, _linear_uv(V), times=2)
+    path = tmp_path / "dense.ply"
+    write_mesh(path, Mesh(V, F, uv=T))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])
+    rc = main(["fit", str(path), "--out", str(tmp_path / "fit")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "truncated" in err[0]
+    assert not (tmp_path / "fit" / "fit.ply").exists()
