@@ -3,14 +3,19 @@ the full-resolution closest points, and a fit of a decimated dense scan against 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from facefit.mesh import Mesh
-from facefit.register.decimate import CellGrid, cluster_decimate, decimate_scan, full_resolution_closest, \
-    needs_decimation, subdivide_midpoint
+from facefit.register.decimate import (
+    CellGrid,
+    cluster_decimate,
+    decimate_scan,
+    full_resolution_closest,
+    needs_decimation,
+    subdivide_midpoint,
+)
 
 
 def _sphere(n_sub: int = 3) -> tuple[np.ndarray, np.ndarray]:
