@@ -46,7 +46,24 @@ SECTION_CLASSES: dict[str, str] = {
     "scanner.structured_light": "facefit.synth.config:StructuredLightConfig",
     "pipeline": "facefit.pipeline.config:PipelineConfig",
     "demo": "facefit.pipeline.config:DemoConfig",
+    "register": "facefit.register.config:RegisterConfig",
+    "register.surface": "facefit.register.config:SurfaceConfig",
+    "register.rigid": "facefit.register.config:RigidConfig",
+    "register.prior": "facefit.register.config:PriorConfig",
+    "register.profile": "facefit.register.config:ProfileConfig",
+    "register.features": "facefit.register.config:FeaturesConfig",
+    "register.nonrigid": "facefit.register.config:NonrigidConfig",
+    "register.warp": "facefit.register.config:WarpConfig",
+    "register.local": "facefit.register.config:LocalConfig",
+    "register.unfold": "facefit.register.config:UnfoldConfig",
+    "register.quality": "facefit.register.config:QualityConfig",
+    "cleanup": "facefit.register.config:CleanupConfig",
+    "rbf": "facefit.register.config:RBFConfig",
 }
+
+# "module:NAME" of dicts {old dotted key: its new dotted key}: a user file with a key that moved is told
+# where it is now
+MOVED_KEY_TABLES: tuple[str, ...] = ("facefit.register.config:MOVED_KEYS",)
 
 T = TypeVar("T", bound="Section")
 
@@ -163,6 +180,10 @@ def check_overlay(defaults: dict, over: dict, where: str = "") -> None:
         path = f"{where}.{key}" if where else key
         if key not in defaults:
             kind = "section" if isinstance(value, dict) else "key"
+            moved = _moved_keys().get(path)
+            if moved is not None:
+                section_name, name = moved.rsplit(".", 1)
+                raise FacefitError(f"unknown {kind} {path}: it moved to [{section_name}] {name}")
             raise FacefitError(f"unknown {kind} {path}{_did_you_mean(key, defaults)}")
         d = defaults[key]
         if isinstance(d, dict):
@@ -172,6 +193,15 @@ def check_overlay(defaults: dict, over: dict, where: str = "") -> None:
         elif not _same_kind(d, value):
             raise FacefitError(f"{path} must be {type(d).__name__} like its default {d!r}, got {value!r}: "
                                "fix the configuration")
+
+
+@lru_cache(maxsize=1)
+def _moved_keys() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for spec_ in MOVED_KEY_TABLES:
+        module, name = spec_.split(":")
+        out.update(getattr(importlib.import_module(module), name))
+    return out
 
 
 @lru_cache(maxsize=8)

@@ -3,7 +3,7 @@
 
     python tools/figure_unfold.py --db DB --scan s0007 [--out docs/figures/unfold.png]
 
-Fits the scan automatically twice, without the unfolding (`unfold_max_passes = 0`) and with it,
+Fits the scan automatically twice, without the unfolding (`[register.unfold] max_passes = 0`) and with it,
 and renders both in the head frame, triangles flipped against the generic head (after its best
 similarity onto the fit) in red: the whole head from the side, the ear and the eye close up.
 """
@@ -15,6 +15,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -42,7 +46,7 @@ def main(argv=None) -> int:
     for label, passes in (("without unfolding", 0), ("with unfolding", None)):
         cfg = copy.deepcopy(load_config())
         if passes is not None:
-            cfg["register"]["unfold_max_passes"] = passes
+            cfg["register"]["unfold"]["max_passes"] = passes
         r = fit_scan(scan, None, cfg=cfg, head=head)
         folded = fold_over_faces(r.vertices, head.vertices, head.faces)
         fit = Mesh(r.head_frame_vertices, head.faces)  # the fit turned into the generic head's frame
