@@ -16,8 +16,8 @@ import numpy as np
 
 from .config import load_config, section
 from .errors import FacefitError
-from .register.config import CleanupConfig
 from .mesh import Mesh, connected_components, edges_unique, take_vertices, triangle_areas
+from .register.config import CleanupConfig
 
 # -------------------------------------------------------------------------------------------
 # fast helpers: numpy 2's np.unique is hash based and slow on large int arrays (0.8 s for the
@@ -378,8 +378,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from .io import write_mesh
-    from .io.atomic import atomic_write_text
     from .io.meshes import read_scan
+    from .pipeline.cache import atomic_write_text
 
     out = Path(args.out)
     report_path = out.with_suffix(".json")

@@ -78,8 +78,9 @@ class RBFInterpolator:
     # -- fitting -------------------------------------------------------------------------
     def fit(self, centres: np.ndarray, values: np.ndarray) -> "RBFInterpolator":
         """centres (n, d) float, values (n,) or (n, k) float. Returns self."""
-        from scipy.linalg import LinAlgWarning, lapack, lu_factor, lu_solve
         import warnings
+
+        from scipy.linalg import LinAlgWarning, lapack, lu_factor, lu_solve
 
         x = np.asarray(centres, np.float64)
         if x.ndim != 2:

@@ -411,7 +411,7 @@ def test_fit_cleans_the_scan_with_its_own_cleanup_section(case, head):
     takes effect (it was merged as a whole config, and the defaults won)."""
     import copy
 
-    from facefit.config import load_config, section
+    from facefit.config import load_config
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
 
@@ -449,7 +449,8 @@ def test_prior_is_stiffer_only_on_coarse_partial_scans():
     coarse, fine = plane(3.6), plane(0.8)
     expected = (float(np.median(coarse.spacing)) / rc.coarse_spacing_mm) ** 2
     assert expected > 4.0
-    half = np.empty((800, 3)); half[0::2], half[1::2] = on, off  # [::2] is what it reads: all near
+    half = np.empty((800, 3))
+    half[0::2], half[1::2] = on, off  # [::2] is what it reads: all near
     assert prior_lambda_scale(half, coarse, rc) == 1.0            # a scan that shows all of the head
     alt = np.repeat(np.vstack([on[:200], off[:200]]), 2, axis=0)  # half of it near
     assert np.isclose(prior_lambda_scale(alt, coarse, rc), expected)

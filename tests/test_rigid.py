@@ -7,11 +7,10 @@ onto the subject's, which make-db writes in the scan's frame (DB/truth/<id>/head
 from __future__ import annotations
 
 import numpy as np
-from facefit.mesh import procrustes
 import pytest
 
 from facefit.errors import FacefitError
-from facefit.mesh import Mesh, apply_transform, face_normals, submesh
+from facefit.mesh import Mesh, apply_transform, face_normals, procrustes, submesh
 
 
 @pytest.fixture(scope="module")

@@ -105,9 +105,9 @@ def test_cloud_normals_oriented_outward(sl_db):
 def test_scan_to_model_rows_keep_a_partial_face_in_place(sl_db):
     """From the true pose, the prior fit of a frontal scan with and without the scan -> model rows: without
     them the model slides and shrinks over the partial face (a smaller face further forward fits as well)."""
-    from facefit.cleanup import clean_scan
     from dataclasses import replace
 
+    from facefit.cleanup import clean_scan
     from facefit.config import load_config, section
     from facefit.generic import load_generic_head
     from facefit.mesh import procrustes

@@ -45,6 +45,7 @@ def junk_patches(scan_vertices: np.ndarray, pieces: int, rng: np.random.Generato
 
 def fit_one(task: dict) -> dict:
     from bench_register import landmark_errors
+
     from facefit.io import read_scan
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan

@@ -32,6 +32,7 @@ def noisy_vertices(vertices: np.ndarray, faces: np.ndarray, sigma: float, rng: n
 
 def fit_one(task: dict) -> dict:
     from bench_register import landmark_errors
+
     from facefit.io import read_scan
     from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fail-mm", type=float, default=10.0, help="a mean landmark error over this is a failure")
     args = ap.parse_args(argv)
     from bench_junk import fit_summary
+
     from facefit.pipeline.executors import run_batch
 
     ids = sorted(p.name for p in (Path(args.db) / "scans").iterdir())

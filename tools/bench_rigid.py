@@ -153,6 +153,7 @@ def fit_row(scan, db: Path, sid: str, cfg: dict, shown_mm: float = 3.0) -> dict:
     runner-up poses were tried), fit_s; or fit_error."""
     from bench_register import landmark_errors
     from scipy.spatial import cKDTree
+
     from facefit.errors import FacefitError
     from facefit.register.fit import fit_scan
 

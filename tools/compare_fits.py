@@ -113,10 +113,10 @@ def _without_prior() -> dict:
 def half_face(db: Path, scan_id: str, scan):
     """What a camera 65 degrees to the subject's left sees of the scan (the truth pose gives the face's
     forward and up directions)."""
+    from facefit.generic import load_generic_head
     from facefit.io import read_mesh
     from facefit.mesh import procrustes
     from facefit.synth.scanner import visible_part
-    from facefit.generic import load_generic_head
 
     head = load_generic_head()
     T = procrustes(head.vertices, read_mesh(db / "truth" / scan_id / "head.ply").vertices, scale=True)

@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 def main(argv=None) -> int:
     from bench_register import fold_over_faces
+
     from facefit.config import load_config
     from facefit.generic import load_generic_head
     from facefit.io import read_scan

@@ -4,8 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..config import Section, spec
+from .config import METHODS  # noqa: F401 - the commands' --method choices
 
-METHODS = ("facefit", "paper")        # register.fit.fit_scan's methods
 UNITS = ("auto", "mm", "cm", "m")     # io.read_scan's units
 
 

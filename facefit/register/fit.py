@@ -37,13 +37,40 @@ import numpy as np
 from ..config import load_config
 from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
-from .config import METHODS, FitConfig, LocalConfig, PriorConfig, ProfileConfig, QualityConfig, RBFConfig, \
-    RigidConfig, SurfaceConfig, UnfoldConfig, WarpConfig, fit_config
+from .config import (
+    METHODS,
+    FitConfig,
+    LocalConfig,
+    PriorConfig,
+    ProfileConfig,
+    QualityConfig,
+    RBFConfig,
+    RigidConfig,
+    SurfaceConfig,
+    UnfoldConfig,
+    WarpConfig,
+    fit_config,
+)
 from .features import automatic_feature_points, check_on_surface, match_landmarks, model_points
-from .local import ScanSurface, affine_refine, bind_vertices, local_deform, nonrigid_refine, repair_foldovers, \
-    unfold_triangles
-from .rigid import RigidPose, decompose_similarity, face_template, icp_similarity, inner_face_vertices, \
-    pose_score, rigid_align, sample_surface
+from .local import (
+    ScanSurface,
+    affine_refine,
+    bind_vertices,
+    local_deform,
+    nonrigid_refine,
+    repair_foldovers,
+    unfold_triangles,
+)
+from .rigid import (
+    RigidPose,
+    decompose_similarity,
+    face_template,
+    icp_similarity,
+    inner_face_vertices,
+    pose_score,
+    rigid_align,
+    sample_surface,
+)
 from .shape_prior import PriorFit
 from .warp import rbf_warp
 

@@ -16,9 +16,18 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 from ..errors import FacefitError
+from ..mesh import (
+    Mesh,
+    boundary_vertex_mask,
+    face_normals,
+    orient_normals_outward,
+    sampled_median_edge,
+    smoothed_face_normals,
+    vertex_adjacency,
+    vertex_normals,
+    winding_points_outward,
+)
 from .config import LocalConfig, NonrigidConfig, SurfaceConfig
-from ..mesh import Mesh, boundary_vertex_mask, face_normals, orient_normals_outward, sampled_median_edge, \
-    smoothed_face_normals, vertex_adjacency, vertex_normals, winding_points_outward
 
 
 @dataclass

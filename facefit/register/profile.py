@@ -19,6 +19,7 @@ from scipy.ndimage import minimum_filter1d
 from ..mesh import apply_transform
 from .config import ProfileConfig
 
+
 def plane_section(vertices: np.ndarray, faces: np.ndarray, normal: np.ndarray, offset: float = 0.0) -> np.ndarray:
     """(k, 3) points where the triangle mesh (vertices (n, 3), faces (m, 3)) crosses the plane
     normal . x = offset: one point per crossing edge of each crossing triangle (shared edges twice)."""

@@ -126,8 +126,9 @@ _LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
 
 def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
     """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
-    from ..assets import facefit_home
     import facefit
+
+    from ..assets import facefit_home
 
     # a half of the targets is its own prior ("all" keeps the key of the full prior's cache file)
     half = [] if cfg.targets_half == "all" else [cfg.targets_half, cfg.targets_split_seed]
