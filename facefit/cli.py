@@ -29,6 +29,10 @@ COMMANDS = [
     ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
     ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
+    ("build-model", "facefit.model.build_cmd", "build the anthropometric shape model (region PCA + RBF) from fits"),
+    ("model-info", "facefit.model.info_cmd", "a shape model's regions, eigenmeshes and measurement catalogue; export eigenmeshes"),
+    ("measure", "facefit.model.measure_cmd", "the catalogue's anthropometric measurements of one head"),
+    ("synthesize", "facefit.model.synthesize_cmd", "a new head (or an edited person) from anthropometric measurements"),
     ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
 ]
 

@@ -1,0 +1,34 @@
+"""`facefit measure HEAD --model MODEL [--out FILE]`: every catalogue measurement of one head."""
+from __future__ import annotations
+
+import json
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("head", metavar="HEAD", help="a `facefit fit` output folder, or a PLY/OBJ mesh in the "
+                        "generic head's topology")
+    parser.add_argument("--model", required=True, metavar="MODEL", help="model folder (its catalogue is measured)")
+    parser.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of a mesh HEAD (default mm)")
+    parser.add_argument("--out", metavar="FILE", help="JSON file to write (default: stdout)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..errors import FacefitError
+    from .heads import read_head
+    from .shape_model import ShapeModel
+
+    if args.out and Path(args.out).is_dir():
+        raise FacefitError(f"--out {args.out} is a folder: give a file name")
+    model = ShapeModel.load(args.model)
+    head = read_head(args.head, args.units)
+    values = model.measurer.as_dict(model.measure(head.model_vertices))
+    doc = {"units": {"length": "mm", "angle": "deg"}, "measurements": values}
+    if args.out:
+        from ..pipeline.cache import atomic_write_json
+
+        atomic_write_json(args.out, doc)
+    else:
+        print(json.dumps(doc, indent=1))
+    return 0

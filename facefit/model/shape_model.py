@@ -1,0 +1,489 @@
+"""`ShapeModel`: region PCA + anthropometric RBF control + blending (paper section 5).
+
+build:     fits rigidly normalised onto the generic head (FitResult.head_frame_vertices, Eq. 5-6's
+           rotation + translation only) -> per region the mean psi_0 and the eigenmeshes keeping tau of
+           the variance; every fit measured (anthropometry.Measurer), normalised by the maximum (Eq. 7);
+           the example coefficients (least squares in the truncated orthonormal basis, i.e. the
+           projection); per region an RBF (facefit.rbf, multiquadric, rho_i to the nearest other
+           example, no affine part, LU: Eq. 8-12) from the region's measurements to its coefficients.
+synthesise: requested measurements -> for each feature with a request, coefficients from its RBF
+           (from the average head: absolute, the paper's; from a person: the RBF's change between the
+           person's measurements and the requested ones, added to the person's own coefficients);
+           optional refinement (Gauss-Newton on the coefficients so that the measured head hits the
+           requests and keeps every other measurement, inside a Mahalanobis bound); region shapes
+           from the eigenmeshes, blended into the head with Eq. 13 (blend.py).
+
+Saved as one folder (see FORMAT below and docs/shape_model.md): model.json, arrays.npz, rbf_<region>.npz.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FacefitError
+from .anthropometry import Measurement, Measurer, parse_catalog
+from .blend import RegionBlend, blend_displacement, region_blend
+
+FORMAT = "facefit-shape-model"
+FORMAT_VERSION = 1
+MODEL_FILES = ("model.json", "arrays.npz")
+
+
+def generic_fingerprint(head=None) -> str:
+    """A short hash of the generic head a model is built on: topology, rest shape (to 1 um), landmarks
+    and regions. A model from another head is refused on load."""
+    from ..generic import load_generic_head
+
+    head = head or load_generic_head()
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(head.faces, np.int64).tobytes())
+    h.update(np.round(head.vertices, 3).astype(np.float64).tobytes())
+    h.update(json.dumps(head.points("landmarks"), sort_keys=True).encode())
+    h.update(json.dumps({r: head.region(r).tolist() for r in head.region_names()}, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class RegionModel:
+    """One feature region. vertices (n_F,) int head indices; mean (n_F, 3) psi_0; basis (k, 3 n_F)
+    orthonormal eigenmeshes; eigenvalues (k,) mm^2; total_variance (sum of all eigenvalues);
+    coefficients (M, k) of the examples; rows (m_F,) int: its measurements in the catalogue;
+    rbf: the fitted RBFInterpolator (normalised measurements (m_F,) -> coefficients (k,));
+    blend: Eq. 13's offline part."""
+
+    name: str
+    vertices: np.ndarray
+    mean: np.ndarray
+    basis: np.ndarray
+    eigenvalues: np.ndarray
+    total_variance: float
+    n_components_all: int
+    coefficients: np.ndarray
+    rows: np.ndarray
+    rbf: object
+    blend: RegionBlend
+
+    @property
+    def k(self) -> int:
+        return len(self.eigenvalues)
+
+    @property
+    def variance_kept(self) -> float:
+        return float(self.eigenvalues.sum() / self.total_variance) if self.total_variance > 0 else 1.0
+
+    def shape(self, coefficients: np.ndarray) -> np.ndarray:
+        """(n_F, 3) region vertices of coefficients (k,) (Eq. 5 truncated)."""
+        return self.mean + (coefficients @ self.basis).reshape(-1, 3)
+
+    def project(self, region_vertices: np.ndarray) -> np.ndarray:
+        """(k,) coefficients of region vertices (n_F, 3) (Eq. 6)."""
+        return (region_vertices - self.mean).reshape(-1) @ self.basis.T
+
+
+@dataclass(frozen=True)
+class Synthesis:
+    """A synthesised head. vertices (n, 3) mm in the model frame (the generic head's);
+    start (n, 3) the head it started from; requested / achieved / start_values {name: value} in units;
+    coefficients {region: (k,)}; gave_way {region: bool} (the Mahalanobis bound shrank the
+    refinement's coefficients); refine_iterations; seconds."""
+
+    vertices: np.ndarray
+    start: np.ndarray
+    requested: dict
+    achieved: dict
+    start_values: dict
+    edited: tuple
+    coefficients: dict
+    gave_way: dict
+    refine_iterations: int
+    seconds: float
+
+
+class ShapeModel:
+    """The shape model. Build with ShapeModel.build(heads, ids, cfg), or load with ShapeModel.load(path)."""
+
+    def __init__(self, catalog: tuple[Measurement, ...], regions: dict[str, RegionModel], measurements: np.ndarray,
+                 mean_head: np.ndarray, example_ids: list[str], config: dict, excluded: list | None = None,
+                 fingerprint: str | None = None, info: dict | None = None):
+        self.catalog = tuple(catalog)
+        self.names = [m.name for m in self.catalog]
+        self.regions = regions
+        self.measurements = np.asarray(measurements, np.float64)  # (M, m) in units
+        self.measurement_max = self.measurements.max(0)
+        self.measurement_min = self.measurements.min(0)
+        self.mean_head = np.asarray(mean_head, np.float64)
+        self.example_ids = list(example_ids)
+        self.config = dict(config)
+        self.excluded = list(excluded or [])
+        self.fingerprint = fingerprint or generic_fingerprint()
+        self.info = dict(info or {})
+        self._measurer = None
+        self._gain = None
+
+    # -- derived, lazily ---------------------------------------------------------------------------
+    @property
+    def measurer(self) -> Measurer:
+        if self._measurer is None:
+            self._measurer = Measurer(self.catalog, tangential_method=self.config["tangential_method"])
+        return self._measurer
+
+    @property
+    def measurement_range(self) -> np.ndarray:
+        return np.maximum(self.measurement_max - self.measurement_min, 1e-9)
+
+    def _gains(self) -> dict[str, np.ndarray]:
+        """{region: (k, r, 3)}: each eigenmesh's blended displacement at the measured vertices (the
+        head is linear in the coefficients, so this is the refinement's whole geometry)."""
+        if self._gain is None:
+            vid = self.measurer.vertex_ids
+            self._gain = {}
+            for name, reg in self.regions.items():
+                B = reg.basis.reshape(reg.k, -1, 3)[:, reg.blend.nearest[vid]]
+                self._gain[name] = B * reg.blend.weight[vid][None, :, None]
+        return self._gain
+
+    @property
+    def n_examples(self) -> int:
+        return len(self.example_ids)
+
+    def index(self, name: str) -> int:
+        if name not in self.names:
+            import difflib
+
+            close = difflib.get_close_matches(name, self.names, n=4, cutoff=0.5)
+            hint = f"did you mean {', '.join(close)}?" if close else "see `facefit model-info MODEL`"
+            raise FacefitError(f"unknown measurement '{name}': {hint}")
+        return self.names.index(name)
+
+    # -- build -------------------------------------------------------------------------------------
+    @classmethod
+    def build(cls, heads: np.ndarray, example_ids: list[str], cfg, catalog=None, head=None,
+              excluded: list | None = None) -> "ShapeModel":
+        """heads (M, n, 3) mm, rigidly normalised onto the generic head; cfg a ModelConfig."""
+        from ..generic import load_generic_head
+        from ..mesh import bbox_diagonal
+        from ..rbf import RBFInterpolator
+        from .anthropometry import load_catalog
+
+        t0 = time.perf_counter()
+        head = head or load_generic_head()
+        catalog = tuple(catalog or load_catalog())
+        H = np.asarray(heads, np.float64)
+        M = len(H)
+        if H.ndim != 3 or H.shape[1:] != head.vertices.shape:
+            raise FacefitError(f"heads must be (M, {head.n_vertices}, 3) in the generic topology, got {H.shape}")
+        if M < cfg.min_fits:
+            raise FacefitError(f"{M} usable fits are too few for a shape model: give at least {cfg.min_fits} "
+                               "([model] min_fits)")
+        if not np.isfinite(H).all():
+            raise FacefitError("a fit has NaN or infinite vertices: fix or remove it")
+        measurer = Measurer(catalog, head, cfg.tangential_method)
+        Q = measurer.measure_batch(H)
+        qmax = Q.max(0)
+        bad = [catalog[j].name for j in np.nonzero(~(qmax > 0) | ~np.isfinite(qmax))[0]]
+        if bad:
+            raise FacefitError(f"measurements {bad[:4]} are not positive on the database: Eq. 7 needs positive "
+                               "values; fix the catalogue's landmark order")
+        beta = cfg.beta_fraction * bbox_diagonal(head.vertices)
+        regions = {}
+        for name in cfg.regions:
+            idx = head.region(name)
+            rows = np.array([j for j, m in enumerate(catalog) if m.feature == name], np.int64)
+            if len(rows) == 0:
+                raise FacefitError(f"region '{name}' has no measurements in the catalogue: add some or drop the region")
+            X = H[:, idx].reshape(M, -1)
+            mu = X.mean(0)
+            _, S, Vt = np.linalg.svd(X - mu, full_matrices=False)
+            lam = S ** 2 / max(M - 1, 1)
+            total = float(lam.sum())
+            keep = int(np.searchsorted(np.cumsum(lam), cfg.tau * total - 1e-12 * total) + 1)
+            keep = max(1, min(keep, int((lam > 1e-12 * max(total, 1e-300)).sum()) or 1))
+            basis = Vt[:keep]
+            A = (X - mu) @ basis.T  # least squares in the orthonormal truncated basis
+            q = Q[:, rows] / qmax[rows]
+            try:
+                rbf = RBFInterpolator(cfg.rbf_kernel, affine=False, smoothing=cfg.rbf_smoothing).fit(q, A)
+            except FacefitError as exc:
+                raise FacefitError(f"region {name}: {exc}") from None
+            regions[name] = RegionModel(name, idx, mu.reshape(-1, 3), basis, lam[:keep], total, len(lam), A, rows,
+                                        rbf, region_blend(head.vertices, idx, beta, cfg.blend_cutoff))
+        info = {"build_seconds": round(time.perf_counter() - t0, 3), "beta_mm": round(float(beta), 3),
+                "curve_methods": dict(zip([m.name for m in catalog if m.type == "tangential"], measurer.curve_methods))}
+        model = cls(catalog, regions, Q, H.mean(0), example_ids, cfg.to_dict(), excluded, generic_fingerprint(head), info)
+        model._measurer = measurer
+        return model
+
+    # -- evaluation --------------------------------------------------------------------------------
+    def normalised(self, values: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Eq. 7: values in units divided by the database maximum (rows: which measurements)."""
+        mx = self.measurement_max if rows is None else self.measurement_max[rows]
+        return np.asarray(values, np.float64) / mx
+
+    def coefficients_at(self, region: str, values: np.ndarray) -> np.ndarray:
+        """(k,) RBF coefficients (Eq. 8) at the region's measurements `values` (m_F,) in units."""
+        reg = self.regions[region]
+        q = self.normalised(values, reg.rows)[None]
+        return reg.rbf(q)[0]
+
+    def region_shape(self, region: str, values: np.ndarray) -> np.ndarray:
+        """(n_F, 3) region shape the RBF gives at the region's measurements `values` (m_F,) in units."""
+        return self.regions[region].shape(self.coefficients_at(region, values))
+
+    def measure(self, vertices: np.ndarray) -> np.ndarray:
+        """(m,) measurements of a head (n, 3) mm."""
+        return self.measurer.measure(vertices)
+
+    def from_normalised(self, name: str, value: float) -> float:
+        """A value in [0, 1] of the database range -> the measurement's unit."""
+        j = self.index(name)
+        return float(self.measurement_min[j] + value * (self.measurement_max[j] - self.measurement_min[j]))
+
+    def check_request(self, values: dict[str, float]) -> dict[str, float]:
+        """Requested {name: value in units} checked: known names, finite, within the database range
+        widened by range_margin of it on each side (else FacefitError)."""
+        margin = float(self.config["range_margin"])
+        out = {}
+        for name, v in values.items():
+            j = self.index(name)
+            if not np.isfinite(v):
+                raise FacefitError(f"{name} = {v}: give a finite number")
+            lo, hi = self.measurement_min[j], self.measurement_max[j]
+            pad = margin * (hi - lo)
+            if not (lo - pad <= v <= hi + pad):
+                unit = self.catalog[j].unit
+                raise FacefitError(f"{name} = {v:g} {unit} is outside the database range [{lo:.2f}, {hi:.2f}] {unit} "
+                                   f"by more than {100 * margin:g}% of it: give a value in "
+                                   f"[{lo - pad:.2f}, {hi + pad:.2f}] ([model] range_margin)")
+            out[name] = float(v)
+        return out
+
+    def synthesize(self, values: dict[str, float] | None = None, start: np.ndarray | None = None,
+                   refine: bool | None = None) -> Synthesis:
+        """A head with the requested measurements {name: value in units}; the others keep the start
+        head's (n, 3) mm, model frame (default: the average head). Only the features with a request change."""
+        t0 = time.perf_counter()
+        values = self.check_request(values or {})
+        refine = bool(self.config["refine"]) if refine is None else bool(refine)
+        personal = start is not None
+        V0 = self.mean_head if start is None else np.asarray(start, np.float64)
+        if V0.shape != self.mean_head.shape:
+            raise FacefitError(f"the start head has {V0.shape} vertices, the model {self.mean_head.shape}: give a head "
+                               "in the generic topology")
+        vid = self.measurer.vertex_ids
+        S0 = V0[vid]
+        q0 = self.measurer.measure_subset(S0[None])[0]
+        target = q0.copy()
+        for name, v in values.items():
+            target[self.index(name)] = v
+        edited = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
+        a0, a_init = {}, {}
+        for r in edited:
+            reg = self.regions[r]
+            a0[r] = reg.project(V0[reg.vertices])
+            rbf_new = self.coefficients_at(r, target[reg.rows])
+            a_init[r] = a0[r] + rbf_new - self.coefficients_at(r, q0[reg.rows]) if personal else rbf_new
+        a = {r: a_init[r].copy() for r in edited}
+        iterations, gave_way = 0, {r: False for r in edited}
+        if refine and edited:
+            a, iterations, gave_way = self._refine(S0, q0, target, list(values), edited, a0, a_init)
+        disp = {r: (a[r] - a0[r]) @ self.regions[r].basis for r in edited}
+        disp = {r: d.reshape(-1, 3) for r, d in disp.items()}
+        V = V0 + blend_displacement(len(V0), {r: self.regions[r].blend for r in edited}, disp)
+        achieved = self.measurer.measure(V)
+        return Synthesis(V, V0, {n: float(v) for n, v in zip(self.names, target)}, self.measurer.as_dict(achieved),
+                         self.measurer.as_dict(q0), edited, a, gave_way, iterations, time.perf_counter() - t0)
+
+    def shape_only(self, region: str, values: np.ndarray) -> np.ndarray:
+        """The fast path a slider calls: the average head with one region from its RBF at `values`
+        (m_F,) in units, blended (Eq. 8 + 5 + 13): (n, 3). No checks, no refinement."""
+        reg = self.regions[region]
+        d = (reg.rbf(self.normalised(values, reg.rows)[None])[0] @ reg.basis).reshape(-1, 3)
+        return self.mean_head + reg.blend.weight[:, None] * d[reg.blend.nearest]
+
+    def mahalanobis(self, region: str, coefficients: np.ndarray) -> float:
+        reg = self.regions[region]
+        return float(np.sqrt((coefficients ** 2 / reg.eigenvalues).sum()))
+
+    def mahalanobis_bound(self, region: str) -> float:
+        from scipy.special import gammaincinv  # chi-square quantile without scipy.stats' second of import
+
+        k = self.regions[region].k
+        return float(np.sqrt(2.0 * gammaincinv(0.5 * k, self.config["refine_mahalanobis_quantile"])))
+
+    def _refine(self, S0, q0, target, requested, edited, a0, a_init):
+        """Gauss-Newton on the edited regions' coefficients: the measured head hits the requested values
+        (constraints of each linearised step) and keeps every other measurement at the start's as well
+        as it can (least squares in shares of the database range, weight refine_keep_weight), pulled
+        towards the RBF's coefficients by refine_prior_weight (Mahalanobis units). When a region leaves
+        its Mahalanobis bound (the chi-square quantile, or the start's own distance if larger), a pull
+        towards the mean shape grows tenfold for that region (the kept measurements give way first);
+        after six such rounds the coefficients are moved back onto the bound along the line from the
+        start's (the requests give way: gave_way)."""
+        cfg = self.config
+        G = self._gains()
+        regs = [self.regions[r] for r in edited]
+        sizes = [reg.k for reg in regs]
+        slices, s = [], 0
+        for k in sizes:
+            slices.append(slice(s, s + k))
+            s += k
+        Gall = np.concatenate([G[r] for r in edited])  # (K, r, 3)
+        lam = np.concatenate([reg.eigenvalues for reg in regs])
+        x0 = np.concatenate([a0[r] for r in edited])
+        xi = np.concatenate([a_init[r] for r in edited])
+        bounds = [max(self.mahalanobis_bound(r), self.mahalanobis(r, a0[r])) for r in edited]
+        w = np.full(len(target), cfg["refine_keep_weight"]) / self.measurement_range
+        req = np.array([self.index(n) for n in requested], np.int64)
+        keep = np.ones(len(target), bool)
+        keep[req] = False
+        w[req] = 1.0 / self.measurement_range[req]
+        prior = cfg["refine_prior_weight"] / lam
+        eps = 1e-3 * np.sqrt(lam)
+        mu = np.zeros(len(edited))  # the pull towards the mean, per region
+        x = xi.copy()
+        steps = 0
+        for _round in range(7):
+            pull = np.concatenate([np.full(k, m) for k, m in zip(sizes, mu)]) / lam
+            for _ in range(int(cfg["refine_iterations"])):
+                S = S0 + np.tensordot(x - x0, Gall, axes=1)
+                batch = S[None] + eps[:, None, None] * Gall
+                Qb = self.measurer.measure_subset(np.concatenate([S[None], batch]))
+                q, J = Qb[0], ((Qb[1:] - Qb[0]) / eps[:, None]).T  # J (m, K)
+                r = w * (target - q)
+                steps += 1
+                if np.abs(r[req]).max(initial=0) < cfg["refine_tolerance"] and steps > 1 and not mu.any():
+                    break
+                # the requests are constraints of the linearised step (KKT); the kept measurements, the
+                # pull towards the RBF's coefficients and the one towards the mean are least squares
+                Jw = w[keep, None] * J[keep]
+                A = Jw.T @ Jw + np.diag(prior + pull)
+                b = Jw.T @ r[keep] - prior * (x - xi) - pull * x
+                Jr = J[req]
+                K = np.block([[A, Jr.T], [Jr, np.zeros((len(req), len(req)))]])
+                sol = np.linalg.lstsq(K, np.concatenate([b, target[req] - q[req]]), rcond=1e-12)[0]
+                x = x + sol[:len(x)]
+            dist = np.array([self.mahalanobis(r, x[sl]) for r, sl in zip(edited, slices)])
+            over = dist > np.array(bounds) * (1 + 1e-9)
+            if not over.any():
+                break
+            mu = np.where(over, np.maximum(mu * 10.0, 1e-4), mu)
+        out, gave_way = {}, {}
+        for r, sl, bound in zip(edited, slices, bounds):
+            ar, ar0 = x[sl], x0[sl]
+            dist = self.mahalanobis(r, ar)
+            gave_way[r] = bool(dist > bound * (1 + 1e-9))
+            if gave_way[r]:
+                # onto the bound along the line from the start's coefficients (inside it by construction)
+                lam_r = self.regions[r].eigenvalues
+                d = ar - ar0
+                qa, qb, qc = (d * d / lam_r).sum(), 2 * (ar0 * d / lam_r).sum(), (ar0 * ar0 / lam_r).sum() - bound ** 2
+                t = (-qb + np.sqrt(max(qb * qb - 4 * qa * qc, 0.0))) / (2 * qa) if qa > 0 else 0.0
+                ar = ar0 + np.clip(t, 0.0, 1.0) * d
+            out[r] = ar
+        return out, steps, gave_way
+
+    # -- persistence -------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model folder atomically: model.json, arrays.npz, rbf_<region>.npz."""
+        from .. import __version__
+        from ..pipeline.cache import atomic_dir
+
+        path = Path(path)
+        with atomic_dir(path) as tmp:
+            arrays = {"mean_head": self.mean_head, "measurements": self.measurements}
+            regions = {}
+            for name, reg in self.regions.items():
+                for key in ("vertices", "mean", "basis", "eigenvalues", "coefficients", "rows"):
+                    arrays[f"{name}.{key}"] = getattr(reg, key)
+                arrays[f"{name}.blend_nearest"] = reg.blend.nearest
+                arrays[f"{name}.blend_weight"] = reg.blend.weight
+                reg.rbf.save(tmp / f"rbf_{name}.npz")
+                regions[name] = {"n_vertices": int(len(reg.vertices)), "eigenmeshes": reg.k,
+                                 "components_all": reg.n_components_all, "variance_kept": round(reg.variance_kept, 6),
+                                 "total_variance": reg.total_variance,
+                                 "measurements": [self.names[j] for j in reg.rows]}
+            with open(tmp / "arrays.npz", "wb") as fh:
+                np.savez(fh, **arrays)
+            meta = {"format": FORMAT, "version": FORMAT_VERSION, "facefit_version": __version__,
+                    "generic_head": self.fingerprint, "config": self.config, "regions": regions,
+                    "catalog": [m.to_dict() for m in self.catalog], "examples": self.example_ids,
+                    "excluded": self.excluded, "info": self.info}
+            (tmp / "model.json").write_text(json.dumps(meta, indent=1, sort_keys=True, default=_jsonable) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, check_generic: bool = True) -> "ShapeModel":
+        """Read a model folder (FacefitError when incomplete, of another format version or generic head)."""
+        from ..rbf import RBFInterpolator
+        from .blend import RegionBlend
+
+        path = Path(path)
+        if not path.is_dir():
+            raise FacefitError(f"{path} is not a model folder: give the --out folder of `facefit build-model`")
+        missing = [f for f in MODEL_FILES if not (path / f).is_file()]
+        if missing:
+            raise FacefitError(f"model folder {path} is incomplete (no {', '.join(missing)}): build it again with "
+                               "`facefit build-model`")
+        try:
+            meta = json.loads((path / "model.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise FacefitError(f"{path / 'model.json'} is not valid JSON ({exc}): build the model again") from None
+        if meta.get("format") != FORMAT:
+            raise FacefitError(f"{path} is not a facefit shape model (format {meta.get('format')!r})")
+        if meta.get("version") != FORMAT_VERSION:
+            raise FacefitError(f"{path} is a shape model of format version {meta.get('version')}, this facefit reads "
+                               f"version {FORMAT_VERSION}: build it again")
+        if check_generic and meta.get("generic_head") != generic_fingerprint():
+            raise FacefitError(f"{path} was built on another generic head ({meta.get('generic_head')}, this one is "
+                               f"{generic_fingerprint()}): build the model again from fits of this head")
+        rbf_missing = [r for r in meta["regions"] if not (path / f"rbf_{r}.npz").is_file()]
+        if rbf_missing:
+            raise FacefitError(f"model folder {path} is incomplete (no rbf_{rbf_missing[0]}.npz): build it again")
+        from ..generic import load_generic_head
+
+        catalog = parse_catalog(meta["catalog"], load_generic_head().points("landmarks"))
+        try:
+            z = np.load(path / "arrays.npz", allow_pickle=False)
+            regions = {}
+            for name, r in meta["regions"].items():
+                g = lambda k: z[f"{name}.{k}"]  # noqa: E731
+                regions[name] = RegionModel(name, g("vertices"), g("mean"), g("basis"), g("eigenvalues"),
+                                            float(r["total_variance"]), int(r["components_all"]), g("coefficients"),
+                                            g("rows"), RBFInterpolator.load(path / f"rbf_{name}.npz"),
+                                            RegionBlend(g("blend_nearest"), g("blend_weight")))
+            model = cls(catalog, regions, z["measurements"], z["mean_head"], meta["examples"], meta["config"],
+                        meta.get("excluded"), meta["generic_head"], meta.get("info"))
+        except (KeyError, ValueError, OSError) as exc:
+            raise FacefitError(f"model folder {path} is damaged ({exc}): build it again") from None
+        return model
+
+    # -- summaries ---------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """{"regions": {...}, "measurements": {name: {feature, type, unit, landmarks, min, max}}} (model-info --json)."""
+        regions = {name: {"vertices": int(len(reg.vertices)), "eigenmeshes": reg.k,
+                          "components_all": reg.n_components_all, "variance_kept": round(reg.variance_kept, 4),
+                          "measurements": [self.names[j] for j in reg.rows]}
+                   for name, reg in self.regions.items()}
+        meas = {}
+        for j, m in enumerate(self.catalog):
+            d = m.to_dict()
+            meas[m.name] = {"feature": m.feature, "type": m.type, "unit": m.unit, "landmarks": list(m.landmarks),
+                            "label": m.label, "min": round(float(self.measurement_min[j]), 3),
+                            "max": round(float(self.measurement_max[j]), 3)}
+            for k in ("axis", "plane", "reference"):
+                if k in d:
+                    meas[m.name][k] = d[k]
+        return {"regions": regions, "measurements": meas, "examples": self.n_examples,
+                "excluded": len(self.excluded), "generic_head": self.fingerprint}
+
+
+def _jsonable(obj):
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")

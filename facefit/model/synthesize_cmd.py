@@ -1,0 +1,115 @@
+"""`facefit synthesize MODEL --out DIR [--start FIT] [--set NAME=VALUE ...] [--params FILE] [--normalised]`.
+
+Writes DIR/head.ply (generic topology), DIR/landmarks.json (as `fit` writes it) and
+DIR/measurements.json ({"requested": {name: value}, "achieved": {name: value}}, every measurement).
+With --start the head is that person edited, in the start's own frame and units; else the average
+head, in the model's (generic head's) frame, mm. A texture for the result (the start's cylindrical
+texture or the database's mean one: the topology is the generic head's, so either applies as it is)
+is the texture stage's: `write_synthesis` is where its files join the folder.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import FacefitError
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("model", metavar="MODEL", help="model folder from `facefit build-model`")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (written atomically)")
+    parser.add_argument("--start", metavar="FIT", help="edit this person: a `facefit fit` output folder or a PLY/OBJ "
+                        "mesh in the generic topology (default: the average head)")
+    parser.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of a mesh --start (default mm)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a measurement's requested value, in its unit (mm, deg); repeat for more")
+    parser.add_argument("--params", metavar="FILE", help="JSON {name: value} (or `facefit measure` output) of requests; "
+                        "--set wins")
+    parser.add_argument("--normalised", action="store_true", help="values are in [0, 1] of the database range")
+    parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (no refinement)")
+
+
+def parse_requests(sets: list[str], params: str | None) -> dict[str, float]:
+    """{name: value} from --params FILE and --set NAME=VALUE strings (FacefitError on a bad one)."""
+    out: dict[str, float] = {}
+    if params:
+        p = Path(params)
+        if not p.is_file():
+            raise FacefitError(f"--params {p} not found: give a JSON file of {{name: value}}")
+        try:
+            doc = json.loads(p.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise FacefitError(f"--params {p} is not valid JSON ({exc}): fix the file") from None
+        if isinstance(doc, dict) and isinstance(doc.get("measurements"), dict):
+            doc = doc["measurements"]
+        if not isinstance(doc, dict):
+            raise FacefitError(f"--params {p} must hold a JSON object {{name: value}}")
+        for k, v in doc.items():
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise FacefitError(f"--params {p}: {k} must be a number, got {v!r}")
+            out[str(k)] = float(v)
+    for s in sets:
+        name, eq, value = s.partition("=")
+        if not eq or not name.strip():
+            raise FacefitError(f"--set {s!r}: write NAME=VALUE, e.g. --set nose.width=36")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise FacefitError(f"--set {s!r}: {value!r} is not a number") from None
+    return out
+
+
+def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieved: dict) -> None:
+    """The output folder's files, written together (atomic_dir): head.ply, landmarks.json, measurements.json."""
+    from ..generic import load_generic_head
+    from ..io import write_mesh
+    from ..io.units import UNIT_SCALE_MM
+    from ..mesh import Mesh
+    from ..pipeline.cache import atomic_dir
+    from .heads import landmark_positions
+
+    k = 1.0 / UNIT_SCALE_MM[units]
+    with atomic_dir(out) as tmp:
+        write_mesh(tmp / "head.ply", Mesh(vertices_mm, load_generic_head().faces), units=units)
+        lm = {n: [c * k for c in p] for n, p in landmark_positions(vertices_mm).items()}
+        (tmp / "landmarks.json").write_text(json.dumps({"units": units, "landmarks": lm}, indent=1, sort_keys=True) + "\n")
+        (tmp / "measurements.json").write_text(json.dumps({"units": {"length": "mm", "angle": "deg"},
+                                                           "requested": requested, "achieved": achieved},
+                                                          indent=1, sort_keys=True) + "\n")
+
+
+def run(args) -> int:
+    from .common import check_output_folder
+    from .heads import read_head
+    from .shape_model import ShapeModel
+
+    requests = parse_requests(args.set, args.params)
+    out = check_output_folder(args.out, "synthesize --out", marker="measurements.json")
+    model = ShapeModel.load(args.model)
+    if args.normalised:
+        bad = {n: v for n, v in requests.items() if not (-model.config["range_margin"] <= v <= 1 + model.config["range_margin"])}
+        if bad:
+            n, v = next(iter(bad.items()))
+            raise FacefitError(f"--normalised {n} = {v:g} is outside [0, 1] by more than {model.config['range_margin']:g}: "
+                               "give a value in [0, 1] of the database range")
+        requests = {n: model.from_normalised(n, v) for n, v in requests.items()}
+    model.check_request(requests)
+    start = read_head(args.start, args.units) if args.start else None
+    syn = model.synthesize(requests, None if start is None else start.model_vertices,
+                           refine=False if args.no_refine else None)
+    if start is None:
+        vertices, units = syn.vertices, "mm"
+    else:
+        vertices, units = start.own_displaced(syn.vertices - syn.start), start.units
+    write_synthesis(out, vertices, units, syn.requested, syn.achieved)
+    worst = max((abs(syn.achieved[n] - syn.requested[n]) / model.measurement_range[model.index(n)] for n in requests),
+                default=0.0)
+    gave = [r for r, g in syn.gave_way.items() if g]
+    print(f"{out}: edited {', '.join(syn.edited) or 'nothing'}; requested measurements within {100 * worst:.2f}% of "
+          f"their range; {syn.refine_iterations} refinement steps" + (f"; Mahalanobis bound gave way in {', '.join(gave)}"
+                                                                      if gave else "") + f"; {1000 * syn.seconds:.1f} ms")
+    if gave:
+        print(f"synthesize: the request lies beyond the realistic shapes of {', '.join(gave)}: it was pulled back "
+              "into the model's Mahalanobis bound", file=sys.stderr)
+    return 0
