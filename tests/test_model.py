@@ -156,10 +156,15 @@ def test_control_hits_request_and_keeps_the_rest(model):
     syn = model.synthesize({"nose.width": value})
     err = abs(syn.achieved["nose.width"] - value) / model.measurement_range[j]
     assert err < 0.01
-    assert syn.edited == ("nose",)
-    # only the nose and its blend zone moved
+    assert "nose" in syn.edited
+    # only the edited features and their blend zones moved
     moved = np.linalg.norm(syn.vertices - syn.start, axis=1) > 0
-    assert moved.any() and not moved[~model.regions["nose"].blend.zone].any()
+    zone = np.any([model.regions[r].blend.zone for r in syn.edited], axis=0)
+    assert moved.any() and not moved[~zone].any()
+    # the paper's RBF alone misses the request (8 examples span little); tools/bench_model.py measures how
+    # far the other measurements move on a real-sized database
+    alone = model.synthesize({"nose.width": value}, refine=False)
+    assert abs(alone.achieved["nose.width"] - value) / model.measurement_range[j] > err
 
 
 def test_start_edit_keeps_the_person_outside_the_blend_zone(model, model_dir, model_fits, tmp_path):
@@ -174,7 +179,8 @@ def test_start_edit_keeps_the_person_outside_the_blend_zone(model, model_dir, mo
     assert {p.name for p in out.iterdir()} == {"head.ply", "landmarks.json", "measurements.json"}
     new = read_mesh(out / "head.ply").vertices
     old = read_mesh(fit / "fit.ply").vertices
-    zone = model.regions["chin"].blend.zone
+    zone = np.any([model.regions[r].blend.zone for r in model.regions], axis=0)
+    assert (~zone).sum() > 100
     assert np.abs(new[~zone] - old[~zone]).max() < 1e-5
     assert np.abs(new[zone] - old[zone]).max() > 1e-3
     doc = json.loads((out / "measurements.json").read_text())

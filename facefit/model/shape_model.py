@@ -282,10 +282,16 @@ class ShapeModel:
         for name, v in values.items():
             target[self.index(name)] = v
         edited = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
+        if refine and edited and self.config.get("refine_other_regions", False):
+            # the other features may move too, to keep their measurements where the blend disturbs them
+            edited = tuple(self.regions)
         a0, a_init = {}, {}
         for r in edited:
             reg = self.regions[r]
             a0[r] = reg.project(V0[reg.vertices])
+            if not any(self.catalog[j].name in values for j in reg.rows):
+                a_init[r] = a0[r]  # a feature without a request starts where it is
+                continue
             rbf_new = self.coefficients_at(r, target[reg.rows])
             a_init[r] = a0[r] + rbf_new - self.coefficients_at(r, q0[reg.rows]) if personal else rbf_new
         a = {r: a_init[r].copy() for r in edited}

@@ -1,0 +1,214 @@
+#!/usr/bin/env python3
+"""Benchmark of the shape model (issue 13): build time, interpolation at the examples, held-out error
+(the paper's RBF beside a linear regression and a ridge regression, same split), control (one
+measurement set, refined and not), speed of one new face shape, and the fits' measurements against
+the simulated truth.
+
+    python tools/bench_model.py DB [--held-out 0.2] [--seed 0] [--control 40] [--json FILE]
+
+DB: a database after `facefit register` (DB/truth is used when present).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def _linear(Q: np.ndarray, A: np.ndarray, ridge: float = 0.0):
+    """Affine least squares A ~ [1, Q] W (Blanz and Vetter's attribute direction, all attributes at once);
+    ridge on the non-constant part, Q standardised. Returns predict(Qnew)."""
+    mu, sd = Q.mean(0), Q.std(0) + 1e-12
+    X = np.hstack([np.ones((len(Q), 1)), (Q - mu) / sd])
+    R = ridge * np.eye(X.shape[1])
+    R[0, 0] = 0.0
+    W = np.linalg.solve(X.T @ X + R, X.T @ A)
+    return lambda q: np.hstack([np.ones((len(q), 1)), (q - mu) / sd]) @ W
+
+
+def held_out(heads, ids, cfg, frac, seed, out):
+    from facefit.model.shape_model import ShapeModel
+
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(ids))
+    n_test = max(1, int(round(frac * len(ids))))
+    test, train = order[:n_test], order[n_test:]
+    model = ShapeModel.build(heads[train], [ids[i] for i in train], cfg)
+    Qtest = model.measurer.measure_batch(heads[test])
+    res = {"train": int(len(train)), "test": int(len(test))}
+    for name, reg in model.regions.items():
+        rows = reg.rows
+        truth = heads[test][:, reg.vertices]  # (t, n_F, 3)
+        qn_train = model.measurements[:, rows] / model.measurement_max[rows]
+        qn_test = Qtest[:, rows] / model.measurement_max[rows]
+        preds = {"rbf (paper)": reg.rbf(qn_test)}
+        preds["linear (Blanz-Vetter)"] = _linear(qn_train, reg.coefficients)(qn_test)
+        # ridge strength by leave-one-out on the training set (a few candidates)
+        best = None
+        for lam in (0.1, 1.0, 10.0, 100.0):
+            errs = []
+            for i in range(0, len(train), max(1, len(train) // 30)):
+                keep = np.ones(len(train), bool)
+                keep[i] = False
+                p = _linear(qn_train[keep], reg.coefficients[keep], lam)(qn_train[i:i + 1])
+                errs.append(np.linalg.norm((p - reg.coefficients[i:i + 1]) @ reg.basis))
+            if best is None or np.mean(errs) < best[0]:
+                best = (np.mean(errs), lam)
+        preds[f"ridge (lambda {best[1]:g})"] = _linear(qn_train, reg.coefficients, best[1])(qn_test)
+        from facefit.rbf import RBFInterpolator
+
+        preds["rbf smoothed (0.01)"] = RBFInterpolator("multiquadric", affine=True, smoothing=0.01).fit(
+            qn_train, reg.coefficients)(qn_test)
+        proj = np.array([reg.project(t) for t in truth])
+        preds["projection (lower bound)"] = proj
+        preds["mean shape"] = np.zeros_like(proj)
+        res[name] = {}
+        for label, a in preds.items():
+            shapes = reg.mean[None] + (a @ reg.basis).reshape(len(test), -1, 3)
+            e = np.linalg.norm(shapes - truth, axis=2).mean(1)  # mean per-vertex error per test head
+            res[name][label] = {"mean_mm": round(float(e.mean()), 3), "median_mm": round(float(np.median(e)), 3),
+                                "max_mm": round(float(e.max()), 3)}
+    out["held_out"] = res
+    return model
+
+
+def control(model, n, seed, out):
+    """Every measurement (or n of them) set alone to its database 10th and 90th percentile, from the
+    average head: achieved - requested in % of the range; how far the others moved."""
+    rng = np.random.default_rng(seed)
+    names = list(model.names)
+    if n and n < len(names):
+        names = [names[i] for i in sorted(rng.choice(len(names), n, replace=False))]
+    R = model.measurement_range
+    rows = {"refined": [], "rbf alone": []}
+    moved = {"refined": [], "rbf alone": []}
+    gave, times = 0, []
+    for name in names:
+        j = model.index(name)
+        for pct in (10, 90):
+            v = float(np.percentile(model.measurements[:, j], pct))
+            for label, refine in (("refined", True), ("rbf alone", False)):
+                s = model.synthesize({name: v}, refine=refine)
+                a = np.array([s.achieved[k] for k in model.names])
+                q0 = np.array([s.start_values[k] for k in model.names])
+                rows[label].append(abs(a[j] - v) / R[j] * 100)
+                others = np.delete(np.abs(a - q0) / R * 100, j)
+                moved[label].append(others)
+                if refine:
+                    gave += any(s.gave_way.values())
+                    times.append(s.seconds)
+    res = {"requests": len(rows["refined"])}
+    for label in rows:
+        e = np.array(rows[label])
+        m = np.concatenate(moved[label])
+        per = np.array([np.median(x) for x in moved[label]])
+        res[label] = {"error_pct_median": round(float(np.median(e)), 3), "error_pct_p90": round(float(np.percentile(e, 90)), 3),
+                      "error_pct_max": round(float(e.max()), 3),
+                      "others_moved_pct_median": round(float(np.median(m)), 3),
+                      "others_moved_pct_p90": round(float(np.percentile(m, 90)), 3),
+                      "others_moved_pct_max": round(float(m.max()), 3),
+                      "others_moved_pct_median_of_medians": round(float(np.median(per)), 3)}
+    res["refined"]["gave_way"] = int(gave)
+    res["refined"]["seconds_median"] = round(float(np.median(times)), 4)
+    out["control"] = res
+
+
+def timing(model, out):
+    name = "nose"
+    reg = model.regions[name]
+    q = model.measurements[0, reg.rows]
+    model.shape_only(name, q)
+    t = time.perf_counter()
+    k = 2000
+    for _ in range(k):
+        model.shape_only(name, q)
+    shape_ms = (time.perf_counter() - t) / k * 1000
+    V = model.mean_head
+    t = time.perf_counter()
+    for _ in range(k):
+        model.measure(V)
+    measure_ms = (time.perf_counter() - t) / k * 1000
+    v = float(np.percentile(model.measurements[:, model.index("nose.width")], 80))
+    model.synthesize({"nose.width": v}, refine=False)
+    t = time.perf_counter()
+    for _ in range(200):
+        model.synthesize({"nose.width": v}, refine=False)
+    syn_ms = (time.perf_counter() - t) / 200 * 1000
+    out["time"] = {"new_face_shape_ms (rbf + eigenmeshes + blend, one region)": round(shape_ms, 4),
+                   "measure_one_head_ms": round(measure_ms, 4),
+                   "synthesize_no_refine_ms (checks, start measurements, blend, achieved)": round(syn_ms, 3)}
+
+
+def truth_comparison(db: Path, ids, model, out):
+    """The fits' measurements against the simulated subjects' true heads (noise-free, same topology)."""
+    from facefit.io import read_mesh
+
+    truth = db / "truth"
+    if not truth.is_dir():
+        return
+    fits, tru = [], []
+    for i in ids:
+        p = truth / i / "head.ply"
+        if p.is_file():
+            tru.append(read_mesh(p).vertices)
+            fits.append(i)
+    if not tru:
+        return
+    Qt = model.measurer.measure_batch(np.stack(tru))
+    Qf = model.measurements[[model.example_ids.index(i) for i in fits]]
+    err = np.abs(Qf - Qt) / model.measurement_range * 100
+    by_type = {}
+    for t in ("shortest", "axial", "tangential", "inclination", "angle"):
+        cols = [j for j, m in enumerate(model.catalog) if m.type == t]
+        by_type[t] = round(float(np.median(err[:, cols])), 2)
+    out["fit_vs_truth_pct_of_range"] = {"median": round(float(np.median(err)), 2), "p90": round(float(np.percentile(err, 90)), 2),
+                                        "by_type_median": by_type, "heads": len(fits)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("db")
+    ap.add_argument("--held-out", type=float, default=0.2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--control", type=int, default=0, help="measurements to set in the control test (0: all)")
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    from facefit.model.common import model_config
+    from facefit.model.heads import load_fits
+    from facefit.model.shape_model import ShapeModel
+
+    cfg = model_config()
+    out: dict = {}
+    t = time.perf_counter()
+    heads, ids, excluded = load_fits(args.db, cfg.min_confidence, progress=False)
+    t_read = time.perf_counter() - t
+    t = time.perf_counter()
+    model = ShapeModel.build(heads, ids, cfg, excluded=excluded)
+    t_build = time.perf_counter() - t
+    out["build"] = {"fits_used": len(ids), "left_out": len(excluded), "read_s": round(t_read, 2), "build_s": round(t_build, 2),
+                    "regions": {n: {"eigenmeshes": r.k, "of": r.n_components_all, "variance_kept": round(r.variance_kept, 4)}
+                                for n, r in model.regions.items()}}
+    worst = 0.0
+    for name, reg in model.regions.items():
+        for i in range(model.n_examples):
+            got = model.region_shape(name, model.measurements[i, reg.rows])
+            worst = max(worst, float(np.abs(got - reg.shape(reg.coefficients[i])).max()))
+    out["interpolation_max_mm"] = worst
+    truth_comparison(Path(args.db), ids, model, out)
+    timing(model, out)
+    control(model, args.control, args.seed, out)
+    held_out(heads, ids, cfg, args.held_out, args.seed, out)
+    print(json.dumps(out, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
