@@ -115,6 +115,8 @@ def control(model, n, seed, out):
                       "others_moved_pct_max": round(float(m.max()), 3),
                       "others_moved_pct_median_of_medians": round(float(np.median(per)), 3)}
     res["refined"]["gave_way"] = int(gave)
+    res["refined"]["requests_over_1pct"] = [f"{names[i // 2]} p{(10, 90)[i % 2]}: {e:.2f}%"
+                                            for i, e in enumerate(rows["refined"]) if e > 1.0]
     res["refined"]["seconds_median"] = round(float(np.median(times)), 4)
     out["control"] = res
 

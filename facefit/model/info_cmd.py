@@ -49,9 +49,11 @@ def export_eigenmeshes(model, out: Path, sd: float, n_picture: int) -> Path:
                 for sign, tag in ((-1, "minus"), (1, "plus")):
                     write_mesh(tmp / name / f"pc{j + 1:02d}_{tag}{sd:g}sd.ply", Mesh(reg.shape(np.zeros(reg.k)) +
                                                                                     sign * step.reshape(-1, 3), faces))
+            # the front for eyes and mouth; a three-quarter view for the nose and the chin, whose shapes show in profile
             P = reg.mean
-            centre, extent = P.mean(0), 1.6 * float(np.ptp(P[:, :2], axis=0).max())
-            view = np.array([0.55, 0.05, 0.85]) if name == "nose" else "front"
+            centre = P.mean(0)
+            extent = float(np.clip(1.3 * np.ptp(P[:, :2], axis=0).max(), 90.0, 140.0))
+            view = np.array([0.6, 0.05, 0.8]) if name in ("nose", "chin") else "front"
             for j in range(min(n_picture, reg.k)):
                 for s in (-sd, 0.0, sd):
                     V = eigenmesh_head(model, name, j, s)

@@ -352,6 +352,13 @@ class ShapeModel:
         prior = cfg["refine_prior_weight"] / lam
         eps = 1e-3 * np.sqrt(lam)
         mu = np.zeros(len(edited))  # the pull towards the mean, per region
+
+        def merit(x, q, pull):
+            # the requests weigh 100 x: the step search follows the constraints first
+            r = w * (target - q)
+            return (100.0 * (r[req] ** 2).sum() + (r[keep] ** 2).sum() + (prior * (x - xi) ** 2).sum()
+                    + (pull * x * x).sum())
+
         x = xi.copy()
         steps = 0
         for _round in range(7):
@@ -373,7 +380,16 @@ class ShapeModel:
                 Jr = J[req]
                 K = np.block([[A, Jr.T], [Jr, np.zeros((len(req), len(req)))]])
                 sol = np.linalg.lstsq(K, np.concatenate([b, target[req] - q[req]]), rcond=1e-12)[0]
-                x = x + sol[:len(x)]
+                dx = sol[:len(x)]
+                # backtracking: the measurements are not linear far from the start (a full step can overshoot)
+                f0 = merit(x, q, pull)
+                ts = np.array([1.0, 0.5, 0.25, 0.125, 0.0625])
+                trial = S[None] + np.tensordot(ts[:, None] * dx[None], Gall, axes=1)
+                fq = [merit(x + t * dx, qt, pull) for t, qt in zip(ts, self.measurer.measure_subset(trial))]
+                best = int(np.argmin(fq))
+                if fq[best] >= f0:
+                    break
+                x = x + ts[best] * dx
             dist = np.array([self.mahalanobis(r, x[sl]) for r, sl in zip(edited, slices)])
             over = dist > np.array(bounds) * (1 + 1e-9)
             if not over.any():
@@ -418,6 +434,7 @@ class ShapeModel:
                 np.savez(fh, **arrays)
             meta = {"format": FORMAT, "version": FORMAT_VERSION, "facefit_version": __version__,
                     "generic_head": self.fingerprint, "config": self.config, "regions": regions,
+                    "region_order": list(self.regions),
                     "catalog": [m.to_dict() for m in self.catalog], "examples": self.example_ids,
                     "excluded": self.excluded, "info": self.info}
             (tmp / "model.json").write_text(json.dumps(meta, indent=1, sort_keys=True, default=_jsonable) + "\n")
@@ -457,7 +474,8 @@ class ShapeModel:
         try:
             z = np.load(path / "arrays.npz", allow_pickle=False)
             regions = {}
-            for name, r in meta["regions"].items():
+            for name in meta.get("region_order", list(meta["regions"])):
+                r = meta["regions"][name]
                 g = lambda k: z[f"{name}.{k}"]  # noqa: E731
                 regions[name] = RegionModel(name, g("vertices"), g("mean"), g("basis"), g("eigenvalues"),
                                             float(r["total_variance"]), int(r["components_all"]), g("coefficients"),
