@@ -156,10 +156,10 @@ def test_control_hits_request_and_keeps_the_rest(model):
     syn = model.synthesize({"nose.width": value})
     err = abs(syn.achieved["nose.width"] - value) / model.measurement_range[j]
     assert err < 0.01
-    assert "nose" in syn.edited
-    # only the edited features and their blend zones moved
+    assert syn.edited == ("nose",) and "nose" in syn.moved
+    # only the moved features and their blend zones moved
     moved = np.linalg.norm(syn.vertices - syn.start, axis=1) > 0
-    zone = np.any([model.regions[r].blend.zone for r in syn.edited], axis=0)
+    zone = np.any([model.regions[r].blend.zone for r in syn.moved], axis=0)
     assert moved.any() and not moved[~zone].any()
     # the paper's RBF alone misses the request (8 examples span little); tools/bench_model.py measures how
     # far the other measurements move on a real-sized database

@@ -271,7 +271,10 @@ class Measurer:
     measure(V (n, 3)) -> (m,), measure_batch(V (k, n, 3)) -> (k, m), measure_subset(V[..., vertex_ids, :]).
     """
 
-    def __init__(self, catalog, head=None, tangential_method: str = "normal_section"):
+    def __init__(self, catalog, head=None, tangential_method: str = "normal_section",
+                 curves: list | None = None, curve_methods: list[str] | None = None):
+        """catalog: Measurement entries; head: the generic head (default loaded); curves: the
+        tangential curves [(i, j, t)] computed before (a saved model's), else found here."""
         from ..generic import load_generic_head
 
         head = head or load_generic_head()
@@ -284,10 +287,16 @@ class Measurer:
         if missing:
             raise FacefitError(f"the generic head lacks the head-frame landmarks {missing}")
         # curves first, on the generic head
-        curves, self.curve_methods = [], []
+        n_tangential = sum(m.type == "tangential" for m in self.catalog)
+        if curves is not None and len(curves) != n_tangential:
+            raise FacefitError(f"{len(curves)} saved surface curves for {n_tangential} tangential measurements: "
+                               "build the model again")
+        reuse = curves is not None
+        curves = [tuple(np.asarray(a) for a in c) for c in curves] if reuse else []
+        self.curve_methods = list(curve_methods or ["saved"] * len(curves)) if reuse else []
         forward = head.head_frame()[2, :3]
         for m in self.catalog:
-            if m.type == "tangential":
+            if m.type == "tangential" and not reuse:
                 c, how = surface_curve(head.vertices, head.faces, lm[m.landmarks[0]], lm[m.landmarks[1]],
                                        forward, tangential_method)
                 curves.append(c)

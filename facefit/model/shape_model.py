@@ -90,7 +90,8 @@ class RegionModel:
 class Synthesis:
     """A synthesised head. vertices (n, 3) mm in the model frame (the generic head's);
     start (n, 3) the head it started from; requested / achieved / start_values {name: value} in units;
-    coefficients {region: (k,)}; gave_way {region: bool} (the Mahalanobis bound shrank the
+    edited: the features with a request; moved: the features whose coefficients changed (with
+    refine_other_regions, the others too, keeping their measurements); coefficients {region: (k,)}; gave_way {region: bool} (the Mahalanobis bound shrank the
     refinement's coefficients); refine_iterations; seconds."""
 
     vertices: np.ndarray
@@ -99,6 +100,7 @@ class Synthesis:
     achieved: dict
     start_values: dict
     edited: tuple
+    moved: tuple
     coefficients: dict
     gave_way: dict
     refine_iterations: int
@@ -124,13 +126,15 @@ class ShapeModel:
         self.fingerprint = fingerprint or generic_fingerprint()
         self.info = dict(info or {})
         self._measurer = None
+        self._curves = None  # the tangential curves a saved model carries (found once, at build)
         self._gain = None
 
     # -- derived, lazily ---------------------------------------------------------------------------
     @property
     def measurer(self) -> Measurer:
         if self._measurer is None:
-            self._measurer = Measurer(self.catalog, tangential_method=self.config["tangential_method"])
+            self._measurer = Measurer(self.catalog, tangential_method=self.config["tangential_method"],
+                                      curves=self._curves, curve_methods=self.info.get("curve_methods_list"))
         return self._measurer
 
     @property
@@ -214,7 +218,8 @@ class ShapeModel:
             regions[name] = RegionModel(name, idx, mu.reshape(-1, 3), basis, lam[:keep], total, len(lam), A, rows,
                                         rbf, region_blend(head.vertices, idx, beta, cfg.blend_cutoff))
         info = {"build_seconds": round(time.perf_counter() - t0, 3), "beta_mm": round(float(beta), 3),
-                "curve_methods": dict(zip([m.name for m in catalog if m.type == "tangential"], measurer.curve_methods))}
+                "curve_methods": dict(zip([m.name for m in catalog if m.type == "tangential"], measurer.curve_methods)),
+                "curve_methods_list": list(measurer.curve_methods)}
         model = cls(catalog, regions, Q, H.mean(0), example_ids, cfg.to_dict(), excluded, generic_fingerprint(head), info)
         model._measurer = measurer
         return model
@@ -281,8 +286,9 @@ class ShapeModel:
         target = q0.copy()
         for name, v in values.items():
             target[self.index(name)] = v
-        edited = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
-        if refine and edited and self.config.get("refine_other_regions", False):
+        asked = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
+        edited = asked
+        if refine and asked and self.config.get("refine_other_regions", False):
             # the other features may move too, to keep their measurements where the blend disturbs them
             edited = tuple(self.regions)
         a0, a_init = {}, {}
@@ -303,7 +309,7 @@ class ShapeModel:
         V = V0 + blend_displacement(len(V0), {r: self.regions[r].blend for r in edited}, disp)
         achieved = self.measurer.measure(V)
         return Synthesis(V, V0, {n: float(v) for n, v in zip(self.names, target)}, self.measurer.as_dict(achieved),
-                         self.measurer.as_dict(q0), edited, a, gave_way, iterations, time.perf_counter() - t0)
+                         self.measurer.as_dict(q0), asked, edited, a, gave_way, iterations, time.perf_counter() - t0)
 
     def shape_only(self, region: str, values: np.ndarray) -> np.ndarray:
         """The fast path a slider calls: the average head with one region from its RBF at `values`
@@ -360,22 +366,24 @@ class ShapeModel:
                     + (pull * x * x).sum())
 
         x = xi.copy()
-        steps = 0
+        steps, damp = 0, 0.0
         for _round in range(7):
             pull = np.concatenate([np.full(k, m) for k, m in zip(sizes, mu)]) / lam
-            for _ in range(int(cfg["refine_iterations"])):
+            for inner in range(int(cfg["refine_iterations"])):
                 S = S0 + np.tensordot(x - x0, Gall, axes=1)
                 batch = S[None] + eps[:, None, None] * Gall
                 Qb = self.measurer.measure_subset(np.concatenate([S[None], batch]))
                 q, J = Qb[0], ((Qb[1:] - Qb[0]) / eps[:, None]).T  # J (m, K)
                 r = w * (target - q)
                 steps += 1
-                if np.abs(r[req]).max(initial=0) < cfg["refine_tolerance"] and steps > 1 and not mu.any():
+                # converged: the requests hit, and at least one step taken in this round (a round with a
+                # new pull towards the mean must move)
+                if np.abs(r[req]).max(initial=0) < cfg["refine_tolerance"] and (inner > 0 or (_round == 0 and steps > 1)):
                     break
                 # the requests are constraints of the linearised step (KKT); the kept measurements, the
                 # pull towards the RBF's coefficients and the one towards the mean are least squares
                 Jw = w[keep, None] * J[keep]
-                A = Jw.T @ Jw + np.diag(prior + pull)
+                A = Jw.T @ Jw + np.diag(prior + pull + damp / lam)
                 b = Jw.T @ r[keep] - prior * (x - xi) - pull * x
                 Jr = J[req]
                 K = np.block([[A, Jr.T], [Jr, np.zeros((len(req), len(req)))]])
@@ -388,7 +396,12 @@ class ShapeModel:
                 fq = [merit(x + t * dx, qt, pull) for t, qt in zip(ts, self.measurer.measure_subset(trial))]
                 best = int(np.argmin(fq))
                 if fq[best] >= f0:
-                    break
+                    # Levenberg-Marquardt: a rejected step makes the next one shorter and closer to the start
+                    damp = max(10.0 * damp, 1e-4)
+                    if damp > 1e2:
+                        break
+                    continue
+                damp *= 0.1
                 x = x + ts[best] * dx
             dist = np.array([self.mahalanobis(r, x[sl]) for r, sl in zip(edited, slices)])
             over = dist > np.array(bounds) * (1 + 1e-9)
@@ -419,6 +432,8 @@ class ShapeModel:
         path = Path(path)
         with atomic_dir(path) as tmp:
             arrays = {"mean_head": self.mean_head, "measurements": self.measurements}
+            for k, (ci, cj, ct) in enumerate(self.measurer.curves):
+                arrays[f"curve{k}.i"], arrays[f"curve{k}.j"], arrays[f"curve{k}.t"] = ci, cj, ct
             regions = {}
             for name, reg in self.regions.items():
                 for key in ("vertices", "mean", "basis", "eigenvalues", "coefficients", "rows"):
@@ -483,6 +498,8 @@ class ShapeModel:
                                             RegionBlend(g("blend_nearest"), g("blend_weight")))
             model = cls(catalog, regions, z["measurements"], z["mean_head"], meta["examples"], meta["config"],
                         meta.get("excluded"), meta["generic_head"], meta.get("info"))
+            n_curves = sum(m.type == "tangential" for m in catalog)
+            model._curves = [(z[f"curve{k}.i"], z[f"curve{k}.j"], z[f"curve{k}.t"]) for k in range(n_curves)]
         except (KeyError, ValueError, OSError) as exc:
             raise FacefitError(f"model folder {path} is damaged ({exc}): build it again") from None
         return model

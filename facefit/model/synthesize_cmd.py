@@ -106,7 +106,9 @@ def run(args) -> int:
     worst = max((abs(syn.achieved[n] - syn.requested[n]) / model.measurement_range[model.index(n)] for n in requests),
                 default=0.0)
     gave = [r for r, g in syn.gave_way.items() if g]
-    print(f"{out}: edited {', '.join(syn.edited) or 'nothing'}; requested measurements within {100 * worst:.2f}% of "
+    others = [r for r in syn.moved if r not in syn.edited]
+    print(f"{out}: edited {', '.join(syn.edited) or 'nothing'}" + (f" (kept by moving {', '.join(others)})" if others else "")
+          + f"; requested measurements within {100 * worst:.2f}% of "
           f"their range; {syn.refine_iterations} refinement steps" + (f"; Mahalanobis bound gave way in {', '.join(gave)}"
                                                                       if gave else "") + f"; {1000 * syn.seconds:.1f} ms")
     if gave:
