@@ -4,7 +4,7 @@
 measurement set, refined and not), speed of one new face shape, and the fits' measurements against
 the simulated truth.
 
-    python tools/bench_model.py DB [--held-out 0.2] [--seed 0] [--control 40] [--json FILE]
+    python tools/bench_model.py DB [--held-out 0.2] [--seed 0] [--control 40] [--start FIT] [--json FILE]
 
 DB: a database after `facefit register` (DB/truth is used when present).
 """
@@ -121,6 +121,33 @@ def control(model, n, seed, out):
     out["control"] = res
 
 
+def control_from_people(model, heads, n_people, n_each, seed, out, key="control_from_people"):
+    """Edits of particular people (--start): for n_people heads, n_each random measurements each set
+    alone to the database's 10th or 90th percentile (whichever is farther from the person's value)."""
+    rng = np.random.default_rng(seed + 1)
+    R = model.measurement_range
+    err, moved, gave, disp, secs = [], [], 0, [], []
+    for i in rng.choice(len(heads), min(n_people, len(heads)), replace=False):
+        V0 = heads[i]
+        q0 = model.measure(V0)
+        for j in rng.choice(len(model.names), n_each, replace=False):
+            lo, hi = np.percentile(model.measurements[:, j], [10, 90])
+            v = float(lo if abs(lo - q0[j]) > abs(hi - q0[j]) else hi)
+            s = model.synthesize({model.names[j]: v}, start=V0)
+            a = np.array([s.achieved[k] for k in model.names])
+            err.append(abs(a[j] - v) / R[j] * 100)
+            moved.append(np.median(np.delete(np.abs(a - q0) / R * 100, j)))
+            gave += any(s.gave_way.values())
+            disp.append(float(np.linalg.norm(s.vertices - V0, axis=1).mean()))
+            secs.append(s.seconds)
+    out[key] = {"requests": len(err), "error_pct_median": round(float(np.median(err)), 3),
+                "error_pct_max": round(float(np.max(err)), 3),
+                "others_moved_pct_median_of_medians": round(float(np.median(moved)), 3),
+                "others_moved_pct_p90_of_medians": round(float(np.percentile(moved, 90)), 3),
+                "gave_way": int(gave), "mean_vertex_displacement_mm": round(float(np.mean(disp)), 3),
+                "seconds_median": round(float(np.median(secs)), 4)}
+
+
 def timing(model, out):
     name = "nose"
     reg = model.regions[name]
@@ -179,6 +206,7 @@ def main() -> int:
     ap.add_argument("--held-out", type=float, default=0.2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--control", type=int, default=0, help="measurements to set in the control test (0: all)")
+    ap.add_argument("--start", help="also edit this fit (e.g. a real person's) 20 times")
     ap.add_argument("--json")
     args = ap.parse_args()
     from facefit.model.common import model_config
@@ -205,6 +233,12 @@ def main() -> int:
     truth_comparison(Path(args.db), ids, model, out)
     timing(model, out)
     control(model, args.control, args.seed, out)
+    control_from_people(model, heads, 20, 5, args.seed, out)
+    if args.start:
+        from facefit.model.heads import read_head
+
+        control_from_people(model, read_head(args.start).model_vertices[None], 1, 20, args.seed, out,
+                            key=f"control_from_{Path(args.start).name}")
     held_out(heads, ids, cfg, args.held_out, args.seed, out)
     print(json.dumps(out, indent=1))
     if args.json:

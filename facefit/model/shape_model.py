@@ -288,7 +288,7 @@ class ShapeModel:
             target[self.index(name)] = v
         asked = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
         edited = asked
-        if refine and asked and self.config.get("refine_other_regions", False):
+        if refine and asked and self.config["refine_other_regions"]:
             # the other features may move too, to keep their measurements where the blend disturbs them
             edited = tuple(self.regions)
         a0, a_init = {}, {}
@@ -357,7 +357,10 @@ class ShapeModel:
         w[req] = 1.0 / self.measurement_range[req]
         prior = cfg["refine_prior_weight"] / lam
         eps = 1e-3 * np.sqrt(lam)
-        mu = np.zeros(len(edited))  # the pull towards the mean, per region
+        # the pull towards the mean shape, per region (towards a person's own coefficients measured worse:
+        # a start on its bound can only step inwards; edits that gave way: 13 vs 12 of 100 on fits, 14 vs
+        # 6 of 20 on the real scan)
+        mu = np.zeros(len(edited))
 
         def merit(x, q, pull):
             # the requests weigh 100 x: the step search follows the constraints first
