@@ -284,3 +284,32 @@ def test_model_from_another_generic_head_is_refused(model_dir, tmp_path, capsys)
     (copy / "model.json").write_text(json.dumps(meta))
     assert main(["model-info", str(copy)]) == 2
     assert "another generic head" in capsys.readouterr().err
+
+
+def test_correlated_targets_follow_the_database(model):
+    """--correlated: the unset measurements move by the database's regression on the set one, so a
+    measurement perfectly correlated with it moves in proportion; the request itself is exact."""
+    j = model.index("nose.width")
+    q0 = model.measure(model.mean_head)
+    value = float(np.percentile(model.measurements[:, j], 80))
+    target = model.correlated_change(q0, {"nose.width": value})
+    assert target[j] == value
+    C = np.cov(model.measurements, rowvar=False)
+    want = q0 + C[:, j] / C[j, j] * (value - q0[j])
+    assert np.allclose(target, want, rtol=1e-6, atol=1e-6)
+    syn = model.synthesize({"nose.width": value}, correlated=True)
+    assert abs(syn.achieved["nose.width"] - value) < 0.01 * model.measurement_range[j]
+    assert syn.requested["nose.alar_base_width"] == pytest.approx(target[model.index("nose.alar_base_width")])
+
+
+def test_build_from_a_database_layout(model_fits, tmp_path, capsys):
+    """INPUT may be a database: its fits/ folder is read (the catalog marks a database)."""
+    from facefit.cli import main
+    from facefit.pipeline.layout import DatabaseLayout
+
+    db = DatabaseLayout(tmp_path / "db")
+    shutil.copytree(model_fits, db.fits)
+    db.catalog.write_bytes(b"")
+    assert main(["build-model", str(db.root), "--out", str(db.model)]) == 0
+    assert "8 fits (1 left out)" in capsys.readouterr().out
+    assert (db.model / "model.json").is_file()

@@ -80,7 +80,7 @@ def measurement_pictures(model, out: Path) -> list[Path]:
                 if view == "front" or n.endswith("_l") or "_" not in n:
                     cv2.putText(bgr, n, (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1,
                                 cv2.LINE_AA)
-            y = 18
+            y = 40  # below the montage's title
             for t, c in COLORS.items():
                 cv2.putText(bgr, t, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c[::-1], 1, cv2.LINE_AA)
                 y += 16

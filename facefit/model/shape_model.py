@@ -268,10 +268,27 @@ class ShapeModel:
             out[name] = float(v)
         return out
 
+    def correlated_change(self, q0: np.ndarray, values: dict[str, float]) -> np.ndarray:
+        """(m,) targets: the requested values, and for every other measurement the start's value (q0 (m,))
+        moved by its expected change given the requested changes, from the database's covariance (the
+        Gaussian conditional mean: Sigma_US Sigma_SS^-1 (q_S - q0_S); the paper's future work)."""
+        target = np.asarray(q0, np.float64).copy()
+        if not values:
+            return target
+        S = np.array([self.index(n) for n in values], np.int64)
+        C = np.cov(self.measurements, rowvar=False)
+        Css = C[np.ix_(S, S)] + 1e-9 * np.trace(C) / len(C) * np.eye(len(S))
+        delta = np.array([values[self.names[j]] for j in S]) - target[S]
+        target += C[:, S] @ np.linalg.solve(Css, delta)
+        target[S] = [values[self.names[j]] for j in S]
+        return target
+
     def synthesize(self, values: dict[str, float] | None = None, start: np.ndarray | None = None,
-                   refine: bool | None = None) -> Synthesis:
+                   refine: bool | None = None, correlated: bool = False) -> Synthesis:
         """A head with the requested measurements {name: value in units}; the others keep the start
-        head's (n, 3) mm, model frame (default: the average head). Only the features with a request change."""
+        head's (n, 3) mm, model frame (default: the average head), or with correlated=True follow the
+        requested ones as the database's covariance predicts (correlated_change). Only the features with a
+        request change (and, with refine_other_regions, the others to keep their measurements)."""
         t0 = time.perf_counter()
         values = self.check_request(values or {})
         refine = bool(self.config["refine"]) if refine is None else bool(refine)
@@ -283,7 +300,7 @@ class ShapeModel:
         vid = self.measurer.vertex_ids
         S0 = V0[vid]
         q0 = self.measurer.measure_subset(S0[None])[0]
-        target = q0.copy()
+        target = self.correlated_change(q0, values) if correlated else q0.copy()
         for name, v in values.items():
             target[self.index(name)] = v
         asked = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))

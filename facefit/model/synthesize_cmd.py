@@ -28,6 +28,8 @@ def add_arguments(parser) -> None:
                         "--set wins")
     parser.add_argument("--normalised", action="store_true", help="values are in [0, 1] of the database range")
     parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (no refinement)")
+    parser.add_argument("--correlated", action="store_true", help="unset measurements follow the set ones as the "
+                        "database's covariance predicts (else they keep the start's values)")
 
 
 def parse_requests(sets: list[str], params: str | None) -> dict[str, float]:
@@ -97,7 +99,7 @@ def run(args) -> int:
     model.check_request(requests)
     start = read_head(args.start, args.units) if args.start else None
     syn = model.synthesize(requests, None if start is None else start.model_vertices,
-                           refine=False if args.no_refine else None)
+                           refine=False if args.no_refine else None, correlated=args.correlated)
     if start is None:
         vertices, units = syn.vertices, "mm"
     else:
