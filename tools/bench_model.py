@@ -148,6 +148,37 @@ def control_from_people(model, heads, n_people, n_each, seed, out, key="control_
                 "seconds_median": round(float(np.median(secs)), 4)}
 
 
+def tangential_accuracy(model, heads, out, every: int = 4):
+    """The tangential measurements (fixed curves found once on the mean head) against each head's own
+    exact geodesic (potpourri3d's edge flips), and the mesh-edge path's, on every `every`-th fit."""
+    import potpourri3d as pp3d
+
+    from facefit.generic import load_generic_head
+    from facefit.model.anthropometry import Measurer
+
+    head = load_generic_head()
+    lm = head.points("landmarks")
+    tang = [c for c in model.catalog if c.type == "tangential"]
+    rows = [model.index(c.name) for c in tang]
+    graph = Measurer(model.catalog, head, "graph", reference=model.mean_head)
+    ex, ours, gr, secs = [], [], [], []
+    for V in heads[::every]:
+        t = time.perf_counter()
+        solver = pp3d.EdgeFlipGeodesicSolver(V, head.faces)
+        ex.append([np.linalg.norm(np.diff(solver.find_geodesic_path(lm[c.landmarks[0]], lm[c.landmarks[1]]), axis=0),
+                                  axis=1).sum() for c in tang])
+        secs.append(time.perf_counter() - t)
+        ours.append(model.measure(V)[rows])
+        gr.append(graph.measure(V)[rows])
+    ex, ours, gr = np.array(ex), np.array(ours), np.array(gr)
+    out["tangential_vs_exact_geodesic_mm"] = {
+        "heads": len(ex), "exact_seconds_per_head": round(float(np.median(secs)), 4),
+        **{c.name: {"ours_minus_exact_mean": round(float((ours[:, k] - ex[:, k]).mean()), 3),
+                    "ours_minus_exact_max": round(float((ours[:, k] - ex[:, k]).max()), 3),
+                    "edge_path_minus_exact_mean": round(float((gr[:, k] - ex[:, k]).mean()), 3)}
+           for k, c in enumerate(tang)}}
+
+
 def timing(model, out):
     name = "nose"
     reg = model.regions[name]
@@ -231,6 +262,10 @@ def main() -> int:
             worst = max(worst, float(np.abs(got - reg.shape(reg.coefficients[i])).max()))
     out["interpolation_max_mm"] = worst
     truth_comparison(Path(args.db), ids, model, out)
+    try:
+        tangential_accuracy(model, heads, out)
+    except ImportError:
+        print("bench_model: potpourri3d missing, the tangential accuracy is not measured", file=sys.stderr)
     timing(model, out)
     control(model, args.control, args.seed, out)
     control_from_people(model, heads, 20, 5, args.seed, out)

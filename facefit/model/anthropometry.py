@@ -11,13 +11,14 @@ y up, z forward; Frankfurt plane through the tragions and orbitales, recomputed 
                horizontal (+x frontal / transverse, +z sagittal)             deg
 * angle        angle a-b-c at the middle landmark b                          deg
 
-Tangential curves: on the generic head, the surface is cut by the plane through the two landmarks
-that holds the head frame's forward axis, and by the one that holds the mean of their vertex normals
-(a normal section, a close stand-in for the geodesic on a smooth surface); the shortest of these arcs
-and the mesh-edge shortest path (each an upper bound of the geodesic) is kept, as points on mesh
-edges, each a fixed blend (1 - t) v_i + t v_j. Any head in the generic topology is measured along the same edge points,
-so the curve follows the anatomy and costs one gather. `tangential_method = "graph"` uses the
-shortest path along mesh edges instead (longer by the zig-zag).
+Tangential curves: found once on a reference head (the database's mean at build-model, else the
+generic head): the exact geodesic between the two landmarks (edge flips, potpourri3d), kept as the
+points where it crosses mesh edges, each a fixed blend (1 - t) v_i + t v_j. Any head in the generic
+topology is measured along the same edge points, so the curve follows the anatomy and costs one
+gather; on another head it is the corresponding curve, not that head's own geodesic (a little
+longer: docs/shape_model.md gives the difference). `tangential_method = "normal_section"` uses the
+shortest of two plane cuts (through the landmarks, holding the head frame's forward axis or the
+mean normal) and the edge path instead; "graph" the shortest path along mesh edges.
 
 `Measurer` precomputes every index once; `measure(V)` takes (n, 3) vertices and `measure_batch(V)`
 (k, n, 3); both only touch the `vertex_ids` they need, and `measure_subset` takes those directly,
@@ -239,11 +240,47 @@ def graph_path(vertices: np.ndarray, faces: np.ndarray, a: int, b: int) -> tuple
     return chain, chain, np.zeros(len(chain))
 
 
+def geodesic_path(vertices: np.ndarray, faces: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The exact (locally shortest) geodesic from vertex a to vertex b, by edge flips (potpourri3d's
+    EdgeFlipGeodesicSolver, started from the edge path), as points on mesh edges (i, j, t) like
+    normal_section_path. FacefitError when potpourri3d is missing or the solver fails."""
+    try:
+        import potpourri3d as pp3d
+    except ImportError:
+        raise FacefitError("exact geodesics need potpourri3d (pip install potpourri3d)") from None
+    from scipy.spatial import cKDTree
+
+    from ..mesh import edges_unique
+
+    V = np.asarray(vertices, np.float64)
+    try:
+        P = np.asarray(pp3d.EdgeFlipGeodesicSolver(V, np.asarray(faces, np.int64)).find_geodesic_path(int(a), int(b)))
+    except Exception as exc:  # the solver's own errors (non-manifold input, ...)
+        raise FacefitError(f"the geodesic from {a} to {b} failed ({exc})") from None
+    E = edges_unique(faces)
+    A, B = V[E[:, 0]], V[E[:, 1]]
+    tree = cKDTree(0.5 * (A + B))
+    ii, jj, tt = [a], [a], [0.0]
+    for p in P[1:-1]:
+        _, cand = tree.query(p, k=min(24, len(E)))
+        d = B[cand] - A[cand]
+        t = np.clip(((p - A[cand]) * d).sum(1) / np.maximum((d * d).sum(1), 1e-300), 0.0, 1.0)
+        dist = np.linalg.norm(A[cand] + t[:, None] * d - p, axis=1)
+        k = int(dist.argmin())
+        e = E[cand[k]]
+        ii.append(int(e[0])); jj.append(int(e[1])); tt.append(float(t[k]))
+    ii.append(b); jj.append(b); tt.append(0.0)
+    return np.array(ii), np.array(jj), np.array(tt)
+
+
 def surface_curve(vertices: np.ndarray, faces: np.ndarray, a: int, b: int, forward: np.ndarray,
-                  method: str = "normal_section") -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], str]:
-    """The tangential curve from a to b: the plane cut holding the head frame's forward axis (the face
-    seen from the front), else the one holding the mean normal, else (or with method 'graph') the mesh
-    edge path. Returns ((i, j, t), the method used)."""
+                  method: str = "geodesic") -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], str]:
+    """The tangential curve from a to b on the reference surface `vertices` (n, 3): with method
+    'geodesic' the exact geodesic (geodesic_path); with 'normal_section' the shortest of the plane cut
+    holding the head frame's forward axis (the face seen from the front), the one holding the mean
+    normal, and the mesh edge path; with 'graph' the edge path. Returns ((i, j, t), the method used)."""
+    if method == "geodesic":
+        return geodesic_path(vertices, faces, a, b), "geodesic"
     best = graph_path(vertices, faces, a, b), "graph"
     if method == "normal_section":
         # every candidate lies on the surface, so each is an upper bound of the geodesic: keep the shortest
@@ -271,10 +308,12 @@ class Measurer:
     measure(V (n, 3)) -> (m,), measure_batch(V (k, n, 3)) -> (k, m), measure_subset(V[..., vertex_ids, :]).
     """
 
-    def __init__(self, catalog, head=None, tangential_method: str = "normal_section",
-                 curves: list | None = None, curve_methods: list[str] | None = None):
+    def __init__(self, catalog, head=None, tangential_method: str = "geodesic",
+                 curves: list | None = None, curve_methods: list[str] | None = None,
+                 reference: np.ndarray | None = None):
         """catalog: Measurement entries; head: the generic head (default loaded); curves: the
-        tangential curves [(i, j, t)] computed before (a saved model's), else found here."""
+        tangential curves [(i, j, t)] computed before (a saved model's), else found here on
+        `reference` (n, 3) vertices (default: the generic head's; build-model uses the database's mean)."""
         from ..generic import load_generic_head
 
         head = head or load_generic_head()
@@ -297,8 +336,8 @@ class Measurer:
         forward = head.head_frame()[2, :3]
         for m in self.catalog:
             if m.type == "tangential" and not reuse:
-                c, how = surface_curve(head.vertices, head.faces, lm[m.landmarks[0]], lm[m.landmarks[1]],
-                                       forward, tangential_method)
+                c, how = surface_curve(head.vertices if reference is None else reference, head.faces,
+                                       lm[m.landmarks[0]], lm[m.landmarks[1]], forward, tangential_method)
                 curves.append(c)
                 self.curve_methods.append(how)
         used_lm = sorted({n for m in self.catalog for n in m.landmarks} | set(FRAME_LANDMARKS))

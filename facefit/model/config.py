@@ -24,6 +24,6 @@ class ModelConfig(Section):
     refine_prior_weight: float = spec(range=(0.0, None))
     refine_mahalanobis_quantile: float = spec(range=(0.5, 0.999999))
     refine_tolerance: float = spec(range=(0.0, 1.0))
-    tangential_method: str = spec(choices=("normal_section", "graph"))
+    tangential_method: str = spec(choices=("geodesic", "normal_section", "graph"))
     export_sd: float = spec(range=(0.0, 10.0))
     export_components: int = spec(range=(1, 20))

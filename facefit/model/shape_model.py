@@ -187,7 +187,8 @@ class ShapeModel:
                                "([model] min_fits)")
         if not np.isfinite(H).all():
             raise FacefitError("a fit has NaN or infinite vertices: fix or remove it")
-        measurer = Measurer(catalog, head, cfg.tangential_method)
+        # the tangential curves on the database's mean head (the population's surface, not the template's)
+        measurer = Measurer(catalog, head, cfg.tangential_method, reference=H.mean(0))
         Q = measurer.measure_batch(H)
         qmax = Q.max(0)
         bad = [catalog[j].name for j in np.nonzero(~(qmax > 0) | ~np.isfinite(qmax))[0]]
