@@ -4,7 +4,7 @@
 measurement set, refined and not), speed of one new face shape, and the fits' measurements against
 the simulated truth.
 
-    python tools/bench_model.py DB [--held-out 0.2] [--seed 0] [--control 40] [--start FIT] [--json FILE]
+    python tools/bench_model.py DB [--held-out 0.2] [--seed 0] [--control 40] [--start FIT] [--unseen DB2] [--json FILE]
 
 DB: a database after `facefit register` (DB/truth is used when present).
 """
@@ -32,19 +32,23 @@ def _linear(Q: np.ndarray, A: np.ndarray, ridge: float = 0.0):
     return lambda q: np.hstack([np.ones((len(q), 1)), (q - mu) / sd]) @ W
 
 
-def held_out(heads, ids, cfg, frac, seed, out):
+def held_out(heads, ids, cfg, frac, seed, out, unseen=None, key="held_out"):
+    """Fits left out of the model synthesised from their measurements, per-vertex error per region,
+    for several maps from measurements to coefficients; `unseen` (k, n, 3): test on these heads
+    instead (another population), with the model built from all of `heads`."""
     from facefit.model.shape_model import ShapeModel
 
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(ids))
-    n_test = max(1, int(round(frac * len(ids))))
+    n_test = 0 if unseen is not None else max(1, int(round(frac * len(ids))))
     test, train = order[:n_test], order[n_test:]
+    test_heads = heads[test] if unseen is None else unseen
     model = ShapeModel.build(heads[train], [ids[i] for i in train], cfg)
-    Qtest = model.measurer.measure_batch(heads[test])
-    res = {"train": int(len(train)), "test": int(len(test))}
+    Qtest = model.measurer.measure_batch(test_heads)
+    res = {"train": int(len(train)), "test": int(len(test_heads))}
     for name, reg in model.regions.items():
         rows = reg.rows
-        truth = heads[test][:, reg.vertices]  # (t, n_F, 3)
+        truth = test_heads[:, reg.vertices]  # (t, n_F, 3)
         qn_train = model.measurements[:, rows] / model.measurement_max[rows]
         qn_test = Qtest[:, rows] / model.measurement_max[rows]
         preds = {"rbf (paper)": reg.rbf(qn_test)}
@@ -70,11 +74,11 @@ def held_out(heads, ids, cfg, frac, seed, out):
         preds["mean shape"] = np.zeros_like(proj)
         res[name] = {}
         for label, a in preds.items():
-            shapes = reg.mean[None] + (a @ reg.basis).reshape(len(test), -1, 3)
+            shapes = reg.mean[None] + (a @ reg.basis).reshape(len(test_heads), -1, 3)
             e = np.linalg.norm(shapes - truth, axis=2).mean(1)  # mean per-vertex error per test head
             res[name][label] = {"mean_mm": round(float(e.mean()), 3), "median_mm": round(float(np.median(e)), 3),
                                 "max_mm": round(float(e.max()), 3)}
-    out["held_out"] = res
+    out[key] = res
     return model
 
 
@@ -205,30 +209,33 @@ def timing(model, out):
                    "synthesize_no_refine_ms (checks, start measurements, blend, achieved)": round(syn_ms, 3)}
 
 
-def truth_comparison(db: Path, ids, model, out):
-    """The fits' measurements against the simulated subjects' true heads (noise-free, same topology)."""
+def truth_comparison(db: Path, ids, heads, model, out, key="fit_vs_truth_pct_of_range"):
+    """The fits' (heads (k, n, 3), ids) measurements against the simulated subjects' true heads
+    (noise-free, same topology), in % of the model's database range."""
     from facefit.io import read_mesh
 
     truth = db / "truth"
     if not truth.is_dir():
         return
-    fits, tru = [], []
-    for i in ids:
+    keep, tru = [], []
+    for k, i in enumerate(ids):
         p = truth / i / "head.ply"
         if p.is_file():
             tru.append(read_mesh(p).vertices)
-            fits.append(i)
+            keep.append(k)
     if not tru:
         return
     Qt = model.measurer.measure_batch(np.stack(tru))
-    Qf = model.measurements[[model.example_ids.index(i) for i in fits]]
+    Qf = model.measurer.measure_batch(heads[keep])
     err = np.abs(Qf - Qt) / model.measurement_range * 100
     by_type = {}
     for t in ("shortest", "axial", "tangential", "inclination", "angle"):
         cols = [j for j, m in enumerate(model.catalog) if m.type == t]
         by_type[t] = round(float(np.median(err[:, cols])), 2)
-    out["fit_vs_truth_pct_of_range"] = {"median": round(float(np.median(err)), 2), "p90": round(float(np.percentile(err, 90)), 2),
-                                        "by_type_median": by_type, "heads": len(fits)}
+    worst = np.argsort(-np.median(err, 0))[:3]
+    out[key] = {"median": round(float(np.median(err)), 2), "p90": round(float(np.percentile(err, 90)), 2),
+                "by_type_median": by_type, "worst_median": {model.names[j]: round(float(np.median(err[:, j])), 2)
+                                                            for j in worst}, "heads": len(keep)}
 
 
 def main() -> int:
@@ -238,6 +245,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--control", type=int, default=0, help="measurements to set in the control test (0: all)")
     ap.add_argument("--start", help="also edit this fit (e.g. a real person's) 20 times")
+    ap.add_argument("--unseen", help="a second registered database (a population the model and the registration's "
+                    "prior have not seen): the model from all of DB tested on its fits")
     ap.add_argument("--json")
     args = ap.parse_args()
     from facefit.model.common import model_config
@@ -261,7 +270,7 @@ def main() -> int:
             got = model.region_shape(name, model.measurements[i, reg.rows])
             worst = max(worst, float(np.abs(got - reg.shape(reg.coefficients[i])).max()))
     out["interpolation_max_mm"] = worst
-    truth_comparison(Path(args.db), ids, model, out)
+    truth_comparison(Path(args.db), ids, heads, model, out)
     try:
         tangential_accuracy(model, heads, out)
     except ImportError:
@@ -275,6 +284,11 @@ def main() -> int:
         control_from_people(model, read_head(args.start).model_vertices[None], 1, 20, args.seed, out,
                             key=f"control_from_{Path(args.start).name}")
     held_out(heads, ids, cfg, args.held_out, args.seed, out)
+    if args.unseen:
+        other, other_ids, other_excluded = load_fits(args.unseen, cfg.min_confidence, progress=False)
+        held_out(heads, ids, cfg, 0.0, args.seed, out, unseen=other, key="unseen_population")
+        out["unseen_population"]["left_out"] = len(other_excluded)
+        truth_comparison(Path(args.unseen), other_ids, other, model, out["unseen_population"])
     print(json.dumps(out, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")

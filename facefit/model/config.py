@@ -19,6 +19,7 @@ class ModelConfig(Section):
     range_margin: float = spec(range=(0.0, 10.0), doc="requests beyond the database range by more than this share of it are refused")
     refine: bool = spec()
     refine_other_regions: bool = spec()
+    refine_other_prior_factor: float = spec(range=(0.0, None))
     refine_iterations: int = spec(range=(0, 50))
     refine_keep_weight: float = spec(range=(0.0, None))
     refine_prior_weight: float = spec(range=(0.0, None))

@@ -321,7 +321,7 @@ class ShapeModel:
         a = {r: a_init[r].copy() for r in edited}
         iterations, gave_way = 0, {r: False for r in edited}
         if refine and edited:
-            a, iterations, gave_way = self._refine(S0, q0, target, list(values), edited, a0, a_init)
+            a, iterations, gave_way = self._refine(S0, q0, target, list(values), edited, a0, a_init, asked)
         disp = {r: (a[r] - a0[r]) @ self.regions[r].basis for r in edited}
         disp = {r: d.reshape(-1, 3) for r, d in disp.items()}
         V = V0 + blend_displacement(len(V0), {r: self.regions[r].blend for r in edited}, disp)
@@ -346,7 +346,7 @@ class ShapeModel:
         k = self.regions[region].k
         return float(np.sqrt(2.0 * gammaincinv(0.5 * k, self.config["refine_mahalanobis_quantile"])))
 
-    def _refine(self, S0, q0, target, requested, edited, a0, a_init):
+    def _refine(self, S0, q0, target, requested, edited, a0, a_init, asked=()):
         """Gauss-Newton on the edited regions' coefficients: the measured head hits the requested values
         (constraints of each linearised step) and keeps every other measurement at the start's as well
         as it can (least squares in shares of the database range, weight refine_keep_weight), pulled
@@ -373,7 +373,11 @@ class ShapeModel:
         keep = np.ones(len(target), bool)
         keep[req] = False
         w[req] = 1.0 / self.measurement_range[req]
-        prior = cfg["refine_prior_weight"] / lam
+        # the features without a request are pulled harder towards where they start: they move only
+        # as far as keeping their measurements is worth
+        factor = np.concatenate([np.full(reg.k, 1.0 if asked_r else cfg["refine_other_prior_factor"])
+                                 for reg, asked_r in zip(regs, [r in asked for r in edited])])
+        prior = cfg["refine_prior_weight"] * factor / lam
         eps = 1e-3 * np.sqrt(lam)
         # the pull towards the mean shape, per region (towards a person's own coefficients measured worse:
         # a start on its bound can only step inwards; edits that gave way: 13 vs 12 of 100 on fits, 14 vs
