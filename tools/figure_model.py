@@ -6,7 +6,8 @@
 - measurements_<feature>.png: the catalogue on the generic head, front and profile: landmarks,
   a line per shortest / axial / inclination / angle measurement, the tangential curves as dots;
 - model_edit.png (with --start): the paper's Fig. 18, a person edited one measurement at a time:
-  the start, then each edit (three-quarter view) above a map of how far each vertex moved.
+  the start, then each edit (three-quarter view) above a map of how far each vertex moved (white 0,
+  red HEAT_MM or more).
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+EXTENT = 200.0  # mm across a tile
+HEAT_MM = 5.0  # the displacement maps' full red
 COLORS = {"shortest": (220, 40, 40), "axial": (30, 110, 220), "tangential": (20, 160, 60),
           "inclination": (200, 120, 0), "angle": (150, 40, 170)}
 
@@ -103,25 +106,25 @@ def edit_picture(model, start_path: str, out: Path, edits: list[tuple[str, float
     centre = V0[list(head.points("landmarks").values())].mean(0)
     view = np.array([0.55, 0.05, 0.85])
     top, bottom, titles = [], [], []
-    top.append(render(Mesh(V0, head.faces), view=view, size=(300, 300), center=centre, extent=230, smooth=True))
-    bottom.append(render(Mesh(V0, head.faces), view="front", size=(300, 300), center=centre, extent=230, smooth=True))
+    top.append(render(Mesh(V0, head.faces), view=view, size=(300, 300), center=centre, extent=EXTENT, smooth=True))
+    bottom.append(render(Mesh(V0, head.faces), view="front", size=(300, 300), center=centre, extent=EXTENT, smooth=True))
     titles += ["start (three-quarter)", "start (front)"]
     edit_titles, maps = [], []
     for name, delta in edits:
         j = model.index(name)
         value = float(q0[j] + delta)
         syn = model.synthesize({name: value}, start=V0)
-        top.append(render(Mesh(syn.vertices, head.faces), view=view, size=(300, 300), center=centre, extent=230,
+        top.append(render(Mesh(syn.vertices, head.faces), view=view, size=(300, 300), center=centre, extent=EXTENT,
                           smooth=True))
         d = np.linalg.norm(syn.vertices - V0, axis=1)
         fd = d[head.faces].mean(1)
-        c = np.clip(fd / max(float(d.max()), 1e-9), 0, 1)
+        c = np.clip(fd / HEAT_MM, 0, 1)  # one scale for every edit
         fc = np.stack([0.85 * np.ones_like(c), 0.85 * (1 - c), 0.85 * (1 - c)], 1)
-        maps.append(render(Mesh(syn.vertices, head.faces), view="front", size=(300, 300), center=centre, extent=230,
+        maps.append(render(Mesh(syn.vertices, head.faces), view="front", size=(300, 300), center=centre, extent=EXTENT,
                            face_colors=fc))
         unit = model.catalog[j].unit
         edit_titles.append(f"{name} {q0[j]:.1f}->{syn.achieved[name]:.1f} {unit}")
-        maps_title = f"moved: max {d.max():.1f} mm"
+        maps_title = f"moved (red {HEAT_MM:g} mm): max {d.max():.1f}"
         edit_titles.append(maps_title)
     tiles = [top[0]] + top[1:] + [bottom[0]] + maps
     names = [titles[0]] + edit_titles[0::2] + [titles[1]] + edit_titles[1::2]

@@ -30,6 +30,11 @@ from ..errors import FacefitError
 from .anthropometry import Measurement, Measurer, parse_catalog
 from .blend import RegionBlend, blend_displacement, region_blend
 
+# [model] keys read when a model is used, not when it is built: the current configuration's win over
+# the ones saved in model.json (so `--config` tunes synthesis without a rebuild)
+RUNTIME_KEYS = ("range_margin", "refine", "refine_other_regions", "refine_other_prior_factor", "refine_iterations",
+                "refine_keep_weight", "refine_prior_weight", "refine_mahalanobis_quantile", "refine_tolerance",
+                "export_sd", "export_components")
 FORMAT = "facefit-shape-model"
 FORMAT_VERSION = 1
 MODEL_FILES = ("model.json", "arrays.npz")
@@ -521,7 +526,12 @@ class ShapeModel:
                                             float(r["total_variance"]), int(r["components_all"]), g("coefficients"),
                                             g("rows"), RBFInterpolator.load(path / f"rbf_{name}.npz"),
                                             RegionBlend(g("blend_nearest"), g("blend_weight")))
-            model = cls(catalog, regions, z["measurements"], z["mean_head"], meta["examples"], meta["config"],
+            from .common import model_config
+
+            config = dict(meta["config"])
+            now = model_config().to_dict()
+            config.update({k: now[k] for k in RUNTIME_KEYS})
+            model = cls(catalog, regions, z["measurements"], z["mean_head"], meta["examples"], config,
                         meta.get("excluded"), meta["generic_head"], meta.get("info"))
             n_curves = sum(m.type == "tangential" for m in catalog)
             model._curves = [(z[f"curve{k}.i"], z[f"curve{k}.j"], z[f"curve{k}.t"]) for k in range(n_curves)]
