@@ -189,6 +189,28 @@ def test_start_edit_keeps_the_person_outside_the_blend_zone(model, model_dir, mo
     assert abs(doc["achieved"]["chin.height"] - doc["requested"]["chin.height"]) < 0.01 * model.measurement_range[j]
 
 
+def test_start_in_cm_comes_back_in_its_frame_and_units(model, model_dir, model_fits, tmp_path):
+    """A fit saved in cm, edited: head.ply and landmarks.json in cm, in the fit's own frame, and the
+    same shape as the mm fit's edit."""
+    from facefit.cli import main
+    from facefit.io import read_mesh
+
+    truth = model_fits.parent / "db" / "truth"
+    name = sorted(model_fits.iterdir())[4].name
+    _as_fit(truth / name, tmp_path / "cm_fit", units="cm")
+    value = float(np.median(model.measurements[:, model.index("mouth.width")]))
+    for src, out in ((model_fits / name, tmp_path / "mm_out"), (tmp_path / "cm_fit", tmp_path / "cm_out")):
+        assert main(["synthesize", str(model_dir), "--out", str(out), "--start", str(src),
+                     "--set", f"mouth.width={value}"]) == 0
+    lm = json.loads((tmp_path / "cm_out" / "landmarks.json").read_text())
+    assert lm["units"] == "cm"
+    mm = read_mesh(tmp_path / "mm_out" / "head.ply").vertices
+    cm = read_mesh(tmp_path / "cm_out" / "head.ply", units="cm").vertices
+    assert np.abs(mm - cm).max() < 1e-3
+    assert np.allclose(np.array(lm["landmarks"]["prn"]) * 10.0,
+                       json.loads((tmp_path / "mm_out" / "landmarks.json").read_text())["landmarks"]["prn"], atol=1e-3)
+
+
 def test_cli_measure_info_and_synthesize(model_dir, model_fits, tmp_path, capsys):
     from facefit.cli import main
 
