@@ -69,12 +69,22 @@ def held_out(heads, ids, cfg, frac, seed, out, unseen=None, key="held_out"):
 
         preds["rbf smoothed (0.01)"] = RBFInterpolator("multiquadric", affine=True, smoothing=0.01).fit(
             qn_train, reg.coefficients)(qn_test)
+        refined = []
+        pad = model.config["range_margin"] * model.measurement_range
+        lo, hi = model.measurement_min - pad, model.measurement_max + pad
+        for t in range(len(test_heads)):
+            # the whole method: every measurement of the feature requested from the average head (clipped
+            # into the range synthesize accepts)
+            syn = model.synthesize({model.names[j]: float(np.clip(Qtest[t, j], lo[j], hi[j])) for j in rows})
+            refined.append(syn.vertices[reg.vertices])
+        direct = {"rbf + refinement (all of the feature's measurements set)": np.array(refined)}
         proj = np.array([reg.project(t) for t in truth])
         preds["projection (lower bound)"] = proj
         preds["mean shape"] = np.zeros_like(proj)
         res[name] = {}
-        for label, a in preds.items():
-            shapes = reg.mean[None] + (a @ reg.basis).reshape(len(test_heads), -1, 3)
+        shapes_of = {label: reg.mean[None] + (a @ reg.basis).reshape(len(test_heads), -1, 3) for label, a in preds.items()}
+        shapes_of.update(direct)
+        for label, shapes in shapes_of.items():
             e = np.linalg.norm(shapes - truth, axis=2).mean(1)  # mean per-vertex error per test head
             res[name][label] = {"mean_mm": round(float(e.mean()), 3), "median_mm": round(float(np.median(e)), 3),
                                 "max_mm": round(float(e.max()), 3)}

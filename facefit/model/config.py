@@ -22,6 +22,7 @@ class ModelConfig(Section):
     refine_other_prior_factor: float = spec(range=(0.0, None))
     refine_iterations: int = spec(range=(0, 50))
     refine_keep_weight: float = spec(range=(0.0, None))
+    refine_request_weight: float = spec(range=(1.0, None))
     refine_prior_weight: float = spec(range=(0.0, None))
     refine_mahalanobis_quantile: float = spec(range=(0.5, 0.999999))
     refine_tolerance: float = spec(range=(0.0, 1.0))

@@ -33,6 +33,7 @@ from .blend import RegionBlend, blend_displacement, region_blend
 # [model] keys read when a model is used, not when it is built: the current configuration's win over
 # the ones saved in model.json (so `--config` tunes synthesis without a rebuild)
 RUNTIME_KEYS = ("range_margin", "refine", "refine_other_regions", "refine_other_prior_factor", "refine_iterations",
+                "refine_request_weight",
                 "refine_keep_weight", "refine_prior_weight", "refine_mahalanobis_quantile", "refine_tolerance",
                 "export_sd", "export_components")
 FORMAT = "facefit-shape-model"
@@ -410,15 +411,8 @@ class ShapeModel:
                 # new pull towards the mean must move)
                 if np.abs(r[req]).max(initial=0) < cfg["refine_tolerance"] and (inner > 0 or (_round == 0 and steps > 1)):
                     break
-                # the requests are constraints of the linearised step (KKT); the kept measurements, the
-                # pull towards the RBF's coefficients and the one towards the mean are least squares
-                Jw = w[keep, None] * J[keep]
-                A = Jw.T @ Jw + np.diag(prior + pull + damp / lam)
-                b = Jw.T @ r[keep] - prior * (x - xi) - pull * x
-                Jr = J[req]
-                K = np.block([[A, Jr.T], [Jr, np.zeros((len(req), len(req)))]])
-                sol = np.linalg.lstsq(K, np.concatenate([b, target[req] - q[req]]), rcond=1e-12)[0]
-                dx = sol[:len(x)]
+                dx = self._step(J, r, w, req, keep, prior + pull + damp / lam, prior * (x - xi) + pull * x,
+                                cfg["refine_request_weight"])
                 # backtracking: the measurements are not linear far from the start (a full step can overshoot)
                 f0 = merit(x, q, pull)
                 ts = np.array([1.0, 0.5, 0.25, 0.125, 0.0625])
@@ -452,6 +446,27 @@ class ShapeModel:
                 ar = ar0 + np.clip(t, 0.0, 1.0) * d
             out[r] = ar
         return out, steps, gave_way
+
+    @staticmethod
+    def _step(J, r, w, req, keep, diag, grad, request_weight):
+        """One linearised refinement step dx (K,) from the Jacobian J (m, K), weighted residuals r (m,),
+        weights w (m,), the requested rows req and kept rows keep (bool (m,)); diag (K,) the quadratic
+        terms' weights (priors, damping) and grad (K,) their gradient at the current coefficients.
+        The requests are constraints (KKT) when the coefficients can meet them all (their Jacobian has
+        full row rank), the kept measurements least squares; otherwise the requests are least squares
+        too, request_weight times the kept ones'. (A block Gauss-Seidel variant, the other features'
+        coefficients serving only the kept measurements, measured worse: 104 single requests, others
+        moved 0.73 -> 1.14% and 2 gave way.)"""
+        Jk = w[keep, None] * J[keep]
+        Jr = w[req, None] * J[req]
+        A = Jk.T @ Jk + np.diag(diag)
+        b = Jk.T @ r[keep] - grad
+        rank = np.linalg.matrix_rank(Jr, tol=1e-8 * max(np.abs(Jr).max(initial=0.0), 1e-300))
+        if rank == len(req):
+            K = np.block([[A, Jr.T], [Jr, np.zeros((len(req), len(req)))]])
+            return np.linalg.lstsq(K, np.concatenate([b, r[req]]), rcond=1e-12)[0][:J.shape[1]]
+        big = request_weight ** 2
+        return np.linalg.solve(A + big * Jr.T @ Jr, b + big * Jr.T @ r[req])
 
     # -- persistence -------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
