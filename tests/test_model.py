@@ -66,6 +66,7 @@ def test_catalogue_counts_and_table1():
     cat = load_catalog()
     counts = {f: sum(m.feature == f for m in cat) for f in ("eyes", "nose", "mouth", "chin")}
     assert counts == {"eyes": 13, "nose": 20, "mouth": 12, "chin": 7}
+    assert {m.feature for m in cat} == {"eyes", "nose", "mouth", "chin", "ears"}
     assert {m.type for m in cat} == {"shortest", "axial", "tangential", "inclination", "angle"}
     for f in counts:  # every feature has every type
         assert {m.type for m in cat if m.feature == f} == {"shortest", "axial", "tangential", "inclination", "angle"}
@@ -100,7 +101,9 @@ def test_measurements_of_known_geometry():
     assert q2[m.index("nose.height")] == pytest.approx(q[m.index("nose.height")] + 2.0, abs=1e-9)
     assert np.allclose(m.measure_batch(np.stack([head.vertices, V])), np.stack([q, q2]))
     # a tangential distance is at least the straight one between its landmarks
-    lm = head.landmark_positions()
+    from facefit.model.anthropometry import measured_points
+
+    lm = {n: head.vertices[i] for n, i in measured_points(head).items()}
     for meas in m.catalog:
         if meas.type == "tangential":
             a, b = meas.landmarks
@@ -211,13 +214,13 @@ def test_start_in_cm_comes_back_in_its_frame_and_units(model, model_dir, model_f
                        json.loads((tmp_path / "mm_out" / "landmarks.json").read_text())["landmarks"]["prn"], atol=1e-3)
 
 
-def test_cli_measure_info_and_synthesize(model_dir, model_fits, tmp_path, capsys):
+def test_cli_measure_info_and_synthesize(model, model_dir, model_fits, tmp_path, capsys):
     from facefit.cli import main
 
     fit = sorted(model_fits.iterdir())[2]
     assert main(["measure", str(fit), "--model", str(model_dir)]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["units"] == {"length": "mm", "angle": "deg"} and len(doc["measurements"]) == 52
+    assert doc["units"] == {"length": "mm", "angle": "deg"} and len(doc["measurements"]) == len(model.names) >= 52
     # the same head as a mesh in cm gives the same values
     from facefit.io import read_mesh, write_mesh
 
@@ -335,3 +338,25 @@ def test_build_from_a_database_layout(model_fits, tmp_path, capsys):
     assert main(["build-model", str(db.root), "--out", str(db.model)]) == 0
     assert "8 fits (1 left out)" in capsys.readouterr().out
     assert (db.model / "model.json").is_file()
+
+
+def test_ears_region_beyond_the_paper(model, model_fits):
+    """A model with an ears region (both ears' vertex sets) controls the ears' measurements; the default
+    model refuses them clearly."""
+    import dataclasses
+
+    from facefit.errors import FacefitError
+    from facefit.model.common import model_config
+    from facefit.model.heads import load_fits
+    from facefit.model.shape_model import ShapeModel
+
+    with pytest.raises(FacefitError, match="no region for"):
+        model.synthesize({"ears.length_l": float(np.median(model.measurements[:, model.index("ears.length_l")]))})
+    cfg = dataclasses.replace(model_config(), regions=("eyes", "nose", "mouth", "chin", "ears"))
+    heads, ids, _ = load_fits(model_fits, cfg.min_confidence, progress=False)
+    m = ShapeModel.build(heads, ids, cfg)
+    j = m.index("ears.length_l")
+    value = float(np.percentile(m.measurements[:, j], 70))
+    syn = m.synthesize({"ears.length_l": value})
+    assert syn.edited == ("ears",)
+    assert abs(syn.achieved["ears.length_l"] - value) < 0.01 * m.measurement_range[j]

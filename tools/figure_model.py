@@ -44,7 +44,9 @@ def measurement_pictures(model, out: Path) -> list[Path]:
 
     head = load_generic_head()
     V = head.vertices
-    lm = head.landmark_positions()
+    from facefit.model.anthropometry import measured_points
+
+    lm = {n: V[i] for n, i in measured_points(head).items()}
     measurer = model.measurer
     curve_of = {}
     k = 0
@@ -55,14 +57,21 @@ def measurement_pictures(model, out: Path) -> list[Path]:
             k += 1
     paths = []
     size = (520, 520)
-    for feature in model.regions:
+    features = list(dict.fromkeys(m.feature for m in model.catalog))
+    for feature in features:
         ms = [m for m in model.catalog if m.feature == feature]
         names = sorted({n for m in ms for n in m.landmarks})
+        if feature == "ears":  # the left ear, from its side and from behind it
+            names = [n for n in names if n.startswith("ear_l")]
+            ms = [m for m in ms if all(n.startswith("ear_l") for n in m.landmarks)]
+            views = ("left", np.array([0.7, 0.1, -0.7]))
+        else:
+            views = ("front", "left")
         P = np.array([lm[n] for n in names])
         centre = P.mean(0)
         extent = float(np.clip(1.5 * np.ptp(P[:, :2], axis=0).max(), 70.0, 160.0))
         tiles = []
-        for view in ("front", "left"):
+        for view in views:
             dots = {n: lm[n] for n in names}
             for name, C in curve_of.items():
                 if name.startswith(feature + "."):
@@ -80,16 +89,16 @@ def measurement_pictures(model, out: Path) -> list[Path]:
                 for a, b in zip(xy[:-1], xy[1:]):
                     cv2.line(bgr, tuple(int(round(v)) for v in a), tuple(int(round(v)) for v in b), col, 1, cv2.LINE_AA)
             for n, p in zip(names, _project(P, centre, extent, view, size)):
-                if view == "front" or n.endswith("_l") or "_" not in n:
-                    cv2.putText(bgr, n, (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1,
+                if isinstance(view, str) and (view == "front" or n.endswith("_l") or n.startswith("ear_l") or "_" not in n):
+                    cv2.putText(bgr, n.replace("ear_l_", ""), (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1,
                                 cv2.LINE_AA)
             y = 40  # below the montage's title
             for t, c in COLORS.items():
                 cv2.putText(bgr, t, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c[::-1], 1, cv2.LINE_AA)
                 y += 16
             tiles.append(bgr[..., ::-1].copy())
-        paths.append(save_png(out / f"measurements_{feature}.png", montage(tiles, columns=2,
-                                                                           titles=[f"{feature}: front", f"{feature}: profile"])))
+        titles = [f"{feature}: side", f"{feature}: from behind"] if feature == "ears" else [f"{feature}: front", f"{feature}: profile"]
+        paths.append(save_png(out / f"measurements_{feature}.png", montage(tiles, columns=2, titles=titles)))
     return paths
 
 

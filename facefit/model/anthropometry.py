@@ -112,7 +112,18 @@ def load_catalog() -> tuple[Measurement, ...]:
     from ..generic import load_generic_head
 
     data = json.loads(CATALOG_FILE.read_text())
-    return parse_catalog(data["measurements"], load_generic_head().points("landmarks"))
+    return parse_catalog(data["measurements"], measured_points(load_generic_head()))
+
+
+def measured_points(head) -> dict[str, int]:
+    """{name: head vertex} of the points measurements may use: the 38 Farkas landmarks and, where the
+    generic head has them, the ears' points (ear_l_sa, ...)."""
+    out = dict(head.points("landmarks"))
+    try:
+        out.update(head.points("ear_points"))
+    except FacefitError:
+        pass
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -321,7 +332,7 @@ class Measurer:
         self.names = [m.name for m in self.catalog]
         self.units = [m.unit for m in self.catalog]
         self.tangential_method = tangential_method
-        lm = head.points("landmarks")
+        lm = measured_points(head)
         missing = [n for n in FRAME_LANDMARKS if n not in lm]
         if missing:
             raise FacefitError(f"the generic head lacks the head-frame landmarks {missing}")

@@ -51,8 +51,17 @@ def generic_fingerprint(head=None) -> str:
     h.update(np.ascontiguousarray(head.faces, np.int64).tobytes())
     h.update(np.round(head.vertices, 3).astype(np.float64).tobytes())
     h.update(json.dumps(head.points("landmarks"), sort_keys=True).encode())
-    h.update(json.dumps({r: head.region(r).tolist() for r in head.region_names()}, sort_keys=True).encode())
+    h.update(json.dumps({r: region_vertices(head, r).tolist() for r in head.region_names() + ["ears"]},
+                        sort_keys=True).encode())
     return h.hexdigest()[:16]
+
+
+def region_vertices(head, name: str) -> np.ndarray:
+    """(n_F,) head vertex indices of a feature region: the generic head's regions ('eyes', 'nose',
+    'mouth', 'chin', facefit/data/regions.json) and 'ears' (both ears' vertex sets, beyond the paper)."""
+    if name == "ears":
+        return np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])
+    return head.region(name)
 
 
 @dataclass
@@ -204,7 +213,7 @@ class ShapeModel:
         beta = cfg.beta_fraction * bbox_diagonal(head.vertices)
         regions = {}
         for name in cfg.regions:
-            idx = head.region(name)
+            idx = region_vertices(head, name)
             rows = np.array([j for j, m in enumerate(catalog) if m.feature == name], np.int64)
             if len(rows) == 0:
                 raise FacefitError(f"region '{name}' has no measurements in the catalogue: add some or drop the region")
@@ -263,6 +272,10 @@ class ShapeModel:
         out = {}
         for name, v in values.items():
             j = self.index(name)
+            feature = self.catalog[j].feature
+            if feature not in self.regions:
+                raise FacefitError(f"{name} belongs to the feature '{feature}', which this model has no region for: "
+                                   f"build it with [model] regions including \"{feature}\"")
             if not np.isfinite(v):
                 raise FacefitError(f"{name} = {v}: give a finite number")
             lo, hi = self.measurement_min[j], self.measurement_max[j]
@@ -530,7 +543,9 @@ class ShapeModel:
             raise FacefitError(f"model folder {path} is incomplete (no rbf_{rbf_missing[0]}.npz): build it again")
         from ..generic import load_generic_head
 
-        catalog = parse_catalog(meta["catalog"], load_generic_head().points("landmarks"))
+        from .anthropometry import measured_points
+
+        catalog = parse_catalog(meta["catalog"], measured_points(load_generic_head()))
         try:
             z = np.load(path / "arrays.npz", allow_pickle=False)
             regions = {}
