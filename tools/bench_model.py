@@ -93,10 +93,11 @@ def held_out(heads, ids, cfg, frac, seed, out, unseen=None, key="held_out"):
 
 
 def control(model, n, seed, out):
-    """Every measurement (or n of them) set alone to its database 10th and 90th percentile, from the
-    average head: achieved - requested in % of the range; how far the others moved."""
+    """Every measurement of the model's features (or n of them) set alone to its database 10th and 90th
+    percentile, from the average head: achieved - requested in % of the range; how far the others moved."""
     rng = np.random.default_rng(seed)
-    names = list(model.names)
+    names = [m.name for m in model.catalog if m.feature in model.regions]  # the controllable ones
+    ctl = [model.index(n) for n in names]  # "the others" are the other measurements of the model's features
     if n and n < len(names):
         names = [names[i] for i in sorted(rng.choice(len(names), n, replace=False))]
     R = model.measurement_range
@@ -112,7 +113,7 @@ def control(model, n, seed, out):
                 a = np.array([s.achieved[k] for k in model.names])
                 q0 = np.array([s.start_values[k] for k in model.names])
                 rows[label].append(abs(a[j] - v) / R[j] * 100)
-                others = np.delete(np.abs(a - q0) / R * 100, j)
+                others = (np.abs(a - q0) / R * 100)[[k for k in ctl if k != j]]
                 moved[label].append(others)
                 if refine:
                     gave += any(s.gave_way.values())
@@ -144,13 +145,14 @@ def control_from_people(model, heads, n_people, n_each, seed, out, key="control_
     for i in rng.choice(len(heads), min(n_people, len(heads)), replace=False):
         V0 = heads[i]
         q0 = model.measure(V0)
-        for j in rng.choice(len(model.names), n_each, replace=False):
+        controllable = [j for j, m in enumerate(model.catalog) if m.feature in model.regions]
+        for j in rng.choice(controllable, n_each, replace=False):
             lo, hi = np.percentile(model.measurements[:, j], [10, 90])
             v = float(lo if abs(lo - q0[j]) > abs(hi - q0[j]) else hi)
             s = model.synthesize({model.names[j]: v}, start=V0)
             a = np.array([s.achieved[k] for k in model.names])
             err.append(abs(a[j] - v) / R[j] * 100)
-            moved.append(np.median(np.delete(np.abs(a - q0) / R * 100, j)))
+            moved.append(np.median((np.abs(a - q0) / R * 100)[[k for k in controllable if k != j]]))
             gave += any(s.gave_way.values())
             disp.append(float(np.linalg.norm(s.vertices - V0, axis=1).mean()))
             secs.append(s.seconds)
@@ -170,8 +172,10 @@ def tangential_accuracy(model, heads, out, every: int = 4):
     from facefit.generic import load_generic_head
     from facefit.model.anthropometry import Measurer
 
+    from facefit.model.anthropometry import measured_points
+
     head = load_generic_head()
-    lm = head.points("landmarks")
+    lm = measured_points(head)
     tang = [c for c in model.catalog if c.type == "tangential"]
     rows = [model.index(c.name) for c in tang]
     graph = Measurer(model.catalog, head, "graph", reference=model.mean_head)
