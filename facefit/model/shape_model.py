@@ -9,11 +9,14 @@ build:     fits rigidly normalised onto the generic head (FitResult.head_frame_v
 synthesise: requested measurements -> for each feature with a request, coefficients from its RBF
            (from the average head: absolute, the paper's; from a person: the RBF's change between the
            person's measurements and the requested ones, added to the person's own coefficients);
-           optional refinement (Gauss-Newton on the coefficients so that the measured head hits the
-           requests and keeps every other measurement, inside a Mahalanobis bound); region shapes
-           from the eigenmeshes, blended into the head with Eq. 13 (blend.py).
+           optional refinement (Gauss-Newton on the coefficients, the other features' too, so that
+           the measured head hits the requests and keeps every other measurement, inside a
+           Mahalanobis bound); region shapes from the eigenmeshes, blended into the head with Eq. 13
+           (blend.py). Optionally the unset measurements follow the set ones by the database's
+           covariance (correlated_change).
 
-Saved as one folder (see FORMAT below and docs/shape_model.md): model.json, arrays.npz, rbf_<region>.npz.
+Saved as one folder (FORMAT, FORMAT_VERSION; docs/shape_model.md gives its contents): model.json,
+arrays.npz, rbf_<region>.npz.
 """
 from __future__ import annotations
 
@@ -367,9 +370,13 @@ class ShapeModel:
 
     def _refine(self, S0, q0, target, requested, edited, a0, a_init, asked=()):
         """Gauss-Newton on the edited regions' coefficients: the measured head hits the requested values
-        (constraints of each linearised step) and keeps every other measurement at the start's as well
-        as it can (least squares in shares of the database range, weight refine_keep_weight), pulled
-        towards the RBF's coefficients by refine_prior_weight (Mahalanobis units). When a region leaves
+        (constraints of each linearised step, _step) and keeps every other measurement at the start's
+        (target (m,)) as well as it can (least squares in shares of the database range, weight
+        refine_keep_weight), pulled towards the initial coefficients a_init (the RBF's for the features
+        in `asked`, the start's a0 for the others, refine_other_prior_factor times harder) by
+        refine_prior_weight (Mahalanobis units). S0 (r, 3): the start's measured vertices. Steps are
+        searched back and damped (Levenberg-Marquardt) where the measurements are not linear enough.
+        Returns ({region: coefficients}, steps, {region: gave_way}). When a region leaves
         its Mahalanobis bound (the chi-square quantile, or the start's own distance if larger), a pull
         towards the mean shape grows tenfold for that region (the kept measurements give way first);
         after six such rounds the coefficients are moved back onto the bound along the line from the
