@@ -59,6 +59,7 @@ SECTION_CLASSES: dict[str, str] = {
     "register.quality": "facefit.register.config:QualityConfig",
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
+    "model": "facefit.model.config:ModelConfig",
 }
 
 # "module:NAME" of dicts {old dotted key: its new dotted key}: a user file with a key that moved is told
