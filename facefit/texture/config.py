@@ -1,0 +1,37 @@
+"""The [texture] configuration section (a light module: no numpy)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..config import Section, spec
+
+
+@dataclass(frozen=True)
+class TextureConfig(Section):
+    """[texture]: the cylindrical full-head texture (paper section 6). Values in facefit/data/default.toml."""
+
+    width: int = spec(range=(16, 16384), doc="texture width in texels (u = longitude)")
+    height: int = spec(range=(16, 16384), doc="texture height in texels (v = height)")
+    v_margin: float = spec(range=(0.0, 0.2), doc="share of the height left free above and below the head")
+    eta: float = spec(range=(1.5, 3.0), doc="cap/hair removal: unbind colours this many standard deviations off the forehead's")
+    sigma_floor: float = spec(range=(0.0, 0.5), doc="least standard deviation of the forehead colour (0..1 units)")
+    forehead_low_mm: float = spec(range=(-50.0, 100.0))
+    forehead_high_mm: float = spec(range=(-50.0, 150.0))
+    forehead_half_width_mm: float = spec(range=(1.0, 100.0))
+    scalp_above_brows_mm: float = spec(range=(-50.0, 100.0))
+    scalp_behind_tragion_mm: float = spec(range=(-100.0, 100.0))
+    cap_margin_texels: int = spec(range=(0, 64))
+    cap_island_rounds: int = spec(range=(0, 16))
+    lookup_max_mm: float = spec(range=(0.0, 100.0))
+    vertex_blur_px: float = spec(range=(0.0, 20.0))
+    smooth_unseen_iterations: int = spec(range=(0, 1000))
+    detail: bool = spec()
+    detail_sigma_texels: float = spec(range=(0.5, 64.0))
+    detail_patch_texels: int = spec(range=(8, 512))
+    detail_gain: float = spec(range=(0.0, 4.0))
+    detail_seed: int = spec(range=(0, None))
+    blend: bool = spec()
+    blend_coarse: int = spec(range=(1, 16))
+    blend_iterations: int = spec(range=(0, 10000))
+    missing_image: str = spec(choices=("error", "grey"))
+    grey: float = spec(range=(0.0, 1.0))
