@@ -27,6 +27,8 @@ COMMANDS = [
     ("clean", "facefit.cleanup", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
     ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
     ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
+    ("texture", "facefit.texture.texture_cmd", "the full-head cylindrical texture and ear textures of a fit (head.obj, head.glb, ...)"),
+    ("process", "facefit.texture.process_cmd", "fit + texture + ears of one scan in one go"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
     ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
     ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),

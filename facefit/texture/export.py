@@ -1,0 +1,260 @@
+"""The textured head's files: head.obj + head.mtl + head_texture.png (+ ear_l.png, ear_r.png, the ears
+as their own materials), head.glb (one file, the images embedded) and head_colours.ply (vertex colours).
+
+Texture coordinates are per face corner (the cylinder's seam and the ears need their own), so the
+OBJ writes one `vt` per distinct (u, v) and the GLB one vertex per distinct (vertex, uv) pair in
+each material's primitive. The skin texture's u runs past 1 on the faces that cross the seam at the
+back of the head: both formats' default texture wrap (repeat) maps it back onto the image.
+"""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import FacefitError
+
+SKIN = "skin"
+TEXTURE_FILE = "head_texture.png"
+
+
+@dataclass(frozen=True)
+class Material:
+    """One material of a textured head: name, image (h, w, 3) uint8, faces (k,) int into the head's
+    faces, face_uv (k, 3, 2) float (v up), and the image's file name."""
+
+    name: str
+    image: np.ndarray
+    faces: np.ndarray
+    face_uv: np.ndarray
+    file: str
+
+
+def head_materials(n_faces: int, face_uv: np.ndarray, image: np.ndarray, ears: list | None = None) -> list[Material]:
+    """The head's materials: the skin (every face the ears do not take, the cylindrical face_uv
+    (m, 3, 2) and image) and one per ear texture (EarTexture: side, faces, face_uv, image)."""
+    taken = np.zeros(n_faces, bool)
+    mats = []
+    for ear in ears or []:
+        f = np.asarray(ear.faces, np.int64)
+        if len(f) == 0:
+            continue
+        if f.min() < 0 or f.max() >= n_faces or len(f) != len(ear.face_uv):
+            raise FacefitError(f"ear texture '{ear.side}' names faces outside the head or has no uv for each: "
+                               "check the ear step")
+        taken[f] = True
+        mats.append(Material(f"ear_{ear.side}", np.asarray(ear.image, np.uint8), f, np.asarray(ear.face_uv, np.float64),
+                             f"ear_{ear.side}.png"))
+    skin = np.flatnonzero(~taken)
+    return [Material(SKIN, np.asarray(image, np.uint8), skin, np.asarray(face_uv, np.float64)[skin], TEXTURE_FILE)] + mats
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise FacefitError(f"a texture must be (h, w, 3) uint8 RGB, got {img.dtype} {img.shape}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+    if not ok:
+        raise FacefitError("could not encode a texture as PNG")
+    return buf.tobytes()
+
+
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique rows, inverse) of a (k, d) float array, rows equal to 1e-9 counted as one."""
+    key = np.round(a, 9)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    return uniq, inv.ravel()
+
+
+def obj_text(vertices: np.ndarray, faces: np.ndarray, materials: list[Material], mtl_name: str, units: str) -> str:
+    """The OBJ text: v (vertices (n, 3) in the file's units), vt per distinct corner uv, faces grouped by material."""
+    lines = [f"# facefit {__version__}", f"# units: {units}", f"mtllib {mtl_name}"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    all_uv = np.concatenate([m.face_uv.reshape(-1, 2) for m in materials])
+    uniq, inv = _unique_rows(all_uv)
+    lines += [f"vt {u:.7f} {v:.7f}" for u, v in uniq]
+    start = 0
+    for m in materials:
+        k = len(m.faces)
+        vt = inv[start:start + 3 * k].reshape(k, 3) + 1
+        start += 3 * k
+        fv = faces[m.faces] + 1
+        lines.append(f"usemtl {m.name}")
+        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(fv.tolist(), vt.tolist())]
+    return "\n".join(lines) + "\n"
+
+
+def mtl_text(materials: list[Material]) -> str:
+    out = [f"# facefit {__version__}"]
+    for m in materials:
+        out += [f"newmtl {m.name}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "illum 1", f"map_Kd {m.file}", ""]
+    return "\n".join(out)
+
+
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray, materials: list[Material], units: str) -> bytes:
+    """A glTF 2.0 binary: one mesh, a primitive per material (its own vertices: one per distinct
+    (vertex, uv) pair), every image embedded as PNG, samplers repeating (the skin's seam)."""
+    blobs: list[bytes] = []
+    views, accessors = [], []
+
+    def add_view(data: bytes, target: int | None = None) -> int:
+        offset = sum(len(b) for b in blobs)
+        blobs.append(data + b"\0" * (-len(data) % 4))
+        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        views.append(view)
+        return len(views) - 1
+
+    def add_accessor(arr: np.ndarray, ctype: int, kind: str, target: int, bounds: bool = False) -> int:
+        acc = {"bufferView": add_view(arr.tobytes(), target), "componentType": ctype, "count": len(arr), "type": kind}
+        if bounds:
+            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    prims, images, textures, mats = [], [], [], []
+    for i, m in enumerate(materials):
+        corner_v = faces[m.faces].reshape(-1)
+        corner_uv = m.face_uv.reshape(-1, 2)
+        key = np.column_stack([corner_v.astype(np.float64), corner_uv])
+        uniq, inv = _unique_rows(key)
+        pos = vertices[uniq[:, 0].astype(np.int64)].astype("<f4")
+        tc = np.column_stack([uniq[:, 1], 1.0 - uniq[:, 2]]).astype("<f4")  # glTF: v down
+        attrs = {"POSITION": add_accessor(pos, 5126, "VEC3", 34962, bounds=True),
+                 "TEXCOORD_0": add_accessor(tc, 5126, "VEC2", 34962)}
+        idx = add_accessor(inv.astype("<u4"), 5125, "SCALAR", 34963)
+        prims.append({"attributes": attrs, "indices": idx, "material": i, "mode": 4})
+        images.append({"bufferView": add_view(encode_png(m.image)), "mimeType": "image/png", "name": m.file})
+        textures.append({"source": i, "sampler": 0})
+        mats.append({"name": m.name, "pbrMetallicRoughness": {"baseColorTexture": {"index": i}, "metallicFactor": 0.0,
+                                                              "roughnessFactor": 0.8}})
+    doc = {
+        "asset": {"version": "2.0", "generator": f"facefit {__version__}", "extras": {"units": units}},
+        "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": "head"}],
+        "meshes": [{"name": "head", "primitives": prims}], "accessors": accessors, "bufferViews": views,
+        "images": images, "textures": textures, "materials": mats,
+        "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 33071}],
+    }
+    binary = b"".join(blobs)
+    doc["buffers"] = [{"byteLength": len(binary)}]
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
+def vertex_colours_from_materials(n_vertices: int, faces: np.ndarray, materials: list[Material]) -> np.ndarray:
+    """(n, 3) float in [0, 1]: each vertex's colour, the mean of its face corners' texture samples
+    (every material's image at the corners' uv; a vertex on no face stays grey)."""
+    from .binding import sample_image
+
+    acc = np.zeros((n_vertices, 3))
+    cnt = np.zeros(n_vertices)
+    for m in materials:
+        uv = m.face_uv.reshape(-1, 2)
+        col = sample_image(m.image, uv)
+        v = faces[m.faces].reshape(-1)
+        np.add.at(acc, v, col)
+        np.add.at(cnt, v, 1.0)
+    out = np.full((n_vertices, 3), 0.5)
+    ok = cnt > 0
+    out[ok] = acc[ok] / cnt[ok, None]
+    return out
+
+
+def write_textured_head(out_dir: str | Path, vertices: np.ndarray, faces: np.ndarray, materials: list[Material],
+                        units: str = "mm") -> list[Path]:
+    """Write head.obj, head.mtl, the materials' PNGs, head.glb and head_colours.ply into out_dir
+    (vertices (n, 3) in mm, written in `units`; each file atomically). Returns the paths written."""
+    from ..io import write_mesh
+    from ..io.units import UNIT_SCALE_MM
+    from ..mesh import Mesh
+    from ..pipeline.cache import atomic_write_bytes, atomic_write_text
+
+    if units not in UNIT_SCALE_MM:
+        raise FacefitError(f"unknown units '{units}': expected one of {', '.join(UNIT_SCALE_MM)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    V = np.asarray(vertices, np.float64) / UNIT_SCALE_MM[units]
+    faces = np.asarray(faces, np.int64)
+    written = []
+    for m in materials:
+        written.append(atomic_write_bytes(out / m.file, encode_png(m.image)))
+    written.append(atomic_write_text(out / "head.mtl", mtl_text(materials)))
+    written.append(atomic_write_text(out / "head.obj", obj_text(V, faces, materials, "head.mtl", units)))
+    written.append(atomic_write_bytes(out / "head.glb", glb_bytes(V, faces, materials, units)))
+    colours = vertex_colours_from_materials(len(V), faces, materials)
+    written += write_mesh(out / "head_colours.ply", Mesh(np.asarray(vertices, np.float64), faces, vertex_colors=colours),
+                          units=units)
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# reading back (tests, morphing)
+
+
+@dataclass(frozen=True)
+class TexturedHead:
+    """A textured head read back: vertices (n, 3) in the file's units, faces (m, 3), face_uv (m, 3, 2),
+    face_material (m,) int into materials (names), images {name: (h, w, 3) uint8}, units."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_uv: np.ndarray
+    face_material: np.ndarray
+    materials: list[str]
+    images: dict
+    units: str | None
+
+
+def read_textured_obj(path: str | Path) -> TexturedHead:
+    """Read a head.obj written by write_textured_head (any triangle OBJ with per-corner vt and
+    usemtl groups), its .mtl and images."""
+    from ..io.meshes import read_image_rgb
+
+    path = Path(path)
+    if not path.is_file():
+        raise FacefitError(f"{path} not found: give a head.obj written by facefit texture or process")
+    V, VT, F, FT, FM = [], [], [], [], []
+    names: list[str] = []
+    current = -1
+    units = None
+    mtllib = None
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            V.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("vt "):
+            VT.append([float(x) for x in line.split()[1:3]])
+        elif line.startswith("f "):
+            corners = [c.split("/") for c in line.split()[1:4]]
+            F.append([int(c[0]) - 1 for c in corners])
+            FT.append([int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners])
+            FM.append(current)
+        elif line.startswith("usemtl "):
+            name = line.split(None, 1)[1].strip()
+            if name not in names:
+                names.append(name)
+            current = names.index(name)
+        elif line.startswith("mtllib "):
+            mtllib = line.split(None, 1)[1].strip()
+        elif line.startswith("# units:"):
+            units = line.split(":", 1)[1].strip()
+    F, FT, VT = np.asarray(F, np.int64), np.asarray(FT, np.int64), np.asarray(VT, np.float64).reshape(-1, 2)
+    images = {}
+    if mtllib:
+        name = None
+        for line in (path.parent / mtllib).read_text().splitlines():
+            if line.startswith("newmtl "):
+                name = line.split(None, 1)[1].strip()
+            elif line.strip().lower().startswith("map_kd") and name:
+                images[name] = read_image_rgb(path.parent / line.split(None, 1)[1].strip())
+    face_uv = VT[np.maximum(FT, 0)] if len(VT) else np.zeros((len(F), 3, 2))
+    return TexturedHead(np.asarray(V, np.float64), F, face_uv, np.asarray(FM, np.int64), names, images, units)

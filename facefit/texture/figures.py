@@ -1,0 +1,48 @@
+"""Pictures of textured heads with the toolkit's own renderer (facefit.render): the materials are put
+side by side in one atlas (the skin texture with a wrapped copy of its first columns, so the faces
+across the seam, whose u runs past 1, read the right texels)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..mesh import Mesh
+
+
+def atlas_mesh(vertices: np.ndarray, faces: np.ndarray, materials: list) -> Mesh:
+    """One Mesh (a vertex per face corner, per-vertex uv, one texture) showing every material."""
+    import cv2
+
+    h = max(m.image.shape[0] for m in materials)
+    tiles, spans = [], []
+    x = 0
+    for m in materials:
+        img = m.image
+        if img.shape[0] != h:
+            img = cv2.resize(img, (max(1, round(img.shape[1] * h / img.shape[0])), h), interpolation=cv2.INTER_LINEAR)
+        w = img.shape[1]
+        extra = img[:, : max(1, w // 2)] if m.name == "skin" else img[:, :0]
+        tiles.append(np.concatenate([img, extra], 1))
+        spans.append((x, w))
+        x += w + extra.shape[1]
+    atlas = np.concatenate(tiles, 1)
+    W = atlas.shape[1]
+    V, UV = [], []
+    for m, (x0, w) in zip(materials, spans):
+        V.append(vertices[faces[m.faces]].reshape(-1, 3))
+        uv = m.face_uv.reshape(-1, 2).copy()
+        uv[:, 0] = (x0 + uv[:, 0] * w) / W
+        UV.append(uv)
+    V = np.concatenate(V)
+    return Mesh(V, np.arange(len(V)).reshape(-1, 3), uv=np.concatenate(UV), texture=np.ascontiguousarray(atlas))
+
+
+def render_views(vertices: np.ndarray, faces: np.ndarray, materials: list, views=("front", "three_quarter", "left", "back"),
+                 size=(360, 420), up=(0.0, 1.0, 0.0), frame: np.ndarray | None = None) -> list[np.ndarray]:
+    """Renders of a textured head from the named views. frame: a 4x4 transform into a frame whose
+    y is up and z forward (the head frame), so the named views are the head's own."""
+    from ..mesh import apply_transform
+    from ..render import render
+
+    V = vertices if frame is None else apply_transform(frame, vertices)
+    mesh = atlas_mesh(V, faces, materials)
+    return [render(mesh, view=v, size=size, mode="color", up=up, smooth=False) for v in views]

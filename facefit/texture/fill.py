@@ -1,0 +1,523 @@
+"""Filling the cylindrical texture (paper section 6.2, Eq. 14-15), vectorised, and what goes beyond it.
+
+Texels: the texture mesh (the generic head's cylindrical face uv, cylinder.py) is rasterised once
+(Embree); a texel is a face and barycentric coordinates, so its point on the fitted surface is
+exact, and is what a renderer shows there. The texel reads the scan's colour image where the scan
+lies (its closest point on the scan, Embree, within lookup_max_mm): the scan's own triangle and
+texture coordinates there, then a bilinear sample of the image. That is the paper's case 1 (all
+corners bound) and the textured texels T_i of case 2; a texel of the scalp whose colour fails the
+forehead test (binding.py) has no pixel, nor do the cap_margin_texels around such texels.
+
+Vertices: bound vertices take the image's colour; unbound ones are coloured by the paper's rounds
+of propagation (Eq. 14, cos-weighted over the generic mesh's edge lengths), then smoothed
+(smooth_unseen_iterations, the bound vertices fixed) to remove the rounds' streaks. Texels without
+a pixel (T_c of case 2, and case 3) interpolate the vertex colours (Eq. 15).
+
+Beyond the paper: unseen texels get the subject's own skin texture (random-phase noise with the
+spectrum of a seen cheek or forehead patch's fine detail, periodic, so it has no seams and wraps
+across u), and the seen/filled border is blended in the gradient domain: the filled texels keep
+their own gradients and take a membrane (harmonic) correction that meets the seen colours at the
+border, solved at 1/blend_coarse resolution and refined at full resolution in a band along the
+border. The membrane's grid wraps in u, so the u seam is continuous too.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import FacefitError
+from ..mesh import Mesh, edges_unique
+from .binding import Binding, sample_image
+from .cylinder import cylindrical_coordinates, cylindrical_face_uv, cylinder_axes, rasterize_face_uv
+
+
+# --------------------------------------------------------------------------------------------
+# the texture layout (the same for every head)
+
+
+@dataclass(frozen=True)
+class TextureLayout:
+    """The cylindrical texture of the generic topology: face_uv (m, 3, 2) per corner; width, height;
+    texel_face (height*width,) int the face under each texel (-1 none), texel_bary (height*width, 3)."""
+
+    face_uv: np.ndarray
+    width: int
+    height: int
+    texel_face: np.ndarray
+    texel_bary: np.ndarray
+
+    @property
+    def covered(self) -> np.ndarray:
+        return self.texel_face >= 0
+
+
+def ear_faces(head) -> np.ndarray:
+    """(m,) bool: the generic head's faces with all three corners on an ear (GenericHead.ear_vertices)."""
+    on_ear = np.zeros(head.n_vertices, bool)
+    on_ear[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = True
+    return on_ear[head.faces].all(1)
+
+
+def texture_layout(cfg, head=None) -> TextureLayout:
+    """The layout for [texture] width/height/v_margin (cached per process and configuration)."""
+    return _layout(int(cfg.width), int(cfg.height), float(cfg.v_margin), cfg)
+
+
+@lru_cache(maxsize=4)
+def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
+    """Computed once per generic head and size, and kept in $FACEFIT_HOME/cache (the raster is 0.5 s)."""
+    import hashlib
+
+    from ..assets import facefit_home
+    from ..generic import load_generic_head
+
+    head = load_generic_head()
+    face_uv = cylindrical_face_uv(head.vertices, head.faces, cfg)
+    code = hashlib.sha256(face_uv.tobytes() + head.faces.tobytes() + f"{width}x{height}".encode()
+                          + open(__file__, "rb").read()).hexdigest()[:16]
+    cache = facefit_home() / "cache" / f"texture_layout_{code}.npz"
+    if cache.is_file():
+        z = np.load(cache)
+        return TextureLayout(face_uv, width, height, z["face"].astype(np.int64), z["bary"].astype(np.float64))
+    # where faces overlap in the cylinder (ears, the underside of the chin and nose), the skull and
+    # skin further from the axis win: the ears have their own texture, and the outer sheet is the one seen
+    _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
+    pri = radius[head.faces].mean(1) / max(float(radius.max()), 1e-9) + np.where(ear_faces(head), 0.0, 1.0)
+    face, bary = rasterize_face_uv(face_uv, width, height, pri)
+    try:
+        from ..pipeline.cache import atomic_path
+
+        with atomic_path(cache) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, face=face.astype(np.int32), bary=bary)
+    except OSError:
+        pass  # a read-only cache: computed again next time
+    return TextureLayout(face_uv, width, height, face, bary)
+
+
+# --------------------------------------------------------------------------------------------
+# the scan's colour at points of the fitted surface
+
+
+@dataclass(frozen=True)
+class ScanLookup:
+    """The scan's surface for texel lookups: an Embree scene of its triangles (or a k-d tree of its
+    points), its per-vertex uv (n, 2) and colour image."""
+
+    mesh: Mesh
+    scene: object
+    image: np.ndarray
+
+    @classmethod
+    def build(cls, scan: Mesh, image: np.ndarray) -> "ScanLookup":
+        import open3d as o3d
+
+        if scan.uv is None:
+            raise FacefitError("the scan has no texture coordinates: give a scan with uv into its colour image")
+        if scan.is_point_cloud:
+            from scipy.spatial import cKDTree
+
+            return cls(scan, cKDTree(scan.vertices), image)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(scan.vertices.astype(np.float32), scan.faces.astype(np.uint32))
+        return cls(scan, scene, image)
+
+    def uv_at(self, points: np.ndarray, normals: np.ndarray | None = None,
+              reach: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """(uv (k, 2), distance (k,) mm) of the scan's point for each of points (k, 3) on the fitted
+        surface: where the line along the surface's normals (k, 3) meets the scan within reach mm
+        (one Embree ray each, the fast path), else the scan's closest point. The uv are the scan's
+        own triangle's, interpolated barycentrically (a triangle across a cylindrical image's u
+        wrap is unwrapped first)."""
+        import open3d as o3d
+
+        P = np.asarray(points, np.float64)
+        if len(P) == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        if self.mesh.is_point_cloud:
+            d, j = self.scene.query(P)
+            return self.mesh.uv[j], d
+        prim = np.zeros(len(P), np.int64)
+        buv = np.zeros((len(P), 2))
+        dist = np.full(len(P), np.inf)
+        todo = np.arange(len(P))
+        if normals is not None and np.isfinite(reach):
+            n = np.asarray(normals, np.float64)
+            rays = np.concatenate([P - reach * n, n], 1).astype(np.float32)
+            ans = self.scene.cast_rays(o3d.core.Tensor(rays))
+            t = ans["t_hit"].numpy().astype(np.float64)
+            hit = np.isfinite(t) & (t <= 2.0 * reach)
+            prim[hit] = ans["primitive_ids"].numpy()[hit]
+            buv[hit] = ans["primitive_uvs"].numpy()[hit]
+            dist[hit] = np.abs(t[hit] - reach)
+            todo = np.flatnonzero(~hit)
+        if len(todo):
+            ans = self.scene.compute_closest_points(o3d.core.Tensor(P[todo].astype(np.float32)))
+            prim[todo] = ans["primitive_ids"].numpy()
+            buv[todo] = ans["primitive_uvs"].numpy()
+            dist[todo] = np.linalg.norm(ans["points"].numpy().astype(np.float64) - P[todo], axis=1)
+        tri_uv = self.mesh.uv[self.mesh.faces[prim]]  # (k, 3, 2)
+        u = tri_uv[:, :, 0]
+        wrap = (u.max(1) - u.min(1)) > 0.5
+        u[wrap] = np.where(u[wrap] < 0.5, u[wrap] + 1.0, u[wrap])
+        bary = np.stack([1.0 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
+        uv = np.einsum("kc,kcj->kj", bary, tri_uv)
+        uv[:, 0] = np.mod(uv[:, 0], 1.0)
+        return uv, dist
+
+
+# --------------------------------------------------------------------------------------------
+# vertex colours (Eq. 14)
+
+
+def edge_weights(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(n, n) symmetric sparse Eq. 14 weights cos(d_i / d_max * pi / 2) over the mesh's edges (d_i
+    the edge's 3D length on vertices (n, 3), d_max the longest edge)."""
+    e = edges_unique(faces)
+    d = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    w = np.cos(d / max(float(d.max()), 1e-12) * np.pi / 2.0)
+    w = np.maximum(w, 1e-6)  # the longest edge itself still counts a little
+    n = len(vertices)
+    return sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))),
+                         shape=(n, n))
+
+
+def propagate_colours(colours: np.ndarray, known: np.ndarray, weights: sp.csr_matrix,
+                      max_rounds: int = 10000) -> tuple[np.ndarray, np.ndarray, int]:
+    """The paper's rounds (Eq. 14): every uncoloured vertex with coloured one-ring neighbours takes
+    their cos-weighted mean, round after round, until no vertex changes. colours (n, 3), known (n,)
+    bool, weights (n, n) (edge_weights). Returns (colours (n, 3), coloured (n,) bool, rounds)."""
+    C = np.where(known[:, None], colours, 0.0)
+    have = known.copy()
+    rounds = 0
+    while rounds < max_rounds:
+        den = weights @ have.astype(np.float64)
+        new = ~have & (den > 0)
+        if not new.any():
+            break
+        num = weights @ (C * have[:, None])
+        C[new] = num[new] / den[new, None]
+        have |= new
+        rounds += 1
+    return C, have, rounds
+
+
+def smooth_unknown(colours: np.ndarray, fixed: np.ndarray, weights: sp.csr_matrix, iterations: int) -> np.ndarray:
+    """Jacobi smoothing of the colours (n, 3) of the vertices not fixed (n,) bool: each takes the
+    weighted mean of its neighbours, iterations times (the fixed ones anchor it)."""
+    C = colours.copy()
+    den = np.asarray(weights.sum(1)).ravel()
+    free = ~fixed & (den > 0)
+    for _ in range(iterations):
+        C[free] = (weights @ C)[free] / den[free, None]
+    return C
+
+
+# --------------------------------------------------------------------------------------------
+# texel-space helpers (the texture wraps around in u)
+
+
+def _dilate_wrap(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(h, w) bool mask dilated by a (2r+1) square, wrapping around in columns."""
+    import cv2
+
+    if radius <= 0 or not mask.any():
+        return mask.copy()
+    pad = np.concatenate([mask[:, -radius:], mask, mask[:, :radius]], 1).astype(np.uint8)
+    out = cv2.dilate(pad, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    return out[:, radius:-radius].astype(bool)
+
+
+def _distance_wrap(mask: np.ndarray) -> np.ndarray:
+    """(h, w) float: each texel's distance (texels) to the nearest True texel of mask, wrapping in columns."""
+    import cv2
+
+    w = mask.shape[1]
+    if not mask.any():
+        return np.full(mask.shape, np.inf)
+    pad = np.concatenate([mask[:, w // 2:], mask, mask[:, :w // 2]], 1)
+    d = cv2.distanceTransform((~pad).astype(np.uint8), cv2.DIST_L2, 5)
+    return d[:, w // 2: w // 2 + w].astype(np.float64)
+
+
+def grid_laplacian_system(unknown: np.ndarray, known: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
+    """The 5-point Laplace system on a (h, w) texel grid that wraps in columns: unknown (h, w) bool
+    texels are solved for, known (h, w) bool texels are Dirichlet values, the rest are absent
+    (Neumann). Returns (A (k, k) SPD, B (k, h*w) the Dirichlet coupling, idx (k,) flat indices of
+    the unknowns) so that A x = B @ values gives the harmonic x."""
+    h, w = unknown.shape
+    idx = np.flatnonzero(unknown.ravel())
+    k = len(idx)
+    pos = np.full(h * w, -1, np.int64)
+    pos[idx] = np.arange(k)
+    r, c = np.divmod(idx, w)
+    rows_a, cols_a, rows_b, cols_b = [], [], [], []
+    diag = np.zeros(k)
+    for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        rr, cc = r + dr, np.mod(c + dc, w)
+        inside = (rr >= 0) & (rr < h)
+        j = np.where(inside, rr * w + cc, 0)
+        nb_unknown = inside & unknown.ravel()[j]
+        nb_known = inside & known.ravel()[j] & ~nb_unknown
+        diag += nb_unknown | nb_known
+        rows_a.append(np.flatnonzero(nb_unknown))
+        cols_a.append(pos[j[nb_unknown]])
+        rows_b.append(np.flatnonzero(nb_known))
+        cols_b.append(j[nb_known])
+    ra, ca = np.concatenate(rows_a), np.concatenate(cols_a)
+    A = sp.csr_matrix((np.concatenate([-np.ones(len(ra)), diag + 1e-6]), (np.concatenate([ra, np.arange(k)]),
+                       np.concatenate([ca, np.arange(k)]))), shape=(k, k))
+    rb, cb = np.concatenate(rows_b), np.concatenate(cols_b)
+    B = sp.csr_matrix((np.ones(len(rb)), (rb, cb)), shape=(k, h * w))
+    return A, B, idx
+
+
+def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse: int, band: int) -> np.ndarray:
+    """(h, w, c) harmonic interpolation into the unknown texels of the values (h, w, c) at the known
+    texels (a Laplace equation, Dirichlet at the known texels, wrapping in columns): solved at
+    1/coarse resolution, then at full resolution in a band texels wide along the known texels with
+    the coarse solution as the band's inner boundary. Returns values with the unknown texels filled."""
+    from scipy.sparse.linalg import splu
+
+    h, w, nc = values.shape
+    out = np.where(known[..., None], values, 0.0)
+    if not unknown.any():
+        return out
+    if coarse > 1 and h >= 4 * coarse and w % coarse == 0 and h % coarse == 0:
+        hc, wc = h // coarse, w // coarse
+        kb = known.reshape(hc, coarse, wc, coarse)
+        cnt = kb.sum((1, 3))
+        vsum = (np.where(known[..., None], values, 0.0)).reshape(hc, coarse, wc, coarse, nc).sum((1, 3))
+        kc = cnt > 0
+        uc = unknown.reshape(hc, coarse, wc, coarse).any((1, 3)) & ~kc
+        vc = np.where(kc[..., None], vsum / np.maximum(cnt, 1)[..., None], 0.0)
+        A, B, idx = grid_laplacian_system(uc, kc)
+        xc = vc.reshape(-1, nc).copy()
+        if len(idx):
+            xc[idx] = splu(A.tocsc()).solve(B @ vc.reshape(-1, nc))
+        xc = xc.reshape(hc, wc, nc).astype(np.float32)
+        import cv2
+
+        # bilinear up-sampling with the columns wrapped (pad one coarse column each side)
+        padded = np.concatenate([xc[:, -1:], xc, xc[:, :1]], 1)
+        up = cv2.resize(padded, ((wc + 2) * coarse, hc * coarse), interpolation=cv2.INTER_LINEAR)
+        first = np.where(unknown[..., None], up[:, coarse:coarse + w].astype(np.float64), out)
+        dist = _distance_wrap(known)
+        fine = unknown & (dist <= band)
+        inner = unknown & ~fine
+        A, B, idx = grid_laplacian_system(fine, known | inner)
+        rhs_vals = np.where((known | inner)[..., None], np.where(known[..., None], values, first), 0.0)
+        res = first.reshape(-1, nc).copy()
+        if len(idx):
+            res[idx] = splu(A.tocsc()).solve(B @ rhs_vals.reshape(-1, nc))
+        return np.where(unknown[..., None], res.reshape(h, w, nc), out)
+    A, B, idx = grid_laplacian_system(unknown, known)
+    res = out.reshape(-1, nc).copy()
+    res[idx] = splu(A.tocsc()).solve(B @ np.where(known[..., None], values, 0.0).reshape(-1, nc))
+    return res.reshape(h, w, nc)
+
+
+def random_phase_detail(patch: np.ndarray, shape: tuple[int, int], seed: int) -> np.ndarray:
+    """(h, w, 3) periodic random-phase noise with the autocorrelation of patch (s, s, 3) (zero mean):
+    the patch convolved circularly with one white-noise field for all channels (so the colours keep
+    their correlation), normalised so that each channel's variance is the patch's."""
+    h, w = shape
+    s = patch.shape[0]
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((h, w))
+    win = np.outer(np.hanning(s + 2)[1:-1], np.hanning(s + 2)[1:-1])  # a soft edge: no cross-shaped spectral leak
+    p = (patch - patch.mean((0, 1))) * win[..., None]
+    p *= np.sqrt((patch.var((0, 1)) + 1e-12) / np.maximum((p ** 2).mean((0, 1)), 1e-12))
+    kernel = np.zeros((h, w, 3))
+    kernel[:s, :s] = p / s
+    N = np.fft.rfft2(noise)
+    out = np.fft.irfft2(np.fft.rfft2(kernel, axes=(0, 1)) * N[..., None], s=(h, w), axes=(0, 1))
+    return out
+
+
+def detail_patch(texture: np.ndarray, seen: np.ndarray, allowed: np.ndarray, size: int,
+                 sigma: float) -> tuple[np.ndarray | None, dict]:
+    """The fine detail of a seen skin patch: (s, s, 3) texture minus its blur at sigma, from the
+    square patch of side s <= size lying deepest inside seen & allowed texels (h, w) bool, or None
+    when no patch of at least 8 texels fits. Returns (patch, report)."""
+    import cv2
+
+    ok = seen & allowed
+    if not ok.any():
+        return None, {"patch": None}
+    d = _distance_wrap(~ok)  # distance to the nearest texel that is not usable
+    r, c = np.unravel_index(int(np.argmax(d)), d.shape)
+    half = int(min(size // 2, np.floor(d[r, c] / np.sqrt(2.0))))
+    if half < 4:
+        return None, {"patch": None}
+    cols = np.mod(np.arange(c - half, c + half), texture.shape[1])
+    rows = np.arange(r - half, r + half)
+    if rows.min() < 0 or rows.max() >= texture.shape[0]:
+        return None, {"patch": None}
+    p = texture[rows][:, cols].astype(np.float32)
+    hp = p - cv2.GaussianBlur(p, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    return hp.astype(np.float64), {"patch": {"row": int(r), "col": int(c), "side": 2 * half,
+                                             "detail_std": hp.std((0, 1)).round(4).tolist()}}
+
+
+# --------------------------------------------------------------------------------------------
+# the whole fill
+
+
+@dataclass(frozen=True)
+class CylindricalTexture:
+    """A full-head cylindrical texture.
+
+    image (height, width, 3) uint8 (row 0 is v = 1); face_uv (m, 3, 2) the texture coordinates
+    (cylinder.py); seen (height, width) bool texels read from the scan; removed (height, width) bool
+    texels whose scan colour was taken for cap or hair; covered (height, width) bool texels under
+    a face; face_case (m,) int 1, 2, 3 the paper's cases (all, some, no corners bound); vertex_colours
+    (n, 3) float in [0, 1] (bound, then propagated); binding: the vertex binding; report dict."""
+
+    image: np.ndarray
+    face_uv: np.ndarray
+    seen: np.ndarray
+    removed: np.ndarray
+    covered: np.ndarray
+    face_case: np.ndarray
+    vertex_colours: np.ndarray
+    binding: Binding | None
+    report: dict = field(default_factory=dict)
+
+
+def _skin_allowed(layout: TextureLayout, head, scalp_texels: np.ndarray) -> np.ndarray:
+    """(h, w) bool: texels of plain skin to draw detail from (not the eyes, nose or mouth regions, not the scalp)."""
+    feature = np.zeros(head.n_vertices, bool)
+    for name in ("eyes", "nose", "mouth"):
+        try:
+            feature[head.region(name)] = True
+        except FacefitError:
+            pass
+    bad_face = feature[head.faces].any(1)
+    f = layout.texel_face
+    ok = (f >= 0) & ~np.where(f >= 0, bad_face[np.maximum(f, 0)], True) & ~scalp_texels
+    return ok.reshape(layout.height, layout.width)
+
+
+def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, lookup: ScanLookup | None, cfg,
+                 head=None) -> CylindricalTexture:
+    """The full-head cylindrical texture of a fitted head (vertices (n, 3) in the generic topology,
+    in the scan's frame; faces (m, 3) the generic head's) from its binding and the scan (lookup).
+    lookup None: no scan colours (every texel filled from the vertex colours, which then must be known)."""
+    from ..generic import load_generic_head
+
+    head = head or load_generic_head()
+    t_all = time.perf_counter()
+    times = {}
+    t0 = time.perf_counter()
+    layout = texture_layout(cfg, head)
+    H, W = layout.height, layout.width
+    times["layout"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    cov = layout.covered
+    tf = layout.texel_face[cov]
+    P = np.einsum("kc,kcj->kj", layout.texel_bary[cov], vertices[faces[tf]])  # texel points on the fitted surface
+    nb = binding.bound[faces].sum(1)
+    face_case = np.where(nb == 3, 1, np.where(nb > 0, 2, 3))
+    times["texel_points"] = time.perf_counter() - t0
+
+    # the scan's colours at the texels of faces with a bound corner (cases 1 and 2)
+    t0 = time.perf_counter()
+    K = len(tf)
+    pix = np.zeros((K, 3))
+    has_pix = np.zeros(K, bool)
+    scalp_t = np.zeros(K, bool)
+    removed_t = np.zeros(K, bool)
+    if lookup is not None:
+        ask = np.flatnonzero(nb[tf] > 0)
+        from ..mesh import vertex_normals
+
+        N = np.einsum("kc,kcj->kj", layout.texel_bary[cov][ask], vertex_normals(vertices, faces)[faces[tf[ask]]])
+        N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        uv, dist = lookup.uv_at(P[ask], N, cfg.lookup_max_mm)
+        near = dist <= cfg.lookup_max_mm
+        ask, uv = ask[near], uv[near]
+        pix[ask] = sample_image(lookup.image, uv)
+        has_pix[ask] = True
+        times["lookup"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scalp_t = binding.zone.contains(P)
+        test = np.flatnonzero(has_pix & scalp_t)
+        removed_t[test] = ~binding.skin.is_skin(pix[test])
+        # the mixed colours at a cap's or hair's edge: the scalp texels next to removed ones go too
+        grid = np.zeros(H * W, bool)
+        grid[np.flatnonzero(cov)[removed_t]] = True
+        grown = _dilate_wrap(grid.reshape(H, W), cfg.cap_margin_texels).ravel()[cov]
+        removed_t |= grown & scalp_t & has_pix
+        has_pix &= ~removed_t
+        times["cap_hair"] = time.perf_counter() - t0
+
+    # vertex colours: bound from the image, the rest by the rounds of Eq. 14, then smoothed
+    t0 = time.perf_counter()
+    weights = edge_weights(head.vertices, faces)
+    known = binding.bound.copy()
+    if not known.any():
+        raise FacefitError("no vertex of the fit is bound to the scan's colours: the texture has nothing to start "
+                           "from; check the fit (report.json: bound) and the scan's texture")
+    C, have, rounds = propagate_colours(binding.colours, known, weights)
+    if not have.all():  # a piece of the mesh no round reaches: the bound vertices' mean
+        C[~have] = binding.colours[known].mean(0)
+    C = smooth_unknown(C, known, weights, cfg.smooth_unseen_iterations)
+    times["propagation"] = time.perf_counter() - t0
+
+    # Eq. 15 everywhere (the seen texels then take their pixel)
+    t0 = time.perf_counter()
+    base = np.einsum("kc,kcj->kj", layout.texel_bary[cov], C[faces[tf]])
+    img = np.zeros((H * W, 3))
+    img[cov] = np.where(has_pix[:, None], pix, base)
+    seen = np.zeros(H * W, bool)
+    seen[np.flatnonzero(cov)[has_pix]] = True
+    seen = seen.reshape(H, W)
+    covered = cov.reshape(H, W)
+    guide = np.zeros((H * W, 3))
+    guide[cov] = base
+    guide = guide.reshape(H, W, 3)
+    img = img.reshape(H, W, 3)
+    rep = {}
+    if cfg.detail and seen.any():
+        scalp_grid = np.zeros(H * W, bool)
+        scalp_grid[np.flatnonzero(cov)[scalp_t]] = True
+        allowed = _skin_allowed(layout, head, scalp_grid)
+        patch, rep = detail_patch(img, seen, allowed, cfg.detail_patch_texels, cfg.detail_sigma_texels)
+        if patch is not None:
+            guide = guide + cfg.detail_gain * random_phase_detail(patch, (H, W), cfg.detail_seed)
+    times["detail"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    unseen = covered & ~seen
+    if cfg.blend and seen.any() and unseen.any():
+        diff = np.where(seen[..., None], img - guide, 0.0)
+        corr = membrane(diff, seen, unseen, cfg.blend_coarse, cfg.blend_band_texels)
+        img = np.where(unseen[..., None], guide + corr, img)
+    else:
+        img = np.where(unseen[..., None], guide, img)
+    times["blend"] = time.perf_counter() - t0
+
+    # texels under no face take the nearest covered texel's colour (bleeding room for mip-maps)
+    t0 = time.perf_counter()
+    from scipy.ndimage import distance_transform_edt
+
+    _, (ri, ci) = distance_transform_edt(~covered, return_indices=True)
+    img = img[ri, ci]
+    image = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    times["finish"] = time.perf_counter() - t0
+    removed = np.zeros(H * W, bool)
+    removed[np.flatnonzero(cov)[removed_t]] = True
+    times["total"] = time.perf_counter() - t_all
+    report = {
+        "width": W, "height": H, "covered_texels": int(cov.sum()), "seen_texels": int(seen.sum()),
+        "removed_texels": int(removed.sum()), "filled_texels": int(unseen.sum()),
+        "faces_by_case": {str(k): int((face_case == k).sum()) for k in (1, 2, 3)},
+        "propagation_rounds": rounds, "detail": rep.get("patch"), "binding": binding.report,
+        "seconds": {k: round(v, 4) for k, v in times.items()},
+    }
+    return CylindricalTexture(image, layout.face_uv, seen, removed.reshape(H, W), covered, face_case, C, binding, report)

@@ -1,0 +1,237 @@
+"""The texture stage as one call: checks, binding, filling and the ears of a fitted head
+(`texture_fit`), its files (`save_textured_head`), and the texture of a synthesised head (`texture_for_head`).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FacefitError
+from ..mesh import Mesh
+
+
+def texture_config(cfg: dict | None = None):
+    """The [texture] section (TextureConfig) of a configuration dict (default: load_config())."""
+    from ..config import load_config, section
+    from .config import TextureConfig
+
+    return section(cfg if cfg is not None else load_config(), "texture", TextureConfig)
+
+
+# --------------------------------------------------------------------------------------------
+# input checks (before any work)
+
+
+def check_fit_uv(uv: np.ndarray) -> None:
+    """A fit without any scan texture coordinates cannot be textured from its scan."""
+    if uv is None or not np.isfinite(np.asarray(uv, np.float64)).all(1).any():
+        raise FacefitError("the fit has no texture coordinates (its scan had none, or nothing was bound): "
+                           "fit a scan that has uv and a colour image")
+
+
+def check_scan_image(scan: Mesh, scan_path, cfg, warn=print) -> np.ndarray | None:
+    """The scan's colour image (h, w, 3) uint8, checked against its texture coordinates; None (a grey
+    texture follows) when it has none and [texture] missing_image = "grey", else an error."""
+    if scan.uv is None:
+        raise FacefitError(f"{scan_path} has no texture coordinates: give a scan with uv into its colour image")
+    uv = scan.uv[np.isfinite(scan.uv).all(1)]
+    if len(uv) == 0:
+        raise FacefitError(f"{scan_path} has no finite texture coordinates: re-export the scan with its uv")
+    lo, hi = uv.min(0), uv.max(0)
+    if lo.min() < -0.01 or hi.max() > 1.01:
+        raise FacefitError(f"{scan_path}'s texture coordinates run over [{lo.min():.3g}, {hi.max():.3g}], not [0, 1] "
+                           "(pixel units?): re-export them normalised to the image")
+    if scan.texture is None:
+        if cfg.missing_image == "grey":
+            warn(f"warning: {scan_path} has no colour image: the texture is plain grey ([texture] missing_image)")
+            return None
+        raise FacefitError(f"{scan_path} has no colour image (no material with map_Kd beside it): give the scan with "
+                           "its image, or set [texture] missing_image = \"grey\"")
+    img = np.asarray(scan.texture)
+    if img.ndim != 3 or img.shape[2] < 3 or min(img.shape[:2]) < 2:
+        raise FacefitError(f"{scan_path}'s colour image is {img.shape}: give an RGB image")
+    grid = uv_grid_size(uv)
+    if grid is not None and grid != (img.shape[1], img.shape[0]):
+        raise FacefitError(f"{scan_path}'s texture coordinates address a {grid[0]} x {grid[1]} pixel grid but its colour "
+                           f"image is {img.shape[1]} x {img.shape[0]}: give the image the scan was made with")
+    return img
+
+
+def uv_grid_size(uv: np.ndarray) -> tuple[int, int] | None:
+    """(columns, rows) when the texture coordinates (k, 2) sit on the pixel centres of a regular grid
+    (a range scanner's image: u = (i + 0.5) / columns, v likewise), else None (photographs' uv)."""
+    out = []
+    for j in (0, 1):
+        x = np.unique(np.round(uv[:, j], 7))
+        x = x[(x > 0) & (x < 1)]
+        if len(x) < 8 or len(x) > 0.2 * len(uv):
+            return None
+        n = int(round(1.0 / np.median(np.diff(x))))
+        # on the grid: every value is (i + 0.5) / n
+        off = np.abs((x * n - 0.5) - np.round(x * n - 0.5))
+        if n < 2 or np.quantile(off, 0.95) > 0.02:
+            return None
+        out.append(n)
+    return out[0], out[1]
+
+
+def check_scan_matches_fit(fit, scan: Mesh, scan_path) -> None:
+    """The fit's texture coordinates point into the scan it was made from: refuse another scan."""
+    n = fit.report.get("scan_vertices")
+    if n is not None and int(n) != scan.n_vertices:
+        raise FacefitError(f"{scan_path} has {scan.n_vertices} vertices but the fit was made from a scan with {n}: "
+                           "give the scan the fit was made from")
+
+
+def check_out_dir(out) -> Path:
+    """The output folder: absent (made) or a folder; its parent must be writable."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FacefitError(f"--out {out} is a file: give a folder")
+    parent = out if out.exists() else out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK):
+        raise FacefitError(f"cannot write into {parent}: give a writable --out folder")
+    return out
+
+
+@contextmanager
+def staged_output(out: Path):
+    """A temporary folder beside out whose files move into out (made if absent) when the body
+    succeeds; when it fails, nothing of it reaches out."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.tmp.{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir()
+    try:
+        yield stage
+        out.mkdir(parents=True, exist_ok=True)
+        for f in sorted(stage.iterdir()):
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+
+
+@dataclass
+class TexturedHead:
+    """A textured fit: texture (fill.CylindricalTexture), ears [EarTexture], materials [export.Material], report."""
+
+    texture: object
+    ears: list
+    materials: list
+    report: dict = field(default_factory=dict)
+
+
+def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dict) -> list:
+    """The ears' textures (facefit.texture.ears, Eq. 16-19), or [] with the reason in the report."""
+    try:
+        from . import ears as ears_mod
+    except ImportError:
+        report["ears"] = {"done": False, "reason": "the ear step (facefit.texture.ears) is not in this build"}
+        return []
+    t0 = time.perf_counter()
+    ear_cfg = ears_mod.ear_config(cfg) if hasattr(ears_mod, "ear_config") else None
+    out = ears_mod.ear_textures(fit, scan, image, ear_cfg, points)
+    report["ears"] = {"done": True, "sides": [e.side for e in out], "seconds": round(time.perf_counter() - t0, 4),
+                      "reports": {e.side: e.report for e in out}}
+    return out
+
+
+def grey_texture(fit, cfg) -> "object":
+    """A plain grey cylindrical texture for a scan without a colour image (missing_image = "grey")."""
+    from .fill import CylindricalTexture, texture_layout
+
+    layout = texture_layout(cfg)
+    H, W = layout.height, layout.width
+    img = np.full((H, W, 3), int(round(cfg.grey * 255)), np.uint8)
+    no = np.zeros((H, W), bool)
+    return CylindricalTexture(img, layout.face_uv, no, no, layout.covered.reshape(H, W), np.full(len(fit.faces), 3),
+                              np.full((len(fit.vertices), 3), cfg.grey), None, {"grey": True})
+
+
+def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = None, ear_points: dict | None = None,
+                ears: bool = True) -> TexturedHead:
+    """The full-head texture and the ear textures of a fit (register.fit.FitResult) made from scan
+    (its Mesh with per-vertex uv, mm) with colour image (h, w, 3) uint8 (None: grey, no ears).
+    ear_points: {"l": {...}, "r": {...}} given ear feature points (see facefit.texture.ears)."""
+    from ..config import load_config
+    from .binding import bind_to_image
+    from .export import head_materials
+    from .fill import ScanLookup, fill_texture
+
+    cfg = cfg if cfg is not None else load_config()
+    tc = texture_config(cfg)
+    check_fit_uv(fit.uv)
+    report: dict = {}
+    t0 = time.perf_counter()
+    if image is None:
+        tex = grey_texture(fit, tc)
+        report["texture"] = tex.report
+    else:
+        t1 = time.perf_counter()
+        lookup = ScanLookup.build(scan, image)
+        binding = bind_to_image(fit.vertices, fit.faces, fit.uv, fit.bound, image, tc)
+        t_bind = time.perf_counter() - t1
+        tex = fill_texture(fit.vertices, fit.faces, binding, lookup, tc)
+        report["texture"] = tex.report
+        report["texture"]["seconds"]["binding"] = round(t_bind, 4)
+    report["seconds"] = {"texture": round(time.perf_counter() - t0, 4)}
+    ear_list = _ear_step(fit, scan, image, cfg, ear_points, report) if (ears and image is not None) else []
+    if image is None:
+        report["ears"] = {"done": False, "reason": "no colour image"}
+    mats = head_materials(len(fit.faces), tex.face_uv, tex.image, ear_list)
+    return TexturedHead(tex, ear_list, mats, report)
+
+
+def save_textured_head(out_dir, fit, result: TexturedHead, units: str = "mm") -> list[Path]:
+    """head.obj/.mtl/PNGs, head.glb, head_colours.ply and texture.json (the report) into out_dir."""
+    from ..pipeline.cache import atomic_write_json
+    from .export import write_textured_head
+
+    written = write_textured_head(out_dir, fit.vertices, fit.faces, result.materials, units)
+    written.append(atomic_write_json(Path(out_dir) / "texture.json", result.report))
+    return written
+
+
+def texture_for_head(vertices: np.ndarray, image: np.ndarray, out_dir=None, units: str = "mm",
+                     faces: np.ndarray | None = None) -> list:
+    """A synthesised head's texture (`facefit synthesize ... --texture`): any head in the generic
+    topology (vertices (n, 3) mm) takes a cylindrical texture image (h, w, 3) uint8 as it is (the
+    start person's head_texture.png, or a database's mean texture, mean.py), since every head shares
+    the generic head's cylindrical uv. Returns the materials (export.Material); with out_dir, also
+    writes head.obj/.mtl/head_texture.png, head.glb and head_colours.ply there."""
+    from ..generic import load_generic_head
+    from .export import head_materials, write_textured_head
+    from .fill import texture_layout
+
+    head = load_generic_head()
+    faces = head.faces if faces is None else np.asarray(faces, np.int64)
+    V = np.asarray(vertices, np.float64)
+    if V.shape != head.vertices.shape:
+        raise FacefitError(f"a head in the generic topology has {head.n_vertices} vertices, got {V.shape}")
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise FacefitError(f"the texture must be an (h, w, 3) uint8 RGB image, got {img.dtype} {img.shape}")
+    layout = texture_layout(texture_config())
+    mats = head_materials(len(faces), layout.face_uv, img, None)
+    if out_dir is not None:
+        write_textured_head(out_dir, V, faces, mats, units)
+    return mats
+
+
+def stderr(msg: str) -> None:
+    print(msg, file=sys.stderr)

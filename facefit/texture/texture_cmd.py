@@ -1,0 +1,86 @@
+"""`facefit texture FIT --scan SCAN --out DIR [--ear-points FILE] [--units auto|mm|cm|m]`: the full-head
+cylindrical texture and the ear textures of a fit already made (paper section 6). Writes head.obj,
+head.mtl, head_texture.png, ear_l.png / ear_r.png, head.glb, head_colours.ply and texture.json into DIR."""
+from __future__ import annotations
+
+import sys
+import time
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("fit", help="a folder written by `facefit fit` (fit.npz, report.json)")
+    parser.add_argument("--scan", required=True, help="the scan the fit was made from, with its colour image")
+    parser.add_argument("--out", required=True, help="output folder (may be the fit's own folder)")
+    parser.add_argument("--ear-points", dest="ear_points",
+                        help="JSON file with the 14 ear feature points per ear in the colour image (default: found from the fit)")
+    parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
+                        help="units of the scan (default: those the fit recorded, else declared or detected)")
+
+
+def read_ear_points(path):
+    """{side: {name: [u, v]}} from a JSON file, checked by the ear step."""
+    import json
+    from pathlib import Path
+
+    from ..errors import FacefitError
+
+    p = Path(path)
+    if not p.is_file():
+        raise FacefitError(f"ear points file {p} not found: give a JSON file")
+    try:
+        data = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise FacefitError(f"ear points file {p} is not valid JSON ({exc}): fix the file") from None
+    if not isinstance(data, dict):
+        raise FacefitError(f"ear points file {p} must hold an object {{\"l\": ..., \"r\": ...}}")
+    return data.get("ears", data)
+
+
+def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None, info=None, extra_files=None) -> dict:
+    """Check, texture and write (the shared body of `texture` and `process`). Returns the report."""
+    from ..config import load_config
+    from ..io import read_scan
+    from .head import (check_fit_uv, check_out_dir, check_scan_image, check_scan_matches_fit, save_textured_head,
+                       staged_output, stderr, texture_config, texture_fit)
+
+    cfg = load_config()
+    tc = texture_config(cfg)
+    out = check_out_dir(out)
+    check_fit_uv(fit.uv)
+    ear_points = read_ear_points(ear_points_path) if ear_points_path else None
+    t0 = time.perf_counter()
+    if scan is None:
+        if units == "auto":
+            units = (fit.report.get("scan") or {}).get("units", "auto")
+        scan, info = read_scan(scan_path, units=units)
+    t_read = time.perf_counter() - t0
+    image = check_scan_image(scan, scan_path, tc, warn=stderr)
+    check_scan_matches_fit(fit, scan, scan_path)
+    result = texture_fit(fit, scan, image, cfg, ear_points)
+    result.report["scan"] = {"path": str(scan_path), "image": None if image is None else [int(image.shape[1]), int(image.shape[0])]}
+    result.report["seconds"]["read_scan"] = round(t_read, 4)
+    t1 = time.perf_counter()
+    with staged_output(out) as stage:
+        if extra_files is not None:
+            extra_files(stage)
+        save_textured_head(stage, fit, result, units=info["units"])
+        result.report["seconds"]["write"] = round(time.perf_counter() - t1, 4)
+        from ..pipeline.cache import atomic_write_json
+
+        atomic_write_json(stage / "texture.json", result.report)
+    return result.report
+
+
+def run(args) -> int:
+    from ..register.fit import FitResult
+
+    fit = FitResult.load(args.fit)
+    rep = texture_one(fit, args.scan, args.out, args.units, args.ear_points)
+    t = rep["texture"]
+    ears = rep.get("ears", {})
+    print(f"texture {args.fit}: {t.get('seen_texels', 0)} texels from the scan, {t.get('filled_texels', 0)} filled, "
+          f"{t.get('removed_texels', 0)} cap/hair removed; ears: {', '.join(ears.get('sides', [])) or 'none'} "
+          f"in {rep['seconds']['texture']:.2f} s -> {args.out}", file=sys.stderr)
+    if not ears.get("done", True):
+        print(f"  note: no ear textures ({ears.get('reason')})", file=sys.stderr)
+    return 0
