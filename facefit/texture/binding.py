@@ -79,11 +79,14 @@ def skin_model(colours: np.ndarray, cfg) -> SkinModel:
     if len(x) < 3:
         raise FacefitError(f"only {len(x)} forehead vertices are bound to the scan: cap and hair removal needs the "
                            "forehead; check the fit (report.json) or give landmarks")
-    mu, cov = x.mean(0), np.cov(x.T) + 1e-8 * np.eye(3)
-    d = np.sqrt(np.einsum("ij,jk,ik->i", x - mu, np.linalg.inv(cov), x - mu))
-    keep = d <= 3.0
-    if keep.sum() >= 3:
-        mu, cov = x[keep].mean(0), np.cov(x[keep].T)
+    # robust first: a few samples on a cap's edge, a stray hair or a photograph's border would
+    # inflate the spread so much that no test could drop them
+    med = np.median(x, 0)
+    mad = 1.4826 * np.median(np.abs(x - med), 0) + 1e-3
+    keep = (np.abs(x - med) <= 3.0 * mad).all(1)
+    if keep.sum() < 3:
+        keep[:] = True
+    mu, cov = x[keep].mean(0), np.cov(x[keep].T) + 1e-8 * np.eye(3)
     grey = np.full(3, 1.0 / np.sqrt(3.0))
     cov = cov + cfg.sigma_floor ** 2 * np.eye(3) + cfg.shading_sigma ** 2 * np.outer(grey, grey)
     return SkinModel(mu, cov, float(cfg.eta), int(keep.sum()))
@@ -105,19 +108,21 @@ class ScalpZone:
     behind_z: float
     temple_x: float
     temple_y: float
+    neck_y: float
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(k,) bool for points (k, 3) in the fit's frame."""
         p = np.asarray(points, np.float64) @ self.frame[:3, :3].T + self.frame[:3, 3]
-        return ((p[:, 1] > self.brow_top_y) | (p[:, 2] < self.behind_z)
+        return ((p[:, 1] > self.brow_top_y) | (p[:, 2] < self.behind_z) | (p[:, 1] < self.neck_y)
                 | ((np.abs(p[:, 0]) > self.temple_x) & (p[:, 1] > self.temple_y)))
 
 
 def scalp_zone(head, fit_vertices: np.ndarray, cfg) -> ScalpZone:
     """The scalp zone of a fit (fit_vertices (n, 3) in the generic topology): above the brows' top by
     scalp_above_brows_mm, behind the tragions by scalp_behind_tragion_mm, or the temples: further
-    sideways than the eyes' outer corners by scalp_lateral_of_eyes_mm and above them (head frame;
-    a cap's edge and the hairline come down there)."""
+    sideways than the eyes' outer corners by scalp_lateral_of_eyes_mm and above the tragions (head
+    frame; a cap's edge and the hairline come down there); and the neck below the chin (gnathion) by
+    neck_below_chin_mm (a collar)."""
     T = head.head_frame(fit_vertices)
     P = fit_vertices @ T[:3, :3].T + T[:3, 3]
     fp = head.points("feature_points")
@@ -126,7 +131,9 @@ def scalp_zone(head, fit_vertices: np.ndarray, cfg) -> ScalpZone:
     top = float(P[brows, 1].max()) + cfg.scalp_above_brows_mm
     behind = float(min(P[lm["t_l"], 2], P[lm["t_r"], 2])) - cfg.scalp_behind_tragion_mm
     ex = P[[lm["ex_l"], lm["ex_r"]]]
-    return ScalpZone(T, top, behind, float(np.abs(ex[:, 0]).max()) + cfg.scalp_lateral_of_eyes_mm, float(ex[:, 1].max()))
+    tragion_y = float(max(P[lm["t_l"], 1], P[lm["t_r"], 1]))
+    neck = float(P[lm["gn"], 1]) - cfg.neck_below_chin_mm
+    return ScalpZone(T, top, behind, float(np.abs(ex[:, 0]).max()) + cfg.scalp_lateral_of_eyes_mm, tragion_y, neck)
 
 
 def forehead_vertices(head, fit_vertices: np.ndarray, cfg) -> np.ndarray:

@@ -111,20 +111,26 @@ class ScanLookup:
     mesh: Mesh
     scene: object
     image: np.ndarray
+    corner_uv: np.ndarray | None = None
 
     @classmethod
-    def build(cls, scan: Mesh, image: np.ndarray) -> "ScanLookup":
+    def build(cls, scan: Mesh, image: np.ndarray, corner_uv: np.ndarray | None = None) -> "ScanLookup":
+        """corner_uv (m, 3, 2): the scan's uv per face corner, where its vertices have several
+        (two photographs side by side: a vertex on their seam has one uv in each); default the
+        per-vertex scan.uv."""
         import open3d as o3d
 
-        if scan.uv is None:
+        if scan.uv is None and corner_uv is None:
             raise FacefitError("the scan has no texture coordinates: give a scan with uv into its colour image")
         if scan.is_point_cloud:
             from scipy.spatial import cKDTree
 
             return cls(scan, cKDTree(scan.vertices), image)
+        if corner_uv is not None and corner_uv.shape != (len(scan.faces), 3, 2):
+            corner_uv = None
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(scan.vertices.astype(np.float32), scan.faces.astype(np.uint32))
-        return cls(scan, scene, image)
+        return cls(scan, scene, image, corner_uv)
 
     def uv_at(self, points: np.ndarray, normals: np.ndarray | None = None,
               reach: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
@@ -160,7 +166,7 @@ class ScanLookup:
             prim[todo] = ans["primitive_ids"].numpy()
             buv[todo] = ans["primitive_uvs"].numpy()
             dist[todo] = np.linalg.norm(ans["points"].numpy().astype(np.float64) - P[todo], axis=1)
-        tri_uv = self.mesh.uv[self.mesh.faces[prim]]  # (k, 3, 2)
+        tri_uv = (self.mesh.uv[self.mesh.faces[prim]] if self.corner_uv is None else self.corner_uv[prim]).copy()
         u = tri_uv[:, :, 0]
         wrap = (u.max(1) - u.min(1)) > 0.5
         u[wrap] = np.where(u[wrap] < 0.5, u[wrap] + 1.0, u[wrap])
@@ -187,12 +193,14 @@ def edge_weights(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
 
 
 def propagate_colours(colours: np.ndarray, known: np.ndarray, weights: sp.csr_matrix,
-                      max_rounds: int = 10000) -> tuple[np.ndarray, np.ndarray, int]:
+                      max_rounds: int = 10000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The paper's rounds (Eq. 14): every uncoloured vertex with coloured one-ring neighbours takes
     their cos-weighted mean, round after round, until no vertex changes. colours (n, 3), known (n,)
-    bool, weights (n, n) (edge_weights). Returns (colours (n, 3), coloured (n,) bool, rounds)."""
+    bool, weights (n, n) (edge_weights). Returns (colours (n, 3), coloured (n,) bool, round (n,) int:
+    the round that coloured each vertex, 0 for the known ones, -1 for those never reached)."""
     C = np.where(known[:, None], colours, 0.0)
     have = known.copy()
+    round_of = np.where(known, 0, -1)
     rounds = 0
     while rounds < max_rounds:
         den = weights @ have.astype(np.float64)
@@ -203,7 +211,8 @@ def propagate_colours(colours: np.ndarray, known: np.ndarray, weights: sp.csr_ma
         C[new] = num[new] / den[new, None]
         have |= new
         rounds += 1
-    return C, have, rounds
+        round_of[new] = rounds
+    return C, have, round_of
 
 
 def smooth_unknown(colours: np.ndarray, fixed: np.ndarray, weights: sp.csr_matrix, iterations: int) -> np.ndarray:
@@ -244,11 +253,13 @@ def _distance_wrap(mask: np.ndarray) -> np.ndarray:
     return d[:, w // 2: w // 2 + w].astype(np.float64)
 
 
-def grid_laplacian_system(unknown: np.ndarray, known: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
+def grid_laplacian_system(unknown: np.ndarray, known: np.ndarray,
+                          screen: float = 0.0) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
     """The 5-point Laplace system on a (h, w) texel grid that wraps in columns: unknown (h, w) bool
     texels are solved for, known (h, w) bool texels are Dirichlet values, the rest are absent
-    (Neumann). Returns (A (k, k) SPD, B (k, h*w) the Dirichlet coupling, idx (k,) flat indices of
-    the unknowns) so that A x = B @ values gives the harmonic x."""
+    (Neumann); screen >= 0 adds screen * x to the operator (a screened Poisson equation, whose
+    solution decays away from the known texels). Returns (A (k, k) SPD, B (k, h*w) the Dirichlet
+    coupling, idx (k,) flat indices of the unknowns) so that A x = B @ values gives x."""
     h, w = unknown.shape
     idx = np.flatnonzero(unknown.ravel())
     k = len(idx)
@@ -269,18 +280,20 @@ def grid_laplacian_system(unknown: np.ndarray, known: np.ndarray) -> tuple[sp.cs
         rows_b.append(np.flatnonzero(nb_known))
         cols_b.append(j[nb_known])
     ra, ca = np.concatenate(rows_a), np.concatenate(cols_a)
-    A = sp.csr_matrix((np.concatenate([-np.ones(len(ra)), diag + 1e-6]), (np.concatenate([ra, np.arange(k)]),
+    A = sp.csr_matrix((np.concatenate([-np.ones(len(ra)), diag + 1e-6 + screen]), (np.concatenate([ra, np.arange(k)]),
                        np.concatenate([ca, np.arange(k)]))), shape=(k, k))
     rb, cb = np.concatenate(rows_b), np.concatenate(cols_b)
     B = sp.csr_matrix((np.ones(len(rb)), (rb, cb)), shape=(k, h * w))
     return A, B, idx
 
 
-def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse: int, band: int) -> np.ndarray:
-    """(h, w, c) harmonic interpolation into the unknown texels of the values (h, w, c) at the known
-    texels (a Laplace equation, Dirichlet at the known texels, wrapping in columns): solved at
-    1/coarse resolution, then at full resolution in a band texels wide along the known texels with
-    the coarse solution as the band's inner boundary. Returns values with the unknown texels filled."""
+def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse: int, band: int,
+             decay: float = np.inf) -> np.ndarray:
+    """(h, w, c) membrane interpolation into the unknown texels of the values (h, w, c) at the known
+    texels (a Laplace equation, Dirichlet at the known texels, wrapping in columns; screened so
+    that it fades over about decay texels from them): solved at 1/coarse resolution, then at full
+    resolution in a band texels wide along the known texels with the coarse solution as the band's
+    inner boundary. Returns values with the unknown texels filled."""
     from scipy.sparse.linalg import splu
 
     h, w, nc = values.shape
@@ -295,7 +308,7 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
         kc = cnt > 0
         uc = unknown.reshape(hc, coarse, wc, coarse).any((1, 3)) & ~kc
         vc = np.where(kc[..., None], vsum / np.maximum(cnt, 1)[..., None], 0.0)
-        A, B, idx = grid_laplacian_system(uc, kc)
+        A, B, idx = grid_laplacian_system(uc, kc, (coarse / decay) ** 2)
         xc = vc.reshape(-1, nc).copy()
         if len(idx):
             xc[idx] = splu(A.tocsc()).solve(B @ vc.reshape(-1, nc))
@@ -309,13 +322,13 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
         dist = _distance_wrap(known)
         fine = unknown & (dist <= band)
         inner = unknown & ~fine
-        A, B, idx = grid_laplacian_system(fine, known | inner)
+        A, B, idx = grid_laplacian_system(fine, known | inner, 1.0 / decay ** 2)
         rhs_vals = np.where((known | inner)[..., None], np.where(known[..., None], values, first), 0.0)
         res = first.reshape(-1, nc).copy()
         if len(idx):
             res[idx] = splu(A.tocsc()).solve(B @ rhs_vals.reshape(-1, nc))
         return np.where(unknown[..., None], res.reshape(h, w, nc), out)
-    A, B, idx = grid_laplacian_system(unknown, known)
+    A, B, idx = grid_laplacian_system(unknown, known, 1.0 / decay ** 2)
     res = out.reshape(-1, nc).copy()
     res[idx] = splu(A.tocsc()).solve(B @ np.where(known[..., None], values, 0.0).reshape(-1, nc))
     return res.reshape(h, w, nc)
@@ -389,8 +402,9 @@ class CylindricalTexture:
     report: dict = field(default_factory=dict)
 
 
-def _skin_allowed(layout: TextureLayout, head, scalp_texels: np.ndarray) -> np.ndarray:
-    """(h, w) bool: texels of plain skin to draw detail from (not the eyes, nose or mouth regions, not the scalp)."""
+def _skin_allowed(layout: TextureLayout, head, excluded: np.ndarray) -> np.ndarray:
+    """(h, w) bool: texels of plain skin to draw detail from (not the eyes, nose or mouth regions,
+    not the excluded (h*w,) texels: the scalp, colours that fail the skin test)."""
     feature = np.zeros(head.n_vertices, bool)
     for name in ("eyes", "nose", "mouth"):
         try:
@@ -399,7 +413,7 @@ def _skin_allowed(layout: TextureLayout, head, scalp_texels: np.ndarray) -> np.n
             pass
     bad_face = feature[head.faces].any(1)
     f = layout.texel_face
-    ok = (f >= 0) & ~np.where(f >= 0, bad_face[np.maximum(f, 0)], True) & ~scalp_texels
+    ok = (f >= 0) & ~np.where(f >= 0, bad_face[np.maximum(f, 0)], True) & ~excluded
     return ok.reshape(layout.height, layout.width)
 
 
@@ -433,6 +447,7 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
     has_pix = np.zeros(K, bool)
     scalp_t = np.zeros(K, bool)
     removed_t = np.zeros(K, bool)
+    skin_t = np.zeros(K, bool)
     if lookup is not None:
         ask = np.flatnonzero(nb[tf] > 0)
         from ..mesh import vertex_normals
@@ -447,26 +462,52 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         times["lookup"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         scalp_t = binding.zone.contains(P)
-        test = np.flatnonzero(has_pix & scalp_t)
-        removed_t[test] = ~binding.skin.is_skin(pix[test])
+        test = np.flatnonzero(has_pix)
+        skin_t[test] = binding.skin.is_skin(pix[test])
+        removed_t = has_pix & scalp_t & ~skin_t
         # the mixed colours at a cap's or hair's edge: the scalp texels next to removed ones go too
+        cov_idx = np.flatnonzero(cov)
         grid = np.zeros(H * W, bool)
-        grid[np.flatnonzero(cov)[removed_t]] = True
+        grid[cov_idx[removed_t]] = True
         grown = _dilate_wrap(grid.reshape(H, W), cfg.cap_margin_texels).ravel()[cov]
         removed_t |= grown & scalp_t & has_pix
+        # specks and threads of skin colour among the hair: what an opening of the seen scalp removes
+        if cfg.scalp_opening_texels > 0:
+            grid[:] = False
+            grid[cov_idx[has_pix & scalp_t & ~removed_t]] = True
+            r = cfg.scalp_opening_texels
+            opened = ~_dilate_wrap(~grid.reshape(H, W), r)
+            opened = _dilate_wrap(opened, r).ravel()[cov]
+            removed_t |= has_pix & scalp_t & ~opened
         has_pix &= ~removed_t
+        # the outermost seen texels read the scan at its rim, where the image's pixels mix with the
+        # unscanned ones (black): they are filled and blended instead
+        if cfg.seen_erosion_texels > 0:
+            grid[:] = False
+            grid[cov_idx[~has_pix]] = True
+            grid |= ~cov
+            rim = _dilate_wrap(grid.reshape(H, W), cfg.seen_erosion_texels).ravel()[cov]
+            has_pix &= ~rim
         times["cap_hair"] = time.perf_counter() - t0
 
     # vertex colours: bound from the image, the rest by the rounds of Eq. 14, then smoothed
     t0 = time.perf_counter()
     weights = edge_weights(head.vertices, faces)
-    known = binding.bound.copy()
+    # the fill's seeds: bound vertices of skin colour (a dark hair's shadow at the hairline, a brow,
+    # are bound, but the skull they would tint is skin)
+    known = binding.bound & binding.skin.is_skin(binding.colours)
+    if known.sum() < 3:
+        known = binding.bound.copy()
     if not known.any():
         raise FacefitError("no vertex of the fit is bound to the scan's colours: the texture has nothing to start "
                            "from; check the fit (report.json: bound) and the scan's texture")
-    C, have, rounds = propagate_colours(binding.colours, known, weights)
-    if not have.all():  # a piece of the mesh no round reaches: the bound vertices' mean
-        C[~have] = binding.colours[known].mean(0)
+    C, have, round_of = propagate_colours(binding.colours, known, weights)
+    rounds = int(round_of.max())
+    # far from what the scan saw, the colour tends to the subject's own skin tone (the forehead's):
+    # the rounds alone carry a shadowed hairline's or nape's colour over the whole skull
+    tone = np.exp(binding.skin.mean) - 0.02
+    w = np.clip(np.where(have, round_of, rounds) / max(cfg.tone_rounds, 1e-9), 0.0, 1.0)[:, None]
+    C = np.where(known[:, None], C, (1.0 - w) * C + w * tone)
     C = smooth_unknown(C, known, weights, cfg.smooth_unseen_iterations)
     times["propagation"] = time.perf_counter() - t0
 
@@ -485,18 +526,19 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
     img = img.reshape(H, W, 3)
     rep = {}
     if cfg.detail and seen.any():
-        scalp_grid = np.zeros(H * W, bool)
-        scalp_grid[np.flatnonzero(cov)[scalp_t]] = True
-        allowed = _skin_allowed(layout, head, scalp_grid)
+        not_skin = np.zeros(H * W, bool)
+        not_skin[np.flatnonzero(cov)[scalp_t | ~skin_t]] = True
+        allowed = _skin_allowed(layout, head, not_skin)
         patch, rep = detail_patch(img, seen, allowed, cfg.detail_patch_texels, cfg.detail_sigma_texels)
         if patch is not None:
+            patch = patch * min(1.0, cfg.detail_max_std / max(float(patch.std((0, 1)).max()), 1e-12))
             guide = guide + cfg.detail_gain * random_phase_detail(patch, (H, W), cfg.detail_seed)
     times["detail"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     unseen = covered & ~seen
     if cfg.blend and seen.any() and unseen.any():
         diff = np.where(seen[..., None], img - guide, 0.0)
-        corr = membrane(diff, seen, unseen, cfg.blend_coarse, cfg.blend_band_texels)
+        corr = membrane(diff, seen, unseen, cfg.blend_coarse, cfg.blend_band_texels, cfg.blend_decay_texels)
         img = np.where(unseen[..., None], guide + corr, img)
     else:
         img = np.where(unseen[..., None], guide, img)

@@ -122,6 +122,35 @@ def staged_output(out: Path):
         shutil.rmtree(stage, ignore_errors=True)
 
 
+def scan_corner_uv(path, scan: Mesh) -> np.ndarray | None:
+    """(m, 3, 2) the texture coordinates of each face corner of an OBJ scan whose vertices have
+    several (read_scan keeps one per vertex: at a seam between two images the last corner's wins),
+    or None when the file is not an OBJ, has no such seams, or its faces are not scan.faces."""
+    path = Path(path)
+    if path.suffix.lower() != ".obj" or scan.is_point_cloud:
+        return None
+    vt, fv, ft = [], [], []
+    with open(path, "rb") as fh:
+        for line in fh:
+            if line.startswith(b"vt "):
+                vt.append(line[3:].split()[:2])
+            elif line.startswith(b"f "):
+                corners = [c.split(b"/") for c in line[2:].split()]
+                if len(corners) != 3 or any(len(c) < 2 or not c[1] for c in corners):
+                    return None  # polygons or corners without vt: leave the per-vertex uv
+                fv.append([int(c[0]) for c in corners])
+                ft.append([int(c[1]) for c in corners])
+    if not vt or len(fv) != len(scan.faces):
+        return None
+    VT = np.asarray(vt, np.float64)
+    fv, ft = np.asarray(fv, np.int64), np.asarray(ft, np.int64)
+    fv = np.where(fv > 0, fv - 1, scan.n_vertices + fv)
+    ft = np.where(ft > 0, ft - 1, len(VT) + ft)
+    if not np.array_equal(fv, scan.faces) or ft.min() < 0 or ft.max() >= len(VT):
+        return None
+    return VT[ft]
+
+
 # --------------------------------------------------------------------------------------------
 # the stage
 
@@ -151,6 +180,21 @@ def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dic
     return out
 
 
+def bind_fit(fit, lookup, image: np.ndarray, tc):
+    """The binding (binding.Binding) of a fit to its scan's colour image, the bound vertices' uv read
+    again through the scan's own triangles (lookup, fill.ScanLookup, with its corner uv): the fit
+    keeps one uv per scan vertex, wrong on a seam between two photographs."""
+    from ..mesh import vertex_normals
+    from .binding import bind_to_image
+
+    uv = np.asarray(fit.uv, np.float64).copy()
+    ok = np.flatnonzero(np.asarray(fit.bound, bool) & np.isfinite(uv).all(1))
+    vuv, vd = lookup.uv_at(fit.vertices[ok], vertex_normals(fit.vertices, fit.faces)[ok], tc.lookup_max_mm)
+    near = vd <= tc.lookup_max_mm
+    uv[ok[near]] = vuv[near]
+    return bind_to_image(fit.vertices, fit.faces, uv, fit.bound, image, tc)
+
+
 def grey_texture(fit, cfg) -> "object":
     """A plain grey cylindrical texture for a scan without a colour image (missing_image = "grey")."""
     from .fill import CylindricalTexture, texture_layout
@@ -164,12 +208,12 @@ def grey_texture(fit, cfg) -> "object":
 
 
 def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = None, ear_points: dict | None = None,
-                ears: bool = True) -> TexturedHead:
+                ears: bool = True, corner_uv: np.ndarray | None = None) -> TexturedHead:
     """The full-head texture and the ear textures of a fit (register.fit.FitResult) made from scan
     (its Mesh with per-vertex uv, mm) with colour image (h, w, 3) uint8 (None: grey, no ears).
-    ear_points: {"l": {...}, "r": {...}} given ear feature points (see facefit.texture.ears)."""
+    ear_points: {"l": {...}, "r": {...}} given ear feature points (see facefit.texture.ears).
+    corner_uv (m, 3, 2): the scan's uv per face corner where it has seams (scan_corner_uv)."""
     from ..config import load_config
-    from .binding import bind_to_image
     from .export import head_materials
     from .fill import ScanLookup, fill_texture
 
@@ -183,8 +227,8 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
         report["texture"] = tex.report
     else:
         t1 = time.perf_counter()
-        lookup = ScanLookup.build(scan, image)
-        binding = bind_to_image(fit.vertices, fit.faces, fit.uv, fit.bound, image, tc)
+        lookup = ScanLookup.build(scan, image, corner_uv)
+        binding = bind_fit(fit, lookup, image, tc)
         t_bind = time.perf_counter() - t1
         tex = fill_texture(fit.vertices, fit.faces, binding, lookup, tc)
         report["texture"] = tex.report

@@ -40,7 +40,7 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
     """Check, texture and write (the shared body of `texture` and `process`). Returns the report."""
     from ..config import load_config
     from ..io import read_scan
-    from .head import (check_fit_uv, check_out_dir, check_scan_image, check_scan_matches_fit, save_textured_head,
+    from .head import (check_fit_uv, check_out_dir, check_scan_image, check_scan_matches_fit, save_textured_head, scan_corner_uv,
                        staged_output, stderr, texture_config, texture_fit)
 
     cfg = load_config()
@@ -56,7 +56,8 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
     t_read = time.perf_counter() - t0
     image = check_scan_image(scan, scan_path, tc, warn=stderr)
     check_scan_matches_fit(fit, scan, scan_path)
-    result = texture_fit(fit, scan, image, cfg, ear_points)
+    corner_uv = scan_corner_uv(scan_path, scan) if (info or {}).get("uv_seam_vertices") else None
+    result = texture_fit(fit, scan, image, cfg, ear_points, corner_uv=corner_uv)
     result.report["scan"] = {"path": str(scan_path), "image": None if image is None else [int(image.shape[1]), int(image.shape[0])]}
     result.report["seconds"]["read_scan"] = round(t_read, 4)
     t1 = time.perf_counter()

@@ -1,0 +1,124 @@
+#!/usr/bin/env python
+"""Measure the full-head texture on simulated scans with ground truth (facefit make-db).
+
+    python tools/bench_texture.py --db DB [--fits FITS] [--limit 4] [--variants facefit,paper] [--out FILE.md]
+
+For each scan of DB (its fit read from FITS/<id>/ or DB/fits/<id>/, else made and kept there):
+- PSNR (dB, colours in 0..1) of the texture's seen texels (read from the scan, truly skin) against
+  the true albedo at the texel's point (the closest point of the true head, DB/truth/<id>/head.ply,
+  in the generic topology, whose MakeHuman face uv address DB/truth/<id>/albedo.png); beside it the
+  PSNR the scan's own colours reach against the same albedo (its skin vertices): shading and noise
+  limit both;
+- cap residue: the share of the texture's covered texels whose colour lies nearer the subject's cap
+  or hair colour (under the scanner's light range) than its true albedo there;
+- seams: the mean colour step (0..255, RGB distance) between 4-neighbour texels across the
+  seen/filled border and across the u seam, against the texture's own step between neighbours
+  (beside the border: both texels on one side; beside the seam: the columns next to it);
+- seconds per step: binding, fill (the texture), ears (when the ear step is in the build).
+Variants: "facefit" (the configuration as shipped) and "paper" (no skin detail, no gradient-domain
+blend: the paper's Eq. 14-15 alone). Prints a table; --out also writes it as markdown.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv) -> dict:
+    """One texture and its figures."""
+    from facefit.texture.measure import texture_figures
+    from facefit.texture.fill import ScanLookup, fill_texture
+    from facefit.texture.head import bind_fit
+
+    image = scan.texture
+    t0 = time.perf_counter()
+    lookup = ScanLookup.build(scan, image, corner_uv)
+    binding = bind_fit(fit, lookup, image, tcfg)
+    t_bind = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tex = fill_texture(fit.vertices, fit.faces, binding, lookup, tcfg)
+    t_fill = time.perf_counter() - t0
+
+    out = texture_figures(fit, tex, scan, truth_dir, cfg_all["scanner"], tcfg)
+    out["seconds_binding"] = t_bind
+    out["seconds_fill"] = t_fill
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--db", type=Path, required=True, help="a database made by `facefit make-db`")
+    p.add_argument("--fits", type=Path, default=None, help="folder of fits <id>/fit.npz (default DB/fits)")
+    p.add_argument("--limit", type=int, default=4)
+    p.add_argument("--variants", default="facefit,paper")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
+    args = p.parse_args(argv)
+
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.register.fit import FitResult, fit_scan
+    from facefit.texture.fill import texture_layout
+    from facefit.texture.head import scan_corner_uv, texture_config
+
+    cfg_all = load_config()
+    base_cfg = texture_config(cfg_all)
+    variants = {"facefit": base_cfg, "paper": replace(base_cfg, detail=False, blend=False)}
+    texture_layout(base_cfg)  # cached once, as a command's first run does
+    fits = args.fits or (args.db / "fits")
+    ids = sorted(d.name for d in (args.db / "scans").iterdir() if d.is_dir())[: args.limit]
+    rows = []
+    for sid in ids:
+        scan_path = next((args.db / "scans" / sid).glob("scan.obj"))
+        scan, info = read_scan(scan_path)
+        fd = fits / sid
+        if not (fd / "fit.npz").is_file():
+            res = fit_scan(scan, None, cfg_all)
+            res.report["scan"] = {"path": str(scan_path), "units": info["units"]}
+            res.save(fd, units=info["units"])
+        fit = FitResult.load(fd)
+        corner_uv = scan_corner_uv(scan_path, scan) if info.get("uv_seam_vertices") else None
+        for name in args.variants.split(","):
+            r = measure(fit, scan, info, args.db / "truth" / sid, cfg_all, variants[name], corner_uv)
+            r.update(id=sid, variant=name)
+            rows.append(r)
+            print(f"{sid} {name:8s} PSNR seen {r['psnr_seen']:.2f} dB (scan's own {r['psnr_scan']:.2f}), cap residue "
+                  f"{r['cap_residue_pct']:.3f} %, border step {r['border_step']:.2f} vs own {r['border_own']:.2f} "
+                  f"(skin {r['border_step_skin']:.2f} vs {r['border_own_skin']:.2f}), "
+                  f"u seam {r['seam_step']:.2f} vs own {r['seam_own']:.2f}, filled {r['filled_pct']:.0f} %, "
+                  f"binding {r['seconds_binding']:.3f} s, fill {r['seconds_fill']:.3f} s", flush=True)
+    lines = ["| scan | variant | PSNR seen (dB) | scan's own (dB) | cap residue (%) | border step / own | skin border step / own | u seam step / own | filled (%) | binding (s) | fill (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['id']} | {r['variant']} | {r['psnr_seen']:.2f} | {r['psnr_scan']:.2f} | {r['cap_residue_pct']:.3f} | "
+                     f"{r['border_step']:.2f} / {r['border_own']:.2f} | {r['border_step_skin']:.2f} / {r['border_own_skin']:.2f} | "
+                     f"{r['seam_step']:.2f} / {r['seam_own']:.2f} | {r['filled_pct']:.0f} | {r['seconds_binding']:.3f} | {r['seconds_fill']:.3f} |")
+    for name in args.variants.split(","):
+        rs = [r for r in rows if r["variant"] == name]
+        if rs:
+            m = {k: float(np.mean([r[k] for r in rs])) for k in ("psnr_seen", "psnr_scan", "cap_residue_pct", "border_step",
+                                                                  "border_own", "border_step_skin", "border_own_skin",
+                                                                  "seam_step", "seam_own", "filled_pct",
+                                                                  "seconds_binding", "seconds_fill")}
+            lines.append(f"| mean | {name} | {m['psnr_seen']:.2f} | {m['psnr_scan']:.2f} | {m['cap_residue_pct']:.3f} | "
+                         f"{m['border_step']:.2f} / {m['border_own']:.2f} | {m['border_step_skin']:.2f} / {m['border_own_skin']:.2f} | "
+                         f"{m['seam_step']:.2f} / {m['seam_own']:.2f} | "
+                         f"{m['filled_pct']:.0f} | {m['seconds_binding']:.3f} | {m['seconds_fill']:.3f} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
