@@ -73,20 +73,29 @@ def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def obj_text(vertices: np.ndarray, faces: np.ndarray, materials: list[Material], mtl_name: str, units: str) -> str:
-    """The OBJ text: v (vertices (n, 3) in the file's units), vt per distinct corner uv, faces grouped by material."""
+    """The OBJ text: v (vertices (n, 3) in the file's units), vt per distinct corner uv, the faces in
+    the head's own order (a `usemtl` wherever the material changes), so face i of the file is face i
+    of the generic head."""
     lines = [f"# facefit {__version__}", f"# units: {units}", f"mtllib {mtl_name}"]
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
     all_uv = np.concatenate([m.face_uv.reshape(-1, 2) for m in materials])
     uniq, inv = _unique_rows(all_uv)
     lines += [f"vt {u:.7f} {v:.7f}" for u, v in uniq]
+    face_mat = np.full(len(faces), -1, np.int64)
+    face_vt = np.zeros((len(faces), 3), np.int64)
     start = 0
-    for m in materials:
-        k = len(m.faces)
-        vt = inv[start:start + 3 * k].reshape(k, 3) + 1
-        start += 3 * k
-        fv = faces[m.faces] + 1
-        lines.append(f"usemtl {m.name}")
-        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(fv.tolist(), vt.tolist())]
+    for k, m in enumerate(materials):
+        face_mat[m.faces] = k
+        face_vt[m.faces] = inv[start:start + 3 * len(m.faces)].reshape(-1, 3) + 1
+        start += 3 * len(m.faces)
+    fv = faces + 1
+    current = -1
+    for i in np.flatnonzero(face_mat >= 0).tolist():
+        if face_mat[i] != current:
+            current = int(face_mat[i])
+            lines.append(f"usemtl {materials[current].name}")
+        (a, b, c), (ta, tb, tc) = fv[i], face_vt[i]
+        lines.append(f"f {a}/{ta} {b}/{tb} {c}/{tc}")
     return "\n".join(lines) + "\n"
 
 

@@ -317,7 +317,7 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
 
         # bilinear up-sampling with the columns wrapped (pad one coarse column each side)
         padded = np.concatenate([xc[:, -1:], xc, xc[:, :1]], 1)
-        up = cv2.resize(padded, ((wc + 2) * coarse, hc * coarse), interpolation=cv2.INTER_LINEAR)
+        up = cv2.resize(padded, ((wc + 2) * coarse, hc * coarse), interpolation=cv2.INTER_LINEAR).reshape(h, -1, nc)
         first = np.where(unknown[..., None], up[:, coarse:coarse + w].astype(np.float64), out)
         dist = _distance_wrap(known)
         fine = unknown & (dist <= band)

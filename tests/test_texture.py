@@ -1,0 +1,195 @@
+"""The cylindrical texture's pieces on synthetic cases: the seam, the texel lookup's exactness, Eq. 14
+propagation, the membrane blend."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from facefit.mesh import Mesh
+
+
+@pytest.fixture(scope="module")
+def cfg(facefit_home):
+    from facefit.texture.head import texture_config
+
+    return texture_config()
+
+
+@pytest.fixture(scope="module")
+def head(facefit_home):
+    from facefit.generic import load_generic_head
+
+    return load_generic_head()
+
+
+def test_cylinder_longitude_and_seam(head, cfg):
+    from facefit.texture.cylinder import cylinder_axes, cylindrical_coordinates, cylindrical_face_uv, seam_faces
+
+    fuv = cylindrical_face_uv(head.vertices, head.faces, cfg)
+    assert fuv.shape == (len(head.faces), 3, 2)
+    lm = head.points("landmarks")
+    for name, want in (("prn", 0.5), ("t_l", 0.75), ("t_r", 0.25)):
+        f, c = np.argwhere(head.faces == lm[name])[0]
+        assert abs(fuv[f, c, 0] % 1.0 - want) < 0.02, name
+    # no face spans more than half the longitude: those crossing the back have their own u past 1
+    assert not seam_faces(fuv[:, :, 0]).any()
+    # away from the axis (the crown, the mouth's inside) a face spans little longitude
+    _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
+    far = radius[head.faces].min(1) > 55.0
+    span = fuv[:, :, 0].max(1) - fuv[:, :, 0].min(1)
+    assert far.mean() > 0.8 and span[far].max() < 0.1
+    assert fuv[..., 1].min() >= cfg.v_margin - 1e-9 and fuv[..., 1].max() <= 1 - cfg.v_margin + 1e-9
+    # the top of the head is at the top of the texture
+    f, c = np.argwhere(head.faces == lm["v"])[0]
+    assert fuv[f, c, 1] > 0.9
+
+
+def test_seam_face_rasterised_on_both_edges():
+    from facefit.texture.cylinder import rasterize_face_uv
+
+    # one triangle across the seam (u 0.9 .. 1.1) and one ordinary triangle
+    fuv = np.array([[[0.9, 0.2], [1.1, 0.2], [1.0, 0.8]],
+                    [[0.3, 0.2], [0.5, 0.2], [0.4, 0.8]]])
+    face, bary = rasterize_face_uv(fuv, 100, 50)
+    img = face.reshape(50, 100)
+    assert (img[25, 95:] == 0).all() and (img[25, :5] == 0).all()  # both image edges show the seam face
+    assert (img[25, 35:45] == 1).all()
+    assert (img[:, 12:28] == -1).all()
+    # barycentric coordinates reproduce the texel centres' u (past 1 on the left edge's copy)
+    ok = face >= 0
+    u = (np.arange(100) + 0.5) / 100
+    U = np.tile(u, 50)[ok]
+    got = np.einsum("kc,kc->k", bary[ok], fuv[face[ok], :, 0])
+    assert np.allclose(np.mod(got, 1.0), U, atol=1e-5)
+
+
+def _plane_scan(n=41, wrap=False):
+    """A flat scan z = 0 over [0, 100]^2 mm with uv = (x, y) / 100 (the u wrap across x = 50 when wrap)."""
+    x = np.linspace(0, 100, n)
+    X, Y = np.meshgrid(x, x)
+    V = np.column_stack([X.ravel(), Y.ravel(), np.zeros(n * n)])
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
+    uv = np.column_stack([V[:, 0] / 100.0, V[:, 1] / 100.0])
+    if wrap:
+        uv[:, 0] = np.mod(uv[:, 0] + 0.5, 1.0)  # the image's wrap falls at x = 50 (u jumps from ~1 to 0)
+        uv[np.isclose(V[:, 0], 50.0), 0] = 0.0
+    return Mesh(V, F, uv=uv)
+
+
+def _gradient_image(h=64, w=96):
+    """An image whose colour is a known smooth function of (u, v): r = u, g = v, b = 0.5 (pixel centres)."""
+    u = (np.arange(w) + 0.5) / w
+    v = 1.0 - (np.arange(h) + 0.5) / h
+    U, V = np.meshgrid(u, v)
+    img = np.stack([U, V, np.full_like(U, 0.5)], -1)
+    return (img * 255 + 0.5).astype(np.uint8)
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+def test_lookup_is_exact_on_a_plane(wrap):
+    from facefit.texture.binding import sample_image
+    from facefit.texture.fill import ScanLookup
+
+    scan = _plane_scan(wrap=wrap)
+    img = _gradient_image()
+    lookup = ScanLookup.build(scan, img)
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(2, 98, 500), rng.uniform(2, 98, 500), rng.uniform(-1, 1, 500)])
+    N = np.tile([0.0, 0.0, 1.0], (500, 1))
+    uv, d = lookup.uv_at(P, N, 3.0)
+    want = np.column_stack([P[:, 0] / 100.0, P[:, 1] / 100.0])
+    if wrap:
+        want[:, 0] = np.mod(want[:, 0] + 0.5, 1.0)
+    assert np.allclose(d, np.abs(P[:, 2]), atol=1e-4)
+    du = np.abs(uv[:, 0] - want[:, 0])
+    assert np.minimum(du, 1.0 - du).max() < 1e-5 and np.abs(uv[:, 1] - want[:, 1]).max() < 1e-5
+    # without normals: the closest point, the same answer
+    uv2, _ = lookup.uv_at(P)
+    du2 = np.abs(uv2[:, 0] - want[:, 0])
+    assert np.minimum(du2, 1 - du2).max() < 1e-5
+    if not wrap:  # the colour of the bilinear sample: the image's smooth function there (u8 rounding)
+        col = sample_image(img, uv)
+        inner = (want[:, 0] > 0.02) & (want[:, 0] < 0.98) & (want[:, 1] > 0.02) & (want[:, 1] < 0.98)
+        assert np.abs(col[inner, 0] - want[inner, 0]).max() < 2.0 / 255
+        assert np.abs(col[inner, 1] - want[inner, 1]).max() < 2.0 / 255
+
+
+def test_texture_of_the_generic_head_reproduces_its_image(head, cfg):
+    """A 'scan' that is the generic head itself, its uv the cylindrical ones: every seen texel must show
+    the image's colour at the texel's own (u, v) (the lookup through the scan's triangles is exact)."""
+    from facefit.texture.binding import bind_to_image
+    from facefit.texture.cylinder import cylinder_axes, cylindrical_coordinates, height_range
+    from facefit.texture.fill import ScanLookup, fill_texture, texture_layout
+
+    axes = cylinder_axes(head.vertices)
+    u, h, _ = cylindrical_coordinates(head.vertices, axes)
+    lo, hi = height_range(head.vertices, axes)
+    m = cfg.v_margin
+    v = m + (1 - 2 * m) * (h - lo) / (hi - lo)
+    W, H = 400, 250
+    U, V = np.meshgrid((np.arange(W) + 0.5) / W, 1 - (np.arange(H) + 0.5) / H)
+    # a skin-like colour, periodic in u
+    pattern = np.stack([0.75 + 0.08 * np.sin(2 * np.pi * U), 0.6 + 0.08 * V, 0.5 + 0.05 * np.cos(4 * np.pi * U)], -1)
+    img = (pattern * 255 + 0.5).astype(np.uint8)
+    scan = Mesh(head.vertices, head.faces, uv=np.column_stack([u, v]))
+    tc = replace(cfg, width=W, height=H, sigma_floor=1.0, seen_erosion_texels=0)
+    bound = np.ones(head.n_vertices, bool)
+    b = bind_to_image(head.vertices, head.faces, scan.uv, bound, img, tc, head=head)
+    assert not b.removed.any()
+    tex = fill_texture(head.vertices, head.faces, b, ScanLookup.build(scan, img), tc, head=head)
+    layout = texture_layout(tc)
+    assert tex.seen.sum() > 0.9 * layout.covered.sum()
+    got = tex.image.astype(float) / 255
+    s = tex.seen
+    # bilinear sampling of the 400 x 250 image at the texel centres: off by u8 rounding only, except
+    # where the texel's face folds over another (the cylinder is not one-to-one under the nose and chin)
+    err = np.abs(got[s] - pattern[s]).max(1)
+    assert np.quantile(err, 0.98) < 2.5 / 255
+    assert np.median(err) < 1.0 / 255
+
+
+def test_propagation_rounds_follow_eq14():
+    from facefit.texture.fill import edge_weights, propagate_colours
+
+    # a path 0 - 1 - 2 - 3 with edges of length 1, 2, 1 (d_max = 2): vertex 0 is known
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [3, 0, 0], [4, 0, 0]])
+    F = np.array([[0, 1, 1], [1, 2, 2], [2, 3, 3]])  # degenerate 'faces' give the edges
+    W = edge_weights(V, F)
+    assert np.isclose(W[0, 1], np.cos(0.5 * np.pi / 2)) and W[1, 2] < 1e-3
+    C = np.zeros((4, 3))
+    C[0] = [1.0, 0.5, 0.25]
+    out, have, rounds = propagate_colours(C, np.array([True, False, False, False]), W)
+    assert have.all() and list(rounds) == [0, 1, 2, 3]
+    assert np.allclose(out, C[0])
+    # two known neighbours: the cos-weighted mean
+    C2 = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 1.0], [0, 0, 0]])
+    V2 = np.array([[0.0, 0, 0], [1, 0, 0], [3, 0, 0], [3, 1, 0]])
+    W2 = edge_weights(V2, np.array([[0, 1, 1], [1, 2, 2], [2, 3, 3]]))
+    out2, _, _ = propagate_colours(C2, np.array([True, False, True, False]), W2)
+    w1, w2 = np.cos(1 / 2 * np.pi / 2), np.cos(2 / 2 * np.pi / 2)
+    assert np.allclose(out2[1], (w1 * C2[0] + max(w2, 1e-6) * C2[2]) / (w1 + max(w2, 1e-6)))
+
+
+def test_membrane_meets_the_known_values_and_wraps():
+    from facefit.texture.fill import membrane
+
+    H, W = 40, 80
+    known = np.zeros((H, W), bool)
+    known[:, 20:30] = True  # a band of known texels; the rest, across the wrap, unknown
+    vals = np.zeros((H, W, 1))
+    vals[:, 20:30, 0] = 1.0
+    unknown = ~known
+    out = membrane(vals, known, unknown, coarse=4, band=6)
+    assert np.allclose(out[:, 20:30, 0], 1.0)
+    # unscreened: harmonic with only one band of known values is constant
+    assert np.abs(out[..., 0] - 1.0).max() < 1e-3
+    # screened: it fades away from the band, symmetric across the wrap
+    out2 = membrane(vals, known, unknown, coarse=1, band=6, decay=5.0)
+    assert out2[20, 31, 0] > out2[20, 40, 0] > out2[20, 55, 0]
+    assert abs(out2[20, 31, 0] - out2[20, 18, 0]) < 0.05
+    # across the texture's edge (column 79 next to column 0) the values run on smoothly
+    assert abs(out2[20, 0, 0] - out2[20, W - 1, 0]) < 0.05
