@@ -242,11 +242,18 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
 
 
 def save_textured_head(out_dir, fit, result: TexturedHead, units: str = "mm") -> list[Path]:
-    """head.obj/.mtl/PNGs, head.glb, head_colours.ply and texture.json (the report) into out_dir."""
+    """head.obj/.mtl/PNGs, head.glb, head_colours.ply, texture_seen.png (255 seen, 128 filled) and
+    texture.json (the report) into out_dir."""
     from ..pipeline.cache import atomic_write_json
     from .export import write_textured_head
 
+    from .export import encode_png
+    from .mean import SEEN_FILE, seen_mask_image
+    from ..pipeline.cache import atomic_write_bytes
+
     written = write_textured_head(out_dir, fit.vertices, fit.faces, result.materials, units)
+    tex = result.texture
+    written.append(atomic_write_bytes(Path(out_dir) / SEEN_FILE, encode_png(seen_mask_image(tex.seen, tex.covered))))
     written.append(atomic_write_json(Path(out_dir) / "texture.json", result.report))
     return written
 
