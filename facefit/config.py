@@ -33,7 +33,10 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "default.toml"
 
 # dotted section path -> "module:Class" of its frozen dataclass (modules import nothing heavy);
 # load_config builds each one, so a bad value is refused when the file is read
-SECTION_CLASSES: dict[str, str] = {}
+SECTION_CLASSES: dict[str, str] = {
+    "texture.ears": "facefit.texture.ears_config:EarConfig",
+    "morph": "facefit.texture.ears_config:MorphConfig",
+}
 
 T = TypeVar("T", bound="Section")
 
