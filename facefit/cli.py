@@ -29,6 +29,7 @@ COMMANDS = [
     ("register", "facefit.register.batch", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
     ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
+    ("morph", "facefit.texture.morph_cmd", "morph between two heads (geometry and texture): OBJ frames, renders, GIF/MP4"),
     ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
 ]
 

@@ -1,0 +1,516 @@
+"""Morphing between two heads in the generic topology (paper section 7, the morph figure).
+
+Every fitted, processed or synthesised head shares the generic head's vertices and faces, so a morph
+is a per-vertex blend of the two shapes (after normalising both rigidly, rotation + translation, onto
+the generic head, as the shape model does) and a cross-dissolve of their textures texel by texel in
+one common texture layout:
+
+- the layout is A's (a `facefit process` / `texture` head.obj: its per-corner uv and its materials,
+  e.g. the cylindrical head texture and the two ear textures), else B's, else MakeHuman's own uv of
+  the generic head (one image);
+- a head whose texture is in another layout is resampled into it through the shared topology (the
+  same face, the same barycentric point); a fit's colours (the scan's pixels at its bound vertices,
+  harmonically filled elsewhere) and a synthesised head's vertex colours are baked into it.
+
+Head folders: `facefit fit` output (fit.npz), `facefit process` / `texture` output (head.obj + head.mtl
++ images) or `facefit synthesize` output (head.ply).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FacefitError
+from ..mesh import Mesh, procrustes, uniform_laplacian
+from .ears_config import MorphConfig
+
+HEAD_KINDS = ("process", "fit", "synthesized")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A texture layout over the generic head's faces: face_uv (m, 3, 2) float (v up; u may run past 1
+    at a cylindrical seam, wrapping); face_material (m,) int; names (k,) material names; sizes (k,)
+    (width, height) of each material's image."""
+
+    face_uv: np.ndarray
+    face_material: np.ndarray
+    names: tuple
+    sizes: tuple
+
+
+@dataclass(frozen=True)
+class MorphHead:
+    """One end of a morph: vertices (n, 3) mm; layout (Layout or None) and images (one (h, w, 3) uint8
+    per material) when the head has a texture; vertex_colors (n, 3) float in [0, 1] or None; kind in
+    HEAD_KINDS; source the folder; notes (warnings for the report)."""
+
+    vertices: np.ndarray
+    layout: Layout | None
+    images: tuple
+    vertex_colors: np.ndarray | None
+    kind: str
+    source: str
+    notes: tuple = ()
+
+
+# --------------------------------------------------------------------------------------------------
+# OBJ with per-corner uv and materials
+def read_textured_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, list, list]:
+    """Read an OBJ with per-corner uv and materials (usemtl + mtllib map_Kd).
+
+    Returns (vertices (n, 3), faces (m, 3), face_uv (m, 3, 2) or None, face_material (m,) int,
+    material names, images (one RGB uint8 per material, None where the material has no map_Kd)).
+    Polygons are fanned into triangles. Units are the file's (facefit writes mm)."""
+    from ..io.meshes import read_image_rgb
+
+    path = Path(path)
+    V, VT, F, FT, FM = [], [], [], [], []
+    mat_names: list[str] = []
+    current = -1
+    libs = []
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            if line.startswith("v "):
+                V.append(line.split()[1:4])
+            elif line.startswith("vt "):
+                VT.append(line.split()[1:3])
+            elif line.startswith("f "):
+                corners = [c.split("/") for c in line.split()[1:]]
+                vi = [int(c[0]) for c in corners]
+                ti = [int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners]
+                for k in range(1, len(vi) - 1):
+                    F.append((vi[0], vi[k], vi[k + 1]))
+                    FT.append((ti[0], ti[k], ti[k + 1]))
+                    FM.append(current)
+            elif line.startswith("usemtl"):
+                name = line.split(maxsplit=1)[1].strip() if len(line.split()) > 1 else ""
+                if name not in mat_names:
+                    mat_names.append(name)
+                current = mat_names.index(name)
+            elif line.startswith("mtllib"):
+                libs.append(line.split(maxsplit=1)[1].strip())
+    if not V or not F:
+        raise FacefitError(f"{path} has no vertices or faces: give a head mesh OBJ")
+    try:
+        vertices = np.asarray(V, np.float64)
+        faces = np.asarray(F, np.int64)
+        uv = np.asarray(VT, np.float64) if VT else None
+    except ValueError as exc:
+        raise FacefitError(f"{path} has a malformed number ({exc}): re-export the OBJ") from None
+    n = len(vertices)
+    faces = np.where(faces < 0, faces + n, faces - 1)
+    if faces.min() < 0 or faces.max() >= n:
+        raise FacefitError(f"{path} has a face index outside its {n} vertices: re-export the OBJ")
+    ft = np.asarray(FT, np.int64)
+    face_uv = None
+    if uv is not None and (ft != 0).all():
+        ft = np.where(ft < 0, ft + len(uv), ft - 1)
+        if ft.min() < 0 or ft.max() >= len(uv):
+            raise FacefitError(f"{path} has a texture index outside its {len(uv)} vt lines: re-export the OBJ")
+        face_uv = uv[ft]
+    fm = np.asarray(FM, np.int64)
+    if (fm < 0).any():
+        mat_names.append("")
+        fm = np.where(fm < 0, len(mat_names) - 1, fm)
+    maps: dict[str, Path] = {}
+    for lib in libs:
+        mtl = path.parent / lib
+        if not mtl.is_file():
+            continue
+        name = None
+        for line in mtl.read_text(errors="replace").splitlines():
+            parts = line.strip().split(maxsplit=1)
+            if len(parts) == 2 and parts[0] == "newmtl":
+                name = parts[1].strip()
+            elif len(parts) == 2 and parts[0] == "map_Kd" and name is not None:
+                maps[name] = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
+    images = [read_image_rgb(maps[m]) if m in maps and maps[m].is_file() else None for m in mat_names]
+    return vertices, faces, face_uv, fm, mat_names, images
+
+
+def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, layout: Layout, images: list,
+                       image_names: list[str]) -> list[Path]:
+    """Write obj_path (+ .mtl beside it, + images named image_names, PNG, in the same folder): the
+    mesh (vertices (n, 3) mm, faces (m, 3)) with per-corner uv and one material per layout material.
+    Each file atomically. Returns the files written."""
+    import cv2
+
+    from ..pipeline.cache import atomic_write_bytes, atomic_write_text
+
+    obj_path = Path(obj_path)
+    mtl_path = obj_path.with_suffix(".mtl")
+    written = []
+    mtl = ["# facefit morph frame"]
+    for name, img, fname in zip(layout.names, images, image_names):
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+        if not ok:
+            raise FacefitError(f"could not encode {fname} as PNG")
+        written.append(atomic_write_bytes(obj_path.parent / fname, buf.tobytes()))
+        mtl += [f"newmtl {name}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "illum 1", f"map_Kd {fname}"]
+    written.append(atomic_write_text(mtl_path, "\n".join(mtl) + "\n"))
+    m = len(faces)
+    lines = [f"# facefit morph frame, units mm\nmtllib {mtl_path.name}\n"]
+    lines.append("".join(f"v {x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in vertices))
+    uv = layout.face_uv.reshape(-1, 2)
+    lines.append("".join(f"vt {u:.6f} {v:.6f}\n" for u, v in uv))
+    corner = np.arange(3 * m).reshape(m, 3) + 1
+    for k, name in enumerate(layout.names):
+        sel = np.flatnonzero(layout.face_material == k)
+        lines.append(f"usemtl {name}\n")
+        fv, ft = faces[sel] + 1, corner[sel]
+        lines.append("".join(f"f {a}/{p} {b}/{q} {c}/{r}\n" for (a, b, c), (p, q, r) in zip(fv, ft)))
+    written.append(atomic_write_text(obj_path, "".join(lines)))
+    return written
+
+
+# --------------------------------------------------------------------------------------------------
+# texture space
+def texel_faces(face_uv: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which face covers each texel of a (height, width) image laid out by face_uv (k, 3, 2) (v up; u
+    past 1 wraps to the left edge). Returns (face (height * width,) int, -1 where none; barycentric
+    (height * width, 3) float), by Open3D ray casting of the flat texture mesh."""
+    import open3d as o3d
+
+    k = len(face_uv)
+    P = np.stack([face_uv[..., 0] * width - 0.5, (1.0 - face_uv[..., 1]) * height - 0.5], -1)
+    wrap = np.flatnonzero(face_uv[..., 0].max(1) > 1.0)
+    P = np.concatenate([P, P[wrap] - [width, 0.0]])
+    ids = np.concatenate([np.arange(k), wrap])
+    tri = np.concatenate([P, np.zeros(P.shape[:2] + (1,))], -1).reshape(-1, 3)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(tri.astype(np.float32), np.arange(len(tri), dtype=np.uint32).reshape(-1, 3))
+    jj, ii = np.mgrid[0:height, 0:width]
+    rays = np.zeros((height * width, 6), np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = ii.ravel(), jj.ravel(), 1.0, -1.0
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    hit = np.isfinite(ans["t_hit"].numpy())
+    prim = ans["primitive_ids"].numpy().astype(np.int64)
+    buv = ans["primitive_uvs"].numpy().astype(np.float64)
+    face = np.where(hit, ids[np.where(hit, prim, 0)], -1)
+    bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
+    return face, np.where(hit[:, None], bary, 0.0)
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(n, 3) float colours 0-255 of image (h, w, 3) at uv (n, 2) (v up; u wraps, v clamps)."""
+    h, w = image.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * w - 0.5
+    y = np.clip((1.0 - uv[:, 1]) * h - 0.5, 0, h - 1)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0m, x1m = np.mod(x0, w), np.mod(x0 + 1, w)
+    y1 = np.minimum(y0 + 1, h - 1)
+    im = image.astype(np.float64)
+    return ((im[y0, x0m] * (1 - fx) + im[y0, x1m] * fx) * (1 - fy) + (im[y1, x0m] * (1 - fx) + im[y1, x1m] * fx) * fy)
+
+
+def fill_gutters(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """image (h, w, 3) with every texel outside `covered` (h, w) bool given its nearest covered texel's
+    colour, so that filtering at a chart's border does not bleed the background in."""
+    from scipy.ndimage import distance_transform_edt
+
+    if covered.all() or not covered.any():
+        return image
+    _, (iy, ix) = distance_transform_edt(~covered, return_indices=True)
+    return image[iy, ix]
+
+
+def _layout_rasters(layout: Layout) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per material: (face per texel (h*w,), barycentric (h*w, 3), covered (h, w)) of the layout."""
+    out = []
+    for k, (w, h) in enumerate(layout.sizes):
+        sel = np.flatnonzero(layout.face_material == k)
+        face, bary = texel_faces(layout.face_uv[sel], int(w), int(h))
+        face = np.where(face >= 0, sel[np.maximum(face, 0)], -1)
+        out.append((face, bary, (face >= 0).reshape(int(h), int(w))))
+    return out
+
+
+def head_in_layout(head: MorphHead, layout: Layout, faces: np.ndarray, rasters, grey) -> list[np.ndarray]:
+    """The head's colour as one (h, w, 3) uint8 image per material of `layout` (resampled, baked or grey)."""
+    same = head.layout is not None and head.layout.sizes == layout.sizes and head.layout.names == layout.names \
+        and np.array_equal(head.layout.face_material, layout.face_material) \
+        and np.allclose(head.layout.face_uv, layout.face_uv, atol=1e-6)
+    if same:
+        return [np.asarray(im) for im in head.images]
+    out = []
+    for (w, h), (face, bary, covered) in zip(layout.sizes, rasters):
+        col = np.zeros((h * w, 3))
+        hit = face >= 0
+        f, b = face[hit], bary[hit]
+        if head.layout is not None:
+            uv = np.einsum("ij,ijk->ik", b, head.layout.face_uv[f])
+            mat = head.layout.face_material[f]
+            c = np.zeros((len(f), 3))
+            for k, img in enumerate(head.images):
+                s = mat == k
+                c[s] = sample_bilinear(img, uv[s]) if img is not None else np.asarray(grey) * 255
+            col[hit] = c
+        elif head.vertex_colors is not None:
+            col[hit] = np.einsum("ij,ijk->ik", b, head.vertex_colors[faces[f]]) * 255
+        else:
+            col[hit] = np.asarray(grey) * 255
+        img = np.clip(col.reshape(h, w, 3) + 0.5, 0, 255).astype(np.uint8)
+        out.append(fill_gutters(img, covered))
+    return out
+
+
+def makehuman_layout(size: tuple[int, int]) -> Layout:
+    """One-image layout from MakeHuman's uv of the generic head, stretched over the head's part of it;
+    the faces closing the mouth (no MakeHuman uv) take their corners' uv elsewhere on the head."""
+    from ..generic import load_generic_head
+
+    head = load_generic_head()
+    fuv = head.face_uv.copy()
+    none = (np.abs(fuv).sum((1, 2)) == 0)
+    vuv = np.full((head.n_vertices, 2), np.nan)
+    vuv[head.faces[~none].ravel()] = fuv[~none].reshape(-1, 2)
+    for f in np.flatnonzero(none):
+        c = vuv[head.faces[f]]
+        known = np.isfinite(c).all(1)
+        fuv[f] = np.where(known[:, None], c, np.nanmean(c[known], 0) if known.any() else 0.0)
+    flat = fuv.reshape(-1, 2)
+    lo, hi = flat.min(0), flat.max(0)
+    pad = 2.0 / min(size)
+    fuv = pad + (1 - 2 * pad) * (fuv - lo) / np.maximum(hi - lo, 1e-9)
+    return Layout(fuv, np.zeros(len(fuv), np.int64), ("head",), (tuple(int(s) for s in size),))
+
+
+# --------------------------------------------------------------------------------------------------
+# reading heads
+def _generic_check(vertices: np.ndarray, faces: np.ndarray | None, what: str) -> None:
+    from ..generic import load_generic_head
+
+    head = load_generic_head()
+    if vertices.shape != head.vertices.shape:
+        raise FacefitError(f"{what} has {len(vertices)} vertices, the generic head {head.n_vertices}: morph needs two "
+                           "heads in the generic topology (facefit fit, process or synthesize output)")
+    if faces is not None and not np.array_equal(np.sort(faces, 1), np.sort(head.faces, 1)):
+        raise FacefitError(f"{what} has the generic head's vertex count but other faces: morph needs two heads in "
+                           "the generic topology (facefit fit, process or synthesize output)")
+
+
+def fit_vertex_colors(fit, texture: np.ndarray) -> np.ndarray:
+    """(n, 3) float in [0, 1]: the scan's colour at the fit's bound vertices (its uv), harmonically
+    filled (uniform Laplacian) over the unbound ones."""
+    import scipy.sparse.linalg as spla
+
+    n = len(fit.vertices)
+    ok = fit.bound & np.isfinite(fit.uv).all(1)
+    col = np.zeros((n, 3))
+    if not ok.any():
+        return np.full((n, 3), 0.7)
+    col[ok] = sample_bilinear(texture, fit.uv[ok]) / 255.0
+    free = np.flatnonzero(~ok)
+    if len(free):
+        L = uniform_laplacian(n, fit.faces).tocsr()
+        Lff = L[free][:, free].tocsc()
+        rhs = -L[free][:, np.flatnonzero(ok)] @ col[ok]
+        col[free] = spla.splu(Lff).solve(rhs) if Lff.shape[0] else col[free]
+    return np.clip(col, 0, 1)
+
+
+def _scan_texture_of_fit(folder: Path, report: dict) -> tuple[np.ndarray | None, str | None]:
+    """The colour image of the scan a fit was made from (report.json's scan path, as given or beside
+    the fit folder), or (None, why not)."""
+    from ..io import read_scan
+
+    path = (report.get("scan") or {}).get("path")
+    if not path:
+        return None, "the fit's report names no scan"
+    cands = [Path(path), folder / path, folder.parent / path]
+    for p in cands:
+        if p.is_file():
+            try:
+                mesh, _ = read_scan(p, check_size=False)
+            except FacefitError as exc:
+                return None, f"its scan {p} could not be read ({exc})"
+            if mesh.texture is None:
+                return None, f"its scan {p} has no texture"
+            return mesh.texture, None
+    return None, f"its scan {path} is not found"
+
+
+def load_head(folder: str | Path) -> MorphHead:
+    """One head folder: a process / texture output (head.obj), a fit (fit.npz) or a synthesised head
+    (head.ply), checked to be in the generic topology."""
+    from ..generic import load_generic_head
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FacefitError(f"head folder {folder} not found: give a facefit fit, process or synthesize output folder")
+    head = load_generic_head()
+    if (folder / "head.obj").is_file():
+        V, F, fuv, fm, names, images = read_textured_obj(folder / "head.obj")
+        _generic_check(V, None, str(folder / "head.obj"))
+        if not np.array_equal(F, head.faces):
+            _generic_check(V, F, str(folder / "head.obj"))
+            # the same faces in another order or rotation: bring the per-corner data into the generic order
+            key = {tuple(sorted(f)): i for i, f in enumerate(F.tolist())}
+            order = np.array([key[tuple(sorted(f))] for f in head.faces.tolist()])
+            rot = [(F[o].tolist().index(g[0])) for o, g in zip(order, head.faces.tolist())]
+            idx = (np.arange(3)[None] + np.array(rot)[:, None]) % 3
+            fuv = None if fuv is None else fuv[order][np.arange(len(order))[:, None], idx]
+            fm = fm[order]
+        if fuv is None:
+            return MorphHead(V, None, (), None, "process", str(folder), ("head.obj has no texture coordinates",))
+        notes = tuple(f"material {n!r} has no image (grey)" for n, im in zip(names, images) if im is None)
+        grey = np.full((8, 8, 3), 190, np.uint8)
+        images = [im if im is not None else grey for im in images]
+        layout = Layout(fuv, fm, tuple(names), tuple((im.shape[1], im.shape[0]) for im in images))
+        return MorphHead(V, layout, tuple(images), None, "process", str(folder), notes)
+    if (folder / "fit.npz").is_file():
+        from ..register.fit import FitResult
+
+        fit = FitResult.load(folder)
+        _generic_check(fit.vertices, fit.faces, str(folder / "fit.npz"))
+        report = json.loads((folder / "report.json").read_text()) if (folder / "report.json").is_file() else {}
+        tex, why = _scan_texture_of_fit(folder, report)
+        if tex is None:
+            return MorphHead(fit.vertices, None, (), None, "fit", str(folder), (f"grey: {why}",))
+        return MorphHead(fit.vertices, None, (), fit_vertex_colors(fit, tex), "fit", str(folder))
+    if (folder / "head.ply").is_file():
+        from ..io import read_mesh
+
+        mesh = read_mesh(folder / "head.ply")
+        _generic_check(mesh.vertices, mesh.faces if len(mesh.faces) else None, str(folder / "head.ply"))
+        return MorphHead(mesh.vertices, None, (), mesh.vertex_colors, "synthesized", str(folder),
+                         () if mesh.vertex_colors is not None else ("grey: head.ply has no vertex colours",))
+    raise FacefitError(f"{folder} holds no head.obj, fit.npz or head.ply: give a facefit fit, process or synthesize "
+                       "output folder")
+
+
+# --------------------------------------------------------------------------------------------------
+def normalise_rigidly(vertices: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(n, 3) vertices moved by the least-squares rotation + translation onto reference (n, 3)."""
+    T = procrustes(vertices, reference)
+    return vertices @ T[:3, :3].T + T[:3, 3]
+
+
+def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, images: list, view: str,
+                    size: int, center: np.ndarray, extent: float) -> np.ndarray:
+    """(size, size, 3) uint8 render (facefit.render) of a mesh with per-corner uv and several images:
+    the corners are unwelded and the images stacked into one atlas (each followed by a copy of its
+    left half, for u past 1 at a cylindrical seam)."""
+    from ..render import render
+
+    bands, offs = [], []
+    W = max(int(1.5 * im.shape[1]) + 1 for im in images)
+    y = 0
+    for im in images:
+        h, w = im.shape[:2]
+        band = np.concatenate([im, im[:, : w // 2 + 1]], 1)
+        band = np.pad(band, ((0, 0), (0, W - band.shape[1]), (0, 0)), mode="edge")
+        bands.append(band)
+        offs.append((y, w, h))
+        y += h
+    atlas = np.concatenate(bands, 0)
+    H = atlas.shape[0]
+    uv = layout.face_uv.reshape(-1, 2).copy()
+    mat = np.repeat(layout.face_material, 3)
+    out = np.empty_like(uv)
+    for k, (y0, w, h) in enumerate(offs):
+        s = mat == k
+        out[s, 0] = uv[s, 0] * w / W
+        out[s, 1] = 1.0 - (y0 + (1.0 - uv[s, 1]) * h) / H
+    mesh = Mesh(vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3), uv=out, texture=atlas)
+    return render(mesh, view=view, size=(size, size), center=center, extent=extent, mode="color")
+
+
+def _check_out(out: Path, a: Path, b: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise FacefitError(f"--out {out} is a file: give a folder")
+    if out.resolve() in (a.resolve(), b.resolve()):
+        raise FacefitError(f"--out {out} is one of the input heads: give a new folder")
+    parent = out.resolve().parent
+    while not parent.exists():
+        parent = parent.parent
+    import os
+
+    if not os.access(parent, os.W_OK):
+        raise FacefitError(f"cannot write under {parent}: give a writable --out folder")
+
+
+def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path, cfg: MorphConfig,
+          video: str | None = None, render_frames: bool = True) -> dict:
+    """Write the morph from head A to head B into out_dir: frame_000.obj .. (each with its .mtl and
+    PNG textures; frame 0 is A, frame frames-1 is B), frame_000.png .. (renders) and morph.gif and/or
+    morph.mp4, and morph.json (the report, also returned). Nothing is left half-written: the folder
+    appears complete or not at all."""
+    import cv2
+
+    from ..generic import load_generic_head
+    from ..pipeline.cache import atomic_dir, atomic_write_json
+
+    t0 = time.perf_counter()
+    a_dir, b_dir, out = Path(a_dir), Path(b_dir), Path(out_dir)
+    if not isinstance(frames, int) or frames < 2:
+        raise FacefitError(f"--frames {frames}: a morph needs at least 2 frames (A and B)")
+    video = video or cfg.video
+    _check_out(out, a_dir, b_dir)
+    A, B = load_head(a_dir), load_head(b_dir)
+    generic = load_generic_head()
+    faces = generic.faces
+    VA, VB = normalise_rigidly(A.vertices, generic.vertices), normalise_rigidly(B.vertices, generic.vertices)
+    layout = A.layout or B.layout or makehuman_layout(tuple(cfg.texture_size))
+    layout_from = "A" if A.layout is not None else "B" if B.layout is not None else "makehuman"
+    t1 = time.perf_counter()
+    rasters = None
+    need = [h for h in (A, B) if h.layout is None or h.layout is not layout]
+    if need:
+        rasters = _layout_rasters(layout)
+    IA = head_in_layout(A, layout, faces, rasters, cfg.grey)
+    IB = head_in_layout(B, layout, faces, rasters, cfg.grey)
+    t2 = time.perf_counter()
+    both = np.concatenate([VA, VB])
+    center = both.mean(0)
+    extent = 1.1 * float(np.linalg.norm(both.max(0) - both.min(0))) / np.sqrt(2)
+    report = {"a": {"folder": str(a_dir), "kind": A.kind, "notes": list(A.notes)},
+              "b": {"folder": str(b_dir), "kind": B.kind, "notes": list(B.notes)},
+              "frames": frames, "layout": layout_from, "materials": list(layout.names),
+              "rigid_offset_mm": round(float(np.linalg.norm(VA - VB, axis=1).mean()), 3)}
+    renders = []
+    with atomic_dir(out) as tmp:
+        for i in range(frames):
+            t = i / (frames - 1)
+            V = (1 - t) * VA + t * VB
+            imgs = [np.clip((1 - t) * a.astype(np.float32) + t * b.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+                    for a, b in zip(IA, IB)]
+            names = [f"frame_{i:03d}_{n or 'material'}.png" for n in layout.names]
+            write_textured_obj(tmp / f"frame_{i:03d}.obj", V, faces, layout, imgs, names)
+            if render_frames:
+                views = [render_textured(V, faces, layout, imgs, v, cfg.render_size, center, extent)
+                         for v in cfg.render_views]
+                frame = np.concatenate(views, 1)
+                ok, buf = cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]))
+                (tmp / f"frame_{i:03d}.png").write_bytes(buf.tobytes())
+                renders.append(frame)
+        if render_frames and video in ("gif", "both"):
+            anim = cv2.Animation()
+            anim.frames = [np.ascontiguousarray(f[..., ::-1]) for f in renders]
+            anim.durations = [int(cfg.gif_frame_ms)] * len(renders)
+            anim.loop_count = 0
+            if not cv2.imwriteanimation(str(tmp / "morph.gif"), anim):
+                raise FacefitError("OpenCV could not write morph.gif: use --video mp4")
+        if render_frames and video in ("mp4", "both"):
+            h, w = renders[0].shape[:2]
+            writer = cv2.VideoWriter(str(tmp / "morph.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(cfg.mp4_fps), (w, h))
+            if not writer.isOpened():
+                raise FacefitError("OpenCV has no mp4v encoder here: use --video gif")
+            for f in renders:
+                writer.write(np.ascontiguousarray(f[..., ::-1]))
+            writer.release()
+        report["seconds"] = {"read": round(t1 - t0, 3), "textures": round(t2 - t1, 3),
+                             "frames": round(time.perf_counter() - t2, 3), "total": round(time.perf_counter() - t0, 3)}
+        atomic_write_json(tmp / "morph.json", report)
+    for h, name in ((A, "A"), (B, "B")):
+        for note in h.notes:
+            print(f"morph: {name} ({h.source}): {note}", file=sys.stderr)
+    return report
