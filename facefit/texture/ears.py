@@ -301,18 +301,26 @@ def _to_lab(rgb: np.ndarray) -> np.ndarray:
 def skin_colour(fit, image: np.ndarray, ear_vertices: np.ndarray, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
     """The subject's skin next to an ear: (median RGB (3,) 0-255, robust Lab sd (3,), samples).
 
-    Bound fit vertices within cfg.skin_ring_mm of the ear's vertices but not on the ear; with fewer than
+    Bound fit vertices within cfg.skin_ring_mm of the side's cfg.skin_landmarks (the cheek), not on the ear; with fewer than
     10 of them, all bound vertices; with none, cfg.default_skin."""
     from scipy.spatial import cKDTree
+
+    from ..generic import load_generic_head
 
     ok = fit.bound & np.isfinite(fit.uv).all(1)
     ok[ear_vertices] = False
     idx = np.flatnonzero(ok)
     if len(idx):
-        d, _ = cKDTree(fit.vertices[ear_vertices]).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
-        ring = idx[np.isfinite(d)]
-        if len(ring) >= 10:
-            idx = ring
+        # the cheek in front of the ear (zygion, gonion): hair and caps cover the skin above and behind it
+        lm = load_generic_head().points("landmarks")
+        side = "l" if fit.vertices[ear_vertices].mean(0) @ fit.scan_from_head[:3, 0] > \
+            fit.vertices.mean(0) @ fit.scan_from_head[:3, 0] else "r"
+        anchors = fit.vertices[[lm[f"{n}_{side}"] for n in cfg.skin_landmarks if f"{n}_{side}" in lm]]
+        if len(anchors):
+            d, _ = cKDTree(anchors).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
+            ring = idx[np.isfinite(d)]
+            if len(ring) >= 10:
+                idx = ring
     if len(idx) == 0:
         rgb = np.asarray(cfg.default_skin, float)
         return rgb, np.full(3, cfg.skin_min_sd), 0

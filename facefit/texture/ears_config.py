@@ -28,6 +28,7 @@ class EarConfig(Section):
     min_image_px: int = spec(range=(8, 8192))
     min_seen_fraction: float = spec(range=(0.0, 1.0))
     min_view_cos: float = spec(range=(0.0, 1.0))
+    skin_landmarks: tuple[str, ...] = spec()
     skin_ring_mm: float = spec(range=(1.0, 200.0))
     skin_max_sigma: float = spec(range=(0.5, 100.0))
     skin_min_sd: float = spec(range=(0.0, 100.0))
