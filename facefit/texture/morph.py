@@ -119,6 +119,7 @@ def read_textured_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndar
         mat_names.append("")
         fm = np.where(fm < 0, len(mat_names) - 1, fm)
     maps: dict[str, Path] = {}
+    declared_order: list[str] = []
     for lib in libs:
         mtl = path.parent / lib
         if not mtl.is_file():
@@ -128,8 +129,13 @@ def read_textured_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndar
             parts = line.strip().split(maxsplit=1)
             if len(parts) == 2 and parts[0] == "newmtl":
                 name = parts[1].strip()
+                declared_order.append(name)
             elif len(parts) == 2 and parts[0] == "map_Kd" and name is not None:
                 maps[name] = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
+    # materials in the material library's order (a writer's own order), then any it does not list
+    declared = [n for n in declared_order if n in mat_names] + [n for n in mat_names if n not in declared_order]
+    remap = np.array([declared.index(n) for n in mat_names], np.int64)
+    fm, mat_names = remap[fm], declared
     images = [read_image_rgb(maps[m]) if m in maps and maps[m].is_file() else None for m in mat_names]
     return vertices, faces, face_uv, fm, mat_names, images
 
@@ -160,10 +166,12 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     uv = layout.face_uv.reshape(-1, 2)
     lines.append("".join(f"vt {u:.6f} {v:.6f}\n" for u, v in uv))
     corner = np.arange(3 * m).reshape(m, 3) + 1
-    for k, name in enumerate(layout.names):
-        sel = np.flatnonzero(layout.face_material == k)
-        lines.append(f"usemtl {name}\n")
-        fv, ft = faces[sel] + 1, corner[sel]
+    # faces in their own order (a reader gets the generic order back), usemtl wherever the material changes
+    fm = layout.face_material
+    starts = np.flatnonzero(np.r_[True, fm[1:] != fm[:-1]])
+    for s, e in zip(starts, np.r_[starts[1:], m]):
+        lines.append(f"usemtl {layout.names[fm[s]]}\n")
+        fv, ft = faces[s:e] + 1, corner[s:e]
         lines.append("".join(f"f {a}/{p} {b}/{q} {c}/{r}\n" for (a, b, c), (p, q, r) in zip(fv, ft)))
     written.append(atomic_write_text(obj_path, "".join(lines)))
     return written

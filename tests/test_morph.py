@@ -1,0 +1,137 @@
+"""facefit morph: two heads blended (geometry, textures), OBJ/PNG frames, animation, bad inputs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facefit.errors import FacefitError
+
+
+@pytest.fixture(scope="session")
+def two_fits(small_db, tmp_path_factory):
+    """Two `facefit fit` output folders of the small database's scans."""
+    from facefit.cli import main
+
+    root = tmp_path_factory.mktemp("morph_fits")
+    out = []
+    for scan_dir in sorted((small_db / "scans").iterdir())[:2]:
+        d = root / scan_dir.name
+        assert main(["fit", str(scan_dir / "scan.obj"), "--out", str(d)]) == 0
+        out.append(d)
+    return out
+
+
+@pytest.fixture(scope="session")
+def process_like(two_fits, tmp_path_factory):
+    """A head folder as `facefit process` writes it: head.obj + head.mtl + head texture + two ear
+    textures (MakeHuman layout for the head, the ear textures' own uv for the ears)."""
+    from facefit.config import load_config, section
+    from facefit.io import read_scan
+    from facefit.register.fit import FitResult
+    from facefit.texture.ears import ear_textures
+    from facefit.texture.morph import Layout, fit_vertex_colors, head_in_layout, makehuman_layout, \
+        write_textured_obj, MorphHead
+    from facefit.generic import load_generic_head
+    import json
+
+    fit = FitResult.load(two_fits[1])
+    report = json.loads((two_fits[1] / "report.json").read_text())
+    scan, _ = read_scan(report["scan"]["path"])
+    ears = ear_textures(fit, scan, scan.texture, section(load_config(), "texture.ears"))
+    base = makehuman_layout((256, 256))
+    head = load_generic_head()
+    img = head_in_layout(MorphHead(fit.vertices, None, (), fit_vertex_colors(fit, scan.texture), "fit", ""), base,
+                         head.faces, __import__("facefit.texture.morph", fromlist=["x"])._layout_rasters(base), (0.5,) * 3)
+    fuv, fm = base.face_uv.copy(), base.face_material.copy()
+    for k, e in enumerate(ears, start=1):
+        fuv[e.faces], fm[e.faces] = e.face_uv, k
+    layout = Layout(fuv, fm, ("head", "ear_l", "ear_r"), ((256, 256),) + tuple((e.image.shape[1], e.image.shape[0]) for e in ears))
+    d = tmp_path_factory.mktemp("process") / "head"
+    d.mkdir()
+    write_textured_obj(d / "head.obj", fit.vertices, head.faces, layout, [img[0]] + [e.image for e in ears],
+                       ["head.png", "ear_l.png", "ear_r.png"])
+    return d, layout, [img[0]] + [e.image for e in ears]
+
+
+def test_textured_obj_round_trip(process_like):
+    from facefit.generic import load_generic_head
+    from facefit.texture.morph import read_textured_obj
+
+    d, layout, images = process_like
+    V, F, fuv, fm, names, imgs = read_textured_obj(d / "head.obj")
+    assert np.array_equal(F, load_generic_head().faces) and names == ["head", "ear_l", "ear_r"]
+    np.testing.assert_allclose(fuv, layout.face_uv, atol=1e-6)
+    assert np.array_equal(fm, layout.face_material)
+    assert all(np.array_equal(a, b) for a, b in zip(imgs, images))
+
+
+def test_morph_fit_to_process(two_fits, process_like, tmp_path):
+    from facefit.cli import main
+    from facefit.generic import load_generic_head
+    from facefit.register.fit import FitResult
+    from facefit.texture.morph import normalise_rigidly, read_textured_obj
+
+    out = tmp_path / "m"
+    assert main(["morph", str(two_fits[0]), str(process_like[0]), "--frames", "3", "--out", str(out)]) == 0
+    for i in range(3):
+        for name in (f"frame_{i:03d}.obj", f"frame_{i:03d}.mtl", f"frame_{i:03d}.png", f"frame_{i:03d}_ear_l.png"):
+            assert (out / name).is_file(), name
+    assert (out / "morph.gif").stat().st_size > 1000
+    g = load_generic_head().vertices
+    A = normalise_rigidly(FitResult.load(two_fits[0]).vertices, g)
+    B = normalise_rigidly(FitResult.load(two_fits[1]).vertices, g)
+    V0, _, _, _, names, imgs0 = read_textured_obj(out / "frame_000.obj")
+    V1, _, _, _, _, imgs1 = read_textured_obj(out / "frame_001.obj")
+    V2, _, _, _, _, imgs2 = read_textured_obj(out / "frame_002.obj")
+    np.testing.assert_allclose(V0, A, atol=1e-4)
+    np.testing.assert_allclose(V2, B, atol=1e-4)
+    np.testing.assert_allclose(V1, 0.5 * (A + B), atol=1e-4)
+    # frame 2 is B's own texture (its layout is the morph's); frame 1 the texel-wise mean
+    assert names == ["head", "ear_l", "ear_r"]
+    assert all(np.array_equal(a, b) for a, b in zip(imgs2, process_like[2]))
+    mid = (imgs0[1].astype(float) + imgs2[1].astype(float)) / 2
+    assert np.abs(imgs1[1] - mid).max() <= 1.0
+
+
+@pytest.mark.parametrize("case", ["missing", "frames", "topology", "not_a_head"])
+def test_bad_inputs_exit_2_and_write_nothing(two_fits, tmp_path, case, capsys):
+    from facefit.cli import main
+    from facefit.io import write_mesh
+    from facefit.mesh import Mesh
+
+    a, b = str(two_fits[0]), str(two_fits[1])
+    frames = "4"
+    if case == "missing":
+        b = str(tmp_path / "nope")
+    elif case == "frames":
+        frames = "1"
+    elif case == "topology":
+        other = tmp_path / "other"
+        other.mkdir()
+        write_mesh(other / "head.ply", Mesh(np.random.default_rng(0).normal(size=(50, 3)) * 50,
+                                            np.array([[0, 1, 2], [2, 3, 4]])))
+        b = str(other)
+    else:
+        (tmp_path / "empty").mkdir()
+        b = str(tmp_path / "empty")
+    out = tmp_path / "out"
+    assert main(["morph", a, b, "--frames", frames, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error" in err[0]
+    assert not out.exists()
+
+
+def test_load_head_refuses_other_faces(two_fits, tmp_path):
+    from facefit.generic import load_generic_head
+    from facefit.io import write_mesh
+    from facefit.mesh import Mesh
+    from facefit.texture.morph import load_head
+
+    head = load_generic_head()
+    d = tmp_path / "syn"
+    d.mkdir()
+    write_mesh(d / "head.ply", Mesh(head.vertices, head.faces[::-1][:100]))
+    with pytest.raises(FacefitError, match="generic topology"):
+        load_head(d)
+    write_mesh(d / "head.ply", Mesh(head.vertices, head.faces))
+    assert load_head(d).kind == "synthesized"
