@@ -29,28 +29,20 @@ def process_like(two_fits, tmp_path_factory):
     from facefit.io import read_scan
     from facefit.register.fit import FitResult
     from facefit.texture.ears import ear_textures
-    from facefit.texture.morph import Layout, fit_vertex_colors, head_in_layout, makehuman_layout, \
-        write_textured_obj, MorphHead
     from facefit.generic import load_generic_head
+    from facefit.texture.morph import fit_textured, write_textured_obj
     import json
 
     fit = FitResult.load(two_fits[1])
     report = json.loads((two_fits[1] / "report.json").read_text())
     scan, _ = read_scan(report["scan"]["path"])
     ears = ear_textures(fit, scan, scan.texture, section(load_config(), "texture.ears"))
-    base = makehuman_layout((256, 256))
+    layout, images = fit_textured(fit, scan.texture, ears, (256, 256))
     head = load_generic_head()
-    img = head_in_layout(MorphHead(fit.vertices, None, (), fit_vertex_colors(fit, scan.texture), "fit", ""), base,
-                         head.faces, __import__("facefit.texture.morph", fromlist=["x"])._layout_rasters(base), (0.5,) * 3)
-    fuv, fm = base.face_uv.copy(), base.face_material.copy()
-    for k, e in enumerate(ears, start=1):
-        fuv[e.faces], fm[e.faces] = e.face_uv, k
-    layout = Layout(fuv, fm, ("head", "ear_l", "ear_r"), ((256, 256),) + tuple((e.image.shape[1], e.image.shape[0]) for e in ears))
     d = tmp_path_factory.mktemp("process") / "head"
     d.mkdir()
-    write_textured_obj(d / "head.obj", fit.vertices, head.faces, layout, [img[0]] + [e.image for e in ears],
-                       ["head.png", "ear_l.png", "ear_r.png"])
-    return d, layout, [img[0]] + [e.image for e in ears]
+    write_textured_obj(d / "head.obj", fit.vertices, head.faces, layout, images, ["head.png", "ear_l.png", "ear_r.png"])
+    return d, layout, images
 
 
 def test_textured_obj_round_trip(process_like):

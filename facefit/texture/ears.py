@@ -261,8 +261,6 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
     counts = np.bincount(label)
     centre = near.mean(0)
     scale = max(float(np.linalg.norm(near.max(0) - near.min(0))) / 2, 1.0)
-    n = _unit(np.asarray(normal, float))
-    B = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]  # an orthonormal basis of the ear's side plane
     best, best_score, best_cos = None, -1.0, 0.0
     for lab in np.flatnonzero(counts >= cfg.map_min_points):
         vid = used[label == lab]
@@ -272,9 +270,7 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
         rms = float(np.sqrt(((A @ coef - P) ** 2).sum(1).mean()))
         faces = F[label[inv[:, 0]] == lab]
         m = ImageMap(centre, scale, coef, cfg.map_degree, rms, len(vid), faces)
-        J = m.jacobian()
-        sv = np.linalg.svd(J, compute_uv=False)
-        cos = float(abs(np.linalg.det(J @ B)) / max(sv[0] * sv[1], 1e-12))
+        cos = _view_cos(m.jacobian(), normal)
         score = len(vid) * cos
         if score > best_score:
             best, best_score, best_cos = m, score, cos
@@ -424,18 +420,44 @@ def _lateral(fit, side: str) -> np.ndarray:
     return _unit(R @ np.array([1.0 if side == "l" else -1.0, 0.0, 0.0]))
 
 
-def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, given: dict) -> dict:
-    """The 2D ear fit and the "scan" texture of one side, or the reasons it has none (a dict)."""
-    import cv2
+@dataclass(frozen=True)
+class EarFit:
+    """The 2D fit of one ear in the colour image (pixels: x right, y down, pixel centres at integers).
 
+    image_map: the local 3D -> pixel map; view_cos: how squarely the image sees the ear's side;
+    reference (n, 2): the reference ear's vertices projected; aligned (n, 2): after the global
+    alignment (Eq. 16-17); adapted (n, 2): after the local adaptation (Eq. 18-19), the ear's texture
+    positions; source_points, target_points {name: (2,)}: the reference ear's projected points and the
+    subject's; mu_px: Eq. 18's decay; report: figures (output only)."""
+
+    side: str
+    image_map: ImageMap
+    view_cos: float
+    reference: np.ndarray
+    aligned: np.ndarray
+    adapted: np.ndarray
+    source_points: dict
+    target_points: dict
+    mu_px: float
+    report: dict
+
+
+def fit_ear_in_image(fit, scan: Mesh, image_shape: tuple[int, ...], side: str, cfg: EarConfig,
+                     given: dict | None = None) -> tuple[EarFit | None, dict]:
+    """Fit the reference ear of `side` to the subject's ear in the scan's colour image (shape (h, w, 3)).
+
+    given: optional {"ear_<side>_<point>": (2,) pixel} replacing the automatic target points (the
+    fit's ear points projected by the local map). Returns (EarFit, report) or (None, report with the
+    reason) when the scan's texture does not reach the ear and fewer than 4 points are given."""
     from ..generic import load_generic_head
 
-    t0 = time.perf_counter()
     top = ear_topology(side)
     X_fit = fit.vertices[top.vertices]
     rep: dict = {"side": side}
-    m, view_cos = fit_image_map(scan, image.shape, X_fit, _lateral(fit, side), cfg)
-    given_px = {k[len(f"ear_{side}_"):]: v for k, v in given.items() if k.startswith(f"ear_{side}_")}
+    lateral = _lateral(fit, side)
+    m, view_cos = fit_image_map(scan, image_shape, X_fit, lateral, cfg)
+    prefix = f"ear_{side}_"
+    given_px = {k[len(prefix):]: np.asarray(v, float) for k, v in (given or {}).items() if k.startswith(prefix)}
     if m is None and len(given_px) >= 4:
         # the paper's case: hand-placed points in an image the scan's uv does not reach near the ear
         names = sorted(given_px)
@@ -444,22 +466,17 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
         A = _poly_terms((Xg - centre) / scale, 1)
         coef, *_ = np.linalg.lstsq(A, np.array([given_px[n] for n in names]), rcond=None)
         m = ImageMap(centre, scale, coef, 1, float("nan"), len(names), np.zeros((0, 3), np.int64))
-        J = m.jacobian()
-        lat = _lateral(fit, side)
-        B = np.linalg.svd(np.eye(3) - np.outer(lat, lat))[0][:, :2]
-        sv = np.linalg.svd(J, compute_uv=False)
-        view_cos = float(abs(np.linalg.det(J @ B)) / max(sv[0] * sv[1], 1e-12))
+        view_cos = _view_cos(m.jacobian(), lateral)
         rep["map_from_given_points"] = True
     rep["view_cos"] = round(view_cos, 3)
     if m is None:
-        rep["seen_fraction"] = 0.0
         rep["reason"] = "the scan's texture does not reach this ear"
-        return rep
+        return None, rep
     rep["map"] = {"rms_px": round(m.rms_px, 3), "points": m.n_points, "degree": m.degree}
     if cfg.reference_mesh == "generic":
-        head = load_generic_head()
-        G = head.vertices[top.vertices]
-        X_ref = G @ procrustes(G, X_fit, scale=True)[:3, :3].T + procrustes(G, X_fit, scale=True)[:3, 3]
+        G = load_generic_head().vertices[top.vertices]
+        T = procrustes(G, X_fit, scale=True)
+        X_ref = G @ T[:3, :3].T + T[:3, 3]
     else:
         X_ref = X_fit
     E = m(X_ref)  # (n, 2) the reference ear projected into the image
@@ -480,6 +497,29 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
                 "points_px": {n: [round(float(v[0]), 2), round(float(v[1]), 2)] for n, v in P_star.items()},
                 "points_given": sorted(given_px),
                 "point_error_px": {"global": round(res_global, 3), "local": round(res_local, 3)}})
+    return EarFit(side, m, view_cos, E, E1, U, P, P_star, mu, rep), rep
+
+
+def _view_cos(J: np.ndarray, normal: np.ndarray) -> float:
+    """How squarely a map with Jacobian J (2, 3) sees the plane with `normal` (3,): |det(J B)| /
+    (sigma_1 sigma_2), B an orthonormal basis of the plane; 1 face-on, 0 edge-on."""
+    n = _unit(np.asarray(normal, float))
+    B = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]
+    sv = np.linalg.svd(J, compute_uv=False)
+    return float(abs(np.linalg.det(J @ B)) / max(sv[0] * sv[1], 1e-12))
+
+
+def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, given: dict) -> dict:
+    """The 2D ear fit and the "scan" texture of one side (keys image, uv), or the reason it has none."""
+    import cv2
+
+    t0 = time.perf_counter()
+    top = ear_topology(side)
+    ef, rep = fit_ear_in_image(fit, scan, image.shape, side, cfg, given)
+    if ef is None:
+        rep["seen_fraction"] = 0.0
+        return rep
+    U, m, view_cos = ef.adapted, ef.image_map, ef.view_cos
 
     # the crop of the image under the ear and how much of it is scanned skin
     h, w = image.shape[:2]
@@ -503,10 +543,13 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
     skin_like = (np.abs(lab - med) / skin_sd <= cfg.skin_max_sigma).all(2)
     seen = covered & skin_like
     seen_fraction = float(seen[foot].mean()) if foot.any() else 0.0
-    rep.update({"seen_fraction": round(seen_fraction, 3), "covered_fraction": round(float(covered[foot].mean()) if foot.any() else 0.0, 3),
+    if (seen & foot).sum() >= cfg.tone_min_pixels:
+        # the ear's own colour where the image shows it, for the skin-tone ear (ears are often redder than cheeks)
+        rep["ear_rgb"] = np.median(crop[seen & foot].astype(float), 0)
+    rep.update({"seen_fraction": round(seen_fraction, 3),
+                "covered_fraction": round(float(covered[foot].mean()) if foot.any() else 0.0, 3),
                 "skin_rgb": [round(float(c), 1) for c in skin_rgb], "skin_samples": n_skin})
-    usable = seen_fraction >= cfg.min_seen_fraction and view_cos >= cfg.min_view_cos
-    if not usable:
+    if seen_fraction < cfg.min_seen_fraction or view_cos < cfg.min_view_cos:
         rep["reason"] = (f"the image shows {seen_fraction:.0%} of the ear as skin (needs {cfg.min_seen_fraction:.0%})"
                          if seen_fraction < cfg.min_seen_fraction else
                          f"the image sees the ear's side at cos {view_cos:.2f} (needs {cfg.min_view_cos:.2f})")
@@ -525,11 +568,13 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
     return rep
 
 
-def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig, tone: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, dict]:
     """The skin-tone reference ear of one side: (image (s, s, 3) uint8, face_uv (k, 3, 2), report).
 
     Laid out in MakeHuman's ear uv (the generic head's face_uv, stretched to [0, 1]); each triangle
-    painted with the subject's skin colour darkened by the ambient occlusion of the fit's ear."""
+    painted with `tone` (RGB 0-255: the ear's own seen pixels) or else the subject's cheek colour,
+    darkened by the ambient occlusion of the fit's ear."""
     import cv2
 
     from ..generic import load_generic_head
@@ -542,7 +587,10 @@ def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndar
     pad = 2.0 / cfg.skin_image_px
     face_uv = pad + (1 - 2 * pad) * (fuv - lo) / span
     rgb, _, n_skin = skin_colour(fit, image, top.vertices, cfg)
-    ao = ambient_occlusion(fit.vertices, fit.faces, top.vertices, cfg.ao_rays, cfg.ao_max_mm)
+    tone_from = "cheek"
+    if tone is not None:
+        rgb, tone_from = np.asarray(tone, float), "ear"
+    ao = ambient_occlusion(fit.vertices, fit.faces, top.vertices, cfg.ao_rays if cfg.ao_strength > 0 else 0, cfg.ao_max_mm)
     shade = 1.0 - cfg.ao_strength * ao[top.local_faces].mean(1)  # (k,)
     s = cfg.skin_image_px
     img = np.empty((s, s, 3), np.uint8)
@@ -553,7 +601,7 @@ def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndar
     for tri, col in zip(pts, colours):
         cv2.fillConvexPoly(img, tri, tuple(float(c) for c in col), lineType=cv2.LINE_AA, shift=4)
     img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    return img, face_uv, {"skin_rgb": [round(float(c), 1) for c in rgb], "skin_samples": n_skin,
+    return img, face_uv, {"skin_rgb": [round(float(c), 1) for c in rgb], "skin_samples": n_skin, "tone_from": tone_from,
                           "occlusion_mean": round(float(ao.mean()), 3)}
 
 
@@ -588,7 +636,7 @@ def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig, points: dic
                 uv[mirror] = uv_other
             mode, img, fuv = "mirror", other["image"], uv[top.local_faces]
         else:
-            img, fuv, srep = skin_ear(fit, image, side, cfg)
+            img, fuv, srep = skin_ear(fit, image, side, cfg, rep.get("ear_rgb"))
             mode = "skin"
             rep.update(srep)
         rep["mode"] = mode
@@ -597,7 +645,7 @@ def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig, points: dic
     total = time.perf_counter() - t0
     result = []
     for side, faces, fuv, img, rep in out:
-        rep = {k: v for k, v in rep.items() if k not in ("image", "uv")}
+        rep = {k: v for k, v in rep.items() if k not in ("image", "uv", "ear_rgb")}
         rep["seconds_both_ears"] = round(total, 4)
         result.append(EarTexture(side, faces, fuv, np.ascontiguousarray(img), rep))
     return result

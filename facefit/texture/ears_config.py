@@ -32,6 +32,7 @@ class EarConfig(Section):
     skin_ring_mm: float = spec(range=(1.0, 200.0))
     skin_max_sigma: float = spec(range=(0.5, 100.0))
     skin_min_sd: float = spec(range=(0.0, 100.0))
+    tone_min_pixels: int = spec(range=(1, None))
     fallback: str = spec(choices=("mirror", "skin"))
     skin_image_px: int = spec(range=(8, 4096))
     ao_rays: int = spec(range=(0, 1024))

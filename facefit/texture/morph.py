@@ -522,3 +522,25 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
         for note in h.notes:
             print(f"morph: {name} ({h.source}): {note}", file=sys.stderr)
     return report
+
+
+def with_ears(layout: Layout, images: list, ears: list) -> tuple[Layout, list]:
+    """A layout and its images with the ear faces moved onto their own ear textures (EarTexture list
+    from facefit.texture.ears.ear_textures): one more material per ear, named ear_<side>."""
+    fuv, fm = layout.face_uv.copy(), layout.face_material.copy()
+    names, sizes, imgs = list(layout.names), list(layout.sizes), list(images)
+    for e in ears:
+        fuv[e.faces], fm[e.faces] = e.face_uv, len(names)
+        names.append(f"ear_{e.side}")
+        sizes.append((e.image.shape[1], e.image.shape[0]))
+        imgs.append(e.image)
+    return Layout(fuv, fm, tuple(names), tuple(sizes)), imgs
+
+
+def fit_textured(fit, texture: np.ndarray, ears: list, size: tuple[int, int] = (512, 512)) -> tuple[Layout, list]:
+    """A fit's appearance for pictures and tests: its scan colours baked into MakeHuman's uv layout
+    (size (w, h)) and its ear textures on the ear faces. Returns (layout, images)."""
+    base = makehuman_layout(size)
+    head = MorphHead(fit.vertices, None, (), fit_vertex_colors(fit, texture), "fit", "")
+    img = head_in_layout(head, base, fit.faces, _layout_rasters(base), (0.5, 0.5, 0.5))
+    return with_ears(base, img, ears)
