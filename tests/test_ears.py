@@ -90,6 +90,10 @@ def test_ear_points_file(tmp_path):
         read_ear_points(bad)
     with pytest.raises(FacefitError, match="not found"):
         read_ear_points(tmp_path / "none.json")
+    # per side, and in uv (v up) with the image size
+    nested = tmp_path / "nested.json"
+    nested.write_text(json.dumps({"image_size": [360, 524], "units": "uv", "l": {"sa": [0.5, 1.0 - 0.5 / 524]}}))
+    np.testing.assert_allclose(read_ear_points(nested)["ear_l_sa"], [179.5, 0.0], atol=1e-9)
 
 
 def test_ear_textures_on_a_simulated_scan(fitted_scan, ear_cfg, small_db):
@@ -134,6 +138,23 @@ def test_given_points_are_met(fitted_scan, ear_cfg):
         px = np.array([x0 + u * w - 0.5, y0 + (1 - v) * h - 0.5])
         assert np.linalg.norm(px - p) < 0.05, n  # the local adaptation meets the given points (interpolate)
     assert ear.report["points_given"] and ear.report["point_error_px"]["local"] < 1e-6
+
+
+def test_default_config_and_nested_points(fitted_scan, ear_cfg):
+    from facefit.texture.ears import ear_textures
+
+    fit, scan, _ = fitted_scan
+    a = ear_textures(fit, scan, scan.texture, ear_cfg)
+    b = ear_textures(fit, scan, scan.texture, None)  # the loaded configuration's [texture.ears]
+    assert [e.report["mode"] for e in a] == [e.report["mode"] for e in b]
+    np.testing.assert_allclose(a[0].face_uv, b[0].face_uv)
+    if "points_px" in a[0].report:
+        p = {n: np.asarray(v) + 1.0 for n, v in a[0].report["points_px"].items()}
+        flat = ear_textures(fit, scan, scan.texture, ear_cfg, {f"ear_l_{n}": v for n, v in p.items()})
+        nested = ear_textures(fit, scan, scan.texture, ear_cfg, {"l": p})
+        np.testing.assert_allclose(flat[0].face_uv, nested[0].face_uv)
+    with pytest.raises(FacefitError, match="did you mean"):
+        ear_textures(fit, scan, scan.texture, ear_cfg, {"l": {"sax": (1.0, 2.0)}})
 
 
 def test_bad_inputs(fitted_scan, ear_cfg):

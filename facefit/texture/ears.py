@@ -356,13 +356,48 @@ def ambient_occlusion(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------------
+def ear_config(cfg: dict | EarConfig | None = None) -> EarConfig:
+    """The [texture.ears] section of a configuration dict (default: the loaded configuration)."""
+    from ..config import load_config, section
+
+    if isinstance(cfg, EarConfig):
+        return cfg
+    return section(cfg if cfg is not None else load_config(), "texture.ears", EarConfig)
+
+
+def normalise_ear_points(points: dict | None) -> dict[str, np.ndarray]:
+    """Given ear points as {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y), ...}, "r": {...}} (pixels)
+    -> {"ear_l_sa": (2,) float}; unknown names and malformed points are refused."""
+    out: dict[str, np.ndarray] = {}
+    valid = {f"ear_{s}_{n}" for s in SIDES for n in EAR_POINT_NAMES}
+    for key, value in (points or {}).items():
+        if key in SIDES and isinstance(value, dict):
+            items = {f"ear_{key}_{n}": v for n, v in value.items()}
+        else:
+            items = {key: value}
+        for name, xy in items.items():
+            if name not in valid:
+                import difflib
+
+                close = difflib.get_close_matches(name, sorted(valid), n=1)
+                hint = f": did you mean {close[0]}?" if close else " (names are ear_l_sa, ear_r_pa, ...)"
+                raise FacefitError(f"unknown ear point '{name}'{hint}")
+            p = np.asarray(xy, float)
+            if p.shape != (2,) or not np.isfinite(p).all():
+                raise FacefitError(f"ear point '{name}' must be [x, y] pixels, got {xy!r}")
+            out[name] = p
+    return out
+
+
 def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None) -> dict[str, np.ndarray]:
     """Ear feature points from a JSON file: {name: (2,) pixel (x right, y down, pixel centres at integers)}.
 
-    Format: {"image_size": [w, h] (optional: checked against the colour image), "points":
-    {"ear_l_sa": [x, y], ...}} with names ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset
-    (given points replace the automatic ones; an ear given at least 4 points is textured from them even
-    when the scan's uv does not reach it)."""
+    Format: {"image_size": [w, h] (optional: checked against the colour image), "units": "px" (default)
+    or "uv" (u right, v up in [0, 1]: needs image_shape), "points": {"ear_l_sa": [x, y], ...}}; the
+    points may also be given per side, {"l": {"sa": [x, y], ...}, "r": {...}}, under "points" or at the
+    top level. Names: ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset (given points
+    replace the automatic ones; an ear given at least 4 points is textured from them even where the
+    scan's uv does not reach it)."""
     path = Path(path)
     if not path.is_file():
         raise FacefitError(f"ear points file {path} not found: give a JSON file (see docs/ears_and_morph.md)")
@@ -370,25 +405,27 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise FacefitError(f"ear points file {path} is not valid JSON ({exc}): fix the file") from None
-    if not isinstance(data, dict) or not isinstance(data.get("points"), dict):
-        raise FacefitError(f"ear points file {path} has no \"points\" object: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
+    if not isinstance(data, dict):
+        raise FacefitError(f"ear points file {path} must hold an object: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
+    pts = data.get("points", {k: v for k, v in data.items() if k in SIDES})
+    if not isinstance(pts, dict) or not pts:
+        raise FacefitError(f"ear points file {path} has no points: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
     size = data.get("image_size")
     if size is not None and image_shape is not None and list(size) != [image_shape[1], image_shape[0]]:
         raise FacefitError(f"ear points file {path} is for a {size[0]} x {size[1]} image, the colour image is "
                            f"{image_shape[1]} x {image_shape[0]}: give the points of this scan's image")
-    out = {}
-    valid = {f"ear_{s}_{n}" for s in SIDES for n in EAR_POINT_NAMES}
-    for name, xy in data["points"].items():
-        if name not in valid:
-            import difflib
-
-            close = difflib.get_close_matches(name, sorted(valid), n=1)
-            hint = f": did you mean {close[0]}?" if close else " (names are ear_l_sa, ear_r_pa, ...)"
-            raise FacefitError(f"ear points file {path}: unknown point '{name}'{hint}")
-        p = np.asarray(xy, float)
-        if p.shape != (2,) or not np.isfinite(p).all():
-            raise FacefitError(f"ear points file {path}: point '{name}' must be [x, y] pixels, got {xy!r}")
-        out[name] = p
+    try:
+        out = normalise_ear_points(pts)
+    except FacefitError as exc:
+        raise FacefitError(f"ear points file {path}: {exc}") from None
+    units = data.get("units", "px")
+    if units not in ("px", "uv"):
+        raise FacefitError(f"ear points file {path}: units '{units}' is unknown: use px or uv")
+    if units == "uv":
+        shape = image_shape if image_shape is not None else (None if size is None else (size[1], size[0]))
+        if shape is None:
+            raise FacefitError(f"ear points file {path} is in uv: give its image_size [w, h]")
+        out = {k: uv_to_pixels(v[None], shape)[0] for k, v in out.items()}
     return out
 
 
@@ -605,17 +642,20 @@ def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig, tone: np.ndarray
                           "occlusion_mean": round(float(ao.mean()), 3)}
 
 
-def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig, points: dict | None = None) -> list[EarTexture]:
+def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig | dict | None = None,
+                 points: dict | None = None) -> list[EarTexture]:
     """The two ear textures [left, right] of a fit.
 
     fit: facefit.register.fit.FitResult (generic topology, scan frame, uv into `image`); scan: the scan
-    Mesh with per-vertex uv (n, 2) into image (h, w, 3) uint8; cfg: the [texture.ears] section;
-    points: optional given ear points {"ear_l_sa": (x, y) pixel, ...} (read_ear_points) that replace
-    the automatic ones. Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
+    Mesh with per-vertex uv (n, 2) into image (h, w, 3) uint8; cfg: the [texture.ears] section
+    (EarConfig, or a whole configuration dict, or None: the loaded configuration's); points: optional
+    given ear points in pixels, {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y)}, ...}
+    (read_ear_points), that replace the automatic ones. Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
     t0 = time.perf_counter()
+    cfg = ear_config(cfg)
     _check_inputs(fit, scan, image)
     image = np.asarray(image)[..., :3]
-    given = {k: np.asarray(v, float) for k, v in (points or {}).items()}
+    given = normalise_ear_points(points)
     sides = {s: _fit_side(fit, scan, image, s, cfg, given) for s in SIDES}
     out = []
     for side in SIDES:

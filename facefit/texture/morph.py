@@ -230,26 +230,37 @@ def fill_gutters(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
     return image[iy, ix]
 
 
-def _layout_rasters(layout: Layout) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per material: (face per texel (h*w,), barycentric (h*w, 3), covered (h, w)) of the layout."""
-    out = []
-    for k, (w, h) in enumerate(layout.sizes):
-        sel = np.flatnonzero(layout.face_material == k)
-        face, bary = texel_faces(layout.face_uv[sel], int(w), int(h))
-        face = np.where(face >= 0, sel[np.maximum(face, 0)], -1)
-        out.append((face, bary, (face >= 0).reshape(int(h), int(w))))
-    return out
+class _LazyRasters:
+    """A layout's per-material rasters (_layout_rasters), each made on first use only."""
+
+    def __init__(self, layout: Layout):
+        self.layout, self.done = layout, {}
+
+    def __getitem__(self, k: int):
+        if k not in self.done:
+            lay = self.layout
+            w, h = lay.sizes[k]
+            sel = np.flatnonzero(lay.face_material == k)
+            face, bary = texel_faces(lay.face_uv[sel], int(w), int(h))
+            face = np.where(face >= 0, sel[np.maximum(face, 0)], -1)
+            self.done[k] = (face, bary, (face >= 0).reshape(int(h), int(w)))
+        return self.done[k]
 
 
 def head_in_layout(head: MorphHead, layout: Layout, faces: np.ndarray, rasters, grey) -> list[np.ndarray]:
-    """The head's colour as one (h, w, 3) uint8 image per material of `layout` (resampled, baked or grey)."""
-    same = head.layout is not None and head.layout.sizes == layout.sizes and head.layout.names == layout.names \
-        and np.array_equal(head.layout.face_material, layout.face_material) \
-        and np.allclose(head.layout.face_uv, layout.face_uv, atol=1e-6)
-    if same:
-        return [np.asarray(im) for im in head.images]
+    """The head's colour as one (h, w, 3) uint8 image per material of `layout` (taken as it is where the
+    head has the same chart, else resampled through the shared faces, baked from vertex colours or
+    grey). rasters: _LazyRasters(layout)."""
     out = []
-    for (w, h), (face, bary, covered) in zip(layout.sizes, rasters):
+    for k, (w, h) in enumerate(layout.sizes):
+        sel = layout.face_material == k
+        if head.layout is not None and layout.names[k] in head.layout.names:
+            j = head.layout.names.index(layout.names[k])
+            if head.layout.sizes[j] == (w, h) and np.array_equal(head.layout.face_material == j, sel) \
+                    and np.allclose(head.layout.face_uv[sel], layout.face_uv[sel], atol=1e-6):
+                out.append(np.asarray(head.images[j]))  # the same chart: texel by texel, no resampling
+                continue
+        face, bary, covered = rasters[k]
         col = np.zeros((h * w, 3))
         hit = face >= 0
         f, b = face[hit], bary[hit]
@@ -293,6 +304,14 @@ def makehuman_layout(size: tuple[int, int]) -> Layout:
 
 # --------------------------------------------------------------------------------------------------
 # reading heads
+def _same_faces(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (m, 3) face arrays hold the same triangles, in any order and corner rotation."""
+    if a.shape != b.shape:
+        return False
+    ka, kb = np.sort(a, 1), np.sort(b, 1)
+    return np.array_equal(ka[np.lexsort(ka.T[::-1])], kb[np.lexsort(kb.T[::-1])])
+
+
 def _generic_check(vertices: np.ndarray, faces: np.ndarray | None, what: str) -> None:
     from ..generic import load_generic_head
 
@@ -300,7 +319,7 @@ def _generic_check(vertices: np.ndarray, faces: np.ndarray | None, what: str) ->
     if vertices.shape != head.vertices.shape:
         raise FacefitError(f"{what} has {len(vertices)} vertices, the generic head {head.n_vertices}: morph needs two "
                            "heads in the generic topology (facefit fit, process or synthesize output)")
-    if faces is not None and not np.array_equal(np.sort(faces, 1), np.sort(head.faces, 1)):
+    if faces is not None and not _same_faces(faces, head.faces):
         raise FacefitError(f"{what} has the generic head's vertex count but other faces: morph needs two heads in "
                            "the generic topology (facefit fit, process or synthesize output)")
 
@@ -325,11 +344,35 @@ def fit_vertex_colors(fit, texture: np.ndarray) -> np.ndarray:
     return np.clip(col, 0, 1)
 
 
+def scan_texture(path: Path) -> np.ndarray | None:
+    """The colour image (h, w, 3) uint8 of a scan file, or None. An OBJ's is found through its mtllib
+    lines without parsing its geometry; other formats are read whole (facefit.io.read_scan)."""
+    import re
+
+    from ..io import read_scan
+    from ..io.meshes import read_image_rgb
+
+    path = Path(path)
+    if path.suffix.lower() == ".obj":
+        libs = [m.decode("utf-8", "replace").strip() for m in re.findall(rb"^mtllib[ \t]+(.+?)\s*$", path.read_bytes(), re.M)]
+        for lib in libs:
+            mtl = path.parent / lib
+            if not mtl.is_file():
+                continue
+            for line in mtl.read_text(errors="replace").splitlines():
+                parts = line.strip().split(maxsplit=1)
+                if len(parts) == 2 and parts[0] == "map_Kd":
+                    img = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
+                    if img.is_file():
+                        return read_image_rgb(img)
+        return None
+    mesh, _ = read_scan(path, check_size=False)
+    return mesh.texture
+
+
 def _scan_texture_of_fit(folder: Path, report: dict) -> tuple[np.ndarray | None, str | None]:
     """The colour image of the scan a fit was made from (report.json's scan path, as given or beside
     the fit folder), or (None, why not)."""
-    from ..io import read_scan
-
     path = (report.get("scan") or {}).get("path")
     if not path:
         return None, "the fit's report names no scan"
@@ -337,12 +380,12 @@ def _scan_texture_of_fit(folder: Path, report: dict) -> tuple[np.ndarray | None,
     for p in cands:
         if p.is_file():
             try:
-                mesh, _ = read_scan(p, check_size=False)
+                tex = scan_texture(p)
             except FacefitError as exc:
                 return None, f"its scan {p} could not be read ({exc})"
-            if mesh.texture is None:
+            if tex is None:
                 return None, f"its scan {p} has no texture"
-            return mesh.texture, None
+            return tex, None
     return None, f"its scan {path} is not found"
 
 
@@ -363,8 +406,9 @@ def load_head(folder: str | Path) -> MorphHead:
             # the same faces in another order or rotation: bring the per-corner data into the generic order
             key = {tuple(sorted(f)): i for i, f in enumerate(F.tolist())}
             order = np.array([key[tuple(sorted(f))] for f in head.faces.tolist()])
-            rot = [(F[o].tolist().index(g[0])) for o, g in zip(order, head.faces.tolist())]
-            idx = (np.arange(3)[None] + np.array(rot)[:, None]) % 3
+            # corner k of generic face g is the corner of the file's face holding the same vertex
+            Fo = F[order]
+            idx = np.argmax(Fo[:, None, :] == head.faces[:, :, None], axis=2)  # (m, 3)
             fuv = None if fuv is None else fuv[order][np.arange(len(order))[:, None], idx]
             fm = fm[order]
         if fuv is None:
@@ -404,9 +448,9 @@ def normalise_rigidly(vertices: np.ndarray, reference: np.ndarray) -> np.ndarray
 
 def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, images: list, view: str,
                     size: int, center: np.ndarray, extent: float) -> np.ndarray:
-    """(size, size, 3) uint8 render (facefit.render) of a mesh with per-corner uv and several images:
-    the corners are unwelded and the images stacked into one atlas (each followed by a copy of its
-    left half, for u past 1 at a cylindrical seam)."""
+    """(size, size, 3) uint8 render (facefit.render, smooth shading) of a mesh with per-corner uv and
+    several images: the images are stacked into one atlas (each followed by a copy of its left half,
+    for u past 1 at a cylindrical seam) and the vertices split where their atlas uv differ."""
     from ..render import render
 
     bands, offs = [], []
@@ -428,8 +472,11 @@ def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, ima
         s = mat == k
         out[s, 0] = uv[s, 0] * w / W
         out[s, 1] = 1.0 - (y0 + (1.0 - uv[s, 1]) * h) / H
-    mesh = Mesh(vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3), uv=out, texture=atlas)
-    return render(mesh, view=view, size=(size, size), center=center, extent=extent, mode="color")
+    # one render vertex per distinct (vertex, atlas uv): shared across faces, so the shading is smooth
+    key = np.column_stack([faces.reshape(-1).astype(np.float64), np.round(out, 7)])
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    mesh = Mesh(vertices[uniq[:, 0].astype(np.int64)], inv.reshape(-1, 3), uv=uniq[:, 1:], texture=atlas)
+    return render(mesh, view=view, size=(size, size), center=center, extent=extent, mode="color", smooth=True)
 
 
 def _check_out(out: Path, a: Path, b: Path) -> None:
@@ -470,10 +517,7 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
     layout = A.layout or B.layout or makehuman_layout(tuple(cfg.texture_size))
     layout_from = "A" if A.layout is not None else "B" if B.layout is not None else "makehuman"
     t1 = time.perf_counter()
-    rasters = None
-    need = [h for h in (A, B) if h.layout is None or h.layout is not layout]
-    if need:
-        rasters = _layout_rasters(layout)
+    rasters = _LazyRasters(layout)
     IA = head_in_layout(A, layout, faces, rasters, cfg.grey)
     IB = head_in_layout(B, layout, faces, rasters, cfg.grey)
     t2 = time.perf_counter()
@@ -542,5 +586,5 @@ def fit_textured(fit, texture: np.ndarray, ears: list, size: tuple[int, int] = (
     (size (w, h)) and its ear textures on the ear faces. Returns (layout, images)."""
     base = makehuman_layout(size)
     head = MorphHead(fit.vertices, None, (), fit_vertex_colors(fit, texture), "fit", "")
-    img = head_in_layout(head, base, fit.faces, _layout_rasters(base), (0.5, 0.5, 0.5))
+    img = head_in_layout(head, base, fit.faces, _LazyRasters(base), (0.5, 0.5, 0.5))
     return with_ears(base, img, ears)
