@@ -31,6 +31,7 @@ COMMANDS = [
     ("process", "facefit.texture.process_cmd", "fit + texture + ears of one scan in one go"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
     ("status", "facefit.pipeline.status", "what a database holds and what each stage did (catalog counts, timings, errors)"),
+    ("morph", "facefit.texture.morph_cmd", "morph between two heads (geometry and texture): OBJ frames, renders, GIF/MP4"),
     ("demo", "facefit.pipeline.demo", "the main job on the embedded default data, results and pictures in one folder"),
 ]
 

@@ -35,6 +35,8 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "default.toml"
 # load_config builds each one, so a bad value is refused when the file is read
 SECTION_CLASSES: dict[str, str] = {
     "texture": "facefit.texture.config:TextureConfig",
+    "texture.ears": "facefit.texture.ears_config:EarConfig",
+    "morph": "facefit.texture.ears_config:MorphConfig",
 }
 
 T = TypeVar("T", bound="Section")

@@ -173,8 +173,7 @@ def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dic
         report["ears"] = {"done": False, "reason": "the ear step (facefit.texture.ears) is not in this build"}
         return []
     t0 = time.perf_counter()
-    ear_cfg = ears_mod.ear_config(cfg) if hasattr(ears_mod, "ear_config") else None
-    out = ears_mod.ear_textures(fit, scan, image, ear_cfg, points)
+    out = ears_mod.ear_textures(fit, scan, image, ears_mod.ear_config(cfg), points)
     report["ears"] = {"done": True, "sides": [e.side for e in out], "seconds": round(time.perf_counter() - t0, 4),
                       "reports": {e.side: e.report for e in out}}
     return out
@@ -211,7 +210,7 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
                 ears: bool = True, corner_uv: np.ndarray | None = None) -> TexturedHead:
     """The full-head texture and the ear textures of a fit (register.fit.FitResult) made from scan
     (its Mesh with per-vertex uv, mm) with colour image (h, w, 3) uint8 (None: grey, no ears).
-    ear_points: {"l": {...}, "r": {...}} given ear feature points (see facefit.texture.ears).
+    ear_points: given ear feature points in pixels ({"ear_l_sa": (x, y), ...}, ears.read_ear_points).
     corner_uv (m, 3, 2): the scan's uv per face corner where it has seams (scan_corner_uv)."""
     from ..config import load_config
     from .export import head_materials

@@ -12,33 +12,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scan", required=True, help="the scan the fit was made from, with its colour image")
     parser.add_argument("--out", required=True, help="output folder (may be the fit's own folder)")
     parser.add_argument("--ear-points", dest="ear_points",
-                        help="JSON file with the 14 ear feature points per ear in the colour image (default: found from the fit)")
+                        help="JSON file with ear feature points in the colour image (default: found from the fit; see docs/ears_and_morph.md)")
     parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
                         help="units of the scan (default: those the fit recorded, else declared or detected)")
-
-
-def read_ear_points(path):
-    """{side: {name: [u, v]}} from a JSON file, checked by the ear step."""
-    import json
-    from pathlib import Path
-
-    from ..errors import FacefitError
-
-    p = Path(path)
-    if not p.is_file():
-        raise FacefitError(f"ear points file {p} not found: give a JSON file")
-    try:
-        data = json.loads(p.read_text())
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise FacefitError(f"ear points file {p} is not valid JSON ({exc}): fix the file") from None
-    if not isinstance(data, dict):
-        raise FacefitError(f"ear points file {p} must hold an object {{\"l\": ..., \"r\": ...}}")
-    return data.get("ears", data)
 
 
 def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None, info=None, extra_files=None) -> dict:
     """Check, texture and write (the shared body of `texture` and `process`). Returns the report."""
     from ..config import load_config
+    from ..errors import FacefitError
     from ..io import read_scan
     from .head import (check_fit_uv, check_out_dir, check_scan_image, check_scan_matches_fit, save_textured_head, scan_corner_uv,
                        staged_output, stderr, texture_config, texture_fit)
@@ -47,7 +29,6 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
     tc = texture_config(cfg)
     out = check_out_dir(out)
     check_fit_uv(fit.uv)
-    ear_points = read_ear_points(ear_points_path) if ear_points_path else None
     t0 = time.perf_counter()
     if scan is None:
         if units == "auto":
@@ -56,6 +37,13 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
     t_read = time.perf_counter() - t0
     image = check_scan_image(scan, scan_path, tc, warn=stderr)
     check_scan_matches_fit(fit, scan, scan_path)
+    ear_points = None
+    if ear_points_path:
+        if image is None:
+            raise FacefitError("--ear-points needs the scan's colour image, and the scan has none")
+        from .ears import read_ear_points
+
+        ear_points = read_ear_points(ear_points_path, image.shape)
     corner_uv = scan_corner_uv(scan_path, scan) if (info or {}).get("uv_seam_vertices") else None
     result = texture_fit(fit, scan, image, cfg, ear_points, corner_uv=corner_uv)
     result.report["scan"] = {"path": str(scan_path), "image": None if image is None else [int(image.shape[1]), int(image.shape[0])]}
