@@ -32,7 +32,8 @@ def textured(fitted, tmp_path_factory) -> Path:
 
 
 def test_texture_writes_every_file(textured):
-    for name in ("head.obj", "head.mtl", "head_texture.png", "head.glb", "head_colours.ply", "texture.json"):
+    for name in ("head.obj", "head.mtl", "head_texture.png", "head.glb", "head_colours.ply", "texture.json",
+                 "texture_seen.png"):
         assert (textured / name).is_file(), name
     rep = json.loads((textured / "texture.json").read_text())
     t = rep["texture"]
@@ -82,7 +83,9 @@ def test_obj_reads_back_with_materials(textured):
 
     head = load_generic_head()
     t = read_textured_obj(textured / "head.obj")
-    assert t.materials == ["skin"] and t.images["skin"].shape == (500, 800, 3)
+    assert t.materials[0] == "skin" and t.images["skin"].shape == (500, 800, 3)
+    # the ear step (facefit.texture.ears): each ear its own material and image
+    assert set(t.materials[1:]) <= {"ear_l", "ear_r"} and all(t.images[m].ndim == 3 for m in t.materials)
     assert len(t.vertices) == head.n_vertices and np.array_equal(t.faces, head.faces)
     assert (t.face_uv[..., 0] >= 0).all() and (t.face_uv[..., 0] < 1.5).all()
     # the generic reader takes it too (one uv per vertex there)
@@ -216,3 +219,23 @@ def test_bad_input_is_refused_before_writing(fitted, tmp_path, capsys):
     (keep / "mine.txt").write_text("x")
     rc, err = _run(["texture", str(bad_fit), "--scan", str(scan), "--out", str(keep)], capsys)
     assert rc == 2 and sorted(p.name for p in keep.iterdir()) == ["mine.txt"]
+
+
+def test_process_writes_fit_and_texture(fitted, tmp_path, capsys):
+    scan, _, _ = fitted
+    out = tmp_path / "proc"
+    rc, err = _run(["process", str(scan), "--out", str(out)], capsys)
+    assert rc == 0, err
+    for name in ("fit.ply", "fit.npz", "landmarks.json", "report.json", "head.obj", "head.mtl", "head_texture.png",
+                 "head.glb", "head_colours.ply", "texture.json"):
+        assert (out / name).is_file(), name
+    from facefit.register.fit import FitResult
+
+    fit = FitResult.load(out)
+    assert np.isfinite(fit.uv).all(1).sum() == fit.report["bound"] or fit.bound.sum() > 0
+    # a scan without its colour image is refused before the fit runs
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(scan, bare / "scan.obj")
+    rc, err = _run(["process", str(bare / "scan.obj"), "--out", str(tmp_path / "proc2")], capsys)
+    assert rc == 2 and len(err) == 1 and not (tmp_path / "proc2").exists()
