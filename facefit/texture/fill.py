@@ -42,17 +42,42 @@ from .cylinder import cylindrical_coordinates, cylindrical_face_uv, cylinder_axe
 @dataclass(frozen=True)
 class TextureLayout:
     """The cylindrical texture of the generic topology: face_uv (m, 3, 2) per corner; width, height;
-    texel_face (height*width,) int the face under each texel (-1 none), texel_bary (height*width, 3)."""
+    texel_face (height*width,) int the face under each texel (-1 none), texel_bary (height*width, 3);
+    derived once: cov_idx (k,) the covered texels' flat indices, tface (k,) and tbary (k, 3) theirs,
+    nearest (height*width,) each texel's nearest covered texel, feature (height*width,) bool texels
+    of the eyes, nose and mouth regions."""
 
     face_uv: np.ndarray
     width: int
     height: int
     texel_face: np.ndarray
     texel_bary: np.ndarray
+    cov_idx: np.ndarray = None
+    tface: np.ndarray = None
+    tbary: np.ndarray = None
+    nearest: np.ndarray = None
+    feature: np.ndarray = None
 
     @property
     def covered(self) -> np.ndarray:
         return self.texel_face >= 0
+
+
+def _derived(face_uv, width, height, face, bary, head) -> TextureLayout:
+    from scipy.ndimage import distance_transform_edt
+
+    cov = face >= 0
+    _, (ri, ci) = distance_transform_edt(~cov.reshape(height, width), return_indices=True)
+    feature_v = np.zeros(head.n_vertices, bool)
+    for name in ("eyes", "nose", "mouth"):
+        try:
+            feature_v[head.region(name)] = True
+        except FacefitError:
+            pass
+    feature = np.zeros(height * width, bool)
+    feature[cov] = feature_v[head.faces].any(1)[face[cov]]
+    idx = np.flatnonzero(cov)
+    return TextureLayout(face_uv, width, height, face, bary, idx, face[idx], bary[idx], (ri * width + ci).ravel(), feature)
 
 
 def ear_faces(head) -> np.ndarray:
@@ -82,7 +107,7 @@ def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
     cache = facefit_home() / "cache" / f"texture_layout_{code}.npz"
     if cache.is_file():
         z = np.load(cache)
-        return TextureLayout(face_uv, width, height, z["face"].astype(np.int64), z["bary"].astype(np.float64))
+        return _derived(face_uv, width, height, z["face"].astype(np.int64), z["bary"].astype(np.float64), head)
     # where faces overlap in the cylinder (ears, the underside of the chin and nose), the skull and
     # skin further from the axis win: the ears have their own texture, and the outer sheet is the one seen
     _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
@@ -96,7 +121,7 @@ def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
                 np.savez(fh, face=face.astype(np.int32), bary=bary)
     except OSError:
         pass  # a read-only cache: computed again next time
-    return TextureLayout(face_uv, width, height, face, bary)
+    return _derived(face_uv, width, height, face, bary, head)
 
 
 # --------------------------------------------------------------------------------------------
@@ -326,7 +351,13 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
         rhs_vals = np.where((known | inner)[..., None], np.where(known[..., None], values, first), 0.0)
         res = first.reshape(-1, nc).copy()
         if len(idx):
-            res[idx] = splu(A.tocsc()).solve(B @ rhs_vals.reshape(-1, nc))
+            # conjugate gradients from the coarse solution: the band is narrow, a few dozen steps do
+            from scipy.sparse.linalg import cg
+
+            rhs = B @ rhs_vals.reshape(-1, nc)
+            M = sp.diags(1.0 / A.diagonal())
+            for j in range(nc):
+                res[idx, j], _ = cg(A, rhs[:, j], x0=res[idx, j], rtol=1e-6, maxiter=200, M=M)
         return np.where(unknown[..., None], res.reshape(h, w, nc), out)
     A, B, idx = grid_laplacian_system(unknown, known, 1.0 / decay ** 2)
     res = out.reshape(-1, nc).copy()
@@ -338,17 +369,19 @@ def random_phase_detail(patch: np.ndarray, shape: tuple[int, int], seed: int) ->
     """(h, w, 3) periodic random-phase noise with the autocorrelation of patch (s, s, 3) (zero mean):
     the patch convolved circularly with one white-noise field for all channels (so the colours keep
     their correlation), normalised so that each channel's variance is the patch's."""
+    from scipy import fft
+
     h, w = shape
     s = patch.shape[0]
     rng = np.random.default_rng(seed)
-    noise = rng.standard_normal((h, w))
+    noise = rng.standard_normal((h, w), dtype=np.float32)
     win = np.outer(np.hanning(s + 2)[1:-1], np.hanning(s + 2)[1:-1])  # a soft edge: no cross-shaped spectral leak
     p = (patch - patch.mean((0, 1))) * win[..., None]
     p *= np.sqrt((patch.var((0, 1)) + 1e-12) / np.maximum((p ** 2).mean((0, 1)), 1e-12))
-    kernel = np.zeros((h, w, 3))
+    kernel = np.zeros((h, w, 3), np.float32)
     kernel[:s, :s] = p / s
-    N = np.fft.rfft2(noise)
-    out = np.fft.irfft2(np.fft.rfft2(kernel, axes=(0, 1)) * N[..., None], s=(h, w), axes=(0, 1))
+    N = fft.rfft2(noise)
+    out = fft.irfft2(fft.rfft2(kernel, axes=(0, 1)) * N[..., None], s=(h, w), axes=(0, 1))
     return out
 
 
@@ -402,21 +435,6 @@ class CylindricalTexture:
     report: dict = field(default_factory=dict)
 
 
-def _skin_allowed(layout: TextureLayout, head, excluded: np.ndarray) -> np.ndarray:
-    """(h, w) bool: texels of plain skin to draw detail from (not the eyes, nose or mouth regions,
-    not the excluded (h*w,) texels: the scalp, colours that fail the skin test)."""
-    feature = np.zeros(head.n_vertices, bool)
-    for name in ("eyes", "nose", "mouth"):
-        try:
-            feature[head.region(name)] = True
-        except FacefitError:
-            pass
-    bad_face = feature[head.faces].any(1)
-    f = layout.texel_face
-    ok = (f >= 0) & ~np.where(f >= 0, bad_face[np.maximum(f, 0)], True) & ~excluded
-    return ok.reshape(layout.height, layout.width)
-
-
 def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, lookup: ScanLookup | None, cfg,
                  head=None) -> CylindricalTexture:
     """The full-head cylindrical texture of a fitted head (vertices (n, 3) in the generic topology,
@@ -434,8 +452,8 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
 
     t0 = time.perf_counter()
     cov = layout.covered
-    tf = layout.texel_face[cov]
-    P = np.einsum("kc,kcj->kj", layout.texel_bary[cov], vertices[faces[tf]])  # texel points on the fitted surface
+    cov_idx, tf, tb = layout.cov_idx, layout.tface, layout.tbary
+    P = np.einsum("kc,kcj->kj", tb, vertices[faces[tf]])  # texel points on the fitted surface
     nb = binding.bound[faces].sum(1)
     face_case = np.where(nb == 3, 1, np.where(nb > 0, 2, 3))
     times["texel_points"] = time.perf_counter() - t0
@@ -452,7 +470,7 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         ask = np.flatnonzero(nb[tf] > 0)
         from ..mesh import vertex_normals
 
-        N = np.einsum("kc,kcj->kj", layout.texel_bary[cov][ask], vertex_normals(vertices, faces)[faces[tf[ask]]])
+        N = np.einsum("kc,kcj->kj", tb[ask], vertex_normals(vertices, faces)[faces[tf[ask]]])
         N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
         uv, dist = lookup.uv_at(P[ask], N, cfg.lookup_max_mm)
         near = dist <= cfg.lookup_max_mm
@@ -466,7 +484,6 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         skin_t[test] = binding.skin.is_skin(pix[test])
         removed_t = has_pix & scalp_t & ~skin_t
         # the mixed colours at a cap's or hair's edge: the scalp texels next to removed ones go too
-        cov_idx = np.flatnonzero(cov)
         grid = np.zeros(H * W, bool)
         grid[cov_idx[removed_t]] = True
         grown = _dilate_wrap(grid.reshape(H, W), cfg.cap_margin_texels).ravel()[cov]
@@ -513,47 +530,44 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
 
     # Eq. 15 everywhere (the seen texels then take their pixel)
     t0 = time.perf_counter()
-    base = np.einsum("kc,kcj->kj", layout.texel_bary[cov], C[faces[tf]])
-    img = np.zeros((H * W, 3))
-    img[cov] = np.where(has_pix[:, None], pix, base)
+    base = np.einsum("kc,kcj->kj", tb, C[faces[tf]]).astype(np.float32)
+    img = np.zeros((H * W, 3), np.float32)
+    img[cov_idx] = np.where(has_pix[:, None], pix, base)
     seen = np.zeros(H * W, bool)
-    seen[np.flatnonzero(cov)[has_pix]] = True
+    seen[cov_idx[has_pix]] = True
     seen = seen.reshape(H, W)
     covered = cov.reshape(H, W)
-    guide = np.zeros((H * W, 3))
-    guide[cov] = base
+    guide = np.zeros((H * W, 3), np.float32)
+    guide[cov_idx] = base
     guide = guide.reshape(H, W, 3)
     img = img.reshape(H, W, 3)
     rep = {}
     if cfg.detail and seen.any():
-        not_skin = np.zeros(H * W, bool)
-        not_skin[np.flatnonzero(cov)[scalp_t | ~skin_t]] = True
-        allowed = _skin_allowed(layout, head, not_skin)
+        allowed = np.zeros(H * W, bool)
+        allowed[cov_idx[~scalp_t & skin_t]] = True
+        allowed = (allowed & ~layout.feature).reshape(H, W)
         patch, rep = detail_patch(img, seen, allowed, cfg.detail_patch_texels, cfg.detail_sigma_texels)
         if patch is not None:
             patch = patch * min(1.0, cfg.detail_max_std / max(float(patch.std((0, 1)).max()), 1e-12))
-            guide = guide + cfg.detail_gain * random_phase_detail(patch, (H, W), cfg.detail_seed)
+            guide += (cfg.detail_gain * random_phase_detail(patch, (H, W), cfg.detail_seed)).astype(np.float32)
     times["detail"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     unseen = covered & ~seen
     if cfg.blend and seen.any() and unseen.any():
         diff = np.where(seen[..., None], img - guide, 0.0)
         corr = membrane(diff, seen, unseen, cfg.blend_coarse, cfg.blend_band_texels, cfg.blend_decay_texels)
-        img = np.where(unseen[..., None], guide + corr, img)
+        img[unseen] = guide[unseen] + corr[unseen]
     else:
-        img = np.where(unseen[..., None], guide, img)
+        img[unseen] = guide[unseen]
     times["blend"] = time.perf_counter() - t0
 
     # texels under no face take the nearest covered texel's colour (bleeding room for mip-maps)
     t0 = time.perf_counter()
-    from scipy.ndimage import distance_transform_edt
-
-    _, (ri, ci) = distance_transform_edt(~covered, return_indices=True)
-    img = img[ri, ci]
+    img = img.reshape(-1, 3)[layout.nearest].reshape(H, W, 3)
     image = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     times["finish"] = time.perf_counter() - t0
     removed = np.zeros(H * W, bool)
-    removed[np.flatnonzero(cov)[removed_t]] = True
+    removed[cov_idx[removed_t]] = True
     times["total"] = time.perf_counter() - t_all
     report = {
         "width": W, "height": H, "covered_texels": int(cov.sum()), "seen_texels": int(seen.sum()),
