@@ -520,9 +520,10 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
                            "from; check the fit (report.json: bound) and the scan's texture")
     C, have, round_of = propagate_colours(binding.colours, known, weights)
     rounds = int(round_of.max())
-    # far from what the scan saw, the colour tends to the subject's own skin tone (the forehead's):
-    # the rounds alone carry a shadowed hairline's or nape's colour over the whole skull
-    tone = np.exp(binding.skin.mean) - 0.02
+    # far from what the scan saw, the colour tends to the subject's own skin tone (the median of the
+    # skin-coloured bound vertices): the rounds alone carry a shadowed hairline's or nape's colour
+    # over the whole skull
+    tone = np.median(binding.colours[known], axis=0)
     w = np.clip(np.where(have, round_of, rounds) / max(cfg.tone_rounds, 1e-9), 0.0, 1.0)[:, None]
     C = np.where(known[:, None], C, (1.0 - w) * C + w * tone)
     C = smooth_unknown(C, known, weights, cfg.smooth_unseen_iterations)
