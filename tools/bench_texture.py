@@ -40,6 +40,7 @@ def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv) ->
     from facefit.texture.head import bind_fit
 
     image = scan.texture
+    c0 = time.process_time()
     t0 = time.perf_counter()
     lookup = ScanLookup.build(scan, image, corner_uv)
     binding = bind_fit(fit, lookup, image, tcfg)
@@ -47,10 +48,12 @@ def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv) ->
     t0 = time.perf_counter()
     tex = fill_texture(fit.vertices, fit.faces, binding, lookup, tcfg)
     t_fill = time.perf_counter() - t0
+    cpu = time.process_time() - c0
 
     out = texture_figures(fit, tex, scan, truth_dir, cfg_all["scanner"], tcfg)
     out["seconds_binding"] = t_bind
     out["seconds_fill"] = t_fill
+    out["cpu_seconds"] = cpu
     return out
 
 
@@ -94,25 +97,28 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['cap_residue_pct']:.3f} %, border step {r['border_step']:.2f} vs own {r['border_own']:.2f} "
                   f"(skin {r['border_step_skin']:.2f} vs {r['border_own_skin']:.2f}), "
                   f"u seam {r['seam_step']:.2f} vs own {r['seam_own']:.2f}, filled {r['filled_pct']:.0f} %, "
-                  f"binding {r['seconds_binding']:.3f} s, fill {r['seconds_fill']:.3f} s", flush=True)
-    lines = ["| scan | variant | PSNR seen (dB) | scan's own (dB) | cap residue (%) | border step / own | skin border step / own | u seam step / own | filled (%) | binding (s) | fill (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f"binding {r['seconds_binding']:.3f} s, fill {r['seconds_fill']:.3f} s (CPU {r['cpu_seconds']:.3f} s)", flush=True)
+    lines = ["| scan | variant | PSNR seen (dB) | scan's own (dB) | cap residue (%) | border step / own | skin border step / own | u seam step / own | filled (%) | binding (s) | fill (s) | CPU (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['id']} | {r['variant']} | {r['psnr_seen']:.2f} | {r['psnr_scan']:.2f} | {r['cap_residue_pct']:.3f} | "
                      f"{r['border_step']:.2f} / {r['border_own']:.2f} | {r['border_step_skin']:.2f} / {r['border_own_skin']:.2f} | "
-                     f"{r['seam_step']:.2f} / {r['seam_own']:.2f} | {r['filled_pct']:.0f} | {r['seconds_binding']:.3f} | {r['seconds_fill']:.3f} |")
+                     f"{r['seam_step']:.2f} / {r['seam_own']:.2f} | {r['filled_pct']:.0f} | {r['seconds_binding']:.3f} | {r['seconds_fill']:.3f} | "
+                     f"{r['cpu_seconds']:.3f} |")
     for name in args.variants.split(","):
         rs = [r for r in rows if r["variant"] == name]
         if rs:
             m = {k: float(np.mean([r[k] for r in rs])) for k in ("psnr_seen", "psnr_scan", "cap_residue_pct", "border_step",
                                                                   "border_own", "border_step_skin", "border_own_skin",
                                                                   "seam_step", "seam_own", "filled_pct",
-                                                                  "seconds_binding", "seconds_fill")}
+                                                                  "seconds_binding", "seconds_fill", "cpu_seconds")}
             lines.append(f"| mean | {name} | {m['psnr_seen']:.2f} | {m['psnr_scan']:.2f} | {m['cap_residue_pct']:.3f} | "
                          f"{m['border_step']:.2f} / {m['border_own']:.2f} | {m['border_step_skin']:.2f} / {m['border_own_skin']:.2f} | "
                          f"{m['seam_step']:.2f} / {m['seam_own']:.2f} | "
-                         f"{m['filled_pct']:.0f} | {m['seconds_binding']:.3f} | {m['seconds_fill']:.3f} |")
-    table = "\n".join(lines)
+                         f"{m['filled_pct']:.0f} | {m['seconds_binding']:.3f} | {m['seconds_fill']:.3f} | {m['cpu_seconds']:.3f} |")
+    import os
+
+    table = "\n".join(lines) + f"\n\n(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores when it finished)"
     print(table)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -41,5 +41,6 @@ class TextureConfig(Section):
     blend_coarse: int = spec(range=(1, 16))
     blend_band_texels: int = spec(range=(0, 10000))
     blend_decay_texels: float = spec(range=(1.0, None))
+    blend_feather_texels: float = spec(range=(0.0, 64.0))
     missing_image: str = spec(choices=("error", "grey"))
     grey: float = spec(range=(0.0, 1.0))

@@ -266,6 +266,16 @@ def _dilate_wrap(mask: np.ndarray, radius: int) -> np.ndarray:
     return out[:, radius:-radius].astype(bool)
 
 
+def _blur_wrap(img: np.ndarray, sigma: float) -> np.ndarray:
+    """A Gaussian blur (sigma texels) of an (h, w[, c]) float32 image that wraps around in columns."""
+    import cv2
+
+    pad = int(np.ceil(3 * sigma)) + 1
+    ext = np.concatenate([img[:, -pad:], img, img[:, :pad]], 1)
+    out = cv2.GaussianBlur(ext, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    return out[:, pad:-pad]
+
+
 def _distance_wrap(mask: np.ndarray) -> np.ndarray:
     """(h, w) float: each texel's distance (texels) to the nearest True texel of mask, wrapping in columns."""
     import cv2
@@ -556,6 +566,16 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
     unseen = covered & ~seen
     if cfg.blend and seen.any() and unseen.any():
         diff = np.where(seen[..., None], img - guide, 0.0)
+        if cfg.blend_feather_texels > 0:
+            # the seen texels nearest the border cross-fade into the synthesised texture (with the seen
+            # colours' local mean): two independent fine textures meeting at a line always step more
+            # than either varies within itself
+            m = seen.astype(np.float32)
+            sig = float(cfg.blend_feather_texels)
+            low = _blur_wrap(diff.astype(np.float32), sig) / np.maximum(_blur_wrap(m, sig), 1e-6)[..., None]
+            alpha = np.clip((_distance_wrap(unseen) - 0.5) / sig, 0.0, 1.0)[..., None]
+            diff = np.where(seen[..., None], alpha * diff + (1.0 - alpha) * low, 0.0)
+            img[seen] = guide[seen] + diff[seen]
         corr = membrane(diff, seen, unseen, cfg.blend_coarse, cfg.blend_band_texels, cfg.blend_decay_texels)
         img[unseen] = guide[unseen] + corr[unseen]
     else:
