@@ -193,3 +193,14 @@ def test_membrane_meets_the_known_values_and_wraps():
     assert abs(out2[20, 31, 0] - out2[20, 18, 0]) < 0.05
     # across the texture's edge (column 79 next to column 0) the values run on smoothly
     assert abs(out2[20, 0, 0] - out2[20, W - 1, 0]) < 0.05
+
+
+def test_membrane_on_sizes_the_coarse_grid_does_not_tile():
+    from facefit.texture.fill import membrane
+
+    rng = np.random.default_rng(1)
+    for H, W in ((37, 90), (41, 81)):
+        known = rng.random((H, W)) < 0.05
+        vals = np.where(known, 1.0, 0.0)[..., None]
+        out = membrane(vals, known, ~known, coarse=4, band=4)
+        assert out.shape == (H, W, 1) and np.allclose(out[..., 0], 1.0, atol=1e-3)

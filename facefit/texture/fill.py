@@ -335,7 +335,14 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
     out = np.where(known[..., None], values, 0.0)
     if not unknown.any():
         return out
-    if coarse > 1 and h >= 4 * coarse and w % coarse == 0 and h % coarse == 0:
+    # the coarse grid must tile the columns exactly (they wrap): the largest factor <= coarse that
+    # divides the width; rows are padded with absent texels instead
+    coarse = max(k for k in range(1, max(int(coarse), 1) + 1) if w % k == 0)
+    if coarse > 1 and h % coarse:
+        pad = coarse - h % coarse
+        grow = lambda a: np.concatenate([a, np.zeros((pad,) + a.shape[1:], a.dtype)], 0)  # noqa: E731
+        return membrane(grow(values), grow(known), grow(unknown), coarse, band, decay)[:h]
+    if coarse > 1 and h >= 4 * coarse:
         hc, wc = h // coarse, w // coarse
         kb = known.reshape(hc, coarse, wc, coarse)
         cnt = kb.sum((1, 3))
@@ -379,8 +386,7 @@ def random_phase_detail(patch: np.ndarray, shape: tuple[int, int], seed: int) ->
     """(h, w, 3) periodic random-phase noise with the autocorrelation of patch (s, s, 3) (zero mean):
     the patch convolved circularly with one white-noise field for all channels (so the colours keep
     their correlation), normalised so that each channel's variance is the patch's."""
-    from scipy import fft
-
+    fft = np.fft  # (scipy.fft's first import costs 0.1 s of each command)
     h, w = shape
     s = patch.shape[0]
     rng = np.random.default_rng(seed)
