@@ -204,3 +204,23 @@ def test_membrane_on_sizes_the_coarse_grid_does_not_tile():
         vals = np.where(known, 1.0, 0.0)[..., None]
         out = membrane(vals, known, ~known, coarse=4, band=4)
         assert out.shape == (H, W, 1) and np.allclose(out[..., 0], 1.0, atol=1e-3)
+
+
+def test_texture_for_a_synthesised_head_and_the_mean(head, tmp_path):
+    from facefit.texture.export import read_textured_obj
+    from facefit.texture.head import texture_for_head
+    from facefit.texture.mean import mean_texture
+
+    a = np.full((500, 800, 3), 100, np.uint8)
+    b = np.full((500, 800, 3), 200, np.uint8)
+    wa, wb = np.ones((500, 800)), np.ones((500, 800))
+    wa[:, :400] = 0.25  # b counts more on the left half
+    m = mean_texture([a, b], [wa, wb])
+    assert m[0, 0, 0] == 180 and m[0, 799, 0] == 150
+    V = head.vertices * 1.05  # any head in the generic topology
+    mats = texture_for_head(V, m, out_dir=tmp_path)
+    assert mats[0].name == "skin" and len(mats[0].faces) == len(head.faces)
+    t = read_textured_obj(tmp_path / "head.obj")
+    assert np.allclose(t.vertices, V, atol=1e-5) and t.images["skin"].shape == (500, 800, 3)
+    with pytest.raises(Exception):
+        texture_for_head(V[:10], m)
