@@ -26,18 +26,24 @@ def atlas_mesh(vertices: np.ndarray, faces: np.ndarray, materials: list) -> Mesh
         x += w + extra.shape[1]
     atlas = np.concatenate(tiles, 1)
     W = atlas.shape[1]
-    V, UV = [], []
+    corner_v, UV = [], []
     for m, (x0, w) in zip(materials, spans):
-        V.append(vertices[faces[m.faces]].reshape(-1, 3))
+        corner_v.append(faces[m.faces].reshape(-1))
         uv = m.face_uv.reshape(-1, 2).copy()
         uv[:, 0] = (x0 + uv[:, 0] * w) / W
         UV.append(uv)
-    V = np.concatenate(V)
-    return Mesh(V, np.arange(len(V)).reshape(-1, 3), uv=np.concatenate(UV), texture=np.ascontiguousarray(atlas))
+    corner_v, UV = np.concatenate(corner_v), np.concatenate(UV)
+    # one render vertex per distinct (vertex, atlas uv): split only at seams, so smooth shading works
+    key = np.round(np.column_stack([corner_v, UV * 1e6]), 0)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    first = np.zeros(len(uniq), np.int64)
+    first[inv.ravel()] = np.arange(len(inv.ravel()))
+    return Mesh(vertices[corner_v[first]], inv.reshape(-1, 3), uv=UV[first], texture=np.ascontiguousarray(atlas))
 
 
 def render_views(vertices: np.ndarray, faces: np.ndarray, materials: list, views=("front", "three_quarter", "left", "back"),
-                 size=(360, 420), up=(0.0, 1.0, 0.0), frame: np.ndarray | None = None) -> list[np.ndarray]:
+                 size=(360, 420), up=(0.0, 1.0, 0.0), frame: np.ndarray | None = None,
+                 smooth: bool = True) -> list[np.ndarray]:
     """Renders of a textured head from the named views. frame: a 4x4 transform into a frame whose
     y is up and z forward (the head frame), so the named views are the head's own."""
     from ..mesh import apply_transform
@@ -45,4 +51,4 @@ def render_views(vertices: np.ndarray, faces: np.ndarray, materials: list, views
 
     V = vertices if frame is None else apply_transform(frame, vertices)
     mesh = atlas_mesh(V, faces, materials)
-    return [render(mesh, view=v, size=size, mode="color", up=up, smooth=False) for v in views]
+    return [render(mesh, view=v, size=size, mode="color", up=up, smooth=smooth) for v in views]

@@ -383,21 +383,32 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
 
 
 def random_phase_detail(patch: np.ndarray, shape: tuple[int, int], seed: int) -> np.ndarray:
-    """(h, w, 3) periodic random-phase noise with the autocorrelation of patch (s, s, 3) (zero mean):
-    the patch convolved circularly with one white-noise field for all channels (so the colours keep
-    their correlation), normalised so that each channel's variance is the patch's."""
-    fft = np.fft  # (scipy.fft's first import costs 0.1 s of each command)
+    """(h, w, 3) periodic random-phase noise with the patch's (s, s, 3) power spectrum, averaged over
+    directions (skin is about isotropic, and a scan's pixel grid puts peaks in a patch's spectrum
+    that would tile the head with a hatch): one white-noise field shaped per channel, so the colours
+    keep their correlation; each channel's variance is the patch's. Periodic, so it wraps across u."""
     h, w = shape
     s = patch.shape[0]
-    rng = np.random.default_rng(seed)
-    noise = rng.standard_normal((h, w), dtype=np.float32)
-    win = np.outer(np.hanning(s + 2)[1:-1], np.hanning(s + 2)[1:-1])  # a soft edge: no cross-shaped spectral leak
+    win = np.outer(np.hanning(s + 2)[1:-1], np.hanning(s + 2)[1:-1])  # no leak from the patch's edges
     p = (patch - patch.mean((0, 1))) * win[..., None]
-    p *= np.sqrt((patch.var((0, 1)) + 1e-12) / np.maximum((p ** 2).mean((0, 1)), 1e-12))
-    kernel = np.zeros((h, w, 3), np.float32)
-    kernel[:s, :s] = p / s
-    N = fft.rfft2(noise)
-    out = fft.irfft2(fft.rfft2(kernel, axes=(0, 1)) * N[..., None], s=(h, w), axes=(0, 1))
+    power = np.abs(np.fft.fft2(p, axes=(0, 1))) ** 2  # (s, s, 3)
+    fy, fx = np.meshgrid(np.fft.fftfreq(s), np.fft.fftfreq(s), indexing="ij")
+    r = np.hypot(fx, fy).ravel()
+    bins = np.linspace(0.0, np.sqrt(0.5), s // 2 + 2)
+    which = np.clip(np.digitize(r, bins) - 1, 0, len(bins) - 2)
+    count = np.maximum(np.bincount(which, minlength=len(bins) - 1), 1)
+    centres = 0.5 * (bins[1:] + bins[:-1])
+    gy, gx = np.meshgrid(np.fft.fftfreq(h), np.fft.rfftfreq(w), indexing="ij")
+    gr = np.hypot(gx, gy)
+    rng = np.random.default_rng(seed)
+    N = np.fft.rfft2(rng.standard_normal((h, w)))
+    out = np.zeros((h, w, 3))
+    for c in range(3):
+        radial = np.bincount(which, weights=power[..., c].ravel(), minlength=len(bins) - 1) / count
+        radial[0] = 0.0  # no mean
+        amp = np.sqrt(np.interp(gr, centres, radial, right=0.0))
+        x = np.fft.irfft2(N * amp, s=(h, w))
+        out[..., c] = x * np.sqrt(patch[..., c].var() / max(float(x.var()), 1e-18))
     return out
 
 
@@ -421,7 +432,10 @@ def detail_patch(texture: np.ndarray, seen: np.ndarray, allowed: np.ndarray, siz
     if rows.min() < 0 or rows.max() >= texture.shape[0]:
         return None, {"patch": None}
     p = texture[rows][:, cols].astype(np.float32)
-    hp = p - cv2.GaussianBlur(p, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    # a band: finer than sigma, but not the texel-level aliasing of the scan's pixel grid (its
+    # periodic pattern would tile the whole skull)
+    hp = (cv2.GaussianBlur(p, (0, 0), 0.8, borderType=cv2.BORDER_REFLECT)
+          - cv2.GaussianBlur(p, (0, 0), sigma, borderType=cv2.BORDER_REFLECT))
     return hp.astype(np.float64), {"patch": {"row": int(r), "col": int(c), "side": 2 * half,
                                              "detail_std": hp.std((0, 1)).round(4).tolist()}}
 
