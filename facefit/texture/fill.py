@@ -374,7 +374,7 @@ def membrane(values: np.ndarray, known: np.ndarray, unknown: np.ndarray, coarse:
             rhs = B @ rhs_vals.reshape(-1, nc)
             M = sp.diags(1.0 / A.diagonal())
             for j in range(nc):
-                res[idx, j], _ = cg(A, rhs[:, j], x0=res[idx, j], rtol=1e-6, maxiter=200, M=M)
+                res[idx, j], _ = cg(A, rhs[:, j], x0=res[idx, j], rtol=1e-4, maxiter=100, M=M)
         return np.where(unknown[..., None], res.reshape(h, w, nc), out)
     A, B, idx = grid_laplacian_system(unknown, known, 1.0 / decay ** 2)
     res = out.reshape(-1, nc).copy()
