@@ -69,7 +69,7 @@ def main() -> int:
     colour_variants = {"auto": cfg, "scan": r(cfg, min_seen_fraction=0.0, min_view_cos=0.0, fallback="skin"),
                        "skin": r(cfg, min_seen_fraction=1.0, min_view_cos=1.0, fallback="skin"),
                        "skin, cheek tone": r(cfg, min_seen_fraction=1.0, min_view_cos=1.0, fallback="skin", tone_min_pixels=10 ** 9),
-                       "skin, no AO": r(cfg, min_seen_fraction=1.0, min_view_cos=1.0, fallback="skin", ao_strength=0.0)}
+                       "skin, AO 0.6": r(cfg, min_seen_fraction=1.0, min_view_cos=1.0, fallback="skin", ao_strength=0.6)}
     place_variants = {"fit's own ear (default)": r(cfg, reference_mesh="fit", local_adaptation="interpolate"),
                       "generic + interpolate": r(cfg, reference_mesh="generic", local_adaptation="interpolate"),
                       "generic + Eq. 18 as printed": r(cfg, reference_mesh="generic", local_adaptation="paper"),

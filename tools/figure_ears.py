@@ -100,6 +100,8 @@ def main() -> int:
     ap.add_argument("--scan", required=True, action="append", help="its scan (repeat, same order)")
     ap.add_argument("--side", action="append", help="ear side per row (default l)")
     ap.add_argument("--title", action="append", help="row titles")
+    ap.add_argument("--reference", choices=["generic", "fit"], default="generic",
+                    help="the reference ear warped in the picture (default generic: the paper's; [texture.ears] default is fit)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     from facefit.config import load_config, section
@@ -107,7 +109,9 @@ def main() -> int:
     from facefit.register.fit import FitResult
     from facefit.render import montage, save_png
 
-    cfg = section(load_config(), "texture.ears")
+    import dataclasses
+
+    cfg = dataclasses.replace(section(load_config(), "texture.ears"), reference_mesh=args.reference)
     sides = args.side or ["l"] * len(args.fit)
     rows, titles = [], []
     for i, (f, s) in enumerate(zip(args.fit, args.scan)):

@@ -244,10 +244,17 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
         return None, 0.0
     lo, hi = near.min(0) - cfg.map_margin_mm, near.max(0) + cfg.map_margin_mm
     V = scan.vertices
-    sel = ((V >= lo) & (V <= hi)).all(1)
-    if sel.sum() < cfg.map_min_points:
+    # one axis over every vertex, the other two over the survivors (3x fewer comparisons)
+    idx = np.flatnonzero((V[:, 0] >= lo[0]) & (V[:, 0] <= hi[0]))
+    W = V[idx]
+    idx = idx[(W[:, 1] >= lo[1]) & (W[:, 1] <= hi[1]) & (W[:, 2] >= lo[2]) & (W[:, 2] <= hi[2])]
+    if len(idx) < cfg.map_min_points:
         return None, 0.0
-    F = scan.faces[sel[scan.faces].all(1)]
+    sel = np.zeros(len(V), bool)
+    sel[idx] = True
+    f0 = np.flatnonzero(sel[scan.faces[:, 0]])
+    F = scan.faces[f0]
+    F = F[sel[F[:, 1]] & sel[F[:, 2]]]
     uv = scan.uv
     jump = np.abs(uv[F] - uv[np.roll(F, 1, axis=1)]).max(axis=(1, 2))
     F = F[jump < cfg.uv_jump]
@@ -278,12 +285,28 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
 
 
 def raster_mask(shape: tuple[int, int], triangles: np.ndarray) -> np.ndarray:
-    """(h, w) bool: pixels covered by triangles (k, 3, 2) given in pixel coordinates."""
+    """(h, w) bool: pixels covered by triangles (k, 3, 2) given in pixel coordinates.
+
+    Triangles outside the image are skipped; those smaller than 1.5 pixels (a dense range grid: about
+    two per pixel) are splatted at their corners and the gaps closed (3 x 3), the rest filled (OpenCV)."""
     import cv2
 
+    h, w = shape
     mask = np.zeros(shape, np.uint8)
-    if len(triangles):
-        pts = np.round((triangles + 0.5) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+    if len(triangles) == 0:
+        return mask.astype(bool)
+    lo, hi = triangles.min(1), triangles.max(1)
+    inside = (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= w - 0.5) & (lo[:, 1] <= h - 0.5)
+    triangles, lo, hi = triangles[inside], lo[inside], hi[inside]
+    small = (hi - lo).max(1) < 1.5
+    if small.any():
+        c = np.round(triangles[small].reshape(-1, 2)).astype(np.int64)
+        ok = (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
+        splat = np.zeros(shape, np.uint8)
+        splat[c[ok, 1], c[ok, 0]] = 1
+        mask |= cv2.morphologyEx(splat, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    if (~small).any():
+        pts = np.round((triangles[~small] + 0.5) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
         cv2.fillPoly(mask, list(pts), 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
 
