@@ -163,3 +163,36 @@ def test_bad_inputs(fitted_scan, ear_cfg):
     fit, scan, _ = fitted_scan
     with pytest.raises(FacefitError, match="uint8"):
         ear_textures(fit, scan, scan.texture.astype(np.float32), ear_cfg)
+
+
+def _real_scan_dir():
+    """The real scan james (shared/real-scans/james beside the checkout, or $FACEFIT_REAL_SCANS), or None."""
+    import os
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1]
+    for base in filter(None, [os.environ.get("FACEFIT_REAL_SCANS"), here.parent / "shared" / "real-scans",
+                              here.parent.parent / "shared" / "real-scans", Path("/work/shared/real-scans")]):
+        d = Path(base) / "james"
+        if (d / "james.obj").is_file() and (d / "james.jpg").is_file():
+            return d
+    return None
+
+
+@pytest.mark.skipif(_real_scan_dir() is None, reason="the real scan (shared/real-scans/james) is not here")
+def test_real_scan_ears(ear_cfg):
+    """James (two 3/4 camera views, hair over the upper ears): the right ear is seen well enough for its
+    own pixels, the left too obliquely: it takes the right ear's texture mirrored."""
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.register.fit import fit_scan
+    from facefit.texture.ears import ear_textures
+
+    scan, _ = read_scan(_real_scan_dir() / "james.obj")
+    fit = fit_scan(scan, None, load_config())
+    left, right = ear_textures(fit, scan, scan.texture, ear_cfg)
+    assert right.report["mode"] == "scan" and left.report["mode"] in ("scan", "mirror"), (left.report, right.report)
+    assert right.report["seen_fraction"] > 0.5
+    # skin, not hair or the dark background: the ear's median colour is light and warm
+    med = np.median(right.image.reshape(-1, 3).astype(float), 0)
+    assert med.mean() > 70 and med[0] > med[2], med

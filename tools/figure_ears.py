@@ -53,7 +53,6 @@ def _overlay(image, lo, k, tri_px, points_red=None, points_green=None):
 
 def ear_figure(fit, scan, side: str, cfg) -> list[np.ndarray]:
     from facefit.generic import load_generic_head
-    from facefit.mesh import Mesh
     from facefit.render import render
     from facefit.texture.ears import ear_textures, ear_topology, fit_ear_in_image
     from facefit.texture.morph import fit_textured, render_textured

@@ -163,9 +163,10 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     m = len(faces)
     lines = [f"# facefit morph frame, units mm\nmtllib {mtl_path.name}\n"]
     lines.append("".join(f"v {x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in vertices))
-    uv = layout.face_uv.reshape(-1, 2)
+    # one vt per distinct uv (corners that share a texel position share a line)
+    uv, inv = np.unique(np.round(layout.face_uv.reshape(-1, 2), 6), axis=0, return_inverse=True)
     lines.append("".join(f"vt {u:.6f} {v:.6f}\n" for u, v in uv))
-    corner = np.arange(3 * m).reshape(m, 3) + 1
+    corner = inv.reshape(m, 3) + 1
     # faces in their own order (a reader gets the generic order back), usemtl wherever the material changes
     fm = layout.face_material
     starts = np.flatnonzero(np.r_[True, fm[1:] != fm[:-1]])
