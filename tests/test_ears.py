@@ -196,3 +196,33 @@ def test_real_scan_ears(ear_cfg):
     # skin, not hair or the dark background: the ear's median colour is light and warm
     med = np.median(right.image.reshape(-1, 3).astype(float), 0)
     assert med.mean() > 70 and med[0] > med[2], med
+
+
+@pytest.fixture(scope="session")
+def structured_light_fit(facefit_home, tmp_path_factory):
+    """(fit, scan) of one low-resolution frontal structured-light scan (ears barely seen)."""
+    from facefit.cli import main
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.register.fit import fit_scan
+
+    db = tmp_path_factory.mktemp("sl_db") / "db"
+    assert main(["make-db", "--out", str(db), "--n", "1", "--resolution", "low", "--workers", "1",
+                 "--scanner", "structured-light", "--seed", "3"]) == 0
+    scan_dir = sorted((db / "scans").iterdir())[0]
+    scan, _ = read_scan(scan_dir / "scan.obj")
+    return fit_scan(scan, None, load_config()), scan
+
+
+def test_structured_light_ears_fall_back_to_skin(structured_light_fit, ear_cfg):
+    """A frontal camera sees the ears edge-on: no ear takes the image's pixels; the skin-tone ears are
+    the subject's skin colour (read on the cheek or the ear's seen pixels), not the default."""
+    from facefit.texture.ears import ear_textures
+
+    fit, scan = structured_light_fit
+    ears = ear_textures(fit, scan, scan.texture, ear_cfg)
+    for e in ears:
+        assert e.report["mode"] == "skin", e.report
+        assert e.report["view_cos"] < ear_cfg.min_view_cos
+        assert e.report["skin_samples"] > 0 and e.report["skin_rgb"] != list(map(float, ear_cfg.default_skin))
+        assert e.face_uv.shape == (len(e.faces), 3, 2) and (e.face_uv >= 0).all() and (e.face_uv <= 1).all()

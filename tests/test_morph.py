@@ -127,3 +127,25 @@ def test_load_head_refuses_other_faces(two_fits, tmp_path):
         load_head(d)
     write_mesh(d / "head.ply", Mesh(head.vertices, head.faces))
     assert load_head(d).kind == "synthesized"
+
+
+def test_morph_fit_to_synthesized_head_mp4(two_fits, tmp_path):
+    """A synthesised head (head.ply, vertex colours) morphs with a fit; the MP4 is written."""
+    from facefit.cli import main
+    from facefit.generic import load_generic_head
+    from facefit.io import write_mesh
+    from facefit.mesh import Mesh
+    from facefit.texture.morph import read_textured_obj
+
+    head = load_generic_head()
+    syn = tmp_path / "syn"
+    syn.mkdir()
+    colours = np.tile([0.9, 0.2, 0.1], (head.n_vertices, 1))
+    write_mesh(syn / "head.ply", Mesh(head.vertices, head.faces, vertex_colors=colours))
+    out = tmp_path / "m"
+    assert main(["morph", str(two_fits[0]), str(syn), "--frames", "2", "--out", str(out), "--video", "mp4"]) == 0
+    assert (out / "morph.mp4").stat().st_size > 1000 and not (out / "morph.gif").exists()
+    V, F, fuv, fm, names, imgs = read_textured_obj(out / "frame_001.obj")
+    np.testing.assert_allclose(V, head.vertices, atol=1e-3)  # B is the generic head itself
+    med = np.median(imgs[0].reshape(-1, 3), 0)
+    assert med[0] > 200 and med[1] < 80  # B's red vertex colours, baked
