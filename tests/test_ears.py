@@ -157,6 +157,22 @@ def test_default_config_and_nested_points(fitted_scan, ear_cfg):
         ear_textures(fit, scan, scan.texture, ear_cfg, {"l": {"sax": (1.0, 2.0)}})
 
 
+def test_automatic_points_round_trip(fitted_scan, ear_cfg, tmp_path):
+    """The automatic points written to a file and given back change nothing."""
+    from facefit.texture.ears import automatic_ear_points, ear_textures, read_ear_points, write_ear_points
+
+    fit, scan, _ = fitted_scan
+    pts = automatic_ear_points(fit, scan, scan.texture.shape, ear_cfg)
+    assert len(pts) in (14, 28) and all(k.startswith("ear_") for k in pts)
+    path = write_ear_points(tmp_path / "ears.json", pts, scan.texture.shape)
+    given = read_ear_points(path, scan.texture.shape)
+    a = ear_textures(fit, scan, scan.texture, ear_cfg)
+    b = ear_textures(fit, scan, scan.texture, ear_cfg, given)
+    for ea, eb in zip(a, b):
+        assert ea.report["mode"] == eb.report["mode"]
+        np.testing.assert_allclose(ea.face_uv, eb.face_uv, atol=2e-3)  # 3 decimals of a pixel in the file
+
+
 def test_bad_inputs(fitted_scan, ear_cfg):
     from facefit.texture.ears import ear_textures
 

@@ -452,6 +452,20 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
     return out
 
 
+def automatic_ear_points(fit, scan: Mesh, image_shape: tuple[int, ...], cfg: EarConfig | dict | None = None
+                         ) -> dict[str, np.ndarray]:
+    """The automatic ear points {"ear_l_sa": (2,) pixel, ...} of both ears the scan's image reaches
+    (the fit's ear points through the local map): write them with write_ear_points, correct them by
+    hand and give them back with --ear-points."""
+    cfg = ear_config(cfg)
+    out = {}
+    for side in SIDES:
+        ef, _ = fit_ear_in_image(fit, scan, image_shape, side, cfg)
+        if ef is not None:
+            out.update({f"ear_{side}_{n}": np.asarray(p, float) for n, p in ef.target_points.items()})
+    return out
+
+
 def write_ear_points(path: str | Path, points: dict, image_shape: tuple[int, ...]) -> Path:
     """Write {name: (2,) pixel} in read_ear_points' format (atomically)."""
     from ..pipeline.cache import atomic_write_json
