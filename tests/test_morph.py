@@ -85,7 +85,7 @@ def test_morph_fit_to_process(two_fits, process_like, tmp_path):
     assert np.abs(imgs1[1] - mid).max() <= 1.0
 
 
-@pytest.mark.parametrize("case", ["missing", "frames", "topology", "not_a_head"])
+@pytest.mark.parametrize("case", ["missing", "frames", "topology", "not_a_head", "out_not_empty", "out_holds_input"])
 def test_bad_inputs_exit_2_and_write_nothing(two_fits, tmp_path, case, capsys):
     from facefit.cli import main
     from facefit.io import write_mesh
@@ -103,14 +103,23 @@ def test_bad_inputs_exit_2_and_write_nothing(two_fits, tmp_path, case, capsys):
         write_mesh(other / "head.ply", Mesh(np.random.default_rng(0).normal(size=(50, 3)) * 50,
                                             np.array([[0, 1, 2], [2, 3, 4]])))
         b = str(other)
-    else:
+    elif case == "not_a_head":
         (tmp_path / "empty").mkdir()
         b = str(tmp_path / "empty")
     out = tmp_path / "out"
+    if case == "out_not_empty":
+        out.mkdir()
+        (out / "keep.txt").write_text("mine")
+    elif case == "out_holds_input":
+        out = two_fits[0].parent
+    before = sorted(p.name for p in out.iterdir()) if out.exists() else None
     assert main(["morph", a, b, "--frames", frames, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
-    assert not out.exists()
+    if before is None:
+        assert not out.exists()
+    else:
+        assert sorted(p.name for p in out.iterdir()) == before  # nothing lost, nothing added
 
 
 def test_load_head_refuses_other_faces(two_fits, tmp_path):

@@ -317,29 +317,26 @@ def _to_lab(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.asarray(rgb, np.float32).reshape(-1, 1, 3) / 255.0, cv2.COLOR_RGB2Lab).reshape(-1, 3)
 
 
-def skin_colour(fit, image: np.ndarray, ear_vertices: np.ndarray, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
-    """The subject's skin next to an ear: (median RGB (3,) 0-255, robust Lab sd (3,), samples).
+def skin_colour(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """The subject's skin next to the ear on `side`: (median RGB (3,) 0-255, robust Lab sd (3,), samples).
 
-    Bound fit vertices within cfg.skin_ring_mm of the side's cfg.skin_landmarks (the cheek), not on the ear; with fewer than
-    10 of them, all bound vertices; with none, cfg.default_skin."""
+    Bound fit vertices (not on the ear) within cfg.skin_ring_mm of that side's cfg.skin_landmarks (the
+    cheek between the ear and the eye: hair and caps cover the skin above and behind the ear); with
+    fewer than 10 of them, all bound vertices; with none, cfg.default_skin."""
     from scipy.spatial import cKDTree
 
     from ..generic import load_generic_head
 
     ok = fit.bound & np.isfinite(fit.uv).all(1)
-    ok[ear_vertices] = False
+    ok[ear_topology(side).vertices] = False
     idx = np.flatnonzero(ok)
-    if len(idx):
-        # the cheek in front of the ear (zygion, gonion): hair and caps cover the skin above and behind it
-        lm = load_generic_head().points("landmarks")
-        side = "l" if fit.vertices[ear_vertices].mean(0) @ fit.scan_from_head[:3, 0] > \
-            fit.vertices.mean(0) @ fit.scan_from_head[:3, 0] else "r"
-        anchors = fit.vertices[[lm[f"{n}_{side}"] for n in cfg.skin_landmarks if f"{n}_{side}" in lm]]
-        if len(anchors):
-            d, _ = cKDTree(anchors).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
-            ring = idx[np.isfinite(d)]
-            if len(ring) >= 10:
-                idx = ring
+    lm = load_generic_head().points("landmarks")
+    anchors = [lm[f"{n}_{side}"] for n in cfg.skin_landmarks if f"{n}_{side}" in lm]
+    if len(idx) and anchors:
+        d, _ = cKDTree(fit.vertices[anchors]).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
+        ring = idx[np.isfinite(d)]
+        if len(ring) >= 10:
+            idx = ring
     if len(idx) == 0:
         rgb = np.asarray(cfg.default_skin, float)
         return rgb, np.full(3, cfg.skin_min_sd), 0
@@ -611,7 +608,7 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
         covered = raster_mask((ch, cw), uv_to_pixels(scan.uv[m.faces].reshape(-1, 2), image.shape).reshape(-1, 3, 2) - lo_c)
     else:
         covered = np.ones((ch, cw), bool)  # given points in an image with no scan chart: trust the image
-    skin_rgb, skin_sd, n_skin = skin_colour(fit, image, top.vertices, cfg)
+    skin_rgb, skin_sd, n_skin = skin_colour(fit, image, side, cfg)
     lab = _to_lab(crop.reshape(-1, 3)).reshape(ch, cw, 3)
     med = _to_lab(skin_rgb[None])[0]
     skin_like = (np.abs(lab - med) / skin_sd <= cfg.skin_max_sigma).all(2)
@@ -660,7 +657,7 @@ def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig, tone: np.ndarray
     span = np.maximum(hi - lo, 1e-9)
     pad = 2.0 / cfg.skin_image_px
     face_uv = pad + (1 - 2 * pad) * (fuv - lo) / span
-    rgb, _, n_skin = skin_colour(fit, image, top.vertices, cfg)
+    rgb, _, n_skin = skin_colour(fit, image, side, cfg)
     tone_from = "cheek"
     if tone is not None:
         rgb, tone_from = np.asarray(tone, float), "ear"
