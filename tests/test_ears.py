@@ -153,6 +153,11 @@ def test_default_config_and_nested_points(fitted_scan, ear_cfg):
         flat = ear_textures(fit, scan, scan.texture, ear_cfg, {f"ear_l_{n}": v for n, v in p.items()})
         nested = ear_textures(fit, scan, scan.texture, ear_cfg, {"l": p})
         np.testing.assert_allclose(flat[0].face_uv, nested[0].face_uv)
+        # the file's JSON as it is (the texture command may pass it unparsed): the same fit
+        as_file = ear_textures(fit, scan, scan.texture, ear_cfg,
+                               {"image_size": [scan.texture.shape[1], scan.texture.shape[0]],
+                                "points": {f"ear_l_{n}": v.tolist() for n, v in p.items()}})
+        np.testing.assert_allclose(flat[0].face_uv, as_file[0].face_uv)
     with pytest.raises(FacefitError, match="did you mean"):
         ear_textures(fit, scan, scan.texture, ear_cfg, {"l": {"sax": (1.0, 2.0)}})
 

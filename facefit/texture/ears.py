@@ -413,11 +413,11 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
     """Ear feature points from a JSON file: {name: (2,) pixel (x right, y down, pixel centres at integers)}.
 
     Format: {"image_size": [w, h] (optional: checked against the colour image), "units": "px" (default)
-    or "uv" (u right, v up in [0, 1]: needs image_shape), "points": {"ear_l_sa": [x, y], ...}}; the
-    points may also be given per side, {"l": {"sa": [x, y], ...}, "r": {...}}, under "points" or at the
-    top level. Names: ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset (given points
-    replace the automatic ones; an ear given at least 4 points is textured from them even where the
-    scan's uv does not reach it)."""
+    or "uv" (u right, v up in [0, 1]: needs image_shape or image_size), "points": {"ear_l_sa": [x, y],
+    ...}}; the points may also be given per side, {"l": {"sa": [x, y], ...}, "r": {...}}, under
+    "points" or at the top level. Names: ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset
+    (given points replace the automatic ones; an ear given at least 4 points is textured from them even
+    where the scan's uv does not reach it)."""
     path = Path(path)
     if not path.is_file():
         raise FacefitError(f"ear points file {path} not found: give a JSON file (see docs/ears_and_morph.md)")
@@ -425,26 +425,37 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise FacefitError(f"ear points file {path} is not valid JSON ({exc}): fix the file") from None
-    if not isinstance(data, dict):
-        raise FacefitError(f"ear points file {path} must hold an object: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
-    pts = data.get("points", {k: v for k, v in data.items() if k in SIDES})
-    if not isinstance(pts, dict) or not pts:
-        raise FacefitError(f"ear points file {path} has no points: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
-    size = data.get("image_size")
-    if size is not None and image_shape is not None and list(size) != [image_shape[1], image_shape[0]]:
-        raise FacefitError(f"ear points file {path} is for a {size[0]} x {size[1]} image, the colour image is "
-                           f"{image_shape[1]} x {image_shape[0]}: give the points of this scan's image")
     try:
-        out = normalise_ear_points(pts)
+        return parse_ear_points(data, image_shape)
     except FacefitError as exc:
         raise FacefitError(f"ear points file {path}: {exc}") from None
+
+
+def parse_ear_points(data: dict, image_shape: tuple[int, ...] | None = None) -> dict[str, np.ndarray]:
+    """read_ear_points' format, already parsed from JSON (a dict), -> {"ear_l_sa": (2,) pixel}. A dict
+    of points alone ({"ear_l_sa": [x, y]} or {"l": {"sa": [x, y]}}) is taken as pixels."""
+    if not isinstance(data, dict):
+        raise FacefitError("the ear points must be an object: write {\"points\": {\"ear_l_sa\": [x, y], ...}}")
+    if "ears" in data and isinstance(data["ears"], dict) and "points" not in data:
+        data = {**data, "points": data["ears"]}
+    if "points" in data:
+        pts = data["points"]
+    else:
+        pts = {k: v for k, v in data.items() if k not in ("image_size", "units")}
+    if not isinstance(pts, dict) or not pts:
+        raise FacefitError("no ear points: write {\"points\": {\"ear_l_sa\": [x, y], ...}}")
+    size = data.get("image_size")
+    if size is not None and image_shape is not None and list(size) != [image_shape[1], image_shape[0]]:
+        raise FacefitError(f"the ear points are for a {size[0]} x {size[1]} image, the colour image is "
+                           f"{image_shape[1]} x {image_shape[0]}: give the points of this scan's image")
+    out = normalise_ear_points(pts)
     units = data.get("units", "px")
     if units not in ("px", "uv"):
-        raise FacefitError(f"ear points file {path}: units '{units}' is unknown: use px or uv")
+        raise FacefitError(f"ear point units '{units}' are unknown: use px or uv")
     if units == "uv":
         shape = image_shape if image_shape is not None else (None if size is None else (size[1], size[0]))
         if shape is None:
-            raise FacefitError(f"ear points file {path} is in uv: give its image_size [w, h]")
+            raise FacefitError("the ear points are in uv: give their image_size [w, h]")
         out = {k: uv_to_pixels(v[None], shape)[0] for k, v in out.items()}
     return out
 
@@ -683,13 +694,13 @@ def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig | dict | Non
     fit: facefit.register.fit.FitResult (generic topology, scan frame, uv into `image`); scan: the scan
     Mesh with per-vertex uv (n, 2) into image (h, w, 3) uint8; cfg: the [texture.ears] section
     (EarConfig, or a whole configuration dict, or None: the loaded configuration's); points: optional
-    given ear points in pixels, {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y)}, ...}
-    (read_ear_points), that replace the automatic ones. Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
+    given ear points that replace the automatic ones: {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y)},
+    ...} in pixels (read_ear_points' result), or an ear-points file's parsed JSON (parse_ear_points). Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
     t0 = time.perf_counter()
     cfg = ear_config(cfg)
     _check_inputs(fit, scan, image)
     image = np.asarray(image)[..., :3]
-    given = normalise_ear_points(points)
+    given = parse_ear_points(points, image.shape) if points else {}
     sides = {s: _fit_side(fit, scan, image, s, cfg, given) for s in SIDES}
     out = []
     for side in SIDES:
