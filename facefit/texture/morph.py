@@ -538,8 +538,11 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
               "frames": frames, "layout": layout_from, "materials": list(layout.names),
               "rigid_offset_mm": round(float(np.linalg.norm(VA - VB, axis=1).mean()), 3)}
     renders = []
+    from tqdm import tqdm
+
     with atomic_dir(out) as tmp:
-        for i in range(frames):
+        for i in tqdm(range(frames), desc="morph", unit="frame", file=sys.stderr, dynamic_ncols=True,
+                      mininterval=0.5, disable=None):
             t = i / (frames - 1)
             V = (1 - t) * VA + t * VB
             imgs = [np.clip((1 - t) * a.astype(np.float32) + t * b.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
