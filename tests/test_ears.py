@@ -153,8 +153,29 @@ def test_default_config_and_nested_points(fitted_scan, ear_cfg):
         flat = ear_textures(fit, scan, scan.texture, ear_cfg, {f"ear_l_{n}": v for n, v in p.items()})
         nested = ear_textures(fit, scan, scan.texture, ear_cfg, {"l": p})
         np.testing.assert_allclose(flat[0].face_uv, nested[0].face_uv)
+        # the file's JSON as it is (the texture command may pass it unparsed): the same fit
+        as_file = ear_textures(fit, scan, scan.texture, ear_cfg,
+                               {"image_size": [scan.texture.shape[1], scan.texture.shape[0]],
+                                "points": {f"ear_l_{n}": v.tolist() for n, v in p.items()}})
+        np.testing.assert_allclose(flat[0].face_uv, as_file[0].face_uv)
     with pytest.raises(FacefitError, match="did you mean"):
         ear_textures(fit, scan, scan.texture, ear_cfg, {"l": {"sax": (1.0, 2.0)}})
+
+
+def test_automatic_points_round_trip(fitted_scan, ear_cfg, tmp_path):
+    """The automatic points written to a file and given back change nothing."""
+    from facefit.texture.ears import automatic_ear_points, ear_textures, read_ear_points, write_ear_points
+
+    fit, scan, _ = fitted_scan
+    pts = automatic_ear_points(fit, scan, scan.texture.shape, ear_cfg)
+    assert len(pts) in (14, 28) and all(k.startswith("ear_") for k in pts)
+    path = write_ear_points(tmp_path / "ears.json", pts, scan.texture.shape)
+    given = read_ear_points(path, scan.texture.shape)
+    a = ear_textures(fit, scan, scan.texture, ear_cfg)
+    b = ear_textures(fit, scan, scan.texture, ear_cfg, given)
+    for ea, eb in zip(a, b):
+        assert ea.report["mode"] == eb.report["mode"]
+        np.testing.assert_allclose(ea.face_uv, eb.face_uv, atol=2e-3)  # 3 decimals of a pixel in the file
 
 
 def test_bad_inputs(fitted_scan, ear_cfg):
@@ -163,3 +184,66 @@ def test_bad_inputs(fitted_scan, ear_cfg):
     fit, scan, _ = fitted_scan
     with pytest.raises(FacefitError, match="uint8"):
         ear_textures(fit, scan, scan.texture.astype(np.float32), ear_cfg)
+
+
+def _real_scan_dir():
+    """The real scan james (shared/real-scans/james beside the checkout, or $FACEFIT_REAL_SCANS), or None."""
+    import os
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1]
+    for base in filter(None, [os.environ.get("FACEFIT_REAL_SCANS"), here.parent / "shared" / "real-scans",
+                              here.parent.parent / "shared" / "real-scans", Path("/work/shared/real-scans")]):
+        d = Path(base) / "james"
+        if (d / "james.obj").is_file() and (d / "james.jpg").is_file():
+            return d
+    return None
+
+
+@pytest.mark.skipif(_real_scan_dir() is None, reason="the real scan (shared/real-scans/james) is not here")
+def test_real_scan_ears(ear_cfg):
+    """James (two 3/4 camera views, hair over the upper ears): the right ear is seen well enough for its
+    own pixels, the left too obliquely: it takes the right ear's texture mirrored."""
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.register.fit import fit_scan
+    from facefit.texture.ears import ear_textures
+
+    scan, _ = read_scan(_real_scan_dir() / "james.obj")
+    fit = fit_scan(scan, None, load_config())
+    left, right = ear_textures(fit, scan, scan.texture, ear_cfg)
+    assert right.report["mode"] == "scan" and left.report["mode"] in ("scan", "mirror"), (left.report, right.report)
+    assert right.report["seen_fraction"] > 0.5
+    # skin, not hair or the dark background: the ear's median colour is light and warm
+    med = np.median(right.image.reshape(-1, 3).astype(float), 0)
+    assert med.mean() > 70 and med[0] > med[2], med
+
+
+@pytest.fixture(scope="session")
+def structured_light_fit(facefit_home, tmp_path_factory):
+    """(fit, scan) of one low-resolution frontal structured-light scan (ears barely seen)."""
+    from facefit.cli import main
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.register.fit import fit_scan
+
+    db = tmp_path_factory.mktemp("sl_db") / "db"
+    assert main(["make-db", "--out", str(db), "--n", "1", "--resolution", "low", "--workers", "1",
+                 "--scanner", "structured-light", "--seed", "3"]) == 0
+    scan_dir = sorted((db / "scans").iterdir())[0]
+    scan, _ = read_scan(scan_dir / "scan.obj")
+    return fit_scan(scan, None, load_config()), scan
+
+
+def test_structured_light_ears_fall_back_to_skin(structured_light_fit, ear_cfg):
+    """A frontal camera sees the ears edge-on: no ear takes the image's pixels; the skin-tone ears are
+    the subject's skin colour (read on the cheek or the ear's seen pixels), not the default."""
+    from facefit.texture.ears import ear_textures
+
+    fit, scan = structured_light_fit
+    ears = ear_textures(fit, scan, scan.texture, ear_cfg)
+    for e in ears:
+        assert e.report["mode"] == "skin", e.report
+        assert e.report["view_cos"] < ear_cfg.min_view_cos
+        assert e.report["skin_samples"] > 0 and e.report["skin_rgb"] != list(map(float, ear_cfg.default_skin))
+        assert e.face_uv.shape == (len(e.faces), 3, 2) and (e.face_uv >= 0).all() and (e.face_uv <= 1).all()

@@ -53,7 +53,6 @@ def _overlay(image, lo, k, tri_px, points_red=None, points_green=None):
 
 def ear_figure(fit, scan, side: str, cfg) -> list[np.ndarray]:
     from facefit.generic import load_generic_head
-    from facefit.mesh import Mesh
     from facefit.render import render
     from facefit.texture.ears import ear_textures, ear_topology, fit_ear_in_image
     from facefit.texture.morph import fit_textured, render_textured
@@ -100,6 +99,8 @@ def main() -> int:
     ap.add_argument("--scan", required=True, action="append", help="its scan (repeat, same order)")
     ap.add_argument("--side", action="append", help="ear side per row (default l)")
     ap.add_argument("--title", action="append", help="row titles")
+    ap.add_argument("--reference", choices=["generic", "fit"], default="generic",
+                    help="the reference ear warped in the picture (default generic: the paper's; [texture.ears] default is fit)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     from facefit.config import load_config, section
@@ -107,7 +108,9 @@ def main() -> int:
     from facefit.register.fit import FitResult
     from facefit.render import montage, save_png
 
-    cfg = section(load_config(), "texture.ears")
+    import dataclasses
+
+    cfg = dataclasses.replace(section(load_config(), "texture.ears"), reference_mesh=args.reference)
     sides = args.side or ["l"] * len(args.fit)
     rows, titles = [], []
     for i, (f, s) in enumerate(zip(args.fit, args.scan)):

@@ -244,10 +244,17 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
         return None, 0.0
     lo, hi = near.min(0) - cfg.map_margin_mm, near.max(0) + cfg.map_margin_mm
     V = scan.vertices
-    sel = ((V >= lo) & (V <= hi)).all(1)
-    if sel.sum() < cfg.map_min_points:
+    # one axis over every vertex, the other two over the survivors (3x fewer comparisons)
+    idx = np.flatnonzero((V[:, 0] >= lo[0]) & (V[:, 0] <= hi[0]))
+    W = V[idx]
+    idx = idx[(W[:, 1] >= lo[1]) & (W[:, 1] <= hi[1]) & (W[:, 2] >= lo[2]) & (W[:, 2] <= hi[2])]
+    if len(idx) < cfg.map_min_points:
         return None, 0.0
-    F = scan.faces[sel[scan.faces].all(1)]
+    sel = np.zeros(len(V), bool)
+    sel[idx] = True
+    f0 = np.flatnonzero(sel[scan.faces[:, 0]])
+    F = scan.faces[f0]
+    F = F[sel[F[:, 1]] & sel[F[:, 2]]]
     uv = scan.uv
     jump = np.abs(uv[F] - uv[np.roll(F, 1, axis=1)]).max(axis=(1, 2))
     F = F[jump < cfg.uv_jump]
@@ -278,12 +285,28 @@ def fit_image_map(scan: Mesh, image_shape: tuple[int, ...], near: np.ndarray, no
 
 
 def raster_mask(shape: tuple[int, int], triangles: np.ndarray) -> np.ndarray:
-    """(h, w) bool: pixels covered by triangles (k, 3, 2) given in pixel coordinates."""
+    """(h, w) bool: pixels covered by triangles (k, 3, 2) given in pixel coordinates.
+
+    Triangles outside the image are skipped; those smaller than 1.5 pixels (a dense range grid: about
+    two per pixel) are splatted at their corners and the gaps closed (3 x 3), the rest filled (OpenCV)."""
     import cv2
 
+    h, w = shape
     mask = np.zeros(shape, np.uint8)
-    if len(triangles):
-        pts = np.round((triangles + 0.5) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+    if len(triangles) == 0:
+        return mask.astype(bool)
+    lo, hi = triangles.min(1), triangles.max(1)
+    inside = (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= w - 0.5) & (lo[:, 1] <= h - 0.5)
+    triangles, lo, hi = triangles[inside], lo[inside], hi[inside]
+    small = (hi - lo).max(1) < 1.5
+    if small.any():
+        c = np.round(triangles[small].reshape(-1, 2)).astype(np.int64)
+        ok = (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
+        splat = np.zeros(shape, np.uint8)
+        splat[c[ok, 1], c[ok, 0]] = 1
+        mask |= cv2.morphologyEx(splat, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    if (~small).any():
+        pts = np.round((triangles[~small] + 0.5) * 16).astype(np.int32)  # 4 bits of sub-pixel precision
         cv2.fillPoly(mask, list(pts), 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
 
@@ -294,29 +317,26 @@ def _to_lab(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.asarray(rgb, np.float32).reshape(-1, 1, 3) / 255.0, cv2.COLOR_RGB2Lab).reshape(-1, 3)
 
 
-def skin_colour(fit, image: np.ndarray, ear_vertices: np.ndarray, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
-    """The subject's skin next to an ear: (median RGB (3,) 0-255, robust Lab sd (3,), samples).
+def skin_colour(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """The subject's skin next to the ear on `side`: (median RGB (3,) 0-255, robust Lab sd (3,), samples).
 
-    Bound fit vertices within cfg.skin_ring_mm of the side's cfg.skin_landmarks (the cheek), not on the ear; with fewer than
-    10 of them, all bound vertices; with none, cfg.default_skin."""
+    Bound fit vertices (not on the ear) within cfg.skin_ring_mm of that side's cfg.skin_landmarks (the
+    cheek between the ear and the eye: hair and caps cover the skin above and behind the ear); with
+    fewer than 10 of them, all bound vertices; with none, cfg.default_skin."""
     from scipy.spatial import cKDTree
 
     from ..generic import load_generic_head
 
     ok = fit.bound & np.isfinite(fit.uv).all(1)
-    ok[ear_vertices] = False
+    ok[ear_topology(side).vertices] = False
     idx = np.flatnonzero(ok)
-    if len(idx):
-        # the cheek in front of the ear (zygion, gonion): hair and caps cover the skin above and behind it
-        lm = load_generic_head().points("landmarks")
-        side = "l" if fit.vertices[ear_vertices].mean(0) @ fit.scan_from_head[:3, 0] > \
-            fit.vertices.mean(0) @ fit.scan_from_head[:3, 0] else "r"
-        anchors = fit.vertices[[lm[f"{n}_{side}"] for n in cfg.skin_landmarks if f"{n}_{side}" in lm]]
-        if len(anchors):
-            d, _ = cKDTree(anchors).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
-            ring = idx[np.isfinite(d)]
-            if len(ring) >= 10:
-                idx = ring
+    lm = load_generic_head().points("landmarks")
+    anchors = [lm[f"{n}_{side}"] for n in cfg.skin_landmarks if f"{n}_{side}" in lm]
+    if len(idx) and anchors:
+        d, _ = cKDTree(fit.vertices[anchors]).query(fit.vertices[idx], distance_upper_bound=cfg.skin_ring_mm)
+        ring = idx[np.isfinite(d)]
+        if len(ring) >= 10:
+            idx = ring
     if len(idx) == 0:
         rgb = np.asarray(cfg.default_skin, float)
         return rgb, np.full(3, cfg.skin_min_sd), 0
@@ -393,11 +413,11 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
     """Ear feature points from a JSON file: {name: (2,) pixel (x right, y down, pixel centres at integers)}.
 
     Format: {"image_size": [w, h] (optional: checked against the colour image), "units": "px" (default)
-    or "uv" (u right, v up in [0, 1]: needs image_shape), "points": {"ear_l_sa": [x, y], ...}}; the
-    points may also be given per side, {"l": {"sa": [x, y], ...}, "r": {...}}, under "points" or at the
-    top level. Names: ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset (given points
-    replace the automatic ones; an ear given at least 4 points is textured from them even where the
-    scan's uv does not reach it)."""
+    or "uv" (u right, v up in [0, 1]: needs image_shape or image_size), "points": {"ear_l_sa": [x, y],
+    ...}}; the points may also be given per side, {"l": {"sa": [x, y], ...}, "r": {...}}, under
+    "points" or at the top level. Names: ear_<side>_<point>, point one of EAR_POINT_NAMES; any subset
+    (given points replace the automatic ones; an ear given at least 4 points is textured from them even
+    where the scan's uv does not reach it)."""
     path = Path(path)
     if not path.is_file():
         raise FacefitError(f"ear points file {path} not found: give a JSON file (see docs/ears_and_morph.md)")
@@ -405,27 +425,52 @@ def read_ear_points(path: str | Path, image_shape: tuple[int, ...] | None = None
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise FacefitError(f"ear points file {path} is not valid JSON ({exc}): fix the file") from None
-    if not isinstance(data, dict):
-        raise FacefitError(f"ear points file {path} must hold an object: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
-    pts = data.get("points", {k: v for k, v in data.items() if k in SIDES})
-    if not isinstance(pts, dict) or not pts:
-        raise FacefitError(f"ear points file {path} has no points: write {{\"points\": {{\"ear_l_sa\": [x, y], ...}}}}")
-    size = data.get("image_size")
-    if size is not None and image_shape is not None and list(size) != [image_shape[1], image_shape[0]]:
-        raise FacefitError(f"ear points file {path} is for a {size[0]} x {size[1]} image, the colour image is "
-                           f"{image_shape[1]} x {image_shape[0]}: give the points of this scan's image")
     try:
-        out = normalise_ear_points(pts)
+        return parse_ear_points(data, image_shape)
     except FacefitError as exc:
         raise FacefitError(f"ear points file {path}: {exc}") from None
+
+
+def parse_ear_points(data: dict, image_shape: tuple[int, ...] | None = None) -> dict[str, np.ndarray]:
+    """read_ear_points' format, already parsed from JSON (a dict), -> {"ear_l_sa": (2,) pixel}. A dict
+    of points alone ({"ear_l_sa": [x, y]} or {"l": {"sa": [x, y]}}) is taken as pixels."""
+    if not isinstance(data, dict):
+        raise FacefitError("the ear points must be an object: write {\"points\": {\"ear_l_sa\": [x, y], ...}}")
+    if "ears" in data and isinstance(data["ears"], dict) and "points" not in data:
+        data = {**data, "points": data["ears"]}
+    if "points" in data:
+        pts = data["points"]
+    else:
+        pts = {k: v for k, v in data.items() if k not in ("image_size", "units")}
+    if not isinstance(pts, dict) or not pts:
+        raise FacefitError("no ear points: write {\"points\": {\"ear_l_sa\": [x, y], ...}}")
+    size = data.get("image_size")
+    if size is not None and image_shape is not None and list(size) != [image_shape[1], image_shape[0]]:
+        raise FacefitError(f"the ear points are for a {size[0]} x {size[1]} image, the colour image is "
+                           f"{image_shape[1]} x {image_shape[0]}: give the points of this scan's image")
+    out = normalise_ear_points(pts)
     units = data.get("units", "px")
     if units not in ("px", "uv"):
-        raise FacefitError(f"ear points file {path}: units '{units}' is unknown: use px or uv")
+        raise FacefitError(f"ear point units '{units}' are unknown: use px or uv")
     if units == "uv":
         shape = image_shape if image_shape is not None else (None if size is None else (size[1], size[0]))
         if shape is None:
-            raise FacefitError(f"ear points file {path} is in uv: give its image_size [w, h]")
+            raise FacefitError("the ear points are in uv: give their image_size [w, h]")
         out = {k: uv_to_pixels(v[None], shape)[0] for k, v in out.items()}
+    return out
+
+
+def automatic_ear_points(fit, scan: Mesh, image_shape: tuple[int, ...], cfg: EarConfig | dict | None = None
+                         ) -> dict[str, np.ndarray]:
+    """The automatic ear points {"ear_l_sa": (2,) pixel, ...} of both ears the scan's image reaches
+    (the fit's ear points through the local map): write them with write_ear_points, correct them by
+    hand and give them back with --ear-points."""
+    cfg = ear_config(cfg)
+    out = {}
+    for side in SIDES:
+        ef, _ = fit_ear_in_image(fit, scan, image_shape, side, cfg)
+        if ef is not None:
+            out.update({f"ear_{side}_{n}": np.asarray(p, float) for n, p in ef.target_points.items()})
     return out
 
 
@@ -574,7 +619,7 @@ def _fit_side(fit, scan: Mesh, image: np.ndarray, side: str, cfg: EarConfig, giv
         covered = raster_mask((ch, cw), uv_to_pixels(scan.uv[m.faces].reshape(-1, 2), image.shape).reshape(-1, 3, 2) - lo_c)
     else:
         covered = np.ones((ch, cw), bool)  # given points in an image with no scan chart: trust the image
-    skin_rgb, skin_sd, n_skin = skin_colour(fit, image, top.vertices, cfg)
+    skin_rgb, skin_sd, n_skin = skin_colour(fit, image, side, cfg)
     lab = _to_lab(crop.reshape(-1, 3)).reshape(ch, cw, 3)
     med = _to_lab(skin_rgb[None])[0]
     skin_like = (np.abs(lab - med) / skin_sd <= cfg.skin_max_sigma).all(2)
@@ -623,7 +668,7 @@ def skin_ear(fit, image: np.ndarray, side: str, cfg: EarConfig, tone: np.ndarray
     span = np.maximum(hi - lo, 1e-9)
     pad = 2.0 / cfg.skin_image_px
     face_uv = pad + (1 - 2 * pad) * (fuv - lo) / span
-    rgb, _, n_skin = skin_colour(fit, image, top.vertices, cfg)
+    rgb, _, n_skin = skin_colour(fit, image, side, cfg)
     tone_from = "cheek"
     if tone is not None:
         rgb, tone_from = np.asarray(tone, float), "ear"
@@ -649,13 +694,13 @@ def ear_textures(fit, scan: Mesh, image: np.ndarray, cfg: EarConfig | dict | Non
     fit: facefit.register.fit.FitResult (generic topology, scan frame, uv into `image`); scan: the scan
     Mesh with per-vertex uv (n, 2) into image (h, w, 3) uint8; cfg: the [texture.ears] section
     (EarConfig, or a whole configuration dict, or None: the loaded configuration's); points: optional
-    given ear points in pixels, {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y)}, ...}
-    (read_ear_points), that replace the automatic ones. Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
+    given ear points that replace the automatic ones: {"ear_l_sa": (x, y), ...} or {"l": {"sa": (x, y)},
+    ...} in pixels (read_ear_points' result), or an ear-points file's parsed JSON (parse_ear_points). Each ear's report says which texture it got ("scan", "mirror", "skin") and why."""
     t0 = time.perf_counter()
     cfg = ear_config(cfg)
     _check_inputs(fit, scan, image)
     image = np.asarray(image)[..., :3]
-    given = normalise_ear_points(points)
+    given = parse_ear_points(points, image.shape) if points else {}
     sides = {s: _fit_side(fit, scan, image, s, cfg, given) for s in SIDES}
     out = []
     for side in SIDES:

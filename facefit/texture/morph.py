@@ -163,9 +163,10 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     m = len(faces)
     lines = [f"# facefit morph frame, units mm\nmtllib {mtl_path.name}\n"]
     lines.append("".join(f"v {x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in vertices))
-    uv = layout.face_uv.reshape(-1, 2)
+    # one vt per distinct uv (corners that share a texel position share a line)
+    uv, inv = np.unique(np.round(layout.face_uv.reshape(-1, 2), 6), axis=0, return_inverse=True)
     lines.append("".join(f"vt {u:.6f} {v:.6f}\n" for u, v in uv))
-    corner = np.arange(3 * m).reshape(m, 3) + 1
+    corner = inv.reshape(m, 3) + 1
     # faces in their own order (a reader gets the generic order back), usemtl wherever the material changes
     fm = layout.face_material
     starts = np.flatnonzero(np.r_[True, fm[1:] != fm[:-1]])
@@ -480,10 +481,18 @@ def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, ima
 
 
 def _check_out(out: Path, a: Path, b: Path) -> None:
+    """Refuse an --out that is a file, holds an input, or is a non-empty folder other than an earlier
+    morph's (the whole folder is replaced: nothing else may be lost)."""
     if out.exists() and not out.is_dir():
         raise FacefitError(f"--out {out} is a file: give a folder")
-    if out.resolve() in (a.resolve(), b.resolve()):
-        raise FacefitError(f"--out {out} is one of the input heads: give a new folder")
+    o = out.resolve()
+    for head in (a, b):
+        h = head.resolve()
+        if h == o or o in h.parents:
+            raise FacefitError(f"--out {out} holds the input head {head}: give a new folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "morph.json").is_file():
+        raise FacefitError(f"--out {out} is a folder with other files in it: give a new folder (a morph replaces its "
+                           "--out folder whole)")
     parent = out.resolve().parent
     while not parent.exists():
         parent = parent.parent
@@ -529,8 +538,11 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
               "frames": frames, "layout": layout_from, "materials": list(layout.names),
               "rigid_offset_mm": round(float(np.linalg.norm(VA - VB, axis=1).mean()), 3)}
     renders = []
+    from tqdm import tqdm
+
     with atomic_dir(out) as tmp:
-        for i in range(frames):
+        for i in tqdm(range(frames), desc="morph", unit="frame", file=sys.stderr, dynamic_ncols=True,
+                      mininterval=0.5, disable=None):
             t = i / (frames - 1)
             V = (1 - t) * VA + t * VB
             imgs = [np.clip((1 - t) * a.astype(np.float32) + t * b.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
