@@ -239,3 +239,25 @@ def test_process_writes_fit_and_texture(fitted, tmp_path, capsys):
     shutil.copy(scan, bare / "scan.obj")
     rc, err = _run(["process", str(bare / "scan.obj"), "--out", str(tmp_path / "proc2")], capsys)
     assert rc == 2 and len(err) == 1 and not (tmp_path / "proc2").exists()
+
+
+def test_given_ear_points_reach_the_ear_step(fitted, tmp_path, capsys):
+    from facefit.io import read_scan
+    from facefit.register.fit import FitResult
+    from facefit.texture.ears import automatic_ear_points, write_ear_points
+
+    scan_path, fit_dir, _ = fitted
+    scan, _ = read_scan(scan_path)
+    fit = FitResult.load(fit_dir)
+    pts = tmp_path / "ears.json"
+    write_ear_points(pts, automatic_ear_points(fit, scan, scan.texture.shape), scan.texture.shape)
+    out = tmp_path / "with_points"
+    rc, err = _run(["texture", str(fit_dir), "--scan", str(scan_path), "--out", str(out), "--ear-points", str(pts)], capsys)
+    assert rc == 0, err
+    rep = json.loads((out / "texture.json").read_text())["ears"]
+    assert rep["done"] and any(r.get("points_given") for r in rep["reports"].values())
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"points": {"ear_q_sa": [1, 2]}}')
+    rc, err = _run(["texture", str(fit_dir), "--scan", str(scan_path), "--out", str(tmp_path / "no"),
+                    "--ear-points", str(bad)], capsys)
+    assert rc == 2 and len(err) == 1 and not (tmp_path / "no").exists()
