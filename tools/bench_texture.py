@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv) -> dict:
+def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv, time_ears: bool = True) -> dict:
     """One texture and its figures."""
     from facefit.texture.measure import texture_figures
     from facefit.texture.fill import ScanLookup, fill_texture
@@ -54,6 +54,18 @@ def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv) ->
     out["seconds_binding"] = t_bind
     out["seconds_fill"] = t_fill
     out["cpu_seconds"] = cpu
+    out["steps"] = tex.report["seconds"]
+    # the ear step (facefit.texture.ears), timed on its own
+    try:
+        from facefit.texture import ears
+    except ImportError:
+        ears = None
+    if ears is None or not time_ears:
+        out["seconds_ears"] = float("nan")
+    else:
+        t0 = time.perf_counter()
+        ears.ear_textures(fit, scan, image, ears.ear_config(cfg_all))
+        out["seconds_ears"] = time.perf_counter() - t0
     return out
 
 
@@ -90,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         fit = FitResult.load(fd)
         corner_uv = scan_corner_uv(scan_path, scan) if info.get("uv_seam_vertices") else None
         for name in args.variants.split(","):
-            r = measure(fit, scan, info, args.db / "truth" / sid, cfg_all, variants[name], corner_uv)
+            r = measure(fit, scan, info, args.db / "truth" / sid, cfg_all, variants[name], corner_uv,
+                        time_ears=name == args.variants.split(",")[0])
             r.update(id=sid, variant=name)
             rows.append(r)
             print(f"{sid} {name:8s} PSNR seen {r['psnr_seen']:.2f} dB (scan's own {r['psnr_scan']:.2f}), cap residue "
@@ -118,6 +131,15 @@ def main(argv: list[str] | None = None) -> int:
                          f"{m['filled_pct']:.0f} | {m['seconds_binding']:.3f} | {m['seconds_fill']:.3f} | {m['cpu_seconds']:.3f} |")
     import os
 
+    steps = [k for k in rows[0]["steps"] if k not in ("layout", "total")] if rows else []
+    for name in args.variants.split(","):
+        rs = [r for r in rows if r["variant"] == name]
+        if rs:
+            lines.append("")
+            lines.append(f"{name}: mean seconds per step of the fill: " + ", ".join(
+                f"{k} {np.mean([r['steps'].get(k, 0.0) for r in rs]):.3f}" for k in steps)
+                + ("" if np.isnan([r["seconds_ears"] for r in rs]).all() else
+                   f"; ears (both, ears.ear_textures) {np.nanmean([r['seconds_ears'] for r in rs]):.3f}"))
     table = "\n".join(lines) + f"\n\n(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores when it finished)"
     print(table)
     if args.out:

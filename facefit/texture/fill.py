@@ -3,22 +3,26 @@
 Texels: the texture mesh (the generic head's cylindrical face uv, cylinder.py) is rasterised once
 (Embree); a texel is a face and barycentric coordinates, so its point on the fitted surface is
 exact, and is what a renderer shows there. The texel reads the scan's colour image where the scan
-lies (its closest point on the scan, Embree, within lookup_max_mm): the scan's own triangle and
-texture coordinates there, then a bilinear sample of the image. That is the paper's case 1 (all
-corners bound) and the textured texels T_i of case 2; a texel of the scalp whose colour fails the
-forehead test (binding.py) has no pixel, nor do the cap_margin_texels around such texels.
+lies: one Embree ray along the fitted surface's normal (the scan's closest point where it misses),
+within lookup_max_mm; the scan's own triangle and texture coordinates there, then a bilinear sample
+of the image. That is the paper's case 1 (all corners bound) and the textured texels T_i of case 2;
+a texel of the scalp whose colour fails the forehead test (binding.py) has no pixel, nor do the
+cap_margin_texels around such texels, the specks an opening of the seen scalp removes, and the
+seen_erosion_texels along the scan's rim.
 
-Vertices: bound vertices take the image's colour; unbound ones are coloured by the paper's rounds
-of propagation (Eq. 14, cos-weighted over the generic mesh's edge lengths), then smoothed
+Vertices: bound vertices of skin colour take the image's colour; the others are coloured by the
+paper's rounds of propagation (Eq. 14, cos-weighted over the generic mesh's edge lengths), tend to
+the subject's median skin tone with their distance in rounds, and are smoothed
 (smooth_unseen_iterations, the bound vertices fixed) to remove the rounds' streaks. Texels without
 a pixel (T_c of case 2, and case 3) interpolate the vertex colours (Eq. 15).
 
 Beyond the paper: unseen texels get the subject's own skin texture (random-phase noise with the
-spectrum of a seen cheek or forehead patch's fine detail, periodic, so it has no seams and wraps
-across u), and the seen/filled border is blended in the gradient domain: the filled texels keep
-their own gradients and take a membrane (harmonic) correction that meets the seen colours at the
-border, solved at 1/blend_coarse resolution and refined at full resolution in a band along the
-border. The membrane's grid wraps in u, so the u seam is continuous too.
+direction-averaged spectrum of a seen skin patch's fine detail, periodic, so it has no seams and
+wraps across u), and the seen/filled border is blended in the gradient domain: the filled texels
+keep their own gradients and take a screened membrane correction that meets the seen colours at
+the border, solved at 1/blend_coarse resolution and refined at full resolution in a band along the
+border; the seen texels nearest the border cross-fade into the synthesised texture. The membrane's
+grid wraps in u, so the u seam is continuous too.
 """
 from __future__ import annotations
 
