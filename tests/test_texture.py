@@ -224,3 +224,24 @@ def test_texture_for_a_synthesised_head_and_the_mean(head, tmp_path):
     assert np.allclose(t.vertices, V, atol=1e-5) and t.images["skin"].shape == (500, 800, 3)
     with pytest.raises(Exception):
         texture_for_head(V[:10], m)
+
+
+def test_cap_removal_without_a_bound_forehead(head, cfg):
+    """A scan cut off above the brows: the skin statistics come from the cheeks, and a dark 'hair'
+    colour on the scalp is still removed while the face's skin stays."""
+    from facefit.texture.binding import bind_to_image, forehead_vertices
+
+    uv = np.full((head.n_vertices, 2), 0.25)
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[:, :4] = (200, 160, 130)  # skin on the image's left half
+    img[:, 4:] = (20, 16, 12)     # dark hair on its right half
+    from facefit.texture.binding import scalp_zone
+
+    zone = scalp_zone(head, head.vertices, cfg)
+    scalp = zone.contains(head.vertices)
+    uv[scalp, 0] = 0.75  # the scalp shows hair
+    bound = ~forehead_vertices(head, head.vertices, cfg)  # the forehead unbound
+    b = bind_to_image(head.vertices, head.faces, uv, bound, img, cfg, head=head)
+    assert b.report["forehead"]["sample"].startswith("cheeks")
+    assert b.removed[scalp & bound].mean() > 0.95
+    assert not b.removed[~scalp].any()

@@ -179,6 +179,19 @@ def bind_to_image(fit_vertices: np.ndarray, faces: np.ndarray, fit_uv: np.ndarra
     zone = scalp_zone(head, fit_vertices, cfg)
     scalp = zone.contains(fit_vertices)
     fore = forehead_vertices(head, fit_vertices, cfg) & scan_bound
+    sample = "forehead"
+    if fore.sum() < cfg.forehead_min_vertices:
+        # a scan cut off above the brows (or a fringe over the forehead): the cheeks and chin, the
+        # face's skin outside the eyes, nose and mouth, stand in for the forehead
+        feature = np.zeros(len(uv), bool)
+        for name in ("eyes", "nose", "mouth"):
+            try:
+                feature[head.region(name)] = True
+            except FacefitError:
+                pass
+        cheeks = scan_bound & ~scalp & ~feature
+        if cheeks.sum() > fore.sum():
+            fore, sample = cheeks, "cheeks (the forehead is not bound)"
     skin = skin_model(colours[fore], cfg)
     removed = np.zeros(len(uv), bool)
     test = scan_bound & scalp
@@ -195,5 +208,5 @@ def bind_to_image(fit_vertices: np.ndarray, faces: np.ndarray, fit_uv: np.ndarra
         removed |= speck
     bound = scan_bound & ~removed
     report = {"scan_bound": int(scan_bound.sum()), "removed_cap_hair": int(removed.sum()), "bound": int(bound.sum()),
-              "scalp_vertices": int(scalp.sum()), "forehead": skin.report()}
+              "scalp_vertices": int(scalp.sum()), "forehead": {**skin.report(), "sample": sample}}
     return Binding(scan_bound, removed, bound, colours, scalp, skin, zone, report)

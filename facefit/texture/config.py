@@ -19,6 +19,7 @@ class TextureConfig(Section):
     forehead_low_mm: float = spec(range=(-50.0, 100.0))
     forehead_high_mm: float = spec(range=(-50.0, 150.0))
     forehead_half_width_mm: float = spec(range=(1.0, 100.0))
+    forehead_min_vertices: int = spec(range=(3, None))
     scalp_above_brows_mm: float = spec(range=(-50.0, 100.0))
     scalp_behind_tragion_mm: float = spec(range=(-100.0, 100.0))
     scalp_lateral_of_eyes_mm: float = spec(range=(-50.0, 100.0))
