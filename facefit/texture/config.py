@@ -30,6 +30,7 @@ class TextureConfig(Section):
     cap_island_rounds: int = spec(range=(0, 16))
     lookup_max_mm: float = spec(range=(0.0, 100.0))
     seen_erosion_texels: int = spec(range=(0, 32))
+    eye_lookup_mm: float = spec(range=(0.0, 100.0))
     vertex_blur_px: float = spec(range=(0.0, 20.0))
     smooth_unseen_iterations: int = spec(range=(0, 1000))
     tone_rounds: float = spec(range=(0.0, None))

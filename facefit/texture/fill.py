@@ -49,7 +49,8 @@ class TextureLayout:
     texel_face (height*width,) int the face under each texel (-1 none), texel_bary (height*width, 3);
     derived once: cov_idx (k,) the covered texels' flat indices, tface (k,) and tbary (k, 3) theirs,
     nearest (height*width,) each texel's nearest covered texel, feature (height*width,) bool texels
-    of the eyes, nose and mouth regions."""
+    of the eyes, nose and mouth regions, socket (height*width,) bool texels of the closed eye
+    sockets (faces of the eyes region behind the eye corners, where the scanned eyeballs are not)."""
 
     face_uv: np.ndarray
     width: int
@@ -61,6 +62,7 @@ class TextureLayout:
     tbary: np.ndarray = None
     nearest: np.ndarray = None
     feature: np.ndarray = None
+    socket: np.ndarray = None
 
     @property
     def covered(self) -> np.ndarray:
@@ -80,8 +82,30 @@ def _derived(face_uv, width, height, face, bary, head) -> TextureLayout:
             pass
     feature = np.zeros(height * width, bool)
     feature[cov] = feature_v[head.faces].any(1)[face[cov]]
+    socket = np.zeros(height * width, bool)
+    socket[cov] = socket_faces(head)[face[cov]]
     idx = np.flatnonzero(cov)
-    return TextureLayout(face_uv, width, height, face, bary, idx, face[idx], bary[idx], (ri * width + ci).ravel(), feature)
+    return TextureLayout(face_uv, width, height, face, bary, idx, face[idx], bary[idx], (ri * width + ci).ravel(), feature,
+                         socket)
+
+
+def socket_faces(head, depth_mm: float = 3.0, half_height_mm: float = 9.0) -> np.ndarray:
+    """(m,) bool: the generic head's faces inside an eye opening (between the eye's corners en, ex
+    sideways, within half_height_mm of their height) and wholly more than depth_mm behind them
+    (head frame): the closed eye sockets, some 5-30 mm behind a scan's eyeballs."""
+    T = head.head_frame()
+    P = head.vertices @ T[:3, :3].T + T[:3, 3]
+    lm = head.points("landmarks")
+    out = np.zeros(len(head.faces), bool)
+    C = P[head.faces].mean(1)
+    zmax = P[head.faces][:, :, 2].max(1)
+    for side in ("l", "r"):
+        en, ex = P[lm[f"en_{side}"]], P[lm[f"ex_{side}"]]
+        lo, hi = min(en[0], ex[0]), max(en[0], ex[0])
+        y = 0.5 * (en[1] + ex[1])
+        out |= ((C[:, 0] > lo) & (C[:, 0] < hi) & (np.abs(C[:, 1] - y) < half_height_mm)
+                & (zmax < min(en[2], ex[2]) - depth_mm))
+    return out
 
 
 def ear_faces(head) -> np.ndarray:
@@ -501,13 +525,19 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
     removed_t = np.zeros(K, bool)
     skin_t = np.zeros(K, bool)
     if lookup is not None:
-        ask = np.flatnonzero(nb[tf] > 0)
+        # the eye sockets read the scanned eyeballs in front of them, bound or not
+        sock = layout.socket[cov_idx]
+        ask = np.flatnonzero((nb[tf] > 0) | sock)
         from ..mesh import vertex_normals
 
         N = np.einsum("kc,kcj->kj", tb[ask], vertex_normals(vertices, faces)[faces[tf[ask]]])
         N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-        uv, dist = lookup.uv_at(P[ask], N, cfg.lookup_max_mm)
-        near = dist <= cfg.lookup_max_mm
+        uv, dist = np.zeros((len(ask), 2)), np.full(len(ask), np.inf)
+        reach = np.where(sock[ask], max(cfg.eye_lookup_mm, cfg.lookup_max_mm), cfg.lookup_max_mm)
+        for part in (~sock[ask], sock[ask]):
+            if part.any():
+                uv[part], dist[part] = lookup.uv_at(P[ask[part]], N[part], float(reach[part][0]))
+        near = dist <= reach
         ask, uv = ask[near], uv[near]
         pix[ask] = sample_image(lookup.image, uv)
         has_pix[ask] = True

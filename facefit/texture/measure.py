@@ -113,6 +113,8 @@ def texture_figures(fit, tex, scan, truth_dir: Path, scanner_cfg: dict, tcfg) ->
     alb_lookup = albedo_lookup(truth_dir)
     cap_hair, params = cap_hair_truth(truth_dir)
     a, d, has_uv = alb_lookup(P)
+    # the eye sockets show the scanned eyeballs, which the albedo (skin) does not hold: left out
+    has_uv = has_uv & ~layout.socket[cov]
     cap, hair = cap_hair(P)
     skin_truth = ~cap & ~hair & has_uv & (d <= 2.0)
     sel = seen & skin_truth
