@@ -42,6 +42,9 @@ COMMANDS = [
     ("measure", "facefit.model.measure_cmd", "the catalogue's anthropometric measurements of one head"),
     ("synthesize", "facefit.model.synthesize_cmd", "a new head (or an edited person) from anthropometric measurements"),
     ("demo", "facefit.demo_cmd", "the main job on the embedded default data, results and pictures in one folder"),
+    ("texture", "facefit.texture.texture_cmd", "the full-head cylindrical texture and ear textures of a fit (head.obj, head.glb, ...)"),
+    ("process", "facefit.texture.process_cmd", "fit + texture + ears of one scan in one go"),
+    ("morph", "facefit.texture.morph_cmd", "morph between two heads (geometry and texture): OBJ frames, renders, GIF/MP4"),
 ]
 
 

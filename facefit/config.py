@@ -60,6 +60,9 @@ SECTION_CLASSES: dict[str, str] = {
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
     "model": "facefit.model.config:ModelConfig",
+    "texture": "facefit.texture.config:TextureConfig",
+    "texture.ears": "facefit.texture.ears_config:EarConfig",
+    "morph": "facefit.texture.ears_config:MorphConfig",
 }
 
 # "module:NAME" of dicts {old dotted key: its new dotted key}: a user file with a key that moved is told
