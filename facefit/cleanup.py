@@ -7,10 +7,7 @@ runs them in order, keeps uv / colours / texture consistent, and counts what eac
 """
 from __future__ import annotations
 
-import json
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -367,31 +364,3 @@ def format_report(report: dict) -> str:
 
 # -------------------------------------------------------------------------------------------
 # `facefit clean`
-
-
-def add_arguments(p) -> None:
-    p.add_argument("scan", help="scan file (.obj with .mtl/texture, .ply, .stl, .off, .glb, .pcd, .xyz)")
-    p.add_argument("--out", required=True, help="cleaned scan (format by extension); the report goes to OUT.json")
-    p.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
-                   help="units of SCAN (default: declared by the file or detected from the head's size)")
-
-
-def run(args) -> int:
-    from .io import write_mesh
-    from .io.meshes import read_scan
-    from .pipeline.cache import atomic_write_text
-
-    out = Path(args.out)
-    report_path = out.with_suffix(".json")
-    if out.suffix.lower() == ".json":
-        raise FacefitError(f"--out {out} is the report's name: give a mesh file (.obj, .ply, ...)")
-    mesh, info = read_scan(args.scan, units=args.units, allow_nonfinite=True)
-    cleaned, report = clean_scan(mesh)
-    report["scan"] = str(args.scan)
-    report["units"] = info["units"]
-    written = write_mesh(out, cleaned, units=info["units"])  # the same units as the input
-    report["written"] = [str(p) for p in written]
-    atomic_write_text(report_path, json.dumps(report, indent=1) + "\n")
-    print(format_report(report))
-    print(f"wrote {out} ({info['units']}) and {report_path}", file=sys.stderr)
-    return 0

@@ -32,7 +32,7 @@ from .errors import FacefitError
 COMMANDS = [
     ("assets", "facefit.assets_cmd", "download (hash-checked) and cache the MakeHuman CC0 assets"),
     ("make-db", "facefit.synth.make_db_cmd", "simulate a database of face scans (cylindrical or structured light) with ground truth"),
-    ("clean", "facefit.cleanup", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
+    ("clean", "facefit.clean_cmd", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
     ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
     ("register", "facefit.register.register_cmd", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
