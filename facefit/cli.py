@@ -32,12 +32,19 @@ from .errors import FacefitError
 COMMANDS = [
     ("assets", "facefit.assets_cmd", "download (hash-checked) and cache the MakeHuman CC0 assets"),
     ("make-db", "facefit.synth.make_db_cmd", "simulate a database of face scans (cylindrical or structured light) with ground truth"),
-    ("clean", "facefit.cleanup", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
+    ("clean", "facefit.clean_cmd", "clean a scan (NaNs, degenerate faces, islands, outliers, spikes) and report"),
     ("fit", "facefit.register.fit_cmd", "fit the generic head to one scan"),
     ("register", "facefit.register.register_cmd", "fit every scan of a database (process pool or Dask)"),
     ("landmarks", "facefit.io.landmarks_cmd", "edit (Open3D picking window) or convert landmark files"),
     ("status", "facefit.status_cmd", "what a database holds and what each stage did (catalog counts, timings, errors)"),
+    ("build-model", "facefit.model.build_cmd", "build the anthropometric shape model (region PCA + RBF) from fits"),
+    ("model-info", "facefit.model.info_cmd", "a shape model's regions, eigenmeshes and measurement catalogue; export eigenmeshes"),
+    ("measure", "facefit.model.measure_cmd", "the catalogue's anthropometric measurements of one head"),
+    ("synthesize", "facefit.model.synthesize_cmd", "a new head (or an edited person) from anthropometric measurements"),
     ("demo", "facefit.demo_cmd", "the main job on the embedded default data, results and pictures in one folder"),
+    ("texture", "facefit.texture.texture_cmd", "the full-head cylindrical texture and ear textures of a fit (head.obj, head.glb, ...)"),
+    ("process", "facefit.texture.process_cmd", "fit + texture + ears of one scan in one go"),
+    ("morph", "facefit.texture.morph_cmd", "morph between two heads (geometry and texture): OBJ frames, renders, GIF/MP4"),
 ]
 
 
