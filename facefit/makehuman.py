@@ -149,20 +149,29 @@ def split_targets(names, half: str, seed: int = 0) -> tuple[str, ...]:
     within each folder (a region: nose, mouth, ...) its sliders are shuffled by `seed` and dealt
     alternately to a and b. Targets of no slider (macrodetails' race/gender/age blends) are split
     the same way, each its own group. A benchmark builds the shape prior from one half and
-    simulates its population from the other, so that the prior has not seen the test faces."""
+    simulates its population from the other, so that the prior has not seen the test faces.
+
+    The deal runs over every slider of the folder on disk (target files and target.json), not over
+    the names passed: the prior and the population list different targets of one folder (the prior
+    every file, the population its adult sliders), and a deal over each list's own sliders would
+    give halves that overlap."""
     if half not in TARGET_HALVES:
         raise FacefitError(f"unknown target half '{half}': expected one of {', '.join(TARGET_HALVES)}")
     names = tuple(names)
     if half == "all":
         return names
     slider = _slider_of_target()
-    groups: dict[str, dict[str, None]] = {}
-    for n in names:
-        folder = n.split("/", 1)[0]
-        groups.setdefault(folder, {}).setdefault(slider.get(n, n), None)
     keep = set()
-    for folder in sorted(groups):
-        keys = sorted(groups[folder])
+    for folder in sorted({n.split("/", 1)[0] for n in names}):
+        keys = sorted(_folder_groups(folder) | {slider.get(n, n) for n in names if n.split("/", 1)[0] == folder})
         order = np.random.default_rng([seed, sum(map(ord, folder))]).permutation(len(keys))
         keep |= {keys[i] for j, i in enumerate(order) if (j % 2 == 0) == (half == "a")}
     return tuple(n for n in names if slider.get(n, n) in keep)
+
+
+@lru_cache(maxsize=None)
+def _folder_groups(folder: str) -> frozenset:
+    """The split's groups of one target folder: the sliders of target.json and of its target files."""
+    slider = _slider_of_target()
+    files = list_targets(folder) if (asset_path("targets") / folder).is_dir() else []
+    return frozenset({slider.get(t, t) for t in files} | {s for t, s in slider.items() if t.split("/", 1)[0] == folder})

@@ -70,12 +70,14 @@ class ShapePrior:
         return cls(z["mean"], z["basis"].astype(np.float64), tuple(str(f) for f in z["folders"]), free)
 
     @classmethod
-    def build(cls, head, folders: list[str], components: int, energy: float) -> "ShapePrior":
+    def build(cls, head, folders: list[str], components: int, energy: float, half: str = "all",
+              split_seed: int = 0) -> "ShapePrior":
         """The prior of the targets in folders (MakeHuman target folders), at most `components` SVD
-        components and no more than needed for `energy` of the deltas' squared norm."""
+        components and no more than needed for `energy` of the deltas' squared norm; half "a" / "b":
+        of that half of them only (makehuman.split_targets, a prior for a benchmark of unseen faces)."""
         from .. import makehuman as mh
 
-        names = [t for f in folders for t in mh.list_targets(f)]
+        names = mh.split_targets([t for f in folders for t in mh.list_targets(f)], half, split_seed)
         if not names:
             raise FacefitError(f"no MakeHuman targets in {folders}: run `facefit assets`, or fix [register] prior_folders")
         n_base = head.weights.shape[1]
@@ -110,9 +112,12 @@ def load_shape_prior(head, cfg: dict) -> ShapePrior:
     from ..assets import facefit_home
     import facefit
 
+    half, split_seed = cfg.get("prior_targets_half", "all"), int(cfg.get("prior_targets_split_seed", 0))
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, cfg["prior_folders"], cfg["prior_components"], cfg["prior_energy"],
-                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__]).encode())
-    path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}.npz"
+                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__]
+                                    + ([half, split_seed] if half != "all" else [])).encode())
+    tag = "" if half == "all" else f"half{half}{split_seed}_"
+    path = facefit_home() / "cache" / f"shape_prior_{tag}{key.hexdigest()[:16]}.npz"
     if path not in _LOADED:  # a batch worker fits many scans with one prior
         _LOADED.clear()
         _LOADED[path] = _read_or_build(path, head, cfg)
@@ -125,7 +130,8 @@ def _read_or_build(path, head, cfg: dict) -> ShapePrior:
             return ShapePrior.load(path)
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is rebuilt
-    prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"])
+    prior = ShapePrior.build(head, list(cfg["prior_folders"]), cfg["prior_components"], cfg["prior_energy"],
+                             cfg.get("prior_targets_half", "all"), int(cfg.get("prior_targets_split_seed", 0)))
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
     return prior

@@ -84,7 +84,7 @@ def sample_subject(index: int, seed: int = 0, cfg: dict | None = None) -> dict:
             # a slider's own standard deviation (by name) overrides its folder's
             v = float(np.clip(rng.normal(0.0, sd.get(s["name"], sd.get(s["folder"], sd["default"]))), -cfg["slider_max"],
                               cfg["slider_max"]))
-        sliders[s["name"]] = round(v, 4)
+        sliders[s["name"]] = round(v, 4) if _in_half(s, cfg) else 0.0
     # skin tone 0 (light) .. 1 (dark), loosely tied to the race mix
     tone = float(np.clip(0.85 * race[0] + 0.35 * race[1] + 0.08 * race[2] + rng.normal(0, 0.08), 0, 1))
     cap_colors = np.asarray(cfg["cap_colors"], np.float64)
@@ -131,7 +131,20 @@ def free_form_bumps(index: int, seed: int, cfg: dict) -> list[list[float]]:
     centres = mh.load_base_mesh()["vertices"][rng.choice(head, n, replace=False)]
     disp = rng.normal(0.0, cfg["free_form_sd_mm"], (n, 3))
     sigma = rng.uniform(*cfg["free_form_sigma_mm"], n)
+    amplitude = cfg.get("free_form_amplitude_mm") or []
+    if len(amplitude) == 2:
+        # the field scaled to a drawn peak over the head (its own stream: the bumps stay the same)
+        target = np.random.default_rng([int(seed), int(index), 7003]).uniform(*amplitude)
+        peak = np.linalg.norm(apply_free_form_field(mh.load_base_mesh()["vertices"][head], centres, disp, sigma), axis=1).max()
+        disp = disp * (target / max(peak, 1e-9))
     return np.round(np.column_stack([centres, disp, sigma]), 3).tolist()
+
+
+def apply_free_form_field(vertices: np.ndarray, centres: np.ndarray, disp: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(n, 3) displacement at vertices (n, 3) of Gaussian bumps at centres (k, 3) moving by disp (k, 3)
+    with widths sigma (k,) mm."""
+    d2 = ((vertices[:, None, :] - centres[None]) ** 2).sum(-1)
+    return np.exp(-d2 / (2.0 * sigma ** 2)) @ disp
 
 
 def apply_free_form(vertices: np.ndarray, bumps: list) -> np.ndarray:
@@ -139,8 +152,7 @@ def apply_free_form(vertices: np.ndarray, bumps: list) -> np.ndarray:
     if not bumps:
         return vertices
     b = np.asarray(bumps, np.float64)
-    d2 = ((vertices[:, None, :] - b[None, :, :3]) ** 2).sum(-1)  # (n, k), k ~ 12
-    return vertices + np.exp(-d2 / (2.0 * b[:, 6] ** 2)) @ b[:, 3:6]
+    return vertices + apply_free_form_field(vertices, b[:, :3], b[:, 3:6], b[:, 6])
 
 
 def sample_subjects(n: int, seed: int = 0, cfg: dict | None = None) -> list[dict]:
@@ -148,6 +160,42 @@ def sample_subjects(n: int, seed: int = 0, cfg: dict | None = None) -> list[dict
     if int(n) < 0:
         raise FacefitError(f"cannot sample {n} subjects: give n >= 0")
     return [sample_subject(i, seed, cfg) for i in range(int(n))]
+
+
+def population_half(cfg: dict | None = None) -> frozenset | None:
+    """The targets of [synth] targets_half (split by targets_split_seed, makehuman.split_targets), or
+    None for "all": a population the shape prior (built from the other half) has not seen."""
+    cfg = _cfg(cfg)
+    half = cfg.get("targets_half", "all")
+    if half == "all":
+        return None
+    return _half_names(population_target_names(cfg), half, int(cfg.get("targets_split_seed", 0)))
+
+
+@lru_cache(maxsize=4)
+def _half_names(names: tuple[str, ...], half: str, seed: int) -> frozenset:
+    return frozenset(mh.split_targets(names, half, seed))
+
+
+def _in_half(slider: dict, cfg: dict) -> bool:
+    """Whether a local slider's targets belong to the population's half (a slider is never split)."""
+    keep = population_half(cfg)
+    return keep is None or all(t in keep for t in slider["neg"] + slider["pos"])
+
+
+def half_macro_weights(weights: dict[str, float], cfg: dict | None = None) -> dict[str, float]:
+    """macro_weights restricted to the population's half, the race blends and the universal ones each
+    rescaled to their old sum (a subject stays one whole head when some of its blends are missing)."""
+    keep = population_half(cfg)
+    if keep is None:
+        return weights
+    out = {}
+    for universal in (True, False):
+        mine = {t: w for t, w in weights.items() if t.startswith("macrodetails/universal-") == universal}
+        kept = {t: w for t, w in mine.items() if t in keep}
+        total, left = sum(mine.values()), sum(kept.values())
+        out.update({t: w * total / left for t, w in kept.items()} if left > 1e-9 else {})
+    return out
 
 
 def _pairs(x: float, lo: str, mid: str, hi: str) -> list[tuple[str, float]]:
@@ -310,7 +358,7 @@ def subject_base_vertices(params: dict, cfg: dict | None = None) -> np.ndarray:
             raise FacefitError(f"subject parameters lack '{key}': make them with sample_subjects")
     base = mh.load_base_mesh()["vertices"]
     names = population_target_names(cfg)  # one stacked matrix per process for every subject
-    v = apply_targets(base, macro_weights(params), names)
+    v = apply_targets(base, half_macro_weights(macro_weights(params), cfg), names)
     head = _head_base_indices()
     T = procrustes(v[head], base[head])
     v = v @ T[:3, :3].T + T[:3, 3]
