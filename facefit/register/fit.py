@@ -179,6 +179,55 @@ def _feature_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficie
     return base2, coef2, S2, rep
 
 
+CRISP_LANDMARKS = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li", "sto", "pg")
+
+
+def _feature_sources(report: dict, given) -> dict:
+    """{landmark: where its feature point came from} for the crisp landmarks: "file" (given), "colour"
+    (the scan's image, register/evidence.py), "profile" (the midline profile's re-fit) or "prior"."""
+    given_names = set(given[0]) if given is not None else set()
+    colour = set((report.get("evidence") or {}).get("used", []))
+    profile = {n for c in report.get("feature_checks", []) for n in c.get("refit", [])}
+    return {n: "file" if n in given_names else "colour" if n in colour else "profile" if n in profile else "prior"
+            for n in CRISP_LANDMARKS}
+
+
+def _evidence_refit(prior, head, scan: Mesh, surface, base: np.ndarray, coefficients: np.ndarray, S: np.ndarray,
+                    residual_mm: float, rc: dict, scan_points, vertex_weight: np.ndarray, cfg: dict, given,
+                    given_anchors: dict | None):
+    """The prior fit checked against the feature points the scan's colour image shows
+    (register/evidence.py): the accepted detections (not given points) re-fit the prior as anchors,
+    and the re-fit is kept when its mean closest-point distance is not above residual_mm by more than
+    [register.evidence] accept_worse. Returns (base, coefficients, S, the detections used {name: (3,)
+    scan frame}, report). The detections are used (they pin the RBF warp) whether or not the re-fit is kept."""
+    from ..config import section
+    from .evidence import detections_report, evidence_anchors
+    from .evidence_config import EvidenceConfig
+    from .shape_prior import fit_shape_prior
+
+    ec = section(cfg, "register.evidence", EvidenceConfig)
+    skip = tuple(given[0]) if given is not None else ()
+    anchors, points, dets = evidence_anchors(scan, S, base, head, ec, skip, scene=surface.scene)
+    rep = {"detections": detections_report(dets, points), "used": sorted(points), "refit": False}
+    if not anchors:
+        return base, coefficients, S, {}, rep
+    # with given points the detections join them at the given points' weight; alone, they weigh as the
+    # profile's points do
+    both = {**anchors, **(given_anchors or {})}
+    weight = ec.anchor_weight if given is None else rc["prior_anchor_weight"]
+    V2, c2, S2, rep2 = fit_shape_prior(prior, head.faces, S, surface, rc, anchors=both, coefficients=coefficients,
+                                       first_round=ec.refit_first_round, anchor_weight=weight, scan_points=scan_points,
+                                       vertex_weight=vertex_weight)
+    after = rep2["rounds"][-1]["mean_mm"] if rep2["rounds"] else float("inf")
+    rep.update(mean_mm_before=round(residual_mm, 4), mean_mm_after=round(after, 4))
+    if after > residual_mm * (1.0 + ec.accept_worse):
+        # the span cannot bend to them without leaving the scan: the prior fit stays, and the points
+        # still pin the warp (Eq. 1-3), which bends the face locally
+        return base, coefficients, S, points, rep
+    rep["refit"] = True
+    return V2, c2, S2, points, rep
+
+
 def large_piece_faces(scan: Mesh, cleanup_cfg: dict, cleanup_report: dict | None = None) -> np.ndarray | None:
     """(m,) bool: the faces of the scan's pieces of at least [cleanup] min_piece_area_fraction of the
     largest, or None when that is all of them (or a point cloud). The smaller pieces the cleanup keeps
@@ -437,9 +486,9 @@ def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *,
                                                    scan_points=prior_points, vertex_weight=vw)
         report["shape_prior"] = prior_rep
         auto_fit = None
+        prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
         if given is None:
             report["feature_checks"] = []
-            prior_mm = prior_rep["rounds"][-1]["mean_mm"] if prior_rep["rounds"] else float("inf")
             for _ in range(rc["profile_passes"] if rc["profile_enabled"] else 0):
                 base, coef, S, prof_rep = _feature_refit(prior, head, scan, surface, base, coef, S, prior_mm, prior_rc,
                                                          prior_points, vertex_weight=vw)
@@ -447,8 +496,22 @@ def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *,
                 if not prof_rep["refit"]:
                     break  # the fit agrees with the profile (or the re-fit was no better)
                 prior_mm = prof_rep["mean_mm_after"]
+        base, coef, S, ev_points, report["evidence"] = _evidence_refit(
+            prior, head, scan, surface, base, coef, S, prior_mm, prior_rc, prior_points, vw, cfg, given, anchors)
+        if given is None:
             auto = automatic_feature_points(base, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
+            # the scan's own points where its colour showed them, in place of every name on their vertices
+            pts = model_points(head)
+            taken = {pts[n] for n in ev_points}
+            auto = {n: p for n, p in auto.items() if pts[n] not in taken}
+            auto.update(ev_points)
             fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
+        elif ev_points:
+            pts = model_points(head)
+            extra = {n: p for n, p in ev_points.items() if pts[n] not in set(fp_idx.tolist())}
+            fp_names = list(fp_names) + list(extra)
+            fp_idx = np.concatenate([fp_idx, np.array([pts[n] for n in extra], np.int64)])
+            fp_pos = np.concatenate([fp_pos, np.array(list(extra.values())).reshape(-1, 3)])
     elif given is None:
         G0 = G
         if rc["affine_iterations"] > 0:
@@ -459,7 +522,8 @@ def _fit_from_pose(S: np.ndarray, rigid_rep: dict, report: dict, times: dict, *,
         report["automatic_fit"] = nr_rep
         auto = automatic_feature_points(auto_fit, head, surface, R @ np.array([0.0, 0.0, 1.0]), rc)
         fp_names, fp_idx, fp_pos = _one_point_per_vertex(auto, head)
-    report["feature_points"] = {"source": "file" if given is not None else "automatic", "count": len(fp_names)}
+    report["feature_points"] = {"source": "file" if given is not None else "automatic", "count": len(fp_names),
+                                "sources": _feature_sources(report, given)}
     times["feature_points"] = time.perf_counter() - t0
 
     # 4. RBF warp (Eq. 1-4) -----------------------------------------------------------

@@ -1,0 +1,108 @@
+"""Feature points from the scan's colour image (register/evidence.py), on a textured plane whose eye
+fissures and lips are drawn where we know them."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+SKIN = (200, 150, 120)
+LIPS = (150, 70, 70)
+WHITE = (235, 235, 230)
+IRIS = (60, 80, 50)
+# the drawn features (mm, head frame: x the subject's left, y up)
+EYE = {"l": (32.0, 0.0), "r": (-32.0, 0.0)}
+EYE_HALF = (12.0, 4.0)
+MOUTH, MOUTH_HALF = (0.0, -45.0), (24.0, 7.0)
+
+
+def _plane(draw: bool = True, px_mm: float = 0.2):
+    """A flat textured grid mesh z = 0 over x -60..60, y -70..20 (vertices (n, 3), faces, uv, texture)."""
+    import cv2
+
+    x0, x1, y0, y1 = -60.0, 60.0, -70.0, 20.0
+    w, h = int((x1 - x0) / px_mm), int((y1 - y0) / px_mm)
+    tex = np.zeros((h, w, 3), np.uint8)
+    tex[:] = SKIN
+    if draw:
+        def ell(c, half, color):
+            cv2.ellipse(tex, (int((c[0] - x0) / px_mm), int((y1 - c[1]) / px_mm)),
+                        (int(half[0] / px_mm), int(half[1] / px_mm)), 0, 0, 360, color, -1)
+        for c in EYE.values():
+            ell(c, EYE_HALF, WHITE)
+            ell(c, (3.5, 3.5), IRIS)
+        ell(MOUTH, MOUTH_HALF, LIPS)
+    gx, gy = np.meshgrid(np.linspace(x0, x1, 121), np.linspace(y0, y1, 91))
+    V = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    uv = np.stack([(V[:, 0] - x0) / (x1 - x0), (V[:, 1] - y0) / (y1 - y0)], 1)
+    i = np.arange(120)[None, :] + 121 * np.arange(90)[:, None]
+    i = i.ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + 122], 1), np.stack([i, i + 122, i + 121], 1)])
+    return V, F, uv, tex
+
+
+def _truth() -> dict:
+    out = {}
+    for side, (cx, cy) in EYE.items():
+        inner = cx - np.sign(cx) * EYE_HALF[0]
+        out[f"en_{side}"] = np.array([inner, cy, 0.0])
+        out[f"ex_{side}"] = np.array([cx + np.sign(cx) * EYE_HALF[0], cy, 0.0])
+    out["ch_l"] = np.array([MOUTH[0] + MOUTH_HALF[0], MOUTH[1], 0.0])
+    out["ch_r"] = np.array([MOUTH[0] - MOUTH_HALF[0], MOUTH[1], 0.0])
+    out["ls"] = np.array([MOUTH[0], MOUTH[1] + MOUTH_HALF[1], 0.0])
+    out["li"] = np.array([MOUTH[0], MOUTH[1] - MOUTH_HALF[1], 0.0])
+    return out
+
+
+@pytest.fixture(scope="module")
+def evidence_cfg():
+    from facefit.config import load_config, section
+    from facefit.register.evidence_config import EvidenceConfig
+
+    return section(load_config(), "register.evidence", EvidenceConfig)
+
+
+def test_colour_features_find_drawn_eyes_and_lips(evidence_cfg):
+    """With the prior's points 2-3 mm off, every drawn corner and lip midpoint is found within a
+    millimetre, accepted, and closer to the truth than the prior."""
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    truth = _truth()
+    rng = np.random.default_rng(4)
+    prior = {n: p + np.r_[rng.uniform(-2.5, 2.5, 2), 0.0] for n, p in truth.items()}
+    dets, img = colour_features(V, F, uv, tex, prior, evidence_cfg)
+    assert img is not None and {d.name for d in dets} == set(truth)
+    for d in dets:
+        assert d.accepted, (d.name, d.why)
+        err = np.linalg.norm(d.point - truth[d.name])
+        assert err < 1.0, (d.name, err)
+        assert err < np.linalg.norm(prior[d.name] - truth[d.name])
+        assert 0.3 <= d.confidence <= 1.0
+
+
+def test_no_texture_or_plain_skin_gives_no_accepted_point(evidence_cfg):
+    from facefit.register.evidence import colour_features
+
+    truth = _truth()
+    V, F, uv, tex = _plane(draw=False)
+    dets, _ = colour_features(V, F, uv, tex, truth, evidence_cfg)
+    assert len(dets) == 8 and not any(d.accepted for d in dets)
+    dets, img = colour_features(V, F, None, None, truth, evidence_cfg)
+    assert img is None and len(dets) == 8 and not any(d.accepted for d in dets)
+
+
+def test_detection_far_from_the_prior_is_refused(evidence_cfg):
+    """A prior whose mouth sits 8+ mm beside the drawn lips (a wrong fit) does not take their corners."""
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    truth = _truth()
+    prior = dict(truth)
+    for n in ("ch_l", "ch_r", "ls", "li"):
+        prior[n] = truth[n] + np.array([0.0, -8.5, 0.0])
+    cfg = dataclasses.replace(evidence_cfg, seed_mm=12.0)  # let the component be found at all
+    dets = {d.name: d for d in colour_features(V, F, uv, tex, prior, cfg)[0]}
+    for n in ("ch_l", "ch_r", "ls", "li"):
+        assert not dets[n].accepted
