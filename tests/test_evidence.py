@@ -58,7 +58,7 @@ def _truth() -> dict:
 @pytest.fixture(scope="module")
 def evidence_cfg():
     from facefit.config import load_config, section
-    from facefit.register.evidence_config import EvidenceConfig
+    from facefit.register.config import EvidenceConfig
 
     return section(load_config(), "register.evidence", EvidenceConfig)
 

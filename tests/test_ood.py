@@ -9,7 +9,7 @@ import pytest
 def _prior_names(cfg):
     from facefit import makehuman as mh
 
-    return [t for f in cfg["register"]["prior_folders"] for t in mh.list_targets(f)]
+    return [t for f in cfg["register"]["prior"]["folders"] for t in mh.list_targets(f)]
 
 
 def test_halves_of_prior_and_population_are_disjoint(facefit_home):

@@ -31,8 +31,10 @@ STEPS = ["imports", "read", "cleanup", "surface", "rigid", "shape_prior_load", "
 def time_one(scan: Path, out: Path) -> dict:
     """Run `facefit fit scan --out out` in a fresh process; wall seconds, its peak RSS (MB), report."""
     t0 = time.perf_counter()
+    # this checkout's facefit, not whichever one is installed
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run([sys.executable, "-m", "facefit.cli", "fit", str(scan), "--out", str(out)],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"bench_fit_speed: facefit fit {scan} failed ({proc.returncode}): {proc.stderr.strip()}")
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"read..write {rows[-1]['fit']:.2f} s", flush=True)
 
     head = "| scan | points | command s | read..write s | " + " | ".join(STEPS) + " | peak MB |"
-    lines = [f"Measured by `python tools/bench_fit_speed.py --db {args.db} --limit {args.limit} --repeat {args.repeat}` "
+    lines = [f"Measured by `python tools/bench_fit_speed.py --db DB --limit {args.limit} --repeat {args.repeat}` "
              f"on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
              f"{os.getloadavg()[0]:.1f} at the end.", "", head, "|" + "---|" * (5 + len(STEPS))]
     for r in rows:

@@ -6,7 +6,7 @@ Two simulated databases of the same subjects' draws (same seed, same poses and s
 * in-distribution ("ID"): population and shape prior from all of MakeHuman's targets (the default);
 * out-of-distribution ("OOD"): the population from half b of the targets (makehuman.split_targets,
   per folder by slider) plus smooth free-form variation with peaks of 3-8 mm ([synth]
-  free_form_amplitude_mm), the shape prior from half a only ([register] prior_targets_half = "a").
+  free_form_amplitude_mm), the shape prior from half a only ([register.prior] targets_half = "a").
 
 Every scan is fitted automatically and with 8 given points (en, ex, prn, sn, ch: the truth plus
 isotropic noise of --given-noise-mm RMS, snapped to the scan surface: a measurement, not the truth).
@@ -50,9 +50,9 @@ targets_half = "b"
 targets_split_seed = {seed}
 free_form_amplitude_mm = [3.0, 8.0]
 
-[register]
-prior_targets_half = "a"
-prior_targets_split_seed = {seed}
+[register.prior]
+targets_half = "a"
+targets_split_seed = {seed}
 """
 
 # james.ljson (menpo's order of the iBUG 68 markup) -> Farkas names, where the definitions agree:
