@@ -59,4 +59,14 @@ def run(args) -> int:
           f"in {result.report['seconds']['command']:.2f} s -> {args.out}", file=sys.stderr)
     for reason in conf["reasons"]:
         print(f"  note: {reason}", file=sys.stderr)
+    _print_input_warnings(result.report)
     return 0
+
+
+def _print_input_warnings(report: dict) -> None:
+    """Problems with the given landmarks on the screen, not only in report.json (register/notices.py;
+    kept apart from the command's own output, realfaces' addition)."""
+    from .notices import input_warnings
+
+    for line in input_warnings(report):
+        print(f"  warning: {line}", file=sys.stderr)
