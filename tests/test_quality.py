@@ -78,3 +78,22 @@ def test_a_plane_is_refused_as_no_face(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "no face found" in err
     assert not (tmp_path / "out" / "fit.ply").exists()
+
+
+def test_same_fit_bit_for_bit_whatever_the_blas_threads(small_db, tmp_path):
+    """The same scan fitted in processes with OPENBLAS_NUM_THREADS=1 and 2 gives identical arrays."""
+    import os
+    import subprocess
+    import sys
+
+    scan = sorted((small_db / "scans").iterdir())[0] / "scan.obj"
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"t{threads}"
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads)
+        r = subprocess.run([sys.executable, "-m", "facefit.cli", "fit", str(scan), "--out", str(out)], env=env,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        outs.append(np.load(out / "fit.npz"))
+    for key in ("vertices", "uv", "bound", "distance", "scan_from_head"):
+        assert np.array_equal(outs[0][key], outs[1][key], equal_nan=True), key

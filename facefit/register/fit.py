@@ -831,6 +831,17 @@ def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tupl
 
 def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
+    """The fit of _fit_scan (arguments and result there), with BLAS on one thread: OpenBLAS splits a
+    product's sums differently with more threads (2 threads moved vertices by up to 2.6e-6 mm), and the
+    same input must give the same fit bit for bit, whatever OPENBLAS_NUM_THREADS is."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_scan(scan, landmarks, cfg, method, head, initial_similarity)
+
+
+def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
+              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
     """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
     model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit.
     cfg: a configuration dict (load_config()'s; None: the default one).
