@@ -105,6 +105,30 @@ def noisy_given(truth: dict, names, noise_rms_mm: float, rng: np.random.Generato
     return dict(zip(names, snap_to_surface(P, scan.vertices, scan.faces)))
 
 
+def visible_from_front(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray, tol_mm: float = 0.5) -> np.ndarray:
+    """(k,) bool: of the vertices (n, 3) (head frame, z forward) indexed by which (k,), those that a ray
+    from the front (along -z) reaches first: the visible face, without the eyeballs' hidden parts, the
+    inside of the lips and the nostrils, which no scanner shows."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    P = vertices[which]
+    z0 = float(vertices[:, 2].max()) + 10.0
+    rays = np.zeros((len(P), 6), np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = P[:, 0], P[:, 1], z0, -1.0
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.abs(t - (z0 - P[:, 2])) < tol_mm
+
+
+def visible_face_bound(res, head) -> tuple[float, int]:
+    """(share of the visible inner face bound, visible inner-face vertices) of a FitResult: the inner
+    face (eyes, nose, mouth, chin regions) seen from the front of the fit's own head frame."""
+    inner = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
+    vis = inner[visible_from_front(np.asarray(res.head_frame_vertices), head.faces, inner)]
+    return float(res.bound[vis].mean()), int(len(vis))
+
+
 def triangle_regions(head) -> np.ndarray:
     """(m,) region name of each generic-head triangle: ears, eyes, nose, mouth, chin or other (the
     majority of its corners)."""
@@ -169,7 +193,9 @@ def bench_scan(task: dict) -> dict:
             "flipped_vs_truth": int(flipped.sum()), "flipped_vs_truth_not_truth_folded": int((flipped & ~truth_folded).sum()),
             "flipped_regions": {r: int((flipped & (regions == r)).sum()) for r in np.unique(regions)},
             "n_faces": len(head.faces), "face_bound_fraction": float(res.report["face_bound_fraction"]),
-            "confidence": res.report["confidence"]["value"],
+            "visible_face_bound": visible_face_bound(res, head)[0],
+            "confidence": res.report["confidence"]["value"], "level": res.report["confidence"]["level"],
+            "sources": (res.report.get("feature_points") or {}).get("sources", {}),
         }
         print(f"bench_ood: {task['set']} {task['scan_id']} {mode}: crisp {np.mean([out['runs'][mode]['errors'][n] for n in CRISP]):.2f} mm, "
               f"{seconds:.1f} s", file=sys.stderr, flush=True)
@@ -237,6 +263,7 @@ def bench_james(folder: Path, modes, config: str | None = None) -> dict:
         out["runs"][mode] = {
             "seconds": seconds, "errors": {n: float(np.linalg.norm(res.landmarks[n] - p)) for n, p in mark.items()},
             "face_bound_fraction": float(res.report["face_bound_fraction"]),
+            "visible_face_bound": visible_face_bound(res, head)[0],
             "scan_to_fit_median_mm": float(np.median(s2f)), "confidence": res.report["confidence"]["value"],
             "warnings": res.report["confidence"]["reasons"],
         }
@@ -270,8 +297,12 @@ def aggregate(results: list[dict], names: list[str]) -> dict:
             "flipped_new_pct": float(np.mean([100.0 * r["flipped_vs_truth_not_truth_folded"] / r["n_faces"] for r in runs])),
             "flipped_regions": {g: float(np.mean([r["flipped_regions"][g] for r in runs])) for g in regions},
             "face_bound": float(np.mean([r["face_bound_fraction"] for r in runs])),
+            "visible_bound": float(np.mean([r["visible_face_bound"] for r in runs])),
             "seconds": float(np.median([r["seconds"] for r in runs])),
             "confidence": [float(np.min([r["confidence"] for r in runs])), float(np.max([r["confidence"] for r in runs]))],
+            "levels": {lv: [float(np.mean([r["errors"][n] for n in CRISP])) for r in runs if r.get("level") == lv]
+                       for lv in ("high", "medium", "low")},
+            "colour_points": float(np.mean([sum(v == "colour" for v in r.get("sources", {}).values()) for r in runs])),
         }
     return agg
 
@@ -306,12 +337,21 @@ def markdown(aggs: dict, james: dict | None, names: list[str], command: str, met
             ("triangles flipped against the true surface, %", "flipped_pct", "{:.2f}", "0.3"),
             ("... of them not folded in the truth itself, %", "flipped_new_pct", "{:.2f}", ""),
             ("inner face bound, fraction", "face_bound", "{:.3f}", ""),
+            ("visible inner face bound (seen from the front), fraction", "visible_bound", "{:.3f}", "0.9 (real scans)"),
             ("seconds a fit (median, fit_scan)", "seconds", "{:.2f}", "")]
     for label, key, fmt, target in rows:
         L.append(f"| {label} | {cell('id', 'auto', key, fmt)} | {cell('ood', 'auto', key, fmt)} | "
                  f"{cell('id', 'given', key, fmt)} | {cell('ood', 'given', key, fmt)} | {target} |")
     fails = {f"{s} {m}": a["failed"] for s in aggs for m, a in aggs[s].items()}
-    L += ["", f"Failed fits: {fails}.", ""]
+    colour = {f"{s} {m}": round(a["colour_points"], 1) for s in aggs for m, a in aggs[s].items()}
+    L += ["", f"Failed (or refused) fits: {fails}. Feature points taken from the colour image, a fit: {colour}.", "",
+          "### Confidence levels against the crisp-10 error", "",
+          "| set, mode | high: fits, mean (max) mm | medium | low |", "|---|---|---|---|"]
+    for s in aggs:
+        for m, a in aggs[s].items():
+            cells = [f"{len(v)}, {np.mean(v):.2f} ({np.max(v):.2f})" if v else "0" for v in a["levels"].values()]
+            L.append(f"| {s} {m} | " + " | ".join(cells) + " |")
+    L.append("")
     for m in MODES:
         if not all(m in aggs.get(s, {}) for s in SETS):
             continue
@@ -335,6 +375,7 @@ def markdown(aggs: dict, james: dict | None, names: list[str], command: str, met
         for n in james["matched"]:
             L.append(f"| {n} | " + " | ".join(f"{r['errors'][n]:.2f}" for r in james["runs"].values()) + " |")
         for label, key in (("crisp 10 mean, mm", None), ("inner face bound", "face_bound_fraction"),
+                           ("visible inner face bound", "visible_face_bound"),
                            ("scan-to-fit median (scan within 90 mm of the nose tip), mm", "scan_to_fit_median_mm"),
                            ("confidence", "confidence"), ("seconds", "seconds")):
             vals = [np.mean([r["errors"][n] for n in CRISP]) if key is None else r[key] for r in james["runs"].values()]
@@ -378,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, help="the first N scans of each set")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--james", type=Path, help="the real scan's folder (james.obj, james.ljson)")
+    p.add_argument("--extra-config", type=Path, help="a TOML overlay for the fits of both sets (sections other "
+                                                      "than the OOD overlay's), e.g. to try a setting")
     p.add_argument("--out", type=Path, help="markdown report")
     p.add_argument("--json", type=Path, help="every per-scan measure")
     args = p.parse_args(argv)
@@ -392,6 +435,12 @@ def main(argv: list[str] | None = None) -> int:
 
     sys.path.insert(0, str(REPO / "tools"))
     dbs = make_databases(args.work, args.n, args.seed, args.scanner, args.split_seed)
+    if args.extra_config:
+        # both sets' fits see the overlay: the ID set alone, the OOD set after its own
+        extra = args.extra_config.read_text()
+        both = args.work / "ood_extra.toml"
+        both.write_text(Path(dbs["ood"][1]).read_text() + "\n" + extra)
+        dbs = {"id": (dbs["id"][0], str(args.extra_config)), "ood": (dbs["ood"][0], str(both))}
     names = list(load_generic_head().points("landmarks"))
     load0 = os.getloadavg()[0]
     results, aggs = {}, {}
@@ -407,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
             if r is None:
                 print(f"bench_ood: {s} {t['scan_id']} could not be benchmarked: {err}", file=sys.stderr)
         aggs[s] = aggregate(results[s], names)
-    james = bench_james(args.james, args.modes) if args.james else None
+    james = bench_james(args.james, args.modes, dbs["id"][1]) if args.james else None
     meta = {"when": time.strftime("%Y-%m-%d %H:%M"), "n": args.n if not args.limit else min(args.n, args.limit),
             "seed": args.seed, "split_seed": args.split_seed, "scanner": args.scanner, "noise_mm": args.given_noise_mm,
             "machine": f"{os.cpu_count()} cores, workers={args.workers}, load average {load0:.1f} -> {os.getloadavg()[0]:.1f}"}

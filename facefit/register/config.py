@@ -297,6 +297,8 @@ class EvidenceConfig(Section):
     anchor_weight: float = spec(range=POS)
     refit_first_round: int = spec(range=(0, None))
     accept_worse: float = spec(range=POS)
+    pin_warp: bool = spec()
+    max_repaired_vertices: int = spec(range=(0, None))
 
 
 @dataclass(frozen=True)

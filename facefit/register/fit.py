@@ -426,21 +426,29 @@ def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, 
 @dataclass(frozen=True)
 class EvidenceRefit:
     """The feature points the scan's colour image shows, against a prior fit (register/evidence.py):
-    detections (every evidence.Detection), used {name: (3,) scan position} those that pin the warp
-    (accepted, in [register.evidence] landmarks, not given), refit whether the prior re-fit with them as
-    anchors was kept, mean_mm_before / after the fit's and the re-fit's mean closest-point distances."""
+    detections (every evidence.Detection), used {name: (3,) scan position} those that shaped the fit
+    (accepted, in [register.evidence] landmarks, not given: anchors of a kept re-fit, or pinned in the
+    warp), refit whether the prior re-fit with them as anchors was kept, mean_mm_before / after the
+    fit's and the re-fit's mean closest-point distances, pinned whether they pin the warp,
+    unpinned_repaired the vertices the fold-over repair re-filled when they did and the fit was redone
+    without them ([register.evidence] max_repaired_vertices)."""
 
     detections: tuple
     used: dict
     refit: bool = False
     mean_mm_before: float | None = None
     mean_mm_after: float | None = None
+    pinned: bool = False
+    unpinned_repaired: int | None = None
 
     def report(self) -> dict:
         from .evidence import detections_report
 
         out = {"detections": detections_report(list(self.detections), self.used), "used": sorted(self.used),
-               "refit": self.refit}
+               "refit": self.refit, "pinned": self.pinned}
+        if self.unpinned_repaired is not None:
+            out["unpinned"] = (f"pinned, the fold-over repair re-filled {self.unpinned_repaired} vertices: "
+                               "fitted again without pinning them")
         if self.mean_mm_before is not None:
             out.update(mean_mm_before=round(self.mean_mm_before, 4), mean_mm_after=round(self.mean_mm_after, 4))
         return out
@@ -466,7 +474,9 @@ def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit,
                     scan_points, vertex_weight, coefficients=fit.coefficients, first_round=cfg.refit_first_round,
                     anchor_weight=weight)
     keep = new.mean_mm <= fit.mean_mm * (1.0 + cfg.accept_worse)
-    result = EvidenceRefit(tuple(dets), points, keep, fit.mean_mm, new.mean_mm)
+    # without pin_warp the points act through a kept re-fit only (the features are then read off it)
+    used = points if cfg.pin_warp or keep else {}
+    result = EvidenceRefit(tuple(dets), used, keep, fit.mean_mm, new.mean_mm, pinned=cfg.pin_warp)
     return (dataclasses.replace(new, report=fit.report) if keep else fit), result
 
 
@@ -694,6 +704,7 @@ class FeatureStep:
     nonrigid: NonrigidFit | None
     features: FeaturePoints
     evidence: EvidenceRefit | None = None
+    plain_features: FeaturePoints | None = None  # the feature points without the colour detections
 
 
 def _automatic(points: dict, head) -> FeaturePoints:
@@ -742,8 +753,10 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
                                        prior_points, vw)
         if given is None:
             features = _automatic(automatic_feature_points(fit.vertices, head, surface, forward, fc.features), head)
-        features = with_evidence(features, evidence.used, head)
-        return FeatureStep(fit.vertices, fit, checks, None, features, evidence)
+        plain = features
+        if evidence.pinned:
+            features = with_evidence(features, evidence.used, head)
+        return FeatureStep(fit.vertices, fit, checks, None, features, evidence, plain)
     if given is not None:
         return FeatureStep(G, None, (), None, features)
     nr, bind_deg = fc.nonrigid, fc.surface.bind_normal_deg
@@ -793,6 +806,18 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
                           fc.surface.bind_normal_deg)
+        ev = step.evidence
+        if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
+            repaired = local.foldover_repaired
+            # the points pinned where the warp cannot take the face without folding it, and the repair
+            # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
+            plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
+            local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
+                              fc.surface.bind_normal_deg)
+            warp = plain
+            step = dataclasses.replace(step, features=step.plain_features,
+                                       evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
+                                                                    pinned=False, unpinned_repaired=repaired))
         local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
