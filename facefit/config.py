@@ -58,6 +58,7 @@ SECTION_CLASSES: dict[str, str] = {
     "register.local": "facefit.register.config:LocalConfig",
     "register.unfold": "facefit.register.config:UnfoldConfig",
     "register.quality": "facefit.register.config:QualityConfig",
+    "register.evidence": "facefit.register.config:EvidenceConfig",
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
     "model": "facefit.model.config:ModelConfig",

@@ -161,6 +161,18 @@ def test_register_writes_fits_records_failures_and_resumes(tiny_db, tmp_path, ca
     assert Catalog(db).latest("register", bad)["status"] == "failed"
     assert len(Catalog(db).results("register")) == 6
 
+    # `status --fits` shows each fit's confidence, the failed scan with its error
+    assert main(["status", str(db), "--fits"]) == 0
+    lines = {ln.split("\t")[0]: ln for ln in capsys.readouterr().out.splitlines()}
+    assert set(lines) == {s["scan_id"] for s in scans}
+    assert "failed" in lines[bad] and "confidence -" in lines[bad]
+    for s in scans:
+        if s["scan_id"] != bad:
+            conf = Catalog(db).latest("register", s["scan_id"])["metrics"]["confidence"]
+            assert f"confidence {conf:.2f}" in lines[s["scan_id"]]
+    assert main(["status", str(db)]) == 0
+    assert "fit confidence:" in capsys.readouterr().out
+
 
 def test_plan_uses_landmarks_beside_the_scan_and_rekeys(tiny_db, tmp_path):
     from facefit.config import load_config

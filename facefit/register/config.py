@@ -13,6 +13,7 @@ with a comment saying what it trades; here only types, ranges and choices.
     [register.local]     step 5, the local deformation and its fold-over repair (local.py)
     [register.unfold]    step 5, the last fold-over repair (local.unfold_triangles)
     [register.quality]   the report's confidence and observed landmarks
+    [register.evidence]  step 3, feature points from the scan's colour image (evidence.py)
     [cleanup]            facefit.cleanup.clean_scan
     [rbf]                facefit.rbf (THE interpolator)
 """
@@ -232,11 +233,19 @@ class UnfoldConfig(Section):
 @dataclass(frozen=True)
 class QualityConfig(Section):
     landmark_observed_mm: float = spec(range=POS)
-    face_bound: float = spec(range=FRACTION)
-    rigid_score: float = spec(range=FRACTION)
+    eyes_bound_none: float = spec(range=FRACTION)
+    eyes_bound_full: float = spec(range=FRACTION)
+    evidence_none: float = spec(range=FRACTION)
+    profile_prn_full_mm: float = spec(range=POS)
+    profile_prn_none_mm: float = spec(range=POS)
+    prior_residual_full_mm: float = spec(range=POS)
+    prior_residual_none_mm: float = spec(range=POS)
+    evidence_full: float = spec(range=(0.01, 1.0))
+    evidence_floor: float = spec(range=FRACTION)
     ambiguity: float = spec(range=POS)
-    residual_mm: float = spec(range=POS)
+    ambiguity_penalty: float = spec(range=FRACTION)
     penalty: float = spec(range=FRACTION)
+    note_below: float = spec(range=FRACTION)
     high: float = spec(range=FRACTION)
     medium: float = spec(range=FRACTION)
 
@@ -261,6 +270,37 @@ class RBFConfig(Section):
     smoothing: float = spec(range=POS)
 
 
+EVIDENCE_NAMES = ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "ls", "li")  # what evidence.colour_features finds
+
+
+@dataclass(frozen=True)
+class EvidenceConfig(Section):
+    enabled: bool = spec()
+    landmarks: list = spec(doc="the detections the fit may use (a subset of EVIDENCE_NAMES)")
+    pixel_mm: float = spec(range=(0.01, 5.0))
+    depth_mm: float = spec(range=POS)
+    min_valid: float = spec(range=FRACTION)
+    smooth_mm: float = spec(range=POS)
+    seed_mm: float = spec(range=POS)
+    separation_full: float = spec(range=(0.01, 1.0))
+    max_offset_mm: float = spec(range=POS)
+    min_confidence: float = spec(range=FRACTION)
+    eye_margin_mm: float = spec(range=POS)
+    eye_height_mm: float = spec(range=POS)
+    eye_band_mm: float = spec(range=POS)
+    eye_close_mm: float = spec(range=POS)
+    eye_width_tolerance: float = spec(range=(0.01, None))
+    mouth_margin_mm: float = spec(range=POS)
+    lip_darkness: float = spec(range=POS)
+    midline_mm: float = spec(range=POS)
+    mouth_width_tolerance: float = spec(range=(0.01, None))
+    anchor_weight: float = spec(range=POS)
+    refit_first_round: int = spec(range=(0, None))
+    accept_worse: float = spec(range=POS)
+    pin_warp: bool = spec()
+    max_repaired_vertices: int = spec(range=(0, None))
+
+
 @dataclass(frozen=True)
 class FitConfig:
     """Every section a fit reads, built once from a configuration dict (`fit_config(cfg)`)."""
@@ -276,6 +316,7 @@ class FitConfig:
     local: LocalConfig
     unfold: UnfoldConfig
     quality: QualityConfig
+    evidence: EvidenceConfig
     cleanup: CleanupConfig
     rbf: RBFConfig
 
@@ -285,7 +326,8 @@ SECTIONS = {
     "register": RegisterConfig, "register.surface": SurfaceConfig, "register.rigid": RigidConfig,
     "register.prior": PriorConfig, "register.profile": ProfileConfig, "register.features": FeaturesConfig,
     "register.nonrigid": NonrigidConfig, "register.warp": WarpConfig, "register.local": LocalConfig,
-    "register.unfold": UnfoldConfig, "register.quality": QualityConfig, "cleanup": CleanupConfig,
+    "register.unfold": UnfoldConfig, "register.quality": QualityConfig, "register.evidence": EvidenceConfig,
+    "cleanup": CleanupConfig,
     "rbf": RBFConfig,
 }
 
@@ -371,10 +413,8 @@ MOVED_KEYS = {
     "register.unfold_reach_edges": "register.unfold.reach_edges",
     "register.unfold_given_reach_edges": "register.unfold.given_reach_edges",
     "register.landmark_observed_mm": "register.quality.landmark_observed_mm",
-    "register.confidence_face_bound": "register.quality.face_bound",
-    "register.confidence_rigid_score": "register.quality.rigid_score",
+    "register.confidence_face_bound": "register.quality.eyes_bound_full",
     "register.confidence_ambiguity": "register.quality.ambiguity",
-    "register.confidence_residual_mm": "register.quality.residual_mm",
     "register.prior_enabled": "register.prior.enabled",
     "register.prior_folders": "register.prior.folders",
     "register.prior_components": "register.prior.components",

@@ -39,6 +39,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
 from .config import (
     METHODS,
+    EvidenceConfig,
     FitConfig,
     LocalConfig,
     PriorConfig,
@@ -250,7 +251,10 @@ class Quality:
     """The fit's quality: face_bound_fraction (inner-face vertices bound), median_face_mm (their median
     distance before projection), mean_bound_mm / p95_bound_mm over the bound vertices, foldovers
     (against the generic head after its best rigid motion onto the fit), observed / predicted
-    landmarks, confidence {value, level, reasons}; head_from_fit (4, 4) the rigid motion fit -> head."""
+    landmarks, confidence {value, level, reasons, terms}; head_from_fit (4, 4) the rigid motion fit ->
+    head; region_bound {eyes, nose, mouth: share bound}; profile_prn_mm the midline profile's nose tip
+    against the prior fit's (None: not checked); evidence_mean the colour detections' mean confidence
+    (None: no texture)."""
 
     face_bound_fraction: float
     median_face_mm: float
@@ -261,6 +265,9 @@ class Quality:
     predicted: tuple[str, ...]
     confidence: dict
     head_from_fit: np.ndarray
+    region_bound: dict = field(default_factory=dict)
+    profile_prn_mm: float | None = None
+    evidence_mean: float | None = None
 
 
 @dataclass(frozen=True)
@@ -277,6 +284,7 @@ class PoseFit:
     local: LocalFit
     quality: Quality
     seconds: dict
+    evidence: "EvidenceRefit | None" = None
 
 
 @dataclass(frozen=True)
@@ -443,6 +451,82 @@ def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, 
     return dataclasses.replace(fits[k], report=fit.report, mean_mm=after[k]), result
 
 
+@dataclass(frozen=True)
+class EvidenceRefit:
+    """The feature points the scan's colour image shows, against a prior fit (register/evidence.py):
+    detections (every evidence.Detection), used {name: (3,) scan position} those that shaped the fit
+    (accepted, in [register.evidence] landmarks, not given: anchors of a kept re-fit, or pinned in the
+    warp), refit whether the prior re-fit with them as anchors was kept, mean_mm_before / after the
+    fit's and the re-fit's mean closest-point distances, pinned whether they pin the warp,
+    unpinned_repaired the vertices the fold-over repair re-filled when they did and the fit was redone
+    without them ([register.evidence] max_repaired_vertices)."""
+
+    detections: tuple
+    used: dict
+    refit: bool = False
+    mean_mm_before: float | None = None
+    mean_mm_after: float | None = None
+    pinned: bool = False
+    unpinned_repaired: int | None = None
+
+    def report(self) -> dict:
+        from .evidence import detections_report
+
+        out = {"detections": detections_report(list(self.detections), self.used), "used": sorted(self.used),
+               "refit": self.refit, "pinned": self.pinned}
+        if self.unpinned_repaired is not None:
+            out["unpinned"] = (f"pinned, the fold-over repair re-filled {self.unpinned_repaired} vertices: "
+                               "fitted again without pinning them")
+        if self.mean_mm_before is not None:
+            out.update(mean_mm_before=round(self.mean_mm_before, 4), mean_mm_after=round(self.mean_mm_after, 4))
+        return out
+
+
+def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, given: GivenPoints | None,
+                   cfg: EvidenceConfig, prior_cfg: PriorConfig, bind_normal_deg: float, scan_points,
+                   vertex_weight: np.ndarray) -> tuple[PriorFit, EvidenceRefit]:
+    """The prior fit checked against the feature points the scan's colour image shows: the accepted
+    detections (not the given points) re-fit the prior as anchors (with the given points, at their
+    weight; alone, at cfg.anchor_weight), and the re-fit is kept when its mean closest-point distance is
+    not above the fit's by more than cfg.accept_worse. The detections pin the warp either way: where the
+    span cannot bend to them without leaving the scan, the RBF warp (Eq. 1-3) bends the face locally."""
+    from .evidence import evidence_anchors
+
+    skip = tuple(given.names) if given is not None else ()
+    anchors, points, dets = evidence_anchors(scan, fit.similarity, fit.vertices, head, cfg, skip, scene=surface.scene)
+    if not anchors:
+        return fit, EvidenceRefit(tuple(dets), {})
+    both = {**anchors, **(given.anchors() if given is not None else {})}
+    weight = cfg.anchor_weight if given is None else prior_cfg.anchor_weight
+    new = fit_prior(prior, head, surface, fit.similarity, prior_cfg, bind_normal_deg, fit.lambda_scale, both,
+                    scan_points, vertex_weight, coefficients=fit.coefficients, first_round=cfg.refit_first_round,
+                    anchor_weight=weight)
+    keep = new.mean_mm <= fit.mean_mm * (1.0 + cfg.accept_worse)
+    # without pin_warp the points act through a kept re-fit only (the features are then read off it)
+    used = points if cfg.pin_warp or keep else {}
+    result = EvidenceRefit(tuple(dets), used, keep, fit.mean_mm, new.mean_mm, pinned=cfg.pin_warp)
+    return (dataclasses.replace(new, report=fit.report) if keep else fit), result
+
+
+def with_evidence(features: FeaturePoints, used: dict, head) -> FeaturePoints:
+    """The feature points with the scan's own points (used {name: (3,)}) in place of every point on
+    their vertices (a feature point may share a landmark's vertex), or added after given points."""
+    if not used:
+        return features
+    pts = model_points(head)
+    taken = {pts[n] for n in used}
+    if features.source == "file":
+        extra = {n: p for n, p in used.items() if pts[n] not in set(features.vertices.tolist())}
+        return FeaturePoints(tuple(features.names) + tuple(extra),
+                             np.concatenate([features.vertices, np.array([pts[n] for n in extra], np.int64)]),
+                             np.concatenate([features.positions, np.array(list(extra.values())).reshape(-1, 3)]),
+                             features.source)
+    keep = [i for i, v in enumerate(features.vertices.tolist()) if v not in taken]
+    return FeaturePoints(tuple(features.names[i] for i in keep) + tuple(used),
+                         np.concatenate([features.vertices[keep], np.array([pts[n] for n in used], np.int64)]),
+                         np.concatenate([features.positions[keep], np.array(list(used.values()))]), features.source)
+
+
 def warp_to_points(base: np.ndarray, features: FeaturePoints, cfg: WarpConfig, rbf_cfg: RBFConfig) -> Warp:
     """The RBF warp (Eq. 1-4) of base (n, 3) taking its feature-point vertices onto the feature points;
     without the affine part when the points are (nearly) coplanar (e.g. midline landmarks only: an
@@ -511,35 +595,83 @@ def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
            (v[:, 1] > lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1]))
 
 
-def confidence(cfg: QualityConfig, pose: RigidPose, face_bound: float, face_resid: float, foldovers: int) -> dict:
-    """A confidence in [0, 1] with the reasons that lowered it."""
-    reasons = []
-    c = 1.0
-    if face_bound < cfg.face_bound:
-        c *= face_bound / cfg.face_bound
-        reasons.append(f"only {100 * face_bound:.0f}% of the face bound to the scan (partial scan, holes?)")
-    if pose.score < cfg.rigid_score:
-        c *= pose.score / cfg.rigid_score
-        reasons.append(f"weak rigid alignment (score {pose.score:.2f})")
+FACE_REGIONS = ("eyes", "nose", "mouth")  # a face shows each of them, at least in part
+
+
+def region_bound(bound: np.ndarray, head) -> dict:
+    """{region: share of its generic-head vertices bound} for FACE_REGIONS (bound (n,) bool); {} when
+    the head has no region annotations."""
+    try:
+        return {r: float(bound[head.region(r)].mean()) for r in FACE_REGIONS}
+    except FacefitError:
+        return {}
+
+
+def _ramp(x: float, zero: float, full: float) -> float:
+    """0 at zero, 1 at full, linear between (either order), clipped."""
+    return float(np.clip((x - zero) / (full - zero), 0.0, 1.0)) if full != zero else float(x >= full)
+
+
+def confidence(cfg: QualityConfig, pose: RigidPose, regions: dict, profile_prn_mm: float | None,
+               prior_mean_mm: float | None, evidence_mean: float | None, foldovers: int) -> dict:
+    """A confidence in [0, 1], the product of what the benchmark showed to go with wrong or worse fits
+    (tools/bench_confidence.py; thresholds in [register.quality]): the share of the eyes region bound
+    (regions {name: share}), the midline profile's nose tip against the fit's (profile_prn_mm, None:
+    not checked), the shape prior fit's mean distance to the scan (prior_mean_mm: a face the prior does
+    not span fits looser, and its features are further off), the colour detections' mean confidence
+    (evidence_mean, None: no texture), an ambiguous pose, fold-overs. Reasons are given only for terms
+    that lowered it below [register.quality] note_below (warnings only where something is wrong)."""
+    terms, reasons = {}, []
+    if "eyes" in regions:
+        terms["coverage"] = _ramp(regions["eyes"], cfg.eyes_bound_none, cfg.eyes_bound_full)
+        if terms["coverage"] < cfg.note_below:
+            reasons.append(f"only {100 * regions['eyes']:.0f}% of the eyes bound to the scan (partial scan, holes?)")
+    if profile_prn_mm is not None:
+        terms["profile"] = _ramp(profile_prn_mm, cfg.profile_prn_none_mm, cfg.profile_prn_full_mm)
+        if terms["profile"] < cfg.note_below:
+            reasons.append(f"the scan's midline profile has its nose tip {profile_prn_mm:.0f} mm from the fit's")
+    if prior_mean_mm is not None and np.isfinite(prior_mean_mm):
+        terms["residual"] = _ramp(prior_mean_mm, cfg.prior_residual_none_mm, cfg.prior_residual_full_mm)
+        if terms["residual"] < cfg.note_below:
+            reasons.append(f"the shape prior fits this face loosely ({prior_mean_mm:.2f} mm mean distance): "
+                           "features it places may be millimetres off")
+    if evidence_mean is not None:
+        terms["evidence"] = max(cfg.evidence_floor, _ramp(evidence_mean, 0.0, cfg.evidence_full))
+        if terms["evidence"] < cfg.note_below:
+            reasons.append(f"the scan's colour image shows the eyes and lips weakly (detections' confidence "
+                           f"{evidence_mean:.2f})")
     if pose.runner_up_score > cfg.ambiguity * pose.score:
-        c *= cfg.penalty
+        terms["ambiguity"] = cfg.ambiguity_penalty
         reasons.append("another pose scored almost as well (ambiguous alignment)")
-    if face_resid > cfg.residual_mm:
-        c *= cfg.residual_mm / face_resid
-        reasons.append(f"large residual before projection ({face_resid:.1f} mm)")
     if foldovers:
-        c *= cfg.penalty
+        terms["foldovers"] = cfg.penalty
         reasons.append(f"{foldovers} folded-over triangles")
-    return {"value": round(float(np.clip(c, 0, 1)), 3),
-            "level": "high" if c >= cfg.high else "medium" if c >= cfg.medium else "low", "reasons": reasons}
+    c = float(np.prod(list(terms.values()))) if terms else 1.0
+    return {"value": round(c, 3), "level": "high" if c >= cfg.high else "medium" if c >= cfg.medium else "low",
+            "reasons": reasons, "terms": {k: round(v, 3) for k, v in terms.items()}}
+
+
+def no_face_reason(quality: "Quality", cfg: QualityConfig) -> str | None:
+    """Why a fit holds no face, or None: next to no eyes bound and no eyes or lips in the colour image (or
+    no image), or no nose where the fit has one on the midline profile. fit_scan refuses such a fit
+    rather than return it (a back half, a crown, a plane: tools/bench_confidence.py)."""
+    eyes = quality.region_bound.get("eyes")
+    ev = quality.evidence_mean
+    if eyes is not None and eyes < cfg.eyes_bound_none and (ev is None or ev < cfg.evidence_none):
+        seen = "" if ev is None else f", and the colour image shows no eyes or lips there (confidence {ev:.2f})"
+        return f"only {100 * eyes:.0f}% of the generic head's eyes lie on the scan{seen}"
+    if quality.profile_prn_mm is not None and quality.profile_prn_mm >= cfg.profile_prn_none_mm:
+        return f"the scan has no nose where the fit puts one (its midline profile's is {quality.profile_prn_mm:.0f} mm away)"
+    return None
 
 
 def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cfg: QualityConfig,
-                rigid_cfg: RigidConfig, bind_normal_deg: float) -> Quality:
+                rigid_cfg: RigidConfig, bind_normal_deg: float, step: "FeatureStep | None" = None) -> Quality:
     """The quality of a local fit, measured against the generic head after its best rigid motion onto
     the fit (the benchmark's definition). A landmark whose vertex binds to the scan (near, normals
     agreeing) is observed; one the scan does not show (under a cap, behind a frontal camera's view) is
-    the model's prediction, less certain."""
+    the model's prediction, less certain. step: the feature step (its prior fit, profile check and
+    colour detections enter the confidence)."""
     V, bound, distance = local.vertices, local.bound, local.distance
     H = procrustes(V, head.vertices)  # fit -> generic head; its inverse turn takes the head onto the fit
     folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
@@ -551,10 +683,19 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
     near = bind_vertices(surface, V[li], vertex_normals(V, head.faces)[li], cfg.landmark_observed_mm,
                          bind_normal_deg)["bound"]
     seen = dict(zip(lm_idx, near.tolist()))
+    regions = region_bound(bound, head)
+    prn_mm = prior_mm = ev_mean = None
+    if step is not None:
+        first = step.profile[0].check.offsets_mm if step.profile else {}
+        prn_mm = first.get("prn")
+        prior_mm = step.prior.mean_mm if step.prior is not None else None
+        dets = step.evidence.detections if step.evidence is not None else ()
+        if dets:  # evidence_anchors returns none without a texture (or with the evidence off)
+            ev_mean = float(np.mean([d.confidence for d in dets]))
     return Quality(face_bound, resid, float(distance[bound].mean()) if bound.any() else None,
                    float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
                    tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
-                   confidence(cfg, pose, face_bound, resid, folds), H)
+                   confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean)
 
 
 def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
@@ -590,6 +731,8 @@ class FeatureStep:
     profile: tuple[ProfileRefit, ...]
     nonrigid: NonrigidFit | None
     features: FeaturePoints
+    evidence: EvidenceRefit | None = None
+    plain_features: FeaturePoints | None = None  # the feature points without the colour detections
 
 
 def _automatic(points: dict, head) -> FeaturePoints:
@@ -633,8 +776,15 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
                 checks += (check,)
                 if not check.refit:
                     break  # the fit agrees with the profile (or the re-fit was no better)
+        # the eye corners and lips the scan's colour image shows, where the prior put them elsewhere
+        fit, evidence = evidence_refit(prior, head, scan, surface, fit, given, fc.evidence, fc.prior, bind_deg,
+                                       prior_points, vw)
+        if given is None:
             features = _automatic(automatic_feature_points(fit.vertices, head, surface, forward, fc.features), head)
-        return FeatureStep(fit.vertices, fit, checks, None, features)
+        plain = features
+        if evidence.pinned:
+            features = with_evidence(features, evidence.used, head)
+        return FeatureStep(fit.vertices, fit, checks, None, features, evidence, plain)
     if given is not None:
         return FeatureStep(G, None, (), None, features)
     nr, bind_deg = fc.nonrigid, fc.surface.bind_normal_deg
@@ -684,13 +834,25 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
                           fc.surface.bind_normal_deg)
+        ev = step.evidence
+        if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
+            repaired = local.foldover_repaired
+            # the points pinned where the warp cannot take the face without folding it, and the repair
+            # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
+            plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
+            local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
+                              fc.surface.bind_normal_deg)
+            warp = plain
+            step = dataclasses.replace(step, features=step.plain_features,
+                                       evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
+                                                                    pinned=False, unpinned_repaired=repaired))
         local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
-    quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg)
+    quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg, step)
     scan_from_head = step.prior.similarity if step.prior is not None else S
     return PoseFit(pose, scan_from_head, step.prior, step.profile, step.nonrigid, step.features, warp, local,
-                   quality, seconds)
+                   quality, seconds, step.evidence)
 
 
 def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tuple[PoseFit, PoseRetry]:
@@ -722,6 +884,17 @@ def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tupl
 
 def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
+    """The fit of _fit_scan (arguments and result there), with BLAS on one thread: OpenBLAS splits a
+    product's sums differently with more threads (2 threads moved vertices by up to 2.6e-6 mm), and the
+    same input must give the same fit bit for bit, whatever OPENBLAS_NUM_THREADS is."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_scan(scan, landmarks, cfg, method, head, initial_similarity)
+
+
+def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
+              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
     """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
     model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit.
     cfg: a configuration dict (load_config()'s; None: the default one).
@@ -788,6 +961,9 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
             fit, retry = retry_poses(first, pose, fit_one)
     else:
         fit = fit_one(pose)
+    reason = no_face_reason(fit.quality, fc.quality)
+    if reason is not None:
+        raise FacefitError(f"no face found: {reason}: give a face scan (eyes, nose and mouth in view), or check --units")
     seconds.update(fit.seconds)
     if retry is not None:
         seconds["pose_retry"] = retry.seconds
@@ -798,6 +974,20 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     return FitResult(V, head.faces.copy(), fit.local.uv, fit.local.bound, fit.local.distance, fit.scan_from_head,
                      apply_transform(fit.quality.head_from_fit, V), {n: V[i].copy() for n, i in lm_idx.items()},
                      report)
+
+
+CRISP_LANDMARKS = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li", "sto", "pg")
+
+
+def feature_sources(given: GivenPoints | None, fit) -> dict:
+    """{landmark: where its feature point came from} for the crisp landmarks: "file" (given), "colour"
+    (the scan's image, register/evidence.py), "profile" (the midline profile's re-fit) or "prior" (read
+    off the prior fit; with given points, the points not given)."""
+    given_names = set(given.names) if given is not None else set()
+    colour = set(fit.evidence.used) if fit.evidence is not None else set()
+    profile = {n for c in fit.profile for n in c.refit}
+    return {n: "file" if n in given_names else "colour" if n in colour else "profile" if n in profile else "prior"
+            for n in CRISP_LANDMARKS}
 
 
 def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit: PoseFit, retry: PoseRetry | None,
@@ -819,7 +1009,10 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
         if fit.nonrigid.affine is not None:
             report["affine"] = fit.nonrigid.affine[:3, :3].round(4).tolist()
         report["automatic_fit"] = fit.nonrigid.report
-    report["feature_points"] = {"source": fit.features.source, "count": len(fit.features.names)}
+    report["feature_points"] = {"source": fit.features.source, "count": len(fit.features.names),
+                                "sources": feature_sources(given, fit)}
+    if fit.evidence is not None:
+        report["evidence"] = fit.evidence.report()
     if fit.warp.note is not None:
         report["rbf_skipped" if fit.warp.skipped else "rbf_affine"] = fit.warp.note
     loc = fit.local
@@ -833,6 +1026,7 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
     q = fit.quality
     report.update({
         "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,
+        "region_bound_fraction": {k: round(v, 3) for k, v in q.region_bound.items()},
         "residual_mm": {"median_face": q.median_face_mm, "mean_bound": q.mean_bound_mm, "p95_bound": q.p95_bound_mm},
         "foldovers": q.foldovers, "scale": fit.pose.scale,
         "landmarks_observed": list(q.observed), "landmarks_predicted": list(q.predicted), "confidence": q.confidence,

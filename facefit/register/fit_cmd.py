@@ -41,14 +41,16 @@ def run(args: argparse.Namespace) -> int:
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
 
-    from ..config import load_config
+    from ..config import load_config, section
     from ..io import read_scan
     from ..pipeline.cache import atomic_write_json
     from .fit import fit_scan
 
     t0 = time.perf_counter()
     t_imports = t0 - t_imports
-    scan, info = read_scan(args.scan, units=args.units, texture=False)  # the fit writes uv, never the image
+    cfg = load_config()
+    # the colour image is decoded only for the colour evidence (feature points); the fit writes uv, never the image
+    scan, info = read_scan(args.scan, units=args.units, texture=section(cfg, "register.evidence").enabled)
     t_read = time.perf_counter() - t0
     landmarks = None
     if args.landmarks:
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raw, lm_units = read_landmarks(args.landmarks)
         # a file that does not say its units is in the scan's frame and units
         landmarks = landmarks_to_mm(raw, lm_units or info["units"])
-    result = fit_scan(scan, landmarks, load_config(), method=args.method)
+    result = fit_scan(scan, landmarks, cfg, method=args.method)
     result.report["scan"] = {"path": str(args.scan), "units": info["units"], "format": info.get("format"),
                              "units_detected": info.get("units_detected")}
     result.report["seconds"]["read"] = round(t_read, 4)
@@ -75,4 +77,14 @@ def run(args: argparse.Namespace) -> int:
           f"in {result.report['seconds']['command']:.2f} s -> {args.out}")
     for reason in conf["reasons"]:
         print(f"  note: {reason}", file=sys.stderr)
+    _print_input_warnings(result.report)
     return 0
+
+
+def _print_input_warnings(report: dict) -> None:
+    """Problems with the given landmarks on the screen, not only in report.json (register/notices.py;
+    kept apart from the command's own output, realfaces' addition)."""
+    from .notices import input_warnings
+
+    for line in input_warnings(report):
+        print(f"  warning: {line}", file=sys.stderr)

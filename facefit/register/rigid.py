@@ -799,7 +799,7 @@ def rigid_align(scan: Mesh, head, cfg: RigidConfig, outward: bool | None = None,
     coverage = scan_coverage(T.head_surface, T.neck_y, scan_coarse, best, cfg.coverage_mm, cfg.coverage_min_points)
     lap("final")
     if best_score < cfg.min_score:
-        raise FacefitError(f"the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
+        raise FacefitError(f"no face found: the scan does not look like a face (best alignment matches {100 * best_score:.0f}% "
                            "of the face template): give a face scan, or landmarks with --landmarks")
     search = {"scan_on_head": coverage, "hypotheses": n_hyp, "fallback": fallback, "wide": wide,
               "one_sided": bool(one_sided), "winner": finals[0][3], "seconds": seconds}

@@ -289,7 +289,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             c_ = bind_vertices(surface, V[sel], vn[sel], dmax, bind_normal_deg)
             ok = c_["bound"]
             if ok.sum() < cfg.min_bound_vertices and not len(a_idx):
-                raise FacefitError(f"only {int(ok.sum())} generic-head vertices are near the scan: "
+                raise FacefitError(f"no face found: only {int(ok.sum())} generic-head vertices are near the scan: "
                                    "the alignment is wrong or the scan is not a face")
             s = float(np.cbrt(np.linalg.det(S[:3, :3])))
             R = S[:3, :3] / s
