@@ -3,9 +3,11 @@
 Writes DIR/head.ply (generic topology), DIR/landmarks.json (as `fit` writes it) and
 DIR/measurements.json ({"requested": {name: value}, "achieved": {name: value}}, every measurement).
 With --start the head is that person edited, in the start's own frame and units; else the average
-head, in the model's (generic head's) frame, mm. A texture for the result (the start's cylindrical
-texture or the database's mean one: the topology is the generic head's, so either applies as it is)
-is the texture stage's: `write_synthesis` is where its files join the folder.
+head, in the model's (generic head's) frame, mm. With --texture SOURCE the head also gets
+head.obj/head.mtl/head_texture.png/head.glb/head_colours.ply as `facefit texture` writes them: the
+start person's cylindrical texture (a texture/process output folder) or a database's mean texture
+(`mean:DB`, a folder of textured heads such as DB/textures, or a folder holding a mean
+head_texture.png); every head shares the generic head's cylindrical uv, so either applies as it is.
 """
 from __future__ import annotations
 
@@ -28,6 +30,9 @@ def add_arguments(parser) -> None:
                         "--set wins")
     parser.add_argument("--normalised", action="store_true", help="values are in [0, 1] of the database range")
     parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (no refinement)")
+    parser.add_argument("--texture", metavar="SOURCE", help="texture the head: a `facefit texture`/`process` output "
+                        "folder (its head_texture.png), mean:DB (the mean texture of DB/textures/*), or a folder whose "
+                        "subfolders are textured heads (their mean)")
     parser.add_argument("--correlated", action="store_true", help="unset measurements follow the set ones as the "
                         "database's covariance predicts (else they keep the start's values)")
 
@@ -62,8 +67,36 @@ def parse_requests(sets: list[str], params: str | None) -> dict[str, float]:
     return out
 
 
-def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieved: dict) -> None:
-    """The output folder's files, written together (atomic_dir): head.ply, landmarks.json, measurements.json."""
+def texture_source(source: str):
+    """The (h, w, 3) uint8 cylindrical texture of --texture SOURCE (checked before any work):
+    mean:DB (the database's mean texture), a folder with head_texture.png (used as it is), or a
+    folder whose subfolders hold head_texture.png (their mean)."""
+    from ..texture.export import TEXTURE_FILE
+    from ..texture.mean import database_mean_texture, mean_texture_of
+
+    if source.startswith("mean:"):
+        db = Path(source[len("mean:"):])
+        if not db.is_dir():
+            raise FacefitError(f"--texture {source}: {db} is not a folder: give mean:DB with a textured database")
+        return database_mean_texture(db)
+    p = Path(source)
+    if not p.is_dir():
+        raise FacefitError(f"--texture {source} is not a folder: give a `facefit texture`/`process` output folder or "
+                           "mean:DB")
+    if (p / TEXTURE_FILE).is_file():
+        from ..io.images import read_image_rgb
+
+        return read_image_rgb(p / TEXTURE_FILE)
+    heads = sorted(q for q in p.iterdir() if q.is_dir() and (q / TEXTURE_FILE).is_file())
+    if not heads:
+        raise FacefitError(f"--texture {source} holds no {TEXTURE_FILE} (nor subfolders with one): give a `facefit "
+                           "texture`/`process` output folder, a folder of them, or mean:DB")
+    return mean_texture_of(heads)
+
+
+def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieved: dict, texture=None) -> None:
+    """The output folder's files, written together (atomic_dir): head.ply, landmarks.json, measurements.json;
+    with texture ((h, w, 3) uint8 cylindrical image) also the textured head's files (texture.head.texture_for_head)."""
     from ..generic import load_generic_head
     from ..io import write_mesh
     from ..io.units import UNIT_SCALE_MM
@@ -79,11 +112,32 @@ def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieve
         (tmp / "measurements.json").write_text(json.dumps({"units": {"length": "mm", "angle": "deg"},
                                                            "requested": requested, "achieved": achieved},
                                                           indent=1, sort_keys=True) + "\n")
+        if texture is not None:
+            from ..texture.head import texture_for_head
+
+            texture_for_head(vertices_mm, texture, out_dir=tmp, units=units)
+
+
+def synthesize_folder(model, out: Path, requests: dict[str, float], start_path=None, units: str = "mm", texture=None,
+                      refine: bool | None = None, correlated: bool = False):
+    """Synthesise a head from checked requests {name: value} with the model (shape_model.ShapeModel),
+    from the person at start_path (a fit folder or mesh in `units`; None: the average head), and write
+    the folder out (write_synthesis; texture (h, w, 3) uint8 or None). Returns the model's Synthesis."""
+    from .heads import read_head
+
+    start = read_head(start_path, units) if start_path else None
+    syn = model.synthesize(requests, None if start is None else start.model_vertices, refine=refine,
+                           correlated=correlated)
+    if start is None:
+        vertices, out_units = syn.vertices, "mm"
+    else:
+        vertices, out_units = start.own_displaced(syn.vertices - syn.start), start.units
+    write_synthesis(out, vertices, out_units, syn.requested, syn.achieved, texture)
+    return syn
 
 
 def run(args) -> int:
     from .common import check_output_folder
-    from .heads import read_head
     from .shape_model import ShapeModel
 
     requests = parse_requests(args.set, args.params)
@@ -97,14 +151,9 @@ def run(args) -> int:
                                "give a value in [0, 1] of the database range")
         requests = {n: model.from_normalised(n, v) for n, v in requests.items()}
     model.check_request(requests)
-    start = read_head(args.start, args.units) if args.start else None
-    syn = model.synthesize(requests, None if start is None else start.model_vertices,
-                           refine=False if args.no_refine else None, correlated=args.correlated)
-    if start is None:
-        vertices, units = syn.vertices, "mm"
-    else:
-        vertices, units = start.own_displaced(syn.vertices - syn.start), start.units
-    write_synthesis(out, vertices, units, syn.requested, syn.achieved)
+    texture = texture_source(args.texture) if args.texture else None
+    syn = synthesize_folder(model, out, requests, args.start, args.units, texture,
+                            refine=False if args.no_refine else None, correlated=args.correlated)
     worst = max((abs(syn.achieved[n] - syn.requested[n]) / model.measurement_range[model.index(n)] for n in requests),
                 default=0.0)
     gave = [r for r, g in syn.gave_way.items() if g]

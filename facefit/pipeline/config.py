@@ -22,3 +22,7 @@ class DemoConfig(Section):
     n_subjects: int = spec(range=(1, None))
     n_pictures: int = spec(range=(0, None))
     picture_size: int = spec(range=(32, 4096))
+    n_textured_pictures: int = spec(range=(0, None), doc="textured fits in textured_heads.png")
+    morph_frames: int = spec(range=(2, 100), doc="frames of the demo's morph")
+    edit_measurement: str = spec(doc="the measurement of the demo's edited person")
+    edit_factor: float = spec(range=(0.5, 2.0), doc="the edited measurement is scaled by this")

@@ -1,6 +1,10 @@
 """`facefit texture FIT --scan SCAN --out DIR [--ear-points FILE] [--units auto|mm|cm|m]`: the full-head
 cylindrical texture and the ear textures of a fit already made (paper section 6). Writes head.obj,
-head.mtl, head_texture.png, ear_l.png / ear_r.png, head.glb, head_colours.ply and texture.json into DIR."""
+head.mtl, head_texture.png, ear_l.png / ear_r.png, head.glb, head_colours.ply and texture.json into DIR.
+
+`facefit texture DB [--workers W] [--force]`: FIT a database folder: every ok fit DB/fits/<id>/ is
+textured with its own scan into DB/textures/<id>/ (the same files) through the stage runner
+(texture/batch.py: cached, claimed, recorded in the catalog)."""
 from __future__ import annotations
 
 import sys
@@ -8,13 +12,19 @@ import time
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("fit", help="a folder written by `facefit fit` (fit.npz, report.json)")
-    parser.add_argument("--scan", required=True, help="the scan the fit was made from, with its colour image")
-    parser.add_argument("--out", required=True, help="output folder (may be the fit's own folder)")
+    parser.add_argument("fit", help="a folder written by `facefit fit` (fit.npz, report.json), or a database folder: "
+                        "then every ok fit is textured into DB/textures/<id>/")
+    parser.add_argument("--scan", help="the scan the fit was made from, with its colour image (one fit: required)")
+    parser.add_argument("--out", help="output folder (one fit: required; may be the fit's own folder)")
     parser.add_argument("--ear-points", dest="ear_points",
                         help="JSON file with ear feature points in the colour image (default: found from the fit; see docs/ears_and_morph.md)")
     parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"],
                         help="units of the scan (default: those the fit recorded, else declared or detected)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="database: worker processes (default: [pipeline] workers, 0 there: every CPU)")
+    parser.add_argument("--dask-scheduler", metavar="ADDRESS", default=None,
+                        help="database: run the textures on a dask.distributed cluster at ADDRESS")
+    parser.add_argument("--force", action="store_true", help="database: texture every fit again, even when cached")
 
 
 def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None, info=None, extra_files=None) -> dict:
@@ -70,9 +80,34 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
     return result.report
 
 
+def run_database(args) -> int:
+    """`facefit texture DB`: every ok fit of the database, through the stage runner."""
+    from ..errors import FacefitError, check
+    from ..pipeline.executors import default_workers
+    from .batch import summary_text, texture_database
+
+    if args.scan or args.out or args.ear_points:
+        raise FacefitError(f"{args.fit} is a database: its fits are textured with their own scans into "
+                           f"{args.fit}/textures/<id>/; drop --scan, --out and --ear-points")
+    check(args.workers is None or args.workers >= 1, f"--workers {args.workers}: give 1 or more worker processes")
+    summary = texture_database(args.fit, workers=default_workers(args.workers), dask_scheduler=args.dask_scheduler,
+                               force=args.force, units=args.units)
+    print(summary_text(summary))
+    return 1 if summary.failed else 0
+
+
 def run(args) -> int:
+    from ..errors import FacefitError
+    from ..pipeline.layout import DatabaseLayout
     from ..register.fit import FitResult
 
+    if DatabaseLayout(args.fit).is_database():
+        return run_database(args)
+    if not args.scan or not args.out:
+        raise FacefitError(f"texture {args.fit} needs --scan SCAN and --out DIR (or give a database folder to texture "
+                           "all its fits)")
+    if args.workers is not None or args.force or args.dask_scheduler:
+        raise FacefitError("--workers, --dask-scheduler and --force are for a database folder: drop them for one fit")
     fit = FitResult.load(args.fit)
     rep = texture_one(fit, args.scan, args.out, args.units, args.ear_points)
     t = rep["texture"]
