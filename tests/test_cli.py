@@ -150,22 +150,7 @@ def test_demo_with_no_subjects_exits_2(tmp_path, capsys):
     assert "--n 0" in _one_line_error(capsys, "demo")
 
 
-def test_demo_drives_the_stages_and_writes_its_summary(registered_db, tmp_path, capsys):
-    """`facefit demo` on a database whose scans are made and fitted: every stage is found complete
-    (the demo calls make_db and register_database, which skip them), then the summary and pictures."""
-    import json
-    import shutil
-
-    out = tmp_path / "out"
-    shutil.copytree(registered_db, out / "db")
-    n = len(list((registered_db / "scans").iterdir()))
-    assert main(["demo", "--out", str(out), "--n", str(n), "--resolution", "low", "--workers", "1"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    counts = summary["catalog"]["stages"]
-    assert counts["make-db"]["counts"] == {"cached": n} and counts["register"]["counts"] == {"cached": n}
-    assert set(summary["pictures"]) == {"generic_head.png", "scans_and_fits.png"}
-    assert all((out / p).stat().st_size > 1000 for p in summary["pictures"])
-    assert f"register: {n} scans: 0 fitted, {n} already done" in capsys.readouterr().out
+# the demo end to end (every stage, cached second run): tests/test_demo.py
 
 
 def test_status_on_folder_without_catalog_exits_2(tmp_path, capsys):
