@@ -421,15 +421,17 @@ def run(args: argparse.Namespace) -> int:
         ids = [s["scan_id"] for s in Catalog(db.root).scans()][: cfg.n_pictures]
         if not ids:
             raise _Skip("no scans")
-        made = [picture(picture_scans_and_fits(db.root, out, ids, size))]
+        drawn = [picture_scans_and_fits(db.root, out, ids, size)]
         textured = list(state.get("textured") or {})[: cfg.n_textured_pictures]
         if textured:
-            made.append(picture(picture_heads(out / "textured_heads.png", [(s, db.texture_dir(s)) for s in textured],
-                                              size)))
+            drawn.append(picture_heads(out / "textured_heads.png", [(s, db.texture_dir(s)) for s in textured], size))
         if state.get("synthesized"):
-            made.append(picture(picture_heads(out / "synthesized.png", state["synthesized"], size)))
+            drawn.append(picture_heads(out / "synthesized.png", state["synthesized"], size))
         if state.get("morph"):
-            made.append(picture(picture_morph(state["morph"], out / "morph.png", size)))
+            drawn.append(picture_morph(state["morph"], out / "morph.png", size))
+        made = [picture(p) for p in drawn if p is not None]
+        if not made:
+            raise _Skip("nothing to draw")
         return ", ".join(made)
 
     timed("assets", assets)
