@@ -22,30 +22,50 @@ from .images import encode_png
 from .units import UNIT_SCALE_MM
 
 
+class GlbBuffer:
+    """The binary chunk of a GLB being built: buffer views and accessors appended in order, then
+    `pack(doc)` gives the whole file (header, JSON chunk, BIN chunk). Every facefit GLB writer uses it."""
+
+    def __init__(self) -> None:
+        self.blobs: list[bytes] = []
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add_view(self, data: bytes, target: int | None = None) -> int:
+        offset = sum(len(b) for b in self.blobs)
+        self.blobs.append(data + b"\0" * (-len(data) % 4))
+        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        self.views.append(view)
+        return len(self.views) - 1
+
+    def add_accessor(self, arr: np.ndarray, ctype: int, kind: str, target: int, bounds: bool = False) -> int:
+        acc = {"bufferView": self.add_view(arr.tobytes(), target), "componentType": ctype, "count": len(arr),
+               "type": kind}
+        if bounds:
+            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def pack(self, doc: dict) -> bytes:
+        """The GLB file of glTF document `doc` (its accessors, bufferViews and buffers are set here)."""
+        binary = b"".join(self.blobs)
+        doc = {**doc, "accessors": self.accessors, "bufferViews": self.views, "buffers": [{"byteLength": len(binary)}]}
+        js = json.dumps(doc, separators=(",", ":")).encode()
+        js += b" " * (-len(js) % 4)
+        total = 12 + 8 + len(js) + 8 + len(binary)
+        return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+                + struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
 def glb_bytes(mesh: Mesh, units: str) -> bytes:
     """A glTF 2.0 binary: float32 positions, uint32 indices, COLOR_0, TEXCOORD_0 and the embedded PNG.
 
     (Open3D 0.20 writes GLB files its own reader rejects, so facefit writes them itself.)
     """
-
-    blobs, views, accessors = [], [], []
-
-    def add_view(data: bytes, target: int | None = None) -> int:
-        offset = sum(len(b) for b in blobs)
-        blobs.append(data + b"\0" * (-len(data) % 4))
-        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
-        if target:
-            view["target"] = target
-        views.append(view)
-        return len(views) - 1
-
-    def add_accessor(arr: np.ndarray, ctype: int, kind: str, target: int, bounds: bool = False) -> int:
-        acc = {"bufferView": add_view(arr.tobytes(), target), "componentType": ctype, "count": len(arr), "type": kind}
-        if bounds:
-            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
-        accessors.append(acc)
-        return len(accessors) - 1
-
+    buf = GlbBuffer()
+    add_view, add_accessor = buf.add_view, buf.add_accessor
     attrs = {"POSITION": add_accessor(mesh.vertices.astype("<f4"), 5126, "VEC3", 34962, bounds=True)}
     if mesh.vertex_colors is not None:
         attrs["COLOR_0"] = add_accessor(np.clip(mesh.vertex_colors, 0, 1).astype("<f4"), 5126, "VEC3", 34962)
@@ -58,7 +78,6 @@ def glb_bytes(mesh: Mesh, units: str) -> bytes:
     doc = {
         "asset": {"version": "2.0", "generator": f"facefit {__version__}", "extras": {"units": units}},
         "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}], "meshes": [{"primitives": [prim]}],
-        "accessors": accessors, "bufferViews": views,
     }
     if mesh.uv is not None and mesh.texture is not None and len(mesh.faces):
         img_view = add_view(encode_png(mesh.texture))
@@ -67,13 +86,7 @@ def glb_bytes(mesh: Mesh, units: str) -> bytes:
         doc["textures"] = [{"source": 0, "sampler": 0}]
         doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}}]
         prim["material"] = 0
-    binary = b"".join(blobs)
-    doc["buffers"] = [{"byteLength": len(binary)}]
-    js = json.dumps(doc, separators=(",", ":")).encode()
-    js += b" " * (-len(js) % 4)
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+    return buf.pack(doc)
 
 
 _GLTF_DTYPES = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}

@@ -8,8 +8,6 @@ back of the head: both formats' default texture wrap (repeat) maps it back onto 
 """
 from __future__ import annotations
 
-import json
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +15,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import FacefitError
+from ..io.images import encode_png
 
 SKIN = "skin"
 TEXTURE_FILE = "head_texture.png"
@@ -51,18 +50,6 @@ def head_materials(n_faces: int, face_uv: np.ndarray, image: np.ndarray, ears: l
                              f"ear_{ear.side}.png"))
     skin = np.flatnonzero(~taken)
     return [Material(SKIN, np.asarray(image, np.uint8), skin, np.asarray(face_uv, np.float64)[skin], TEXTURE_FILE)] + mats
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    import cv2
-
-    img = np.asarray(image)
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        raise FacefitError(f"a texture must be (h, w, 3) uint8 RGB, got {img.dtype} {img.shape}")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-    if not ok:
-        raise FacefitError("could not encode a texture as PNG")
-    return buf.tobytes()
 
 
 def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,24 +96,10 @@ def mtl_text(materials: list[Material]) -> str:
 def glb_bytes(vertices: np.ndarray, faces: np.ndarray, materials: list[Material], units: str) -> bytes:
     """A glTF 2.0 binary: one mesh, a primitive per material (its own vertices: one per distinct
     (vertex, uv) pair), every image embedded as PNG, samplers repeating (the skin's seam)."""
-    blobs: list[bytes] = []
-    views, accessors = [], []
+    from ..io.glb import GlbBuffer
 
-    def add_view(data: bytes, target: int | None = None) -> int:
-        offset = sum(len(b) for b in blobs)
-        blobs.append(data + b"\0" * (-len(data) % 4))
-        view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
-        if target:
-            view["target"] = target
-        views.append(view)
-        return len(views) - 1
-
-    def add_accessor(arr: np.ndarray, ctype: int, kind: str, target: int, bounds: bool = False) -> int:
-        acc = {"bufferView": add_view(arr.tobytes(), target), "componentType": ctype, "count": len(arr), "type": kind}
-        if bounds:
-            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
-        accessors.append(acc)
-        return len(accessors) - 1
+    buf = GlbBuffer()
+    add_view, add_accessor = buf.add_view, buf.add_accessor
 
     prims, images, textures, mats = [], [], [], []
     for i, m in enumerate(materials):
@@ -147,17 +120,11 @@ def glb_bytes(vertices: np.ndarray, faces: np.ndarray, materials: list[Material]
     doc = {
         "asset": {"version": "2.0", "generator": f"facefit {__version__}", "extras": {"units": units}},
         "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": "head"}],
-        "meshes": [{"name": "head", "primitives": prims}], "accessors": accessors, "bufferViews": views,
+        "meshes": [{"name": "head", "primitives": prims}],
         "images": images, "textures": textures, "materials": mats,
         "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 33071}],
     }
-    binary = b"".join(blobs)
-    doc["buffers"] = [{"byteLength": len(binary)}]
-    js = json.dumps(doc, separators=(",", ":")).encode()
-    js += b" " * (-len(js) % 4)
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+    return buf.pack(doc)
 
 
 def vertex_colours_from_materials(n_vertices: int, faces: np.ndarray, materials: list[Material]) -> np.ndarray:
