@@ -187,7 +187,7 @@ def test_start_edit_keeps_the_person_outside_the_blend_zone(model, model_dir, mo
     assert np.abs(new[~zone] - old[~zone]).max() < 1e-5
     assert np.abs(new[zone] - old[zone]).max() > 1e-3
     doc = json.loads((out / "measurements.json").read_text())
-    assert set(doc["requested"]) == set(doc["achieved"]) == set(model.names)
+    assert set(doc["requested"]) == {"chin.height"} and set(doc["achieved"]) == set(doc["targets"]) == set(model.names)
     j = model.index("chin.height")
     assert abs(doc["achieved"]["chin.height"] - doc["requested"]["chin.height"]) < 0.01 * model.measurement_range[j]
 

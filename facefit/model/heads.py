@@ -56,38 +56,61 @@ def _rigid_to_model(vertices: np.ndarray, head) -> np.ndarray:
     return procrustes(vertices, head.vertices)
 
 
-def read_head(path: str | os.PathLike, units: str = "mm") -> Head:
-    """A `facefit fit` output folder, or a PLY/OBJ mesh in the generic topology in `units`."""
+def read_head(path: str | os.PathLike, units: str = "auto") -> Head:
+    """A `facefit fit` output folder, a `facefit synthesize` output folder (its head.ply), or a PLY/OBJ
+    mesh in the generic topology in `units` ("auto": the units the file declares, as facefit writes
+    them, else detected from the head's size; a given unit is checked against the head's size)."""
     from ..generic import load_generic_head
 
     path = Path(path)
     head = load_generic_head()
     if path.is_dir():
+        if not (path / "fit.npz").is_file():
+            if (path / "model.json").is_file():
+                raise FacefitError(f"{path} is a shape model folder, not a head: give a `facefit fit` output folder "
+                                   "or a mesh in the generic topology")
+            if (path / "head.ply").is_file() and (path / "landmarks.json").is_file():
+                # a `facefit synthesize` output: its head, in the units its landmarks.json records
+                return read_head(path / "head.ply", _declared_units(path / "landmarks.json"))
+            raise FacefitError(f"{path} holds no fit.npz (nor a synthesized head.ply): give a `facefit fit` output "
+                               "folder or a mesh in the generic topology")
         from ..register.fit import FitResult
 
         fit = FitResult.load(path)
         check_topology(fit.faces, len(fit.vertices), f"fit {path}", head)
+        if not np.isfinite(fit.vertices).all():
+            raise FacefitError(f"fit {path} has NaN or infinite vertices: fit that scan again")
         T = _rigid_to_model(fit.vertices, head)
-        import json
-
-        meta_units = "mm"
-        try:
-            meta_units = json.loads((path / "landmarks.json").read_text()).get("units", "mm")
-        except (OSError, ValueError):
-            pass
-        return Head(fit.vertices, T, meta_units, str(path))
+        with np.load(path / "fit.npz", allow_pickle=False) as z:
+            fit_units = str(z["units"]) if "units" in z else "mm"
+        return Head(fit.vertices, T, fit_units, str(path))
     if not path.exists():
         raise FacefitError(f"{path} not found: give a `facefit fit` output folder or a PLY/OBJ mesh")
     if path.suffix.lower() not in (".ply", ".obj"):
         raise FacefitError(f"{path}: give a PLY or OBJ mesh in the generic topology, or a fit folder")
-    from ..io import read_mesh
+    from ..io import read_scan
 
-    mesh = read_mesh(path, units=units)
+    mesh, info = read_scan(path, units=units, texture=False, allow_nonfinite=True)
     check_topology(None if mesh.faces is None or len(mesh.faces) == 0 else mesh.faces, mesh.n_vertices, str(path), head)
     if not np.isfinite(mesh.vertices).all():
         raise FacefitError(f"{path} has NaN or infinite vertices: fix the mesh")
     T = _rigid_to_model(mesh.vertices, head)
-    return Head(mesh.vertices, T, units, str(path))
+    return Head(mesh.vertices, T, info["units"], str(path))
+
+
+def _declared_units(landmarks_json: Path) -> str:
+    """The "units" a landmarks.json written by fit/synthesize records (mm when it says none)."""
+    import json
+
+    from ..io.units import UNIT_SCALE_MM
+
+    try:
+        units = json.loads(landmarks_json.read_text()).get("units", "mm")
+    except (OSError, ValueError, AttributeError):
+        raise FacefitError(f"{landmarks_json} is not valid JSON: write the folder again") from None
+    if units not in UNIT_SCALE_MM:
+        raise FacefitError(f"{landmarks_json} gives units {units!r}: expected one of {', '.join(UNIT_SCALE_MM)}")
+    return units
 
 
 def find_fit_folders(root: str | os.PathLike) -> list[Path]:
@@ -154,8 +177,8 @@ def load_fits(root: str | os.PathLike, min_confidence: float, progress: bool = T
 
 
 def landmark_positions(vertices: np.ndarray) -> dict[str, list]:
-    """{name: [x, y, z]} of every named model point (38 landmarks, 83 feature points) on vertices (n, 3)."""
+    """{name: [x, y, z]} of the generic head's 38 Farkas landmarks on vertices (n, 3): the names `facefit
+    fit` writes in its landmarks.json (each the landmark's vertex, as a fit's are)."""
     from ..generic import load_generic_head
-    from ..register.features import model_points
 
-    return {n: vertices[i].tolist() for n, i in model_points(load_generic_head()).items()}
+    return {n: vertices[i].tolist() for n, i in load_generic_head().points("landmarks").items()}

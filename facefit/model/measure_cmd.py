@@ -5,10 +5,12 @@ import json
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("head", metavar="HEAD", help="a `facefit fit` output folder, or a PLY/OBJ mesh in the "
-                        "generic head's topology")
+    parser.add_argument("head", metavar="HEAD", help="a `facefit fit` or `facefit synthesize` output folder, or a "
+                        "PLY/OBJ mesh in the generic head's topology")
     parser.add_argument("--model", required=True, metavar="MODEL", help="model folder (its catalogue is measured)")
-    parser.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of a mesh HEAD (default mm)")
+    parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"], help="units of a mesh HEAD "
+                        "(default auto: the units the file declares, else detected from the head's size; a given "
+                        "unit is checked against the size). The measurements are always in mm and degrees")
     parser.add_argument("--out", metavar="FILE", help="JSON file to write (default: stdout)")
 
 

@@ -526,9 +526,16 @@ class ShapeModel:
         from ..rbf import RBFInterpolator
         from .blend import RegionBlend
 
+        import zipfile
+
         path = Path(path)
+        if path.is_file() and path.name == "model.json":
+            path = path.parent  # the folder's own description file names the folder
         if not path.is_dir():
             raise FacefitError(f"{path} is not a model folder: give the --out folder of `facefit build-model`")
+        if (path / "fit.npz").is_file() and not (path / "model.json").is_file():
+            raise FacefitError(f"{path} is a `facefit fit` output, not a shape model: give the --out folder of "
+                               "`facefit build-model`")
         missing = [f for f in MODEL_FILES if not (path / f).is_file()]
         if missing:
             raise FacefitError(f"model folder {path} is incomplete (no {', '.join(missing)}): build it again with "
@@ -537,22 +544,24 @@ class ShapeModel:
             meta = json.loads((path / "model.json").read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise FacefitError(f"{path / 'model.json'} is not valid JSON ({exc}): build the model again") from None
-        if meta.get("format") != FORMAT:
-            raise FacefitError(f"{path} is not a facefit shape model (format {meta.get('format')!r})")
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise FacefitError(f"{path} is not a facefit shape model (model.json format "
+                               f"{meta.get('format') if isinstance(meta, dict) else None!r}): give the --out folder of "
+                               "`facefit build-model`")
         if meta.get("version") != FORMAT_VERSION:
             raise FacefitError(f"{path} is a shape model of format version {meta.get('version')}, this facefit reads "
                                f"version {FORMAT_VERSION}: build it again")
         if check_generic and meta.get("generic_head") != generic_fingerprint():
             raise FacefitError(f"{path} was built on another generic head ({meta.get('generic_head')}, this one is "
                                f"{generic_fingerprint()}): build the model again from fits of this head")
-        rbf_missing = [r for r in meta["regions"] if not (path / f"rbf_{r}.npz").is_file()]
-        if rbf_missing:
-            raise FacefitError(f"model folder {path} is incomplete (no rbf_{rbf_missing[0]}.npz): build it again")
         from ..generic import load_generic_head
         from .anthropometry import measured_points
 
-        catalog = parse_catalog(meta["catalog"], measured_points(load_generic_head()))
         try:
+            rbf_missing = [r for r in meta["regions"] if not (path / f"rbf_{r}.npz").is_file()]
+            if rbf_missing:
+                raise FacefitError(f"model folder {path} is incomplete (no rbf_{rbf_missing[0]}.npz): build it again")
+            catalog = parse_catalog(meta["catalog"], measured_points(load_generic_head()))
             z = np.load(path / "arrays.npz", allow_pickle=False)
             regions = {}
             for name in meta.get("region_order", list(meta["regions"])):
@@ -571,8 +580,9 @@ class ShapeModel:
                         meta.get("excluded"), meta["generic_head"], meta.get("info"))
             n_curves = sum(m.type == "tangential" for m in catalog)
             model._curves = [(z[f"curve{k}.i"], z[f"curve{k}.j"], z[f"curve{k}.t"]) for k in range(n_curves)]
-        except (KeyError, ValueError, OSError) as exc:
-            raise FacefitError(f"model folder {path} is damaged ({exc}): build it again") from None
+        except (KeyError, ValueError, TypeError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise FacefitError(f"model folder {path} is damaged ({type(exc).__name__}: {exc}): build it again with "
+                               "`facefit build-model`") from None
         return model
 
     # -- summaries ---------------------------------------------------------------------------------
