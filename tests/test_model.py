@@ -360,3 +360,115 @@ def test_ears_region_beyond_the_paper(model, model_fits):
     syn = m.synthesize({"ears.length_l": value})
     assert syn.edited == ("ears",)
     assert abs(syn.achieved["ears.length_l"] - value) < 0.01 * m.measurement_range[j]
+
+
+# -- the commands as another program drives them (regressions of the QA pass) ---------------------------
+
+
+def test_mesh_units_are_read_from_the_file_and_a_wrong_unit_is_refused(model_dir, model_fits, tmp_path, capsys):
+    """A head written in cm is measured right without --units (the file declares them); --units mm on it is
+    refused (it used to be measured 10 times small without a word)."""
+    from facefit.cli import main
+    from facefit.io import read_mesh, write_mesh
+
+    fit = sorted(model_fits.iterdir())[2]
+    assert main(["measure", str(fit), "--model", str(model_dir)]) == 0
+    want = json.loads(capsys.readouterr().out)["measurements"]
+    for ext in ("ply", "obj"):
+        write_mesh(tmp_path / f"h.{ext}", read_mesh(fit / "fit.ply"), units="cm")
+        assert main(["measure", str(tmp_path / f"h.{ext}"), "--model", str(model_dir)]) == 0
+        got = json.loads(capsys.readouterr().out)["measurements"]
+        assert max(abs(got[k] - v) for k, v in want.items()) < 1e-3
+    assert main(["measure", str(tmp_path / "h.obj"), "--model", str(model_dir), "--units", "mm"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--units cm" in err and len(err.splitlines()) == 1
+
+
+def test_synthesize_outputs_match_the_contract(model, model_dir, model_fits, tmp_path, capsys):
+    """landmarks.json as `fit` writes it (same keys, same names); measurements.json: requested = what was
+    asked, achieved (and targets) every measurement; a synthesize folder is a HEAD and a --start."""
+    from facefit.cli import main
+
+    fit = sorted(model_fits.iterdir())[3]
+    value = float(np.median(model.measurements[:, model.index("nose.width")]))
+    out = tmp_path / "s"
+    assert main(["synthesize", str(model_dir), "--out", str(out), "--set", f"nose.width={value}"]) == 0
+    lm, fit_lm = (json.loads((p / "landmarks.json").read_text()) for p in (out, fit))
+    assert set(lm) == set(fit_lm) == {"units", "landmarks"} and set(lm["landmarks"]) == set(fit_lm["landmarks"])
+    doc = json.loads((out / "measurements.json").read_text())
+    assert doc["requested"] == {"nose.width": pytest.approx(value)}
+    assert set(doc["achieved"]) == set(doc["targets"]) == set(model.names)
+    assert doc["units"] == {"length": "mm", "angle": "deg"}
+    # the synthesized folder measured, and edited again
+    capsys.readouterr()
+    assert main(["measure", str(out), "--model", str(model_dir)]) == 0
+    assert json.loads(capsys.readouterr().out)["measurements"]["nose.width"] == pytest.approx(
+        doc["achieved"]["nose.width"], abs=1e-3)
+    assert main(["synthesize", str(model_dir), "--out", str(tmp_path / "again"), "--start", str(out),
+                 "--set", f"nose.width={value + 1}"]) == 0
+
+
+def test_params_from_measure_asks_only_what_was_edited(model, model_dir, model_fits, tmp_path, capsys):
+    """measure -> edit one value -> synthesize --params with that person as --start: one request (a whole
+    measure output, ears included, used to be refused: the model has no ears region)."""
+    from facefit.cli import main
+
+    fit = sorted(model_fits.iterdir())[4]
+    params = tmp_path / "p.json"
+    assert main(["measure", str(fit), "--model", str(model_dir), "--out", str(params)]) == 0
+    doc = json.loads(params.read_text())
+    j = model.index("mouth.width")
+    doc["measurements"]["mouth.width"] = float(np.median(model.measurements[:, j]))
+    params.write_text(json.dumps(doc))
+    out = tmp_path / "s"
+    assert main(["synthesize", str(model_dir), "--out", str(out), "--start", str(fit), "--params", str(params)]) == 0
+    got = json.loads((out / "measurements.json").read_text())
+    assert set(got["requested"]) == {"mouth.width"}
+    assert abs(got["achieved"]["mouth.width"] - doc["measurements"]["mouth.width"]) < 0.01 * model.measurement_range[j]
+    # --set wins over the file
+    assert main(["synthesize", str(model_dir), "--out", str(tmp_path / "s2"), "--start", str(fit), "--params",
+                 str(params), "--set", f"mouth.width={model.measurement_max[j]}"]) == 0
+    assert json.loads((tmp_path / "s2" / "measurements.json").read_text())["requested"] == {
+        "mouth.width": pytest.approx(model.measurement_max[j])}
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["synthesize", "{m}", "--out", "{o}", "--start", "{m}"], "is a shape model folder, not a head"),
+    (["measure", "{fit}", "--model", "{fit}"], "not a shape model"),
+    (["model-info", "{damaged}"], "damaged"),
+    (["synthesize", "{damaged}", "--out", "{o}"], "damaged"),
+    (["synthesize", "{m}", "--out", "{o}", "--set", "nose.width=nan", "--normalised"], "finite"),
+    (["synthesize", "{m}", "--out", "{o}", "--set", "nose.width=nan"], "finite"),
+    (["synthesize", "{m}", "--out", "{o}", "--params", "{nested}"], "must be a number"),
+    (["synthesize", "{other}", "--out", "{o}"], "format version"),
+])
+def test_more_bad_input_one_line_exit_2(model_dir, model_fits, tmp_path, capsys, argv, needle):
+    from facefit.cli import main
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(model_dir, damaged)
+    (damaged / "arrays.npz").write_bytes((model_dir / "arrays.npz").read_bytes()[:1000])  # a truncated copy
+    other = tmp_path / "other"
+    shutil.copytree(model_dir, other)
+    meta = json.loads((other / "model.json").read_text())
+    meta["version"] = 99
+    (other / "model.json").write_text(json.dumps(meta))
+    nested = tmp_path / "nested.json"
+    nested.write_text(json.dumps({"measurements": {"nose.width": {"a": list(range(50))}}}))
+    out = tmp_path / "out"
+    fit = sorted(model_fits.iterdir())[2]
+    argv = [a.format(m=model_dir, o=out, fit=fit, damaged=damaged, nested=nested, other=other) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and len(err) < 300
+    assert not out.exists()
+
+
+def test_model_json_path_names_its_folder(model_dir, capsys):
+    from facefit.cli import main
+
+    assert main(["model-info", str(model_dir / "model.json"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) >= {"regions", "measurements"}
+    for m in doc["measurements"].values():
+        assert set(m) >= {"feature", "type", "unit", "landmarks", "min", "max"} and m["min"] <= m["max"]
