@@ -182,7 +182,9 @@ def test_start_edit_keeps_the_person_outside_the_blend_zone(model, model_dir, mo
     assert {p.name for p in out.iterdir()} == {"head.ply", "landmarks.json", "measurements.json"}
     new = read_mesh(out / "head.ply").vertices
     old = read_mesh(fit / "fit.ply").vertices
-    zone = np.any([model.regions[r].blend.zone for r in model.regions], axis=0)
+    # only the edited feature (the chin) and its blend zone change: the features that move to keep their
+    # measurements move only inside it (they used to move the head beyond it by up to a millimetre)
+    zone = model.regions["chin"].blend.zone
     assert (~zone).sum() > 100
     assert np.abs(new[~zone] - old[~zone]).max() < 1e-5
     assert np.abs(new[zone] - old[zone]).max() > 1e-3

@@ -346,10 +346,24 @@ class ShapeModel:
             a, iterations, gave_way = self._refine(S0, q0, target, list(values), edited, a0, a_init, asked)
         disp = {r: (a[r] - a0[r]) @ self.regions[r].basis for r in edited}
         disp = {r: d.reshape(-1, 3) for r, d in disp.items()}
-        V = V0 + blend_displacement(len(V0), {r: self.regions[r].blend for r in edited}, disp)
+        V = V0 + blend_displacement(len(V0), self.edit_blends(edited, asked), disp)
         achieved = self.measurer.measure(V)
         return Synthesis(V, V0, {n: float(v) for n, v in zip(self.names, target)}, self.measurer.as_dict(achieved),
                          self.measurer.as_dict(q0), asked, edited, a, gave_way, iterations, time.perf_counter() - t0)
+
+    def edit_blends(self, edited, asked) -> dict[str, RegionBlend]:
+        """{region: RegionBlend} of an edit: the asked features' own blends; a feature that moves only to keep
+        its measurements (refine_other_regions) moves only inside the asked features' blend zones (its
+        weights times the largest of theirs), so the head outside the edited features and their blend zones
+        stays the start's, bit for bit (the contract of --start; before, those vertices moved up to 1.2 mm)."""
+        blends = {r: self.regions[r].blend for r in edited}
+        if asked and any(r not in asked for r in edited):
+            W = np.max([self.regions[r].blend.weight for r in asked], axis=0)
+            for r in edited:
+                if r not in asked:
+                    b = self.regions[r].blend
+                    blends[r] = RegionBlend(b.nearest, b.weight * W)
+        return blends
 
     def shape_only(self, region: str, values: np.ndarray) -> np.ndarray:
         """The fast path a slider calls: the average head with one region from its RBF at `values`
@@ -383,6 +397,10 @@ class ShapeModel:
         start's (the requests give way: gave_way)."""
         cfg = self.config
         G = self._gains()
+        if any(r not in asked for r in edited) and asked:
+            # the features moved only to keep their measurements act inside the asked ones' blend zones (edit_blends)
+            W = np.max([self.regions[r].blend.weight for r in asked], axis=0)[self.measurer.vertex_ids]
+            G = {r: (G[r] if r in asked else G[r] * W[None, :, None]) for r in edited}
         regs = [self.regions[r] for r in edited]
         sizes = [reg.k for reg in regs]
         slices, s = [], 0
