@@ -29,3 +29,16 @@ def check_output_folder(path: str | os.PathLike, what: str, marker: str | None =
     if not os.access(parent, os.W_OK):
         raise FacefitError(f"{what}: cannot write into {parent}: choose a writable location")
     return path
+
+
+def print_result(text: str) -> None:
+    """Print a command's result on stdout; a reader that stopped early (`| head`) is no error (the rest is
+    dropped, as for any Unix filter, instead of a BrokenPipeError traceback)."""
+    import sys
+
+    try:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's own flush at exit must not fail again

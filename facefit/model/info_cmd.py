@@ -8,10 +8,11 @@ import numpy as np
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("model", metavar="MODEL", help="model folder from `facefit build-model`")
+    parser.add_argument("model", metavar="MODEL", help="model folder from `facefit build-model` (or its model.json)")
     parser.add_argument("--json", action="store_true", help="machine-readable summary on stdout")
-    parser.add_argument("--export-eigenmeshes", metavar="DIR", help="write each region's mean and mean +- export_sd "
-                        "standard deviations per component as PLY meshes, and eigenmeshes.png (the paper's Fig. 7)")
+    parser.add_argument("--export-eigenmeshes", metavar="DIR", help="write each region's mean and mean +- 3 "
+                        "([model] export_sd) standard deviations per component as PLY meshes (mm, the model's frame), "
+                        "and eigenmeshes.png (the paper's Fig. 7)")
 
 
 def region_submesh(region_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -65,7 +66,7 @@ def export_eigenmeshes(model, out: Path, sd: float, n_picture: int) -> Path:
 
 
 def run(args) -> int:
-    from .common import check_output_folder, model_config
+    from .common import check_output_folder, model_config, print_result
     from .shape_model import ShapeModel
 
     if args.export_eigenmeshes:
@@ -76,16 +77,21 @@ def run(args) -> int:
         cfg = model_config()
         export_eigenmeshes(model, Path(args.export_eigenmeshes), cfg.export_sd, cfg.export_components)
     if args.json:
-        print(json.dumps({"regions": summary["regions"], "measurements": summary["measurements"],
-                          "examples": summary["examples"], "excluded": summary["excluded"]}, indent=1))
+        print_result(json.dumps({"regions": summary["regions"], "measurements": summary["measurements"],
+                                 "examples": summary["examples"], "excluded": summary["excluded"],
+                                 "excluded_fits": model.excluded}, indent=1))
         return 0
-    print(f"{args.model}: {summary['examples']} fits ({summary['excluded']} left out), generic head {summary['generic_head']}")
+    lines = [f"{args.model}: {summary['examples']} fits ({summary['excluded']} left out), generic head "
+             f"{summary['generic_head']}"]
+    lines += [f"  left out {e.get('id')}: {e.get('reason')}" for e in model.excluded]
     for name, r in summary["regions"].items():
-        print(f"  {name:6s} {r['vertices']:5d} vertices  {r['eigenmeshes']:3d} of {r['components_all']} eigenmeshes  "
-              f"{100 * r['variance_kept']:.1f}% of the variance  {len(r['measurements'])} measurements")
-    print(f"  {'measurement':36s} {'type':12s} {'landmarks':16s} {'min':>8s} {'max':>8s}")
+        lines.append(f"  {name:6s} {r['vertices']:5d} vertices  {r['eigenmeshes']:3d} of {r['components_all']} "
+                     f"eigenmeshes  {100 * r['variance_kept']:.1f}% of the variance  {len(r['measurements'])} measurements")
+    lines.append(f"  {'measurement':36s} {'type':12s} {'landmarks':16s} {'min':>8s} {'max':>8s}")
     for n, m in summary["measurements"].items():
-        print(f"  {n:36s} {m['type']:12s} {'-'.join(m['landmarks']):16s} {m['min']:8.2f} {m['max']:8.2f} {m['unit']}")
+        lines.append(f"  {n:36s} {m['type']:12s} {'-'.join(m['landmarks']):16s} {m['min']:8.2f} {m['max']:8.2f} "
+                     f"{m['unit']}")
     if args.export_eigenmeshes:
-        print(f"eigenmeshes written to {args.export_eigenmeshes}")
+        lines.append(f"eigenmeshes written to {args.export_eigenmeshes}")
+    print_result("\n".join(lines))
     return 0

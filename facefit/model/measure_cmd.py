@@ -7,7 +7,7 @@ import json
 def add_arguments(parser) -> None:
     parser.add_argument("head", metavar="HEAD", help="a `facefit fit` or `facefit synthesize` output folder, or a "
                         "PLY/OBJ mesh in the generic head's topology")
-    parser.add_argument("--model", required=True, metavar="MODEL", help="model folder (its catalogue is measured)")
+    parser.add_argument("--model", required=True, metavar="MODEL", help="model folder (or its model.json); its catalogue is measured")
     parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"], help="units of a mesh HEAD "
                         "(default auto: the units the file declares, else detected from the head's size; a given "
                         "unit is checked against the size). The measurements are always in mm and degrees")
@@ -32,5 +32,7 @@ def run(args) -> int:
 
         atomic_write_json(args.out, doc)
     else:
-        print(json.dumps(doc, indent=1))
+        from .common import print_result
+
+        print_result(json.dumps(doc, indent=1))
     return 0

@@ -21,7 +21,7 @@ from ..errors import FacefitError
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("model", metavar="MODEL", help="model folder from `facefit build-model`")
+    parser.add_argument("model", metavar="MODEL", help="model folder from `facefit build-model` (or its model.json)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (written atomically)")
     parser.add_argument("--start", metavar="FIT", help="edit this person: a `facefit fit` output folder, a `facefit "
                         "synthesize` output folder, or a PLY/OBJ mesh in the generic topology (default: the average "
