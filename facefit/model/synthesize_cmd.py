@@ -1,7 +1,8 @@
 """`facefit synthesize MODEL --out DIR [--start FIT] [--set NAME=VALUE ...] [--params FILE] [--normalised]`.
 
 Writes DIR/head.ply (generic topology), DIR/landmarks.json (as `fit` writes it) and
-DIR/measurements.json ({"requested": {name: value}, "achieved": {name: value}}, every measurement).
+DIR/measurements.json ({"units", "requested": the asked {name: value}, "achieved": every measurement,
+"targets": every measurement's target}).
 With --start the head is that person edited, in the start's own frame and units; else the average
 head, in the model's (generic head's) frame, mm. With --texture SOURCE the head also gets
 head.obj/head.mtl/head_texture.png/head.glb/head_colours.ply as `facefit texture` writes them: the
@@ -29,10 +30,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "m"], help="units of a mesh --start "
                         "(default auto: the units the file declares, else detected from the head's size)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="a measurement's requested value, in its unit (mm, deg); repeat for more")
-    parser.add_argument("--params", metavar="FILE", help="JSON {name: value} (or `facefit measure` output) of requests; "
-                        "--set wins")
-    parser.add_argument("--normalised", action="store_true", help="values are in [0, 1] of the database range")
+                        help="a measurement's requested value, in its unit (mm, deg; `facefit model-info MODEL` lists the names and "
+                        "ranges); repeat for more")
+    parser.add_argument("--params", metavar="FILE", help="JSON {name: value}, a `facefit measure` output or a "
+                        "measurements.json of synthesize: its values that differ from the start's are the requests "
+                        "(measurements of features the model has no region for are left out); --set wins")
+    parser.add_argument("--normalised", action="store_true", help="values are in [0, 1] of the database range (0 its "
+                        "minimum, 1 its maximum)")
     parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (no refinement)")
     parser.add_argument("--texture", metavar="SOURCE", help="texture the head: a `facefit texture`/`process` output "
                         "folder (its head_texture.png), mean:DB (the mean texture of DB/textures/*), or a folder whose "
