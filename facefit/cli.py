@@ -99,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"facefit {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # a reader that stopped early (`facefit status DB --fits | head`) is no error, as for any Unix
+        # filter; stdout goes to /dev/null so that the interpreter's own flush at exit does not fail again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     finally:
         # main() may be called in-process (demo, tests): leave the environment as it was
         if saved_config is None:

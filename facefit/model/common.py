@@ -32,13 +32,8 @@ def check_output_folder(path: str | os.PathLike, what: str, marker: str | None =
 
 
 def print_result(text: str) -> None:
-    """Print a command's result on stdout; a reader that stopped early (`| head`) is no error (the rest is
-    dropped, as for any Unix filter, instead of a BrokenPipeError traceback)."""
+    """Print a command's result on stdout, flushed (a reader that stops early is handled by facefit.cli)."""
     import sys
 
-    try:
-        sys.stdout.write(text + "\n")
-        sys.stdout.flush()
-    except BrokenPipeError:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's own flush at exit must not fail again
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()

@@ -541,10 +541,10 @@ class ShapeModel:
     @classmethod
     def load(cls, path: str | os.PathLike, check_generic: bool = True) -> "ShapeModel":
         """Read a model folder (FacefitError when incomplete, of another format version or generic head)."""
+        import zipfile
+
         from ..rbf import RBFInterpolator
         from .blend import RegionBlend
-
-        import zipfile
 
         path = Path(path)
         if path.is_file() and path.name == "model.json":
