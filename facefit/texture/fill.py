@@ -119,11 +119,17 @@ def texture_layout(cfg, head=None) -> TextureLayout:
     return _layout(int(cfg.width), int(cfg.height), float(cfg.v_margin), cfg)
 
 
+_LAYOUT_ARRAYS = ("texel_face", "texel_bary", "cov_idx", "tface", "tbary", "nearest", "feature", "socket")
+
+
 @lru_cache(maxsize=4)
 def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
-    """Computed once per generic head and size, and kept in $FACEFIT_HOME/cache (the raster is 0.5 s)."""
+    """Computed once per generic head and size (the raster 0.5 s, the derived arrays 0.1 s and
+    scipy.ndimage's import 0.1 s) and kept in $FACEFIT_HOME/cache as a folder of .npy files,
+    memory-mapped when read (0.01 s: array_cache.py)."""
     import hashlib
 
+    from ..array_cache import load_arrays, save_arrays
     from ..assets import facefit_home
     from ..generic import load_generic_head
 
@@ -131,24 +137,23 @@ def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
     face_uv = cylindrical_face_uv(head.vertices, head.faces, cfg)
     code = hashlib.sha256(face_uv.tobytes() + head.faces.tobytes() + f"{width}x{height}".encode()
                           + open(__file__, "rb").read()).hexdigest()[:16]
-    cache = facefit_home() / "cache" / f"texture_layout_{code}.npz"
-    if cache.is_file():
-        z = np.load(cache)
-        return _derived(face_uv, width, height, z["face"].astype(np.int64), z["bary"].astype(np.float64), head)
+    cache = facefit_home() / "cache" / f"texture_layout_{code}"
+    try:
+        a = load_arrays(cache, _LAYOUT_ARRAYS)
+        return TextureLayout(face_uv, width, height, *(a[n] for n in _LAYOUT_ARRAYS))
+    except (OSError, ValueError):
+        pass  # not made yet (or damaged): made again below
     # where faces overlap in the cylinder (ears, the underside of the chin and nose), the skull and
     # skin further from the axis win: the ears have their own texture, and the outer sheet is the one seen
     _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
     pri = radius[head.faces].mean(1) / max(float(radius.max()), 1e-9) + np.where(ear_faces(head), 0.0, 1.0)
     face, bary = rasterize_face_uv(face_uv, width, height, pri)
+    layout = _derived(face_uv, width, height, face, bary, head)
     try:
-        from ..pipeline.cache import atomic_path
-
-        with atomic_path(cache) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, face=face.astype(np.int32), bary=bary)
+        save_arrays(cache, {n: getattr(layout, n) for n in _LAYOUT_ARRAYS})
     except OSError:
         pass  # a read-only cache: computed again next time
-    return _derived(face_uv, width, height, face, bary, head)
+    return layout
 
 
 # --------------------------------------------------------------------------------------------
