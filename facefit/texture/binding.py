@@ -61,7 +61,7 @@ class SkinModel:
     def distance(self, colours: np.ndarray) -> np.ndarray:
         """(k,) Mahalanobis distance of colours (k, 3) in [0, 1] to the forehead's, in standard deviations."""
         d = log_colour(colours) - self.mean
-        return np.sqrt(np.einsum("ij,jk,ik->i", d, np.linalg.inv(self.cov), d))
+        return np.sqrt(((d @ np.linalg.inv(self.cov)) * d).sum(1))
 
     def is_skin(self, colours: np.ndarray) -> np.ndarray:
         return self.distance(colours) <= self.eta
