@@ -97,17 +97,35 @@ def ear_topology(side: str) -> EarTopology:
 @lru_cache(maxsize=1)
 def ear_mirror() -> np.ndarray:
     """(n_ear,) int: for each vertex of the right ear (ear_topology('r').vertices order), the position
-    of its mirror partner in the left ear's vertices (MakeHuman's mirror map)."""
+    of its mirror partner in the left ear's vertices (MakeHuman's mirror map). Kept in
+    $FACEFIT_HOME/cache, keyed by the ears' vertices and the mirror file: reading MakeHuman's text
+    mirror map and base mesh is 0.03 s of an ear step of 0.02-0.08 s."""
+    import hashlib
+
     from .. import makehuman as mh
+    from ..array_cache import load_arrays, save_arrays
+    from ..assets import asset_path, facefit_home
     from ..generic import load_generic_head
 
     head = load_generic_head()
     left, right = ear_topology("l"), ear_topology("r")
+    key = hashlib.sha256(left.vertices.tobytes() + right.vertices.tobytes() + head.base_index.tobytes()
+                         + asset_path("mesh_metadata/hm08.mirror").read_bytes()).hexdigest()[:16]
+    cache = facefit_home() / "cache" / f"ear_mirror_{key}"
+    try:
+        return np.array(load_arrays(cache, ("mirror",), mmap=False)["mirror"])
+    except (OSError, ValueError):
+        pass  # not made yet: made below
     mirrored = head.head_index(mh.mirror_map()[head.base_index[right.vertices]])
     pos = {int(v): i for i, v in enumerate(left.vertices)}
     if any(int(v) not in pos for v in mirrored):
         raise FacefitError("the ears' vertex sets are not mirror images: fix facefit/data/ear_points.json")
-    return np.array([pos[int(v)] for v in mirrored])
+    out = np.array([pos[int(v)] for v in mirrored])
+    try:
+        save_arrays(cache, {"mirror": out})
+    except OSError:
+        pass  # a read-only cache: computed again next time
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
