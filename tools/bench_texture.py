@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Measure the full-head texture on simulated scans with ground truth (facefit make-db).
 
-    python tools/bench_texture.py --db DB [--fits FITS] [--limit 4] [--variants facefit,paper] [--out FILE.md]
+    python tools/bench_texture.py --db DB [--fits FITS] [--limit 4] [--variants facefit,paper] [--no-lone] [--out FILE.md]
 
 For each scan of DB (its fit read from FITS/<id>/ or DB/fits/<id>/, else made and kept there):
 - PSNR (dB, colours in 0..1) of the texture's seen texels (read from the scan, truly skin) against
@@ -14,7 +14,11 @@ For each scan of DB (its fit read from FITS/<id>/ or DB/fits/<id>/, else made an
 - seams: the mean colour step (0..255, RGB distance) between 4-neighbour texels across the
   seen/filled border and across the u seam, against the texture's own step between neighbours
   (beside the border: both texels on one side; beside the seam: the columns next to it);
-- seconds per step: binding, fill (the texture), ears (when the ear step is in the build).
+- seconds per step: binding, fill (the texture), ears (when the ear step is in the build), measured
+  in this process "in a batch" (the layout is warm; the first scan still pays the imports and first
+  uses, so the mean is over the second and later scans when there are several), and "a lone
+  command": `facefit texture FIT --scan SCAN --out TMP` run as its own process per scan, its
+  texture.json's texture and ear seconds and its wall time (--no-lone skips it).
 Variants: "facefit" (the configuration as shipped) and "paper" (no skin detail, no gradient-domain
 blend: the paper's Eq. 14-15 alone). Prints a table; --out also writes it as markdown.
 """
@@ -68,6 +72,24 @@ def measure(fit, scan, info, truth_dir: Path, cfg_all: dict, tcfg, corner_uv, ti
     return out
 
 
+def lone_command(fit_dir: Path, scan_path: Path) -> dict:
+    """`facefit texture FIT --scan SCAN --out TMP` in a fresh process (what a user's single command
+    pays: imports and first uses included). Returns its texture.json seconds and the wall time."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "facefit.cli", "texture", str(fit_dir), "--scan", str(scan_path), "--out",
+                        str(Path(tmp) / "t")], check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        rep = json.loads((Path(tmp) / "t" / "texture.json").read_text())
+    return {"texture": rep["seconds"]["texture"], "ears": rep.get("ears", {}).get("seconds", float("nan")), "wall": wall}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--db", type=Path, required=True, help="a database made by `facefit make-db`")
@@ -75,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, default=4)
     p.add_argument("--variants", default="facefit,paper")
     p.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
+    p.add_argument("--no-lone", dest="lone", action="store_false", help="skip timing each scan as a lone command")
     args = p.parse_args(argv)
 
     from facefit.config import load_config
@@ -89,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     texture_layout(base_cfg)  # cached once, as a command's first run does
     fits = args.fits or (args.db / "fits")
     ids = sorted(d.name for d in (args.db / "scans").iterdir() if d.is_dir())[: args.limit]
-    rows = []
+    rows, lone = [], []
     for sid in ids:
         scan_path = next((args.db / "scans" / sid).glob("scan.obj"))
         scan, info = read_scan(scan_path)
@@ -99,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
             res.report["scan"] = {"path": str(scan_path), "units": info["units"]}
             res.save(fd, units=info["units"])
         fit = FitResult.load(fd)
+        if args.lone:
+            lone.append(lone_command(fd, scan_path))
+            print(f"{sid} a lone command: texture {lone[-1]['texture']:.3f} s, ears {lone[-1]['ears']:.3f} s, "
+                  f"wall {lone[-1]['wall']:.2f} s", flush=True)
         corner_uv = scan_corner_uv(scan_path, scan) if info.get("uv_seam_vertices") else None
         for name in args.variants.split(","):
             r = measure(fit, scan, info, args.db / "truth" / sid, cfg_all, variants[name], corner_uv,
@@ -133,12 +160,20 @@ def main(argv: list[str] | None = None) -> int:
     steps = [k for k in rows[0]["steps"] if k not in ("layout", "total")] if rows else []
     for name in args.variants.split(","):
         rs = [r for r in rows if r["variant"] == name]
+        if len(rs) > 1:
+            rs = rs[1:]  # in a batch: the first scan of this process paid the imports and first uses
         if rs:
             lines.append("")
-            lines.append(f"{name}: mean seconds per step of the fill: " + ", ".join(
+            lines.append(f"{name}, in a batch ({len(rs)} scans): binding + fill "
+                         f"{np.mean([r['seconds_binding'] + r['seconds_fill'] for r in rs]):.3f} s; mean seconds per step of the fill: " + ", ".join(
                 f"{k} {np.mean([r['steps'].get(k, 0.0) for r in rs]):.3f}" for k in steps)
                 + ("" if np.isnan([r["seconds_ears"] for r in rs]).all() else
                    f"; ears (both, ears.ear_textures) {np.nanmean([r['seconds_ears'] for r in rs]):.3f}"))
+    if lone:
+        lines.append("")
+        lines.append(f"a lone command (`facefit texture FIT --scan SCAN --out DIR`, {len(lone)} scans): texture step "
+                     f"{np.mean([x['texture'] for x in lone]):.3f} s (max {max(x['texture'] for x in lone):.3f}), ears "
+                     f"{np.nanmean([x['ears'] for x in lone]):.3f} s (both), wall {np.mean([x['wall'] for x in lone]):.2f} s")
     table = "\n".join(lines) + f"\n\n(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores when it finished)"
     print(table)
     if args.out:
