@@ -245,3 +245,38 @@ def test_cap_removal_without_a_bound_forehead(head, cfg):
     assert b.report["forehead"]["sample"].startswith("cheeks")
     assert b.removed[scalp & bound].mean() > 0.95
     assert not b.removed[~scalp].any()
+
+
+def test_cached_layout_is_the_layout_computed_afresh(head, cfg, tmp_path, monkeypatch):
+    """The layout read back memory-mapped from $FACEFIT_HOME/cache is, array for array, the one
+    computed from the raster (a small size, so the raster runs here; a damaged cache is remade)."""
+    import facefit.texture.fill as fill
+
+    small = replace(cfg, width=120, height=80)
+    monkeypatch.setattr("facefit.assets.facefit_home", lambda: tmp_path)
+    fill._layout.cache_clear()
+    try:
+        fresh = fill.texture_layout(small)
+        folders = list((tmp_path / "cache").glob("texture_layout_*"))
+        assert len(folders) == 1 and all((folders[0] / f"{n}.npy").is_file() for n in fill._LAYOUT_ARRAYS)
+        fill._layout.cache_clear()
+        cached = fill.texture_layout(small)
+        assert isinstance(cached.texel_bary, np.memmap)
+        for n in fill._LAYOUT_ARRAYS:
+            a, b = getattr(fresh, n), getattr(cached, n)
+            assert a.dtype == b.dtype and np.array_equal(a, b), n
+        assert fresh.covered.sum() > 0.3 * 120 * 80
+        (folders[0] / "nearest.npy").write_bytes(b"not an array")
+        fill._layout.cache_clear()
+        again = fill.texture_layout(small)
+        assert np.array_equal(np.asarray(again.nearest), np.asarray(fresh.nearest))
+    finally:
+        fill._layout.cache_clear()
+
+
+def test_interpolate_is_the_barycentric_sum():
+    from facefit.texture.fill import interpolate
+
+    rng = np.random.default_rng(3)
+    values, corners, bary = rng.normal(size=(50, 3)), rng.integers(0, 50, (200, 3)), rng.random((200, 3))
+    assert np.allclose(interpolate(bary, values, corners), np.einsum("kc,kcj->kj", bary, values[corners]), atol=1e-14)
