@@ -228,7 +228,9 @@ class ScanLookup:
         wrap = (u.max(1) - u.min(1)) > 0.5
         u[wrap] = np.where(u[wrap] < 0.5, u[wrap] + 1.0, u[wrap])
         bary = np.stack([1.0 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
-        uv = np.einsum("kc,kcj->kj", bary, tri_uv)
+        uv = bary[:, 0:1] * tri_uv[:, 0]  # the einsum kc,kcj->kj, summed in the same order
+        uv += bary[:, 1:2] * tri_uv[:, 1]
+        uv += bary[:, 2:3] * tri_uv[:, 2]
         uv[:, 0] = np.mod(uv[:, 0], 1.0)
         return uv, dist
 
