@@ -165,14 +165,33 @@ class TexturedHead:
     report: dict = field(default_factory=dict)
 
 
-def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dict) -> list:
-    """The ears' textures (facefit.texture.ears, Eq. 16-19), or [] with the reason in the report."""
+def warm_opencv_lab():
+    """A started thread that makes OpenCV build its Lab conversion tables (0.06-0.11 s at a process's
+    first conversion to Lab, which the ear step makes): OpenCV releases the GIL while it works, so on
+    a second core this overlaps the texture step. Join it before the ears' first conversion."""
+    import threading
+
+    import cv2
+
+    def build() -> None:
+        cv2.cvtColor(np.zeros((1, 1, 3), np.float32), cv2.COLOR_RGB2Lab)
+
+    thread = threading.Thread(target=build, name="facefit-opencv-lab", daemon=True)
+    thread.start()
+    return thread
+
+
+def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dict, warm=None) -> list:
+    """The ears' textures (facefit.texture.ears, Eq. 16-19), or [] with the reason in the report.
+    warm: the warm_opencv_lab thread, joined here (inside the ears' time: any wait is theirs)."""
     try:
         from . import ears as ears_mod
     except ImportError:
         report["ears"] = {"done": False, "reason": "the ear step (facefit.texture.ears) is not in this build"}
         return []
     t0 = time.perf_counter()
+    if warm is not None:
+        warm.join()
     out = ears_mod.ear_textures(fit, scan, image, ears_mod.ear_config(cfg), points)
     report["ears"] = {"done": True, "sides": [e.side for e in out], "seconds": round(time.perf_counter() - t0, 4),
                       "reports": {e.side: e.report for e in out}}
@@ -221,6 +240,7 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
     check_fit_uv(fit.uv)
     report: dict = {}
     t0 = time.perf_counter()
+    warm = warm_opencv_lab() if (ears and image is not None) else None
     if image is None:
         tex = grey_texture(fit, tc)
         report["texture"] = tex.report
@@ -233,7 +253,7 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
         report["texture"] = tex.report
         report["texture"]["seconds"]["binding"] = round(t_bind, 4)
     report["seconds"] = {"texture": round(time.perf_counter() - t0, 4)}
-    ear_list = _ear_step(fit, scan, image, cfg, ear_points, report) if (ears and image is not None) else []
+    ear_list = _ear_step(fit, scan, image, cfg, ear_points, report, warm) if (ears and image is not None) else []
     if image is None:
         report["ears"] = {"done": False, "reason": "no colour image"}
     mats = head_materials(len(fit.faces), tex.face_uv, tex.image, ear_list)
