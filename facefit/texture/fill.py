@@ -119,11 +119,17 @@ def texture_layout(cfg, head=None) -> TextureLayout:
     return _layout(int(cfg.width), int(cfg.height), float(cfg.v_margin), cfg)
 
 
+_LAYOUT_ARRAYS = ("texel_face", "texel_bary", "cov_idx", "tface", "tbary", "nearest", "feature", "socket")
+
+
 @lru_cache(maxsize=4)
 def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
-    """Computed once per generic head and size, and kept in $FACEFIT_HOME/cache (the raster is 0.5 s)."""
+    """Computed once per generic head and size (the raster 0.5 s, the derived arrays 0.1 s and
+    scipy.ndimage's import 0.1 s) and kept in $FACEFIT_HOME/cache as a folder of .npy files,
+    memory-mapped when read (0.01 s: array_cache.py)."""
     import hashlib
 
+    from ..array_cache import load_arrays, save_arrays
     from ..assets import facefit_home
     from ..generic import load_generic_head
 
@@ -131,24 +137,23 @@ def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
     face_uv = cylindrical_face_uv(head.vertices, head.faces, cfg)
     code = hashlib.sha256(face_uv.tobytes() + head.faces.tobytes() + f"{width}x{height}".encode()
                           + open(__file__, "rb").read()).hexdigest()[:16]
-    cache = facefit_home() / "cache" / f"texture_layout_{code}.npz"
-    if cache.is_file():
-        z = np.load(cache)
-        return _derived(face_uv, width, height, z["face"].astype(np.int64), z["bary"].astype(np.float64), head)
+    cache = facefit_home() / "cache" / f"texture_layout_{code}"
+    try:
+        a = load_arrays(cache, _LAYOUT_ARRAYS)
+        return TextureLayout(face_uv, width, height, *(a[n] for n in _LAYOUT_ARRAYS))
+    except (OSError, ValueError):
+        pass  # not made yet (or damaged): made again below
     # where faces overlap in the cylinder (ears, the underside of the chin and nose), the skull and
     # skin further from the axis win: the ears have their own texture, and the outer sheet is the one seen
     _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
     pri = radius[head.faces].mean(1) / max(float(radius.max()), 1e-9) + np.where(ear_faces(head), 0.0, 1.0)
     face, bary = rasterize_face_uv(face_uv, width, height, pri)
+    layout = _derived(face_uv, width, height, face, bary, head)
     try:
-        from ..pipeline.cache import atomic_path
-
-        with atomic_path(cache) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, face=face.astype(np.int32), bary=bary)
+        save_arrays(cache, {n: getattr(layout, n) for n in _LAYOUT_ARRAYS})
     except OSError:
         pass  # a read-only cache: computed again next time
-    return _derived(face_uv, width, height, face, bary, head)
+    return layout
 
 
 # --------------------------------------------------------------------------------------------
@@ -223,7 +228,9 @@ class ScanLookup:
         wrap = (u.max(1) - u.min(1)) > 0.5
         u[wrap] = np.where(u[wrap] < 0.5, u[wrap] + 1.0, u[wrap])
         bary = np.stack([1.0 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
-        uv = np.einsum("kc,kcj->kj", bary, tri_uv)
+        uv = bary[:, 0:1] * tri_uv[:, 0]  # the einsum kc,kcj->kj, summed in the same order
+        uv += bary[:, 1:2] * tri_uv[:, 1]
+        uv += bary[:, 2:3] * tri_uv[:, 2]
         uv[:, 0] = np.mod(uv[:, 0], 1.0)
         return uv, dist
 
@@ -492,6 +499,16 @@ class CylindricalTexture:
     report: dict = field(default_factory=dict)
 
 
+def interpolate(bary: np.ndarray, values: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(k, d) the barycentric (k, 3) interpolation of values (n, d) at the corners (k, 3) int of each
+    point's triangle: three gathers and weighted sums, the same numbers as an einsum over a
+    gathered (k, 3, d) array at a third of its time."""
+    out = bary[:, 0:1] * values[corners[:, 0]]
+    out += bary[:, 1:2] * values[corners[:, 1]]
+    out += bary[:, 2:3] * values[corners[:, 2]]
+    return out
+
+
 def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, lookup: ScanLookup | None, cfg,
                  head=None) -> CylindricalTexture:
     """The full-head cylindrical texture of a fitted head (vertices (n, 3) in the generic topology,
@@ -510,7 +527,8 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
     t0 = time.perf_counter()
     cov = layout.covered
     cov_idx, tf, tb = layout.cov_idx, layout.tface, layout.tbary
-    P = np.einsum("kc,kcj->kj", tb, vertices[faces[tf]])  # texel points on the fitted surface
+    corners = faces[tf]
+    P = interpolate(tb, vertices, corners)  # texel points on the fitted surface
     nb = binding.bound[faces].sum(1)
     face_case = np.where(nb == 3, 1, np.where(nb > 0, 2, 3))
     times["texel_points"] = time.perf_counter() - t0
@@ -529,7 +547,7 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         ask = np.flatnonzero((nb[tf] > 0) | sock)
         from ..mesh import vertex_normals
 
-        N = np.einsum("kc,kcj->kj", tb[ask], vertex_normals(vertices, faces)[faces[tf[ask]]])
+        N = interpolate(tb[ask], vertex_normals(vertices, faces), corners[ask])
         N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
         uv, dist = np.zeros((len(ask), 2)), np.full(len(ask), np.inf)
         reach = np.where(sock[ask], max(cfg.eye_lookup_mm, cfg.lookup_max_mm), cfg.lookup_max_mm)
@@ -594,7 +612,7 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
 
     # Eq. 15 everywhere (the seen texels then take their pixel)
     t0 = time.perf_counter()
-    base = np.einsum("kc,kcj->kj", tb, C[faces[tf]]).astype(np.float32)
+    base = interpolate(tb, C, corners).astype(np.float32)
     img = np.zeros((H * W, 3), np.float32)
     img[cov_idx] = np.where(has_pix[:, None], pix, base)
     seen = np.zeros(H * W, bool)
