@@ -105,28 +105,11 @@ def noisy_given(truth: dict, names, noise_rms_mm: float, rng: np.random.Generato
     return dict(zip(names, snap_to_surface(P, scan.vertices, scan.faces)))
 
 
-def visible_from_front(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray, tol_mm: float = 0.5) -> np.ndarray:
-    """(k,) bool: of the vertices (n, 3) (head frame, z forward) indexed by which (k,), those that a ray
-    from the front (along -z) reaches first: the visible face, without the eyeballs' hidden parts, the
-    inside of the lips and the nostrils, which no scanner shows."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
-    P = vertices[which]
-    z0 = float(vertices[:, 2].max()) + 10.0
-    rays = np.zeros((len(P), 6), np.float32)
-    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = P[:, 0], P[:, 1], z0, -1.0
-    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return np.abs(t - (z0 - P[:, 2])) < tol_mm
-
-
-def visible_face_bound(res, head) -> tuple[float, int]:
-    """(share of the visible inner face bound, visible inner-face vertices) of a FitResult: the inner
-    face (eyes, nose, mouth, chin regions) seen from the front of the fit's own head frame."""
-    inner = np.concatenate([head.region(r) for r in ("eyes", "nose", "mouth", "chin")])
-    vis = inner[visible_from_front(np.asarray(res.head_frame_vertices), head.faces, inner)]
-    return float(res.bound[vis].mean()), int(len(vis))
+def visible_face_bound(res, head=None) -> tuple[float, int]:
+    """(share of the visible face bound, visible face vertices) of a FitResult: report.json's
+    visible_face_bound_fraction, computed by facefit.register.fit.visible_face_vertices (the inner face
+    seen from the front of the fit, whose closest scan point is within the scan's extent and faces it)."""
+    return float(res.report["visible_face_bound_fraction"]), int(res.report["visible_face_vertices"])
 
 
 def triangle_regions(head) -> np.ndarray:

@@ -248,7 +248,8 @@ class LocalFit:
 
 @dataclass(frozen=True)
 class Quality:
-    """The fit's quality: face_bound_fraction (inner-face vertices bound), median_face_mm (their median
+    """The fit's quality: face_bound_fraction (inner-face vertices bound), visible_face_bound_fraction (of
+    the visible face, visible_face_vertices, bound), median_face_mm (their median
     distance before projection), mean_bound_mm / p95_bound_mm over the bound vertices, foldovers
     (against the generic head after its best rigid motion onto the fit), observed / predicted
     landmarks, confidence {value, level, reasons, terms}; head_from_fit (4, 4) the rigid motion fit ->
@@ -268,6 +269,8 @@ class Quality:
     region_bound: dict = field(default_factory=dict)
     profile_prn_mm: float | None = None
     evidence_mean: float | None = None
+    visible_face_bound_fraction: float = 0.0  # the share of visible_face_vertices bound
+    visible_face_vertices: int = 0
 
 
 @dataclass(frozen=True)
@@ -595,6 +598,39 @@ def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
            (v[:, 1] > lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1]))
 
 
+def visible_from_front(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray, tol_mm: float = 0.5) -> np.ndarray:
+    """(k,) bool: of the vertices (n, 3) (a frame with z forward) indexed by which (k,), those that a ray
+    from the front (along -z) reaches first: without the eyeballs' hidden parts, the inside of the lips
+    and the nostrils, which no scanner shows."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    P = vertices[which]
+    z0 = float(vertices[:, 2].max()) + 10.0
+    rays = np.zeros((len(P), 6), np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = P[:, 0], P[:, 1], z0, -1.0
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.abs(t - (z0 - P[:, 2])) < tol_mm
+
+
+def visible_face_vertices(vertices: np.ndarray, head, surface: ScanSurface, head_from_fit: np.ndarray,
+                          rigid_cfg: RigidConfig) -> np.ndarray:
+    """(n,) bool: THE visible face (report.json visible_face_bound_fraction, tools/bench_ood.py): the
+    inner-face vertices of the fit (n, 3) that a ray from the front of the fit, brought onto the generic
+    head by head_from_fit (4, 4), reaches first, whose closest scan point lies within the scan's extent
+    (not beside a rim or over a hole) and faces the fit (the scan's normal within 90 degrees of the
+    vertex's). What a scanner could show and this scan does: the share of it bound is the binding's
+    own figure, free of the eyeballs' backs, the mouth's inside and the parts the scan did not cover."""
+    inner = np.nonzero(face_vertex_mask(head, rigid_cfg))[0]
+    front = inner[visible_from_front(apply_transform(head_from_fit, vertices), head.faces, inner)]
+    c = surface.closest(vertices[front])
+    facing = (c["normal"] * vertex_normals(vertices, head.faces)[front]).sum(1) > 0
+    out = np.zeros(len(vertices), bool)
+    out[front[~c["border"] & facing]] = True
+    return out
+
+
 FACE_REGIONS = ("eyes", "nose", "mouth")  # a face shows each of them, at least in part
 
 
@@ -677,6 +713,8 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
     folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
     face_mask = face_vertex_mask(head, rigid_cfg)
     face_bound = float(bound[face_mask].mean())
+    visible = visible_face_vertices(V, head, surface, H, rigid_cfg)
+    visible_bound = float(bound[visible].mean()) if visible.any() else 0.0
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
     lm_idx = head.points("landmarks")
     li = np.fromiter(lm_idx.values(), np.int64)
@@ -695,7 +733,8 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
     return Quality(face_bound, resid, float(distance[bound].mean()) if bound.any() else None,
                    float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
                    tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
-                   confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean)
+                   confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean,
+                   visible_bound, int(visible.sum()))
 
 
 def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
@@ -1026,6 +1065,7 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
     q = fit.quality
     report.update({
         "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,
+        "visible_face_bound_fraction": q.visible_face_bound_fraction, "visible_face_vertices": q.visible_face_vertices,
         "region_bound_fraction": {k: round(v, 3) for k, v in q.region_bound.items()},
         "residual_mm": {"median_face": q.median_face_mm, "mean_bound": q.mean_bound_mm, "p95_bound": q.p95_bound_mm},
         "foldovers": q.foldovers, "scale": fit.pose.scale,
