@@ -219,6 +219,7 @@ class LocalConfig(Section):
     bind_max_mm: float = spec(range=POS)
     foldover_passes: int = spec(range=COUNT)
     foldover_rings: int = spec(range=COUNT)
+    hair_from_colour: bool = spec()
 
 
 @dataclass(frozen=True)
@@ -319,6 +320,7 @@ class FitConfig:
     evidence: EvidenceConfig
     cleanup: CleanupConfig
     rbf: RBFConfig
+    texture: object  # facefit.texture.config.TextureConfig: its cap and hair test unbinds hair ([register.local] hair_from_colour)
 
 
 # dotted path -> class, registered in facefit.config.SECTION_CLASSES (so a bad value fails when read)
@@ -468,5 +470,8 @@ def fit_config(cfg: dict) -> FitConfig:
     """The FitConfig of a configuration dict (load_config()'s)."""
     from ..config import section
 
+    from ..texture.config import TextureConfig
+
     fields = {path.split(".")[-1]: section(cfg, path, cls) for path, cls in SECTIONS.items()}
+    fields["texture"] = section(cfg, "texture", TextureConfig)
     return FitConfig(**fields)

@@ -57,6 +57,7 @@ from .local import (
     ScanSurface,
     affine_refine,
     bind_vertices,
+    hair_vertices,
     local_deform,
     nonrigid_refine,
     repair_foldovers,
@@ -244,6 +245,7 @@ class LocalFit:
     unfolded: int = 0
     foldover_repaired: int = 0
     given_slid_mm: float | None = None
+    hair: dict | None = None  # the hair and clothing test (local.hair_vertices): None when it did not run
 
 
 @dataclass(frozen=True)
@@ -551,16 +553,29 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
 
 
 def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
-              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float) -> LocalFit:
+              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float, texture_cfg=None) -> LocalFit:
     """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
     harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
     there is one: a re-fill against the generic head would flatten the prior's creases over a whole
     patch), then the remaining folds unfolded against the generic head brought onto the fit by its best
     similarity (as fold-overs are counted). Given points (anchors) stay put; where a fold is pinned by
-    them (between two mouth corners where the scan itself folds) they slide a fraction of an edge."""
+    them (between two mouth corners where the scan itself folds) they slide a fraction of an edge.
+    With [register.local] hair_from_colour and a textured scan, the vertices the first projection put
+    on hair or clothing (local.hair_vertices, texture_cfg the [texture] section's test) are projected
+    again unbound: the scalp under hair keeps the prior's shape."""
     faces = head.faces
-    out = local_deform(start, faces, surface, cfg, bind_normal_deg,
-                       reference_normals=face_normals(fold_ref, faces), anchors=anchors)
+    ref_n = face_normals(fold_ref, faces)
+    out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors)
+    hair = None
+    scan = surface.mesh
+    if cfg.hair_from_colour and texture_cfg is not None and scan.texture is not None and scan.uv is not None:
+        try:
+            removed, hair = hair_vertices(out["vertices"], faces, out["uv"], out["bound"], scan.texture, texture_cfg, head)
+        except FacefitError as e:  # no skin to compare with (the forehead and cheeks unbound): keep the binding
+            removed, hair = None, {"unbound": 0, "skipped": str(e)}
+        if removed is not None and removed.any():
+            out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
+                               exclude=removed)
     V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
     fixed = None if anchors is None else np.fromiter(anchors, np.int64)
     V, touched = repair_foldovers(V, fold_ref, faces, cfg.foldover_rings, cfg.foldover_passes, fixed=fixed)
@@ -583,7 +598,7 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
             uv[unfolded & bound] = c["uv"][bound[unfolded]]
     bound &= ~touched
     uv[touched] = np.nan
-    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid)
+    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid, hair)
 
 
 def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
@@ -872,7 +887,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             start, refinement = nonrigid_refine(W, head.faces, surface, nr, fc.surface.bind_normal_deg,
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
-                          fc.surface.bind_normal_deg)
+                          fc.surface.bind_normal_deg, fc.texture)
         ev = step.evidence
         if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
             repaired = local.foldover_repaired
@@ -880,7 +895,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
             plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
             local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
-                              fc.surface.bind_normal_deg)
+                              fc.surface.bind_normal_deg, fc.texture)
             warp = plain
             step = dataclasses.replace(step, features=step.plain_features,
                                        evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
@@ -1062,6 +1077,8 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
             report["given_points_slid_mm"] = loc.given_slid_mm
         report["unfolded_vertices"] = loc.unfolded
         report["foldover_repaired_vertices"] = loc.foldover_repaired
+        if loc.hair is not None:
+            report["hair_unbound"] = loc.hair
     q = fit.quality
     report.update({
         "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,

@@ -162,7 +162,7 @@ def harmonic_fill(n_vertices: int, faces: np.ndarray, values: np.ndarray, known:
 
 def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: LocalConfig,
                  bind_normal_deg: float, smooth_unbound: bool = True, reference_normals: np.ndarray | None = None,
-                 anchors: dict[int, np.ndarray] | None = None) -> dict:
+                 anchors: dict[int, np.ndarray] | None = None, exclude: np.ndarray | None = None) -> dict:
     """Move every vertex (n, 3) to its closest scan point where it binds (within cfg.bind_max_mm, normals
     within bind_normal_deg; paper section 4).
 
@@ -170,11 +170,14 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
     their position. Triangles whose normal turns against reference_normals (m, 3) (default: the input
     shape's) unbind their corners, for a few passes: no fold-overs. anchors {vertex: (3,) position}
     (the user's given points) are pinned: those vertices end exactly there and are never unbound.
+    exclude (n,) bool: vertices that never bind (hair over the scalp, clothing: hair_vertices).
     Returns dict(vertices (n, 3), uv (n, 2) (NaN where unbound or no scan uv), bound (n,),
     distance (n,) from the input position to its closest scan point)."""
     vn = vertex_normals(vertices, faces)
     c = bind_vertices(surface, vertices, vn, cfg.bind_max_mm, bind_normal_deg)
     bound = c["bound"].copy()
+    if exclude is not None:
+        bound &= ~np.asarray(exclude, bool)
     target = c["point"].copy()
     pinned = np.zeros(len(vertices), bool)
     if anchors:
@@ -201,6 +204,21 @@ def local_deform(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, 
             if cp["uv"] is not None:
                 uv[pinned] = cp["uv"]
     return {"vertices": vertices + disp, "uv": uv, "bound": bound | pinned, "distance": c["distance"]}
+
+
+def hair_vertices(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, bound: np.ndarray, image: np.ndarray,
+                  texture_cfg, head) -> tuple[np.ndarray, dict]:
+    """(n,) bool: the bound vertices of a fit (vertices (n, 3), faces (m, 3), uv (n, 2) scan uv, NaN where
+    unbound, bound (n,) bool) that lie on hair or clothing in the scan's colour image (h, w, 3) uint8,
+    and the test's report. The texture stage's own cap and hair test (texture.binding.bind_to_image,
+    texture_cfg its [texture] section): colours off the forehead's skin statistics, only over the
+    scalp (above the brows, the temples, over the ears) and the neck below the chin (a collar); brows,
+    stubble and lips in front stay. Hair stands off the skull: a fit that binds to it grows the
+    skull to the hair's shape, and one that does not keeps the prior's skull there."""
+    from ..texture.binding import bind_to_image
+
+    b = bind_to_image(vertices, faces, uv, bound, image, texture_cfg, head=head)
+    return b.removed, {"unbound": int(b.removed.sum()), "forehead_sample": b.report["forehead"]["sample"]}
 
 
 def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, cfg: NonrigidConfig,
