@@ -293,20 +293,30 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     of reference (n, 3) (the generic head after the similarity), its corners and `rings` rings around
     them take the harmonic interpolation of the surrounding displacement (vertices - reference).
 
-    fixed (k,) int: vertices that keep their position (given points). Returns (repaired vertices (n, 3),
-    touched (n,) bool: the vertices that were re-interpolated)."""
+    fixed (k,) int: vertices that keep their position (given points). A pass that does not lower the
+    count of flipped triangles ends the repair: the folds left (held by given points or the scan's own
+    creases) go to unfold_triangles, which moves only their corners. Growing the patch further to undo
+    them unbinds it all: on a 1.3 mm decimated scan with 8 given points, 2 flipped triangles at the
+    lips grew a patch over the whole mouth and chin (1123 vertices unbound).
+    Returns (repaired vertices (n, 3), touched (n,) bool: the vertices that were re-interpolated)."""
     ref_n = face_normals(reference, faces)
     adj = vertex_adjacency(len(vertices), faces)
     V = np.asarray(vertices, np.float64).copy()
     touched = np.zeros(len(V), bool)
+    best = (V.copy(), touched.copy())
+    last = None
     for _ in range(passes):
         flipped = (face_normals(V, faces) * ref_n).sum(1) < 0
+        if last is not None and flipped.sum() >= last:
+            return best
+        last = int(flipped.sum())
+        best = (V.copy(), touched.copy())
         if not flipped.any():
             break
         hit = np.zeros(len(V), bool)
         hit[faces[flipped].ravel()] = True
         touched |= hit
-        # a fold that survives a fill needs a wider patch (a gentler displacement gradient): grow it
+        # a fold that a fill reduced may need a wider patch (a gentler displacement gradient): grow it
         for _ in range(rings):
             touched |= (adj @ touched.astype(np.float64)) > 0
         if fixed is not None:
