@@ -521,6 +521,7 @@ def test_a_noisy_scan_is_aligned_on_averaged_normals(head):
     ("[rbf]\nkernel = \"cubic\"\n", "rbf.kernel = 'cubic' is not one of multiquadric"),
     ("[register.rigid]\nkeep_best = -3\n", "register.rigid.keep_best = -3 is outside"),
     ("[register.unfold]\nmax_passes = 2.5\n", "register.unfold.max_passes must be int"),
+    ("[register.local]\nhair_from_colour = 3\n", "register.local.hair_from_colour must be bool"),
 ])
 def test_a_bad_user_config_is_refused_before_any_work(tmp_path, capsys, text, message):
     """`facefit --config FILE fit ...` with a misspelt key, an old flat key, a kernel that does not exist,
