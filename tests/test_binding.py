@@ -72,6 +72,7 @@ def capped_fits(small_db):
 
     scan, _ = read_scan(sorted((small_db / "scans").iterdir())[0] / "scan.obj", units="mm")
     cfg = load_config()
+    cfg["register"]["local"]["hair_from_colour"] = True
     on = fit_scan(scan, cfg=cfg)
     cfg["register"]["local"]["hair_from_colour"] = False
     off = fit_scan(scan, cfg=cfg)

@@ -4,7 +4,7 @@ distance of the real scan james and of simulated scans, each as scanned and as f
 (the kind of mesh a scanner's export or a re-meshing gives), fitted automatically and with given points.
 
     python tools/bench_binding.py --james ../shared/real-scans/james [--db WORK/db_ood --scans s0000 s0001]
-        [--extra-config my.toml] [--json out.json]
+        [--hair-from-colour on|off] [--extra-config my.toml] [--json out.json]
 
 Variants (facefit.register.decimate's own subdivision and quadric decimation):
 * `scanned`: the scan as it is;
@@ -116,9 +116,13 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     ap.add_argument("--modes", nargs="+", choices=["auto", "given"], default=["auto", "given"])
     ap.add_argument("--extra-config", type=Path, help="a TOML overlay for every fit")
+    ap.add_argument("--hair-from-colour", choices=["on", "off"], help="[register.local] hair_from_colour for every "
+                    "fit (default: the configuration's)")
     ap.add_argument("--json", type=Path, help="every figure")
     a = ap.parse_args(argv)
     cfg = load_config(a.extra_config) if a.extra_config else load_config()
+    if a.hair_from_colour:
+        cfg["register"]["local"]["hair_from_colour"] = a.hair_from_colour == "on"
     head = load_generic_head()
     subjects = []
     if a.james:

@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     scan, _ = read_scan(a.james / "james.obj", units="mm")
     cfg = load_config()
+    cfg["register"]["local"]["hair_from_colour"] = True
     res = fit_scan(scan, cfg=cfg)
     off_cfg = load_config()
     off_cfg["register"]["local"]["hair_from_colour"] = False
