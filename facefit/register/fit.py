@@ -57,6 +57,7 @@ from .local import (
     ScanSurface,
     affine_refine,
     bind_vertices,
+    hair_vertices,
     local_deform,
     nonrigid_refine,
     repair_foldovers,
@@ -244,11 +245,13 @@ class LocalFit:
     unfolded: int = 0
     foldover_repaired: int = 0
     given_slid_mm: float | None = None
+    hair: dict | None = None  # the hair and clothing test (local.hair_vertices): None when it did not run
 
 
 @dataclass(frozen=True)
 class Quality:
-    """The fit's quality: face_bound_fraction (inner-face vertices bound), median_face_mm (their median
+    """The fit's quality: face_bound_fraction (inner-face vertices bound), visible_face_bound_fraction (of
+    the visible face, visible_face_vertices, bound), median_face_mm (their median
     distance before projection), mean_bound_mm / p95_bound_mm over the bound vertices, foldovers
     (against the generic head after its best rigid motion onto the fit), observed / predicted
     landmarks, confidence {value, level, reasons, terms}; head_from_fit (4, 4) the rigid motion fit ->
@@ -268,6 +271,8 @@ class Quality:
     region_bound: dict = field(default_factory=dict)
     profile_prn_mm: float | None = None
     evidence_mean: float | None = None
+    visible_face_bound_fraction: float = 0.0  # the share of visible_face_vertices bound
+    visible_face_vertices: int = 0
 
 
 @dataclass(frozen=True)
@@ -548,16 +553,29 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
 
 
 def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
-              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float) -> LocalFit:
+              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float, texture_cfg=None) -> LocalFit:
     """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
     harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
     there is one: a re-fill against the generic head would flatten the prior's creases over a whole
     patch), then the remaining folds unfolded against the generic head brought onto the fit by its best
     similarity (as fold-overs are counted). Given points (anchors) stay put; where a fold is pinned by
-    them (between two mouth corners where the scan itself folds) they slide a fraction of an edge."""
+    them (between two mouth corners where the scan itself folds) they slide a fraction of an edge.
+    With [register.local] hair_from_colour and a textured scan, the vertices the first projection put
+    on hair or clothing (local.hair_vertices, texture_cfg the [texture] section's test) are projected
+    again unbound: the scalp under hair keeps the prior's shape."""
     faces = head.faces
-    out = local_deform(start, faces, surface, cfg, bind_normal_deg,
-                       reference_normals=face_normals(fold_ref, faces), anchors=anchors)
+    ref_n = face_normals(fold_ref, faces)
+    out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors)
+    hair = None
+    scan = surface.mesh
+    if cfg.hair_from_colour and texture_cfg is not None and scan.texture is not None and scan.uv is not None:
+        try:
+            removed, hair = hair_vertices(out["vertices"], faces, out["uv"], out["bound"], scan.texture, texture_cfg, head)
+        except FacefitError as e:  # no skin to compare with (the forehead and cheeks unbound): keep the binding
+            removed, hair = None, {"unbound": 0, "skipped": str(e)}
+        if removed is not None and removed.any():
+            out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
+                               exclude=removed)
     V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
     fixed = None if anchors is None else np.fromiter(anchors, np.int64)
     V, touched = repair_foldovers(V, fold_ref, faces, cfg.foldover_rings, cfg.foldover_passes, fixed=fixed)
@@ -580,7 +598,7 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
             uv[unfolded & bound] = c["uv"][bound[unfolded]]
     bound &= ~touched
     uv[touched] = np.nan
-    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid)
+    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid, hair)
 
 
 def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
@@ -593,6 +611,39 @@ def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
     lo, hi = v.min(0), v.max(0)
     return (v[:, 2] > lo[2] + cfg.face_min_z_frac * (hi[2] - lo[2])) & \
            (v[:, 1] > lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1]))
+
+
+def visible_from_front(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray, tol_mm: float = 0.5) -> np.ndarray:
+    """(k,) bool: of the vertices (n, 3) (a frame with z forward) indexed by which (k,), those that a ray
+    from the front (along -z) reaches first: without the eyeballs' hidden parts, the inside of the lips
+    and the nostrils, which no scanner shows."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    P = vertices[which]
+    z0 = float(vertices[:, 2].max()) + 10.0
+    rays = np.zeros((len(P), 6), np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = P[:, 0], P[:, 1], z0, -1.0
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.abs(t - (z0 - P[:, 2])) < tol_mm
+
+
+def visible_face_vertices(vertices: np.ndarray, head, surface: ScanSurface, head_from_fit: np.ndarray,
+                          rigid_cfg: RigidConfig) -> np.ndarray:
+    """(n,) bool: THE visible face (report.json visible_face_bound_fraction, tools/bench_ood.py): the
+    inner-face vertices of the fit (n, 3) that a ray from the front of the fit, brought onto the generic
+    head by head_from_fit (4, 4), reaches first, whose closest scan point lies within the scan's extent
+    (not beside a rim or over a hole) and faces the fit (the scan's normal within 90 degrees of the
+    vertex's). What a scanner could show and this scan does: the share of it bound is the binding's
+    own figure, free of the eyeballs' backs, the mouth's inside and the parts the scan did not cover."""
+    inner = np.nonzero(face_vertex_mask(head, rigid_cfg))[0]
+    front = inner[visible_from_front(apply_transform(head_from_fit, vertices), head.faces, inner)]
+    c = surface.closest(vertices[front])
+    facing = (c["normal"] * vertex_normals(vertices, head.faces)[front]).sum(1) > 0
+    out = np.zeros(len(vertices), bool)
+    out[front[~c["border"] & facing]] = True
+    return out
 
 
 FACE_REGIONS = ("eyes", "nose", "mouth")  # a face shows each of them, at least in part
@@ -677,6 +728,8 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
     folds = count_foldovers(V, head.faces, face_normals(head.vertices, head.faces) @ H[:3, :3])
     face_mask = face_vertex_mask(head, rigid_cfg)
     face_bound = float(bound[face_mask].mean())
+    visible = visible_face_vertices(V, head, surface, H, rigid_cfg)
+    visible_bound = float(bound[visible].mean()) if visible.any() else 0.0
     resid = float(np.median(distance[face_mask & bound])) if (face_mask & bound).any() else float("inf")
     lm_idx = head.points("landmarks")
     li = np.fromiter(lm_idx.values(), np.int64)
@@ -695,7 +748,8 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
     return Quality(face_bound, resid, float(distance[bound].mean()) if bound.any() else None,
                    float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
                    tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
-                   confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean)
+                   confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean,
+                   visible_bound, int(visible.sum()))
 
 
 def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
@@ -833,7 +887,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             start, refinement = nonrigid_refine(W, head.faces, surface, nr, fc.surface.bind_normal_deg,
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
-                          fc.surface.bind_normal_deg)
+                          fc.surface.bind_normal_deg, fc.texture)
         ev = step.evidence
         if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
             repaired = local.foldover_repaired
@@ -841,7 +895,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
             plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
             local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
-                              fc.surface.bind_normal_deg)
+                              fc.surface.bind_normal_deg, fc.texture)
             warp = plain
             step = dataclasses.replace(step, features=step.plain_features,
                                        evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
@@ -1023,9 +1077,12 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
             report["given_points_slid_mm"] = loc.given_slid_mm
         report["unfolded_vertices"] = loc.unfolded
         report["foldover_repaired_vertices"] = loc.foldover_repaired
+        if loc.hair is not None:
+            report["hair_unbound"] = loc.hair
     q = fit.quality
     report.update({
         "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,
+        "visible_face_bound_fraction": q.visible_face_bound_fraction, "visible_face_vertices": q.visible_face_vertices,
         "region_bound_fraction": {k: round(v, 3) for k, v in q.region_bound.items()},
         "residual_mm": {"median_face": q.median_face_mm, "mean_bound": q.mean_bound_mm, "p95_bound": q.p95_bound_mm},
         "foldovers": q.foldovers, "scale": fit.pose.scale,
