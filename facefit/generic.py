@@ -104,6 +104,19 @@ class GenericHead:
         """{group: [point names in polyline order]} of an annotation file (e.g. the 2D feature mask)."""
         return dict(self.annotations.get(f"{kind}.groups", {}))
 
+    def fingerprint(self) -> str:
+        """A short hash of this head: topology, rest shape (to 1 um), landmarks, regions and ears. Fits
+        record it (report.json "generic_head") and shape models too, so that either made on another
+        generic head is refused."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.faces, np.int64).tobytes())
+        h.update(np.round(self.vertices, 3).astype(np.float64).tobytes())
+        h.update(json.dumps(self.points("landmarks"), sort_keys=True).encode())
+        regions = {r: self.region(r).tolist() for r in self.region_names()}
+        regions["ears"] = np.concatenate([self.ear_vertices("l"), self.ear_vertices("r")]).tolist()
+        h.update(json.dumps(regions, sort_keys=True).encode())
+        return h.hexdigest()[:16]
+
     def ear_vertices(self, side: str) -> np.ndarray:
         """Head vertex indices (k,) int of one ear, side 'l' or 'r' (the subject's own side)."""
         sets = self.annotations.get("ear_points.vertex_sets", {})

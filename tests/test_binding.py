@@ -20,8 +20,8 @@ def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding():
     """A fold held by a fixed vertex (a given point pushed across its neighbours): no harmonic fill can
     undo it, so the repair must not grow its patch over the mesh (it re-filled 1123 vertices of a
     fit's mouth and chin); a fold of free vertices is still repaired."""
-    from facefit.register.local import repair_foldovers
     from facefit.mesh import face_normals
+    from facefit.register.local import repair_foldovers
 
     ref, F = _grid()
     centre = 7 * 15 + 7
@@ -41,10 +41,10 @@ def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding():
 def test_excluded_vertices_stay_unbound_and_follow_their_neighbours():
     """local_deform's exclude (hair, clothing): those vertices never bind, and take the harmonic fill of
     the bound displacements (here a uniform 2 mm shift onto the scan plane), not the scan point below."""
+    from facefit.config import load_config, section
     from facefit.mesh import Mesh
     from facefit.register.config import LocalConfig
     from facefit.register.local import ScanSurface, local_deform
-    from facefit.config import load_config, section
 
     scan_v, scan_f = _grid(31, 1.0)
     scan_v[:, :2] -= 8.0

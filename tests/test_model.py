@@ -299,6 +299,16 @@ def test_too_few_fits_and_other_topology(model_fits, tmp_path, capsys):
     np.savez(p, **z)
     assert main(["build-model", str(other), "--out", str(tmp_path / "m")]) == 2
     assert "topology" in capsys.readouterr().err
+    # a fit whose report says it was made on another generic head (same topology)
+    other2 = tmp_path / "other2"
+    shutil.copytree(model_fits, other2)
+    rp = sorted(other2.iterdir())[2] / "report.json"
+    report = json.loads(rp.read_text())
+    report["generic_head"] = "0123456789abcdef"
+    rp.write_text(json.dumps(report))
+    assert main(["build-model", str(other2), "--out", str(tmp_path / "m")]) == 2
+    assert "another generic head" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
 
 
 def test_model_from_another_generic_head_is_refused(model_dir, tmp_path, capsys):

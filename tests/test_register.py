@@ -137,6 +137,7 @@ def test_fit_with_true_landmarks(case, head):
     # measured 0.63 mm for this case (see docs/registration.md); bound with margin
     assert err[cov].mean() < 1.0
     assert r.report["foldovers"] == 0
+    assert r.report["generic_head"] == head.fingerprint()  # what build-model checks
     # every landmark was given: the fit passes through them (pinned), measured 0.000 mm
     assert _landmark_errors(r, truth, head).mean() < 0.05
     assert r.bound.sum() > 1000 and np.isnan(r.uv[~r.bound]).all() and np.isfinite(r.uv[r.bound]).all()

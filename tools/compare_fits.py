@@ -64,12 +64,21 @@ def given_points(db: Path, scan_id: str, rng: np.random.Generator) -> dict:
 def run_fits(work: Path, real: list[Path]) -> dict[str, np.ndarray]:
     """{"<db>/<id>/<mode>/<array>": array} of every fit (mode auto or given), and "real/<name>/auto/..."
     of each real scan in `real` (automatic: its own markup is not the model's names)."""
+    from facefit.errors import FacefitError
     from facefit.io import read_scan
     from facefit.register.fit import fit_scan
 
     out: dict[str, np.ndarray] = {}
 
-    def keep(key: str, res) -> None:
+    def keep(key: str, fit) -> None:
+        """Run fit() and keep its arrays; a fit refused with a FacefitError ("no face found: ...") is kept as
+        its message, so that a refusal before and after compares equal and one on one side only differs."""
+        try:
+            res = fit()
+        except FacefitError as exc:
+            out[f"{key}/refused"] = np.array(str(exc))
+            print(f"{key}: refused: {exc}", file=sys.stderr)
+            return
         out[f"{key}/vertices"] = np.asarray(res.vertices, np.float64)
         out[f"{key}/uv"] = np.asarray(res.uv, np.float64)
         out[f"{key}/bound"] = np.asarray(res.bound, bool)
@@ -85,16 +94,16 @@ def run_fits(work: Path, real: list[Path]) -> dict[str, np.ndarray]:
             scan, _ = read_scan(scan_dir / "scan.obj", units="mm")
             given = given_points(db, scan_dir.name, rng)
             for mode, landmarks in (("auto", None), ("given", given)):
-                keep(f"{name}/{scan_dir.name}/{mode}", fit_scan(scan, landmarks))
+                keep(f"{name}/{scan_dir.name}/{mode}", lambda: fit_scan(scan, landmarks))
             if i == 0:  # the other paths on one scan of each kind: the paper's method, no shape prior
-                keep(f"{name}/{scan_dir.name}/paper", fit_scan(scan, None, method="paper"))
-                keep(f"{name}/{scan_dir.name}/paper-given", fit_scan(scan, given, method="paper"))
-                keep(f"{name}/{scan_dir.name}/noprior", fit_scan(scan, None, cfg=no_prior))
+                keep(f"{name}/{scan_dir.name}/paper", lambda: fit_scan(scan, None, method="paper"))
+                keep(f"{name}/{scan_dir.name}/paper-given", lambda: fit_scan(scan, given, method="paper"))
+                keep(f"{name}/{scan_dir.name}/noprior", lambda: fit_scan(scan, None, cfg=no_prior))
             if i < 2 and name == "cyl":  # a one-sided cut (the search's one-sided handling, maybe the retry)
-                keep(f"{name}/{scan_dir.name}/half", fit_scan(half_face(db, scan_dir.name, scan)))
+                keep(f"{name}/{scan_dir.name}/half", lambda: fit_scan(half_face(db, scan_dir.name, scan)))
     for path in real:
         scan, _ = read_scan(path)  # in mm
-        keep(f"real/{path.stem}/auto", fit_scan(scan))
+        keep(f"real/{path.stem}/auto", lambda: fit_scan(scan))
     return out
 
 
@@ -146,6 +155,13 @@ def compare(before: dict, after: dict, tol: float) -> int:
     print(f"{'scan/mode':28s} " + " ".join(f"{a:>11s}" for a in ARRAYS))
     bad = 0
     for key in keys:
+        refused = [d.get(f"{key}/refused") for d in (before, after)]
+        if refused[0] is not None or refused[1] is not None:
+            same = refused[0] is not None and refused[1] is not None and str(refused[0]) == str(refused[1])
+            bad += not same
+            print(f"{key:28s} refused {'on both sides alike' if same else 'on one side only: ' + str(refused)}"
+                  + ("" if same else "  DIFFERS"))
+            continue
         diffs = []
         for a in ARRAYS:
             k = f"{key}/{a}"

@@ -30,7 +30,7 @@ def fit_colours(res, hair_off) -> np.ndarray:
 def main(argv=None) -> int:
     from facefit.config import load_config
     from facefit.io import read_scan
-    from facefit.mesh import Mesh, apply_transform
+    from facefit.mesh import Mesh
     from facefit.register.fit import fit_scan
     from facefit.render import montage, render, save_png
 

@@ -163,6 +163,10 @@ def load_fits(root: str | os.PathLike, min_confidence: float, progress: bool = T
             report = json.loads((p / "report.json").read_text())
         except ValueError as exc:
             raise FacefitError(f"{p / 'report.json'} is not valid JSON ({exc}): fit that scan again") from None
+        made_on = report.get("generic_head")
+        if made_on is not None and made_on != head.fingerprint():
+            raise FacefitError(f"fit {p} was made on another generic head ({made_on}, this facefit's is "
+                               f"{head.fingerprint()}): fit that scan again with this facefit, or remove it")
         c = confidence_of(report)
         if c is not None and c < min_confidence:
             reasons = "; ".join((report.get("confidence") or {}).get("reasons", []) or [])

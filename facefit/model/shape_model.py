@@ -20,7 +20,6 @@ arrays.npz, rbf_<region>.npz.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -45,18 +44,11 @@ MODEL_FILES = ("model.json", "arrays.npz")
 
 
 def generic_fingerprint(head=None) -> str:
-    """A short hash of the generic head a model is built on: topology, rest shape (to 1 um), landmarks
-    and regions. A model from another head is refused on load."""
+    """The fingerprint of the generic head a model is built on (GenericHead.fingerprint); a model from
+    another head is refused on load."""
     from ..generic import load_generic_head
 
-    head = head or load_generic_head()
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(head.faces, np.int64).tobytes())
-    h.update(np.round(head.vertices, 3).astype(np.float64).tobytes())
-    h.update(json.dumps(head.points("landmarks"), sort_keys=True).encode())
-    h.update(json.dumps({r: region_vertices(head, r).tolist() for r in head.region_names() + ["ears"]},
-                        sort_keys=True).encode())
-    return h.hexdigest()[:16]
+    return (head or load_generic_head()).fingerprint()
 
 
 def region_vertices(head, name: str) -> np.ndarray:

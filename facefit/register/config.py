@@ -469,7 +469,6 @@ MOVED_KEYS = {
 def fit_config(cfg: dict) -> FitConfig:
     """The FitConfig of a configuration dict (load_config()'s)."""
     from ..config import section
-
     from ..texture.config import TextureConfig
 
     fields = {path.split(".")[-1]: section(cfg, path, cls) for path, cls in SECTIONS.items()}

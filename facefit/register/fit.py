@@ -1023,6 +1023,7 @@ def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None
         seconds["pose_retry"] = retry.seconds
     seconds["total"] = time.perf_counter() - t_all
     report = fit_report(method, scan, cleaned, given, fit, retry, seconds)
+    report["generic_head"] = head.fingerprint()  # a shape model refuses fits of another generic head
     lm_idx = head.points("landmarks")
     V = fit.local.vertices
     return FitResult(V, head.faces.copy(), fit.local.uv, fit.local.bound, fit.local.distance, fit.scan_from_head,
