@@ -1,0 +1,55 @@
+"""The one real scan (tests/data/james: hair, stubble, a collar, a decimated faceted mesh, 68-point
+markup) through `fit` and `process`: the fitted landmarks against the markup points that share their
+Farkas definitions, the visible face bound, and the textured head's files. The bounds sit above what
+was measured (docs/registration_ood.md: automatic crisp 10 at 2.14 mm, given 0.26-0.33 mm, 95 % of
+the visible face bound) with a margin, so that a regression of a few millimetres fails."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+JAMES = Path(__file__).parent / "data" / "james"
+CRISP = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li")
+GIVEN = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r")
+
+
+@pytest.fixture(scope="module")
+def markup() -> dict:
+    from facefit.io.markup import markup_landmarks
+
+    pts = np.asarray(json.loads((JAMES / "james.ljson").read_text())["groups"]["LJSON"]["landmarks"]["points"])
+    return markup_landmarks(pts)[0]
+
+
+def _crisp_error(fit_dir: Path, markup: dict) -> float:
+    lm = json.loads((fit_dir / "landmarks.json").read_text())["landmarks"]
+    return float(np.mean([np.linalg.norm(np.asarray(lm[n]) - markup[n]) for n in CRISP]))
+
+
+def test_real_scan_automatic_fit(tmp_path, markup, facefit_home):
+    from facefit.cli import main
+
+    assert main(["fit", str(JAMES / "james.obj"), "--out", str(tmp_path / "fit")]) == 0
+    report = json.loads((tmp_path / "fit" / "report.json").read_text())
+    assert report["foldovers"] == 0
+    assert report["visible_face_bound_fraction"] > 0.9
+    assert _crisp_error(tmp_path / "fit", markup) < 3.0
+    assert {"n", "se"} <= set(json.loads((tmp_path / "fit" / "landmarks.json").read_text())["landmarks"])
+
+
+def test_real_scan_given_points_and_process(tmp_path, markup, facefit_home):
+    from facefit.cli import main
+
+    given = tmp_path / "given.json"
+    given.write_text(json.dumps({"units": "mm", "landmarks": {n: markup[n].tolist() for n in GIVEN}}))
+    out = tmp_path / "head"
+    assert main(["process", str(JAMES / "james.obj"), "--out", str(out), "--landmarks", str(given)]) == 0
+    assert _crisp_error(out, markup) < 1.0
+    for name in ("fit.ply", "fit.npz", "report.json", "landmarks.json", "head.obj", "head.mtl",
+                 "head_texture.png", "head.glb", "head_colours.ply"):
+        assert (out / name).is_file(), name
+    mtl = (out / "head.mtl").read_text()
+    assert "map_Kd head_texture.png" in mtl and "ear_l" in mtl and "ear_r" in mtl
