@@ -282,3 +282,18 @@ def test_kill_9_during_register_then_the_rerun_resumes(small_db, tmp_path):
     assert sorted(s for s, st in status.items() if st == "ok") == sorted(set(scans) - done_before)
     assert Catalog(db).claims() == []
     assert not [p.name for p in (db / "fits").iterdir() if ".tmp." in p.name]
+
+
+def test_fit_key_covers_the_texture_section_only_when_the_hair_test_reads_it():
+    import copy
+
+    from facefit.config import config_hash, load_config
+    from facefit.register.batch import fit_config
+
+    cfg = load_config()
+    other = copy.deepcopy(cfg)
+    other["texture"]["eta"] = 1.5
+    assert config_hash(fit_config(cfg)) == config_hash(fit_config(other))  # hair test off: not read
+    for c in (cfg, other):
+        c["register"]["local"]["hair_from_colour"] = True
+    assert config_hash(fit_config(cfg)) != config_hash(fit_config(other))

@@ -54,8 +54,12 @@ def scan_input_files(scan_path: str | Path) -> list[Path]:
 
 def fit_config(cfg: dict) -> dict:
     """The part of the configuration that determines a fit (for the artifact key): the sections
-    named in [register_batch] key_sections."""
-    return {k: cfg[k] for k in section(cfg, "register_batch", RegisterBatchConfig).key_sections}
+    named in [register_batch] key_sections, and [texture] when the fit's hair test reads it
+    ([register.local] hair_from_colour)."""
+    keyed = {k: cfg[k] for k in section(cfg, "register_batch", RegisterBatchConfig).key_sections}
+    if cfg["register"]["local"]["hair_from_colour"]:
+        keyed["texture"] = cfg["texture"]
+    return keyed
 
 
 def annotation_files() -> list[Path]:
