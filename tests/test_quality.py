@@ -30,7 +30,13 @@ def test_no_face_reason(quality_cfg):
     assert "eyes" in no_face_reason(_quality(0.1, None, 0.1), quality_cfg)
     # a partial scan that binds few eye vertices but whose image shows eyes and lips is a face
     assert no_face_reason(_quality(0.1, None, 0.6), quality_cfg) is None
-    assert "nose" in no_face_reason(_quality(0.7, 25.0, 0.6), quality_cfg)
+    # no nose where the fit has one, and the eyes or the colour image do not vouch for a face: refused
+    assert "nose" in no_face_reason(_quality(0.5, 25.0, 0.6), quality_cfg)
+    assert "nose" in no_face_reason(_quality(0.7, 25.0, 0.3), quality_cfg)
+    assert "nose" in no_face_reason(_quality(0.7, 25.0, None), quality_cfg)
+    # the profile alone refuses no face: eyes bound and seen in colour (2 of 186 good simulated scans,
+    # fits good to 0.6-1.2 mm, had their midline profile's nose tip 22-23 mm off)
+    assert no_face_reason(_quality(0.7, 25.0, 0.6), quality_cfg) is None
 
 
 def test_confidence_falls_with_what_goes_with_worse_fits(quality_cfg):

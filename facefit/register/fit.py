@@ -711,7 +711,10 @@ def no_face_reason(quality: "Quality", cfg: QualityConfig) -> str | None:
     if eyes is not None and eyes < cfg.eyes_bound_none and (ev is None or ev < cfg.evidence_none):
         seen = "" if ev is None else f", and the colour image shows no eyes or lips there (confidence {ev:.2f})"
         return f"only {100 * eyes:.0f}% of the generic head's eyes lie on the scan{seen}"
-    if quality.profile_prn_mm is not None and quality.profile_prn_mm >= cfg.profile_prn_none_mm:
+    # the profile alone is no proof: on 2 of 186 good simulated scans its nose tip lay 22-23 mm off a fit
+    # good to 0.6-1.2 mm; a scan without a face also binds few eyes or shows no eyes or lips in colour
+    weak = (eyes is not None and eyes < cfg.eyes_bound_full) or ev is None or ev < cfg.evidence_full
+    if quality.profile_prn_mm is not None and quality.profile_prn_mm >= cfg.profile_prn_none_mm and weak:
         return f"the scan has no nose where the fit puts one (its midline profile's is {quality.profile_prn_mm:.0f} mm away)"
     return None
 
