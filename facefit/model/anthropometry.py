@@ -152,12 +152,6 @@ def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------------
 # tangential curves on the generic head
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    from ..mesh import vertex_normals
-
-    return vertex_normals(vertices, faces)
-
-
 def normal_section_path(vertices: np.ndarray, faces: np.ndarray, a: int, b: int,
                         direction: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The surface curve from vertex a to vertex b cut by the plane through both that holds `direction`
@@ -170,7 +164,9 @@ def normal_section_path(vertices: np.ndarray, faces: np.ndarray, a: int, b: int,
     V = np.asarray(vertices, np.float64)
     d = V[b] - V[a]
     if direction is None:
-        nrm = _vertex_normals(V, faces)
+        from ..mesh import vertex_normals
+
+        nrm = vertex_normals(V, faces)
         up = nrm[a] + nrm[b]
     else:
         up = np.asarray(direction, np.float64)
@@ -411,15 +407,8 @@ class Measurer:
             self._seg_sum[np.arange(len(seg_curve)), seg_curve] = 1.0  # segments -> their curve's length
         self.curves = curves
 
-    @property
-    def n_measurements(self) -> int:
-        return len(self.catalog)
-
     def index(self, name: str) -> int:
         return self.names.index(name)
-
-    def landmark_local(self, name: str) -> int:
-        return self._lm_local[name]
 
     def measure(self, vertices: np.ndarray) -> np.ndarray:
         """(m,) measurements of one head (n, 3) mm."""

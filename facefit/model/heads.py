@@ -49,18 +49,12 @@ def check_topology(faces: np.ndarray | None, n_vertices: int, what: str, head=No
                            f"{len(head.faces)}): give a `facefit fit` output or a mesh of this generic head")
 
 
-def _rigid_to_model(vertices: np.ndarray, head) -> np.ndarray:
-    """4x4 rigid transform (rotation + translation) of a head onto the generic head (as the fits' head_frame_vertices)."""
-    from ..mesh import procrustes
-
-    return procrustes(vertices, head.vertices)
-
-
 def read_head(path: str | os.PathLike, units: str = "auto") -> Head:
     """A `facefit fit` output folder, a `facefit synthesize` output folder (its head.ply), or a PLY/OBJ
     mesh in the generic topology in `units` ("auto": the units the file declares, as facefit writes
     them, else detected from the head's size; a given unit is checked against the head's size)."""
     from ..generic import load_generic_head
+    from ..mesh import procrustes  # the rigid transform onto the generic head, as the fits' head_frame_vertices
 
     path = Path(path)
     head = load_generic_head()
@@ -80,7 +74,7 @@ def read_head(path: str | os.PathLike, units: str = "auto") -> Head:
         check_topology(fit.faces, len(fit.vertices), f"fit {path}", head)
         if not np.isfinite(fit.vertices).all():
             raise FacefitError(f"fit {path} has NaN or infinite vertices: fit that scan again")
-        T = _rigid_to_model(fit.vertices, head)
+        T = procrustes(fit.vertices, head.vertices)
         with np.load(path / "fit.npz", allow_pickle=False) as z:
             fit_units = str(z["units"]) if "units" in z else "mm"
         return Head(fit.vertices, T, fit_units, str(path))
@@ -94,7 +88,7 @@ def read_head(path: str | os.PathLike, units: str = "auto") -> Head:
     check_topology(None if mesh.faces is None or len(mesh.faces) == 0 else mesh.faces, mesh.n_vertices, str(path), head)
     if not np.isfinite(mesh.vertices).all():
         raise FacefitError(f"{path} has NaN or infinite vertices: fix the mesh")
-    T = _rigid_to_model(mesh.vertices, head)
+    T = procrustes(mesh.vertices, head.vertices)
     return Head(mesh.vertices, T, info["units"], str(path))
 
 

@@ -536,7 +536,6 @@ class ShapeModel:
         import zipfile
 
         from ..rbf import RBFInterpolator
-        from .blend import RegionBlend
 
         path = Path(path)
         if path.is_file() and path.name == "model.json":

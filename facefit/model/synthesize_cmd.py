@@ -86,11 +86,6 @@ def parse_sets(sets: list[str]) -> dict[str, float]:
     return out
 
 
-def parse_requests(sets: list[str], params: str | None) -> dict[str, float]:
-    """{name: value} from --params FILE and --set NAME=VALUE strings (--set wins; FacefitError on a bad one)."""
-    return {**read_params(params), **parse_sets(sets)}
-
-
 # a --params value this close to the start's own (mm or deg; `measure` writes 4 decimals) is no request
 PARAMS_SAME = 1e-3
 
