@@ -350,18 +350,23 @@ class ShapeModel:
         stays the start's, bit for bit (the contract of --start; before, those vertices moved up to 1.2 mm)."""
         blends = {r: self.regions[r].blend for r in edited}
         if asked and any(r not in asked for r in edited):
-            W = np.max([self.regions[r].blend.weight for r in asked], axis=0)
+            W = self._asked_zone_weight(asked)
             for r in edited:
                 if r not in asked:
                     b = self.regions[r].blend
                     blends[r] = RegionBlend(b.nearest, b.weight * W)
         return blends
 
+    def _asked_zone_weight(self, asked) -> np.ndarray:
+        """(n,) float: the largest of the asked features' blend weights, where a feature moved only to keep
+        its measurements may act (edit_blends, _refine)."""
+        return np.max([self.regions[r].blend.weight for r in asked], axis=0)
+
     def shape_only(self, region: str, values: np.ndarray) -> np.ndarray:
         """The fast path a slider calls: the average head with one region from its RBF at `values`
         (m_F,) in units, blended (Eq. 8 + 5 + 13): (n, 3). No checks, no refinement."""
         reg = self.regions[region]
-        d = (reg.rbf(self.normalised(values, reg.rows)[None])[0] @ reg.basis).reshape(-1, 3)
+        d = (self.coefficients_at(region, values) @ reg.basis).reshape(-1, 3)
         return self.mean_head + reg.blend.weight[:, None] * d[reg.blend.nearest]
 
     def mahalanobis(self, region: str, coefficients: np.ndarray) -> float:
@@ -391,7 +396,7 @@ class ShapeModel:
         G = self._gains()
         if any(r not in asked for r in edited) and asked:
             # the features moved only to keep their measurements act inside the asked ones' blend zones (edit_blends)
-            W = np.max([self.regions[r].blend.weight for r in asked], axis=0)[self.measurer.vertex_ids]
+            W = self._asked_zone_weight(asked)[self.measurer.vertex_ids]
             G = {r: (G[r] if r in asked else G[r] * W[None, :, None]) for r in edited}
         regs = [self.regions[r] for r in edited]
         sizes = [reg.k for reg in regs]
