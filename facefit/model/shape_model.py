@@ -138,6 +138,7 @@ class ShapeModel:
         self._measurer = None
         self._curves = None  # the tangential curves a saved model carries (found once, at build)
         self._gain = None
+        self._covariance = None
 
     # -- derived, lazily ---------------------------------------------------------------------------
     @property
@@ -146,6 +147,13 @@ class ShapeModel:
             self._measurer = Measurer(self.catalog, tangential_method=self.config["tangential_method"],
                                       curves=self._curves, curve_methods=self.info.get("curve_methods_list"))
         return self._measurer
+
+    @property
+    def measurement_covariance(self) -> np.ndarray:
+        """(m, m) the database's measurement covariance, computed once (correlated_change runs per edit)."""
+        if self._covariance is None:
+            self._covariance = np.cov(self.measurements, rowvar=False)
+        return self._covariance
 
     @property
     def measurement_range(self) -> np.ndarray:
@@ -291,7 +299,7 @@ class ShapeModel:
         if not values:
             return target
         S = np.array([self.index(n) for n in values], np.int64)
-        C = np.cov(self.measurements, rowvar=False)
+        C = self.measurement_covariance
         Css = C[np.ix_(S, S)] + 1e-9 * np.trace(C) / len(C) * np.eye(len(S))
         delta = np.array([values[self.names[j]] for j in S]) - target[S]
         target += C[:, S] @ np.linalg.solve(Css, delta)
