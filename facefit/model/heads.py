@@ -138,6 +138,7 @@ def load_fits(root: str | os.PathLike, min_confidence: float, progress: bool = T
     from ..generic import load_generic_head
 
     head = load_generic_head()
+    fingerprint = head.fingerprint()  # a hash of the whole generic head: once, not per fit
     folders = find_fit_folders(root)
     heads, ids, excluded = [], [], []
     try:
@@ -158,9 +159,9 @@ def load_fits(root: str | os.PathLike, min_confidence: float, progress: bool = T
         except ValueError as exc:
             raise FacefitError(f"{p / 'report.json'} is not valid JSON ({exc}): fit that scan again") from None
         made_on = report.get("generic_head")
-        if made_on is not None and made_on != head.fingerprint():
+        if made_on is not None and made_on != fingerprint:
             raise FacefitError(f"fit {p} was made on another generic head ({made_on}, this facefit's is "
-                               f"{head.fingerprint()}): fit that scan again with this facefit, or remove it")
+                               f"{fingerprint}): fit that scan again with this facefit, or remove it")
         c = confidence_of(report)
         if c is not None and c < min_confidence:
             reasons = "; ".join((report.get("confidence") or {}).get("reasons", []) or [])
