@@ -326,7 +326,7 @@ class ShapeModel:
         target = self.correlated_change(q0, values) if correlated else q0.copy()
         for name, v in values.items():
             target[self.index(name)] = v
-        asked = tuple(r for r, reg in self.regions.items() if any(self.catalog[j].name in values for j in reg.rows))
+        asked = tuple(r for r, reg in self.regions.items() if any(self.names[j] in values for j in reg.rows))
         edited = asked
         if refine and asked and self.config["refine_other_regions"]:
             # the other features may move too, to keep their measurements where the blend disturbs them
@@ -335,7 +335,7 @@ class ShapeModel:
         for r in edited:
             reg = self.regions[r]
             a0[r] = reg.project(V0[reg.vertices])
-            if not any(self.catalog[j].name in values for j in reg.rows):
+            if r not in asked:
                 a_init[r] = a0[r]  # a feature without a request starts where it is
                 continue
             rbf_new = self.coefficients_at(r, target[reg.rows])
