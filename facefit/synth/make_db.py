@@ -31,15 +31,6 @@ SCAN_FILE = "scan.obj"
 RESOLUTIONS = ("full", "low")
 
 
-def _encode_png(image: np.ndarray) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
-    if not ok:
-        raise FacefitError("could not encode a PNG image")
-    return buf.tobytes()
-
-
 def _max_rss_mb() -> float:
     """This process's peak resident memory in MB (Linux reports KB)."""
     import resource
@@ -82,6 +73,7 @@ def make_one(job: StageJob) -> dict:
     stage runner writes the keys. Returns the catalog metrics {"timings": {step: s}, "meta", "worker"}."""
     from ..generic import load_generic_head
     from ..io import write_mesh
+    from ..io.images import encode_png
     from ..mesh import Mesh, apply_transform
     from ..pipeline.cache import atomic_write_bytes, atomic_write_json
     from ..pipeline.catalog import Catalog
@@ -128,7 +120,7 @@ def make_one(job: StageJob) -> dict:
     atomic_write_json(truth_dir / "landmarks.json", {"units": "mm", "landmarks": points, "groups": groups})
     atomic_write_json(truth_dir / "pose.json", {"scan_from_subject": T.tolist()})
     atomic_write_json(truth_dir / "subject.json", params)
-    atomic_write_bytes(truth_dir / "albedo.png", _encode_png(albedo))
+    atomic_write_bytes(truth_dir / "albedo.png", encode_png(albedo))
     meta.update(scan.info)
     meta["n_vertices"] = scan.mesh.n_vertices
     meta["n_faces"] = len(scan.mesh.faces)

@@ -145,8 +145,7 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     """Write obj_path (+ .mtl beside it, + images named image_names, PNG, in the same folder): the
     mesh (vertices (n, 3) mm, faces (m, 3)) with per-corner uv and one material per layout material.
     Each file atomically. Returns the files written."""
-    import cv2
-
+    from ..io.images import encode_png
     from ..pipeline.cache import atomic_write_bytes, atomic_write_text
 
     obj_path = Path(obj_path)
@@ -154,10 +153,7 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     written = []
     mtl = ["# facefit morph frame"]
     for name, img, fname in zip(layout.names, images, image_names):
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-        if not ok:
-            raise FacefitError(f"could not encode {fname} as PNG")
-        written.append(atomic_write_bytes(obj_path.parent / fname, buf.tobytes()))
+        written.append(atomic_write_bytes(obj_path.parent / fname, encode_png(img)))
         mtl += [f"newmtl {name}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "illum 1", f"map_Kd {fname}"]
     written.append(atomic_write_text(mtl_path, "\n".join(mtl) + "\n"))
     m = len(faces)
@@ -511,6 +507,7 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
     import cv2
 
     from ..generic import load_generic_head
+    from ..io.images import encode_png
     from ..pipeline.cache import atomic_dir, atomic_write_json
 
     t0 = time.perf_counter()
@@ -553,8 +550,7 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
                 views = [render_textured(V, faces, layout, imgs, v, cfg.render_size, center, extent)
                          for v in cfg.render_views]
                 frame = np.concatenate(views, 1)
-                ok, buf = cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]))
-                (tmp / f"frame_{i:03d}.png").write_bytes(buf.tobytes())
+                (tmp / f"frame_{i:03d}.png").write_bytes(encode_png(frame))
                 renders.append(frame)
         if render_frames and video in ("gif", "both"):
             anim = cv2.Animation()
