@@ -163,12 +163,13 @@ def picture_morph(morph_dir: Path, out_png: Path, size: int) -> Path | None:
     """A montage of a morph's frames (the first view of each frame_NNN.png)."""
     import cv2
 
+    from .io.images import read_image_rgb
     from .render import montage, save_png
 
     frames = sorted(morph_dir.glob("frame_[0-9][0-9][0-9].png"))
     tiles = []
     for f in frames:
-        img = cv2.imread(str(f))[..., ::-1]
+        img = read_image_rgb(f)
         tile = np.ascontiguousarray(img[:, : img.shape[0]])  # frames are views side by side, each square
         tiles.append(cv2.resize(tile, (size, size), interpolation=cv2.INTER_AREA))
     if not tiles:
