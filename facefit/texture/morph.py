@@ -343,26 +343,17 @@ def fit_vertex_colors(fit, texture: np.ndarray) -> np.ndarray:
 
 def scan_texture(path: Path) -> np.ndarray | None:
     """The colour image (h, w, 3) uint8 of a scan file, or None. An OBJ's is found through its mtllib
-    lines without parsing its geometry; other formats are read whole (facefit.io.read_scan)."""
+    lines without parsing its geometry (the reader read_scan uses: io.obj.read_obj_texture); other
+    formats are read whole (facefit.io.read_scan)."""
     import re
 
     from ..io import read_scan
-    from ..io.images import read_image_rgb
+    from ..io.obj import read_obj_texture
 
     path = Path(path)
     if path.suffix.lower() == ".obj":
         libs = [m.decode("utf-8", "replace").strip() for m in re.findall(rb"^mtllib[ \t]+(.+?)\s*$", path.read_bytes(), re.M)]
-        for lib in libs:
-            mtl = path.parent / lib
-            if not mtl.is_file():
-                continue
-            for line in mtl.read_text(errors="replace").splitlines():
-                parts = line.strip().split(maxsplit=1)
-                if len(parts) == 2 and parts[0] == "map_Kd":
-                    img = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
-                    if img.is_file():
-                        return read_image_rgb(img)
-        return None
+        return read_obj_texture(path, libs, [])
     mesh, _ = read_scan(path, check_size=False)
     return mesh.texture
 
