@@ -182,13 +182,10 @@ def warm_opencv_lab():
 
 
 def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dict, warm=None) -> list:
-    """The ears' textures (facefit.texture.ears, Eq. 16-19), or [] with the reason in the report.
+    """The ears' textures (facefit.texture.ears, Eq. 16-19), their report in report["ears"].
     warm: the warm_opencv_lab thread, joined here (inside the ears' time: any wait is theirs)."""
-    try:
-        from . import ears as ears_mod
-    except ImportError:
-        report["ears"] = {"done": False, "reason": "the ear step (facefit.texture.ears) is not in this build"}
-        return []
+    from . import ears as ears_mod
+
     t0 = time.perf_counter()
     if warm is not None:
         warm.join()
