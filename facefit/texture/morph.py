@@ -145,8 +145,7 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     """Write obj_path (+ .mtl beside it, + images named image_names, PNG, in the same folder): the
     mesh (vertices (n, 3) mm, faces (m, 3)) with per-corner uv and one material per layout material.
     Each file atomically. Returns the files written."""
-    import cv2
-
+    from ..io.images import encode_png
     from ..pipeline.cache import atomic_write_bytes, atomic_write_text
 
     obj_path = Path(obj_path)
@@ -154,10 +153,7 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
     written = []
     mtl = ["# facefit morph frame"]
     for name, img, fname in zip(layout.names, images, image_names):
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-        if not ok:
-            raise FacefitError(f"could not encode {fname} as PNG")
-        written.append(atomic_write_bytes(obj_path.parent / fname, buf.tobytes()))
+        written.append(atomic_write_bytes(obj_path.parent / fname, encode_png(img)))
         mtl += [f"newmtl {name}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "illum 1", f"map_Kd {fname}"]
     written.append(atomic_write_text(mtl_path, "\n".join(mtl) + "\n"))
     m = len(faces)
@@ -347,26 +343,17 @@ def fit_vertex_colors(fit, texture: np.ndarray) -> np.ndarray:
 
 def scan_texture(path: Path) -> np.ndarray | None:
     """The colour image (h, w, 3) uint8 of a scan file, or None. An OBJ's is found through its mtllib
-    lines without parsing its geometry; other formats are read whole (facefit.io.read_scan)."""
+    lines without parsing its geometry (the reader read_scan uses: io.obj.read_obj_texture); other
+    formats are read whole (facefit.io.read_scan)."""
     import re
 
     from ..io import read_scan
-    from ..io.images import read_image_rgb
+    from ..io.obj import read_obj_texture
 
     path = Path(path)
     if path.suffix.lower() == ".obj":
         libs = [m.decode("utf-8", "replace").strip() for m in re.findall(rb"^mtllib[ \t]+(.+?)\s*$", path.read_bytes(), re.M)]
-        for lib in libs:
-            mtl = path.parent / lib
-            if not mtl.is_file():
-                continue
-            for line in mtl.read_text(errors="replace").splitlines():
-                parts = line.strip().split(maxsplit=1)
-                if len(parts) == 2 and parts[0] == "map_Kd":
-                    img = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
-                    if img.is_file():
-                        return read_image_rgb(img)
-        return None
+        return read_obj_texture(path, libs, [])
     mesh, _ = read_scan(path, check_size=False)
     return mesh.texture
 
@@ -511,6 +498,7 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
     import cv2
 
     from ..generic import load_generic_head
+    from ..io.images import encode_png
     from ..pipeline.cache import atomic_dir, atomic_write_json
 
     t0 = time.perf_counter()
@@ -553,8 +541,7 @@ def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path
                 views = [render_textured(V, faces, layout, imgs, v, cfg.render_size, center, extent)
                          for v in cfg.render_views]
                 frame = np.concatenate(views, 1)
-                ok, buf = cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]))
-                (tmp / f"frame_{i:03d}.png").write_bytes(buf.tobytes())
+                (tmp / f"frame_{i:03d}.png").write_bytes(encode_png(frame))
                 renders.append(frame)
         if render_frames and video in ("gif", "both"):
             anim = cv2.Animation()
