@@ -270,17 +270,30 @@ def load_config(user_path: str | os.PathLike | None = None) -> dict:
     _validated_once(default_path)
     user_path = user_path or os.environ.get("FACEFIT_CONFIG")
     if user_path:
-        over = _read_toml(str(user_path))
         try:
-            check_overlay(cfg, over)
-        except FacefitError as exc:
-            raise FacefitError(f"{user_path}: {exc}") from None
-        cfg = _merge(cfg, over)
-        try:
-            validate(cfg)
-        except FacefitError as exc:
-            raise FacefitError(f"{user_path}: {exc}") from None
+            mtime = os.stat(user_path).st_mtime_ns
+        except OSError:
+            mtime = None  # _read_toml says the file is missing
+        cfg = _merged_checked(default_path, str(user_path), mtime)
     return copy.deepcopy(cfg)
+
+
+@lru_cache(maxsize=8)
+def _merged_checked(default_path: str, user_path: str, mtime_ns: int | None) -> dict:
+    """The defaults with the user file merged over it, checked once per file path and mtime (the
+    check costs ~5 ms, and load_config is called by every stage). Callers must copy the result."""
+    cfg = _read_toml(default_path)
+    over = _read_toml(user_path)
+    try:
+        check_overlay(cfg, over)
+    except FacefitError as exc:
+        raise FacefitError(f"{user_path}: {exc}") from None
+    cfg = _merge(cfg, over)
+    try:
+        validate(cfg)
+    except FacefitError as exc:
+        raise FacefitError(f"{user_path}: {exc}") from None
+    return cfg
 
 
 def config_hash(section: dict) -> str:
