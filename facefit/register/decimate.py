@@ -192,6 +192,7 @@ def fit_decimated(scan: Mesh, landmarks: dict | None, cfg: dict, method: str, he
     from ..generic import load_generic_head
     from .decimate_config import ScanResolutionConfig
     from .features import model_points
+    from .fit import count_foldovers
 
     sc = section(cfg, "scan_resolution", ScanResolutionConfig)
     if sc.target_vertices >= sc.max_vertices:
@@ -219,7 +220,8 @@ def fit_decimated(scan: Mesh, landmarks: dict | None, cfg: dict, method: str, he
     if c["uv"] is not None:
         uv[idx[take]] = c["uv"][take]
     # the generic head's normals after its best rotation onto the fit: fold-overs as the fit counts them
-    ref_n = face_normals(head.vertices, head.faces) @ procrustes(res.vertices, head.vertices)[:3, :3]
+    head_n = face_normals(head.vertices, head.faces)
+    ref_n = head_n @ procrustes(res.vertices, head.vertices)[:3, :3]
     reverted = np.zeros(len(V), bool)
     for _ in range(8):
         # a sub-mm move onto the dense surface can turn a small triangle in a crease (eyelid, nostril):
@@ -234,7 +236,7 @@ def fit_decimated(scan: Mesh, landmarks: dict | None, cfg: dict, method: str, he
     take[np.isin(idx, np.flatnonzero(reverted))] = False
     shift = c["distance"][take]
     H = procrustes(V, head.vertices)
-    folds = int(((face_normals(V, head.faces) * (face_normals(head.vertices, head.faces) @ H[:3, :3])).sum(1) < 0).sum())
+    folds = count_foldovers(V, head.faces, head_n @ H[:3, :3])
     lm = head.points("landmarks")
     res.vertices, res.uv, res.head_frame_vertices = V, uv, apply_transform(H, V)
     res.landmarks = {n: V[i].copy() for n, i in lm.items()}
