@@ -102,7 +102,8 @@ def fit_one(job: StageJob) -> dict:
     """Fit one scan into job.artifact_dir (runs in a worker; the stage runner writes the key and the
     catalog row). job.payload: scan_path, method, units, landmarks_path (or None), cfg. Returns the
     catalog metrics."""
-    from ..io import UNIT_SCALE_MM, read_landmarks, read_scan
+    from ..io import read_landmarks, read_scan
+    from ..io.landmarks import landmarks_to_mm
     from ..pipeline.cache import atomic_dir
     from .fit import fit_scan
 
@@ -111,9 +112,7 @@ def fit_one(job: StageJob) -> dict:
     landmarks = None
     if task["landmarks_path"]:
         points, units = read_landmarks(task["landmarks_path"])
-        # a file without units is in the scan file's own coordinates
-        to_mm = UNIT_SCALE_MM[units] if units else float(info["scale_to_mm"])
-        landmarks = {k: np.asarray(v, np.float64) * to_mm for k, v in points.items()}
+        landmarks = landmarks_to_mm(points, units or info["units"])  # no units: the scan file's own
     result = fit_scan(scan, landmarks=landmarks, cfg=task["cfg"], method=task["method"])
     with atomic_dir(job.artifact_dir) as tmp:
         result.save(tmp, units=info["units"])
