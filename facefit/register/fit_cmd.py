@@ -22,21 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="facefit: regularised fit with binding (default); paper: RBF + closest points")
 
 
-def check_output_folder(out: str | Path) -> Path:
-    """The --out folder: new, or an existing folder (its fit files are replaced); made and checked
-    for writing before the fit starts."""
-    from ..pipeline.cache import check_writable_folder
-
-    return check_writable_folder(out, "--out")
-
-
 def run(args: argparse.Namespace) -> int:
     from ..errors import check
+    from ..pipeline.cache import check_writable_folder
 
     check(Path(args.scan).is_file(), f"scan {args.scan} not found: give an existing mesh or point-cloud file")
     if args.landmarks:
         check(Path(args.landmarks).is_file(), f"--landmarks {args.landmarks} not found: give an existing file")
-    out = check_output_folder(args.out)
+    out = check_writable_folder(args.out, "--out")  # new, or existing (its fit files are replaced)
     t_imports = time.perf_counter()
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
