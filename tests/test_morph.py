@@ -48,21 +48,22 @@ def process_like(two_fits, tmp_path_factory):
 
 def test_textured_obj_round_trip(process_like):
     from facefit.generic import load_generic_head
-    from facefit.texture.morph import read_textured_obj
+    from facefit.texture.export import read_textured_obj
 
     d, layout, images = process_like
-    V, F, fuv, fm, names, imgs = read_textured_obj(d / "head.obj")
-    assert np.array_equal(F, load_generic_head().faces) and names == ["head", "ear_l", "ear_r"]
-    np.testing.assert_allclose(fuv, layout.face_uv, atol=1e-6)
-    assert np.array_equal(fm, layout.face_material)
-    assert all(np.array_equal(a, b) for a, b in zip(imgs, images))
+    t = read_textured_obj(d / "head.obj")
+    assert np.array_equal(t.faces, load_generic_head().faces) and t.materials == ["head", "ear_l", "ear_r"]
+    np.testing.assert_allclose(t.face_uv, layout.face_uv, atol=1e-6)
+    assert np.array_equal(t.face_material, layout.face_material)
+    assert all(np.array_equal(t.images[n], b) for n, b in zip(t.materials, images))
 
 
 def test_morph_fit_to_process(two_fits, process_like, tmp_path):
     from facefit.cli import main
     from facefit.generic import load_generic_head
     from facefit.register.fit import FitResult
-    from facefit.texture.morph import normalise_rigidly, read_textured_obj
+    from facefit.texture.export import read_textured_obj
+    from facefit.texture.morph import normalise_rigidly
 
     out = tmp_path / "m"
     assert main(["morph", str(two_fits[0]), str(process_like[0]), "--frames", "3", "--out", str(out)]) == 0
@@ -73,9 +74,9 @@ def test_morph_fit_to_process(two_fits, process_like, tmp_path):
     g = load_generic_head().vertices
     A = normalise_rigidly(FitResult.load(two_fits[0]).vertices, g)
     B = normalise_rigidly(FitResult.load(two_fits[1]).vertices, g)
-    V0, _, _, _, names, imgs0 = read_textured_obj(out / "frame_000.obj")
-    V1, _, _, _, _, imgs1 = read_textured_obj(out / "frame_001.obj")
-    V2, _, _, _, _, imgs2 = read_textured_obj(out / "frame_002.obj")
+    frames = [read_textured_obj(out / f"frame_{i:03d}.obj") for i in range(3)]
+    (V0, V1, V2), names = [f.vertices for f in frames], frames[0].materials
+    imgs0, imgs1, imgs2 = ([f.images[n] for n in names] for f in frames)
     np.testing.assert_allclose(V0, A, atol=1e-4)
     np.testing.assert_allclose(V2, B, atol=1e-4)
     np.testing.assert_allclose(V1, 0.5 * (A + B), atol=1e-4)
@@ -145,7 +146,7 @@ def test_morph_fit_to_synthesized_head_mp4(two_fits, tmp_path):
     from facefit.generic import load_generic_head
     from facefit.io import write_mesh
     from facefit.mesh import Mesh
-    from facefit.texture.morph import read_textured_obj
+    from facefit.texture.export import read_textured_obj
 
     head = load_generic_head()
     syn = tmp_path / "syn"
@@ -155,7 +156,7 @@ def test_morph_fit_to_synthesized_head_mp4(two_fits, tmp_path):
     out = tmp_path / "m"
     assert main(["morph", str(two_fits[0]), str(syn), "--frames", "2", "--out", str(out), "--video", "mp4"]) == 0
     assert (out / "morph.mp4").stat().st_size > 1000 and not (out / "morph.gif").exists()
-    V, F, fuv, fm, names, imgs = read_textured_obj(out / "frame_001.obj")
-    np.testing.assert_allclose(V, head.vertices, atol=1e-3)  # B is the generic head itself
-    med = np.median(imgs[0].reshape(-1, 3), 0)
+    t = read_textured_obj(out / "frame_001.obj")
+    np.testing.assert_allclose(t.vertices, head.vertices, atol=1e-3)  # B is the generic head itself
+    med = np.median(t.images[t.materials[0]].reshape(-1, 3), 0)
     assert med[0] > 200 and med[1] < 80  # B's red vertex colours, baked

@@ -280,3 +280,27 @@ def test_interpolate_is_the_barycentric_sum():
     rng = np.random.default_rng(3)
     values, corners, bary = rng.normal(size=(50, 3)), rng.integers(0, 50, (200, 3)), rng.random((200, 3))
     assert np.allclose(interpolate(bary, values, corners), np.einsum("kc,kcj->kj", bary, values[corners]), atol=1e-14)
+
+
+def test_textured_obj_reader_takes_polygons_relative_indices_and_missing_images(tmp_path):
+    """The one reader of textured OBJs (export.read_textured_obj, also morph's): a quad is fanned
+    into two triangles, negative vt/v indices count back, faces before any usemtl get material "",
+    materials follow the .mtl's order, a map_Kd whose image is missing gives no image, and a face
+    corner without vt leaves face_uv None."""
+    from facefit.io.images import encode_png
+    from facefit.texture.export import read_textured_obj
+
+    (tmp_path / "a.png").write_bytes(encode_png(np.full((4, 6, 3), 7, np.uint8)))
+    (tmp_path / "m.mtl").write_text("newmtl b\nmap_Kd -s 1 1 1 a.png\nnewmtl a\nmap_Kd missing.png\n")
+    obj = ("# units: cm\nmtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+           "f 1/1 2/2 3/3\nusemtl a\nf -4/-4 -3/-3 -2/-2 -1/-1\nusemtl b\nf 1/1 3/3 4/4\n")
+    (tmp_path / "h.obj").write_text(obj)
+    t = read_textured_obj(tmp_path / "h.obj")
+    assert t.units == "cm" and t.faces.tolist() == [[0, 1, 2], [0, 1, 2], [0, 2, 3], [0, 2, 3]]
+    assert t.materials == ["b", "a", ""] and t.face_material.tolist() == [2, 1, 1, 0]
+    assert set(t.images) == {"b"} and t.images["b"].shape == (4, 6, 3)
+    np.testing.assert_allclose(t.face_uv[2], [[0, 0], [1, 1], [0, 1]])
+    (tmp_path / "n.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nf 1/1 2/1 3\n")
+    assert read_textured_obj(tmp_path / "n.obj").face_uv is None
+    with pytest.raises(Exception, match="not found"):
+        read_textured_obj(tmp_path / "none.obj")

@@ -179,12 +179,15 @@ def write_textured_head(out_dir: str | Path, vertices: np.ndarray, faces: np.nda
 
 @dataclass(frozen=True)
 class TexturedHead:
-    """A textured head read back: vertices (n, 3) in the file's units, faces (m, 3), face_uv (m, 3, 2),
-    face_material (m,) int into materials (names), images {name: (h, w, 3) uint8}, units."""
+    """A textured head read back: vertices (n, 3) in the file's units, faces (m, 3) int, face_uv
+    (m, 3, 2) float (v up) or None when some face corner has no vt, face_material (m,) int into
+    materials (names, in the material library's order, then any it does not declare; "" for faces
+    before any usemtl), images {name: (h, w, 3) uint8} of the materials whose map_Kd image exists,
+    units (the file's `# units:` comment) or None."""
 
     vertices: np.ndarray
     faces: np.ndarray
-    face_uv: np.ndarray
+    face_uv: np.ndarray | None
     face_material: np.ndarray
     materials: list[str]
     images: dict
@@ -192,45 +195,82 @@ class TexturedHead:
 
 
 def read_textured_obj(path: str | Path) -> TexturedHead:
-    """Read a head.obj written by write_textured_head (any triangle OBJ with per-corner vt and
-    usemtl groups), its .mtl and images."""
+    """Read an OBJ with per-corner uv and materials (usemtl groups, mtllib map_Kd images): a head.obj
+    written by write_textured_head, a morph frame, or any such file (polygons are fanned into
+    triangles; negative, relative indices are taken)."""
     from ..io.images import read_image_rgb
 
     path = Path(path)
     if not path.is_file():
         raise FacefitError(f"{path} not found: give a head.obj written by facefit texture or process")
     V, VT, F, FT, FM = [], [], [], [], []
-    names: list[str] = []
+    mat_names: list[str] = []
     current = -1
+    libs: list[str] = []
     units = None
-    mtllib = None
-    for line in path.read_text().splitlines():
-        if line.startswith("v "):
-            V.append([float(x) for x in line.split()[1:4]])
-        elif line.startswith("vt "):
-            VT.append([float(x) for x in line.split()[1:3]])
-        elif line.startswith("f "):
-            corners = [c.split("/") for c in line.split()[1:4]]
-            F.append([int(c[0]) - 1 for c in corners])
-            FT.append([int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners])
-            FM.append(current)
-        elif line.startswith("usemtl "):
-            name = line.split(None, 1)[1].strip()
-            if name not in names:
-                names.append(name)
-            current = names.index(name)
-        elif line.startswith("mtllib "):
-            mtllib = line.split(None, 1)[1].strip()
-        elif line.startswith("# units:"):
-            units = line.split(":", 1)[1].strip()
-    F, FT, VT = np.asarray(F, np.int64), np.asarray(FT, np.int64), np.asarray(VT, np.float64).reshape(-1, 2)
-    images = {}
-    if mtllib:
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            if line.startswith("v "):
+                V.append(line.split()[1:4])
+            elif line.startswith("vt "):
+                VT.append(line.split()[1:3])
+            elif line.startswith("f "):
+                corners = [c.split("/") for c in line.split()[1:]]
+                vi = [int(c[0]) for c in corners]
+                ti = [int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners]
+                for k in range(1, len(vi) - 1):
+                    F.append((vi[0], vi[k], vi[k + 1]))
+                    FT.append((ti[0], ti[k], ti[k + 1]))
+                    FM.append(current)
+            elif line.startswith("usemtl"):
+                name = line.split(maxsplit=1)[1].strip() if len(line.split()) > 1 else ""
+                if name not in mat_names:
+                    mat_names.append(name)
+                current = mat_names.index(name)
+            elif line.startswith("mtllib"):
+                libs.append(line.split(maxsplit=1)[1].strip())
+            elif line.startswith("# units:"):
+                units = line.split(":", 1)[1].strip()
+    if not V or not F:
+        raise FacefitError(f"{path} has no vertices or faces: give a head mesh OBJ")
+    try:
+        vertices = np.asarray(V, np.float64)
+        faces = np.asarray(F, np.int64)
+        uv = np.asarray(VT, np.float64) if VT else None
+    except ValueError as exc:
+        raise FacefitError(f"{path} has a malformed number ({exc}): re-export the OBJ") from None
+    n = len(vertices)
+    faces = np.where(faces < 0, faces + n, faces - 1)
+    if faces.min() < 0 or faces.max() >= n:
+        raise FacefitError(f"{path} has a face index outside its {n} vertices: re-export the OBJ")
+    ft = np.asarray(FT, np.int64)
+    face_uv = None
+    if uv is not None and (ft != 0).all():
+        ft = np.where(ft < 0, ft + len(uv), ft - 1)
+        if ft.min() < 0 or ft.max() >= len(uv):
+            raise FacefitError(f"{path} has a texture index outside its {len(uv)} vt lines: re-export the OBJ")
+        face_uv = uv[ft]
+    fm = np.asarray(FM, np.int64)
+    if (fm < 0).any():
+        mat_names.append("")
+        fm = np.where(fm < 0, len(mat_names) - 1, fm)
+    maps: dict[str, Path] = {}
+    declared_order: list[str] = []
+    for lib in libs:
+        mtl = path.parent / lib
+        if not mtl.is_file():
+            continue
         name = None
-        for line in (path.parent / mtllib).read_text().splitlines():
-            if line.startswith("newmtl "):
-                name = line.split(None, 1)[1].strip()
-            elif line.strip().lower().startswith("map_kd") and name:
-                images[name] = read_image_rgb(path.parent / line.split(None, 1)[1].strip())
-    face_uv = VT[np.maximum(FT, 0)] if len(VT) else np.zeros((len(F), 3, 2))
-    return TexturedHead(np.asarray(V, np.float64), F, face_uv, np.asarray(FM, np.int64), names, images, units)
+        for line in mtl.read_text(errors="replace").splitlines():
+            parts = line.strip().split(maxsplit=1)
+            if len(parts) == 2 and parts[0] == "newmtl":
+                name = parts[1].strip()
+                declared_order.append(name)
+            elif len(parts) == 2 and parts[0].lower() == "map_kd" and name is not None:
+                # options such as -s 1 1 1 come first: the file name is the last word
+                maps[name] = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
+    # materials in the material library's order (the writer's own), then any it does not list
+    declared = [m for m in declared_order if m in mat_names] + [m for m in mat_names if m not in declared_order]
+    remap = np.array([declared.index(m) for m in mat_names], np.int64)
+    images = {m: read_image_rgb(maps[m]) for m in declared if m in maps and maps[m].is_file()}
+    return TexturedHead(vertices, faces, face_uv, remap[fm], declared, images, units)

@@ -60,86 +60,7 @@ class MorphHead:
 
 
 # --------------------------------------------------------------------------------------------------
-# OBJ with per-corner uv and materials
-def read_textured_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, list, list]:
-    """Read an OBJ with per-corner uv and materials (usemtl + mtllib map_Kd).
-
-    Returns (vertices (n, 3), faces (m, 3), face_uv (m, 3, 2) or None, face_material (m,) int,
-    material names, images (one RGB uint8 per material, None where the material has no map_Kd)).
-    Polygons are fanned into triangles. Units are the file's (facefit writes mm)."""
-    from ..io.images import read_image_rgb
-
-    path = Path(path)
-    V, VT, F, FT, FM = [], [], [], [], []
-    mat_names: list[str] = []
-    current = -1
-    libs = []
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            if line.startswith("v "):
-                V.append(line.split()[1:4])
-            elif line.startswith("vt "):
-                VT.append(line.split()[1:3])
-            elif line.startswith("f "):
-                corners = [c.split("/") for c in line.split()[1:]]
-                vi = [int(c[0]) for c in corners]
-                ti = [int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners]
-                for k in range(1, len(vi) - 1):
-                    F.append((vi[0], vi[k], vi[k + 1]))
-                    FT.append((ti[0], ti[k], ti[k + 1]))
-                    FM.append(current)
-            elif line.startswith("usemtl"):
-                name = line.split(maxsplit=1)[1].strip() if len(line.split()) > 1 else ""
-                if name not in mat_names:
-                    mat_names.append(name)
-                current = mat_names.index(name)
-            elif line.startswith("mtllib"):
-                libs.append(line.split(maxsplit=1)[1].strip())
-    if not V or not F:
-        raise FacefitError(f"{path} has no vertices or faces: give a head mesh OBJ")
-    try:
-        vertices = np.asarray(V, np.float64)
-        faces = np.asarray(F, np.int64)
-        uv = np.asarray(VT, np.float64) if VT else None
-    except ValueError as exc:
-        raise FacefitError(f"{path} has a malformed number ({exc}): re-export the OBJ") from None
-    n = len(vertices)
-    faces = np.where(faces < 0, faces + n, faces - 1)
-    if faces.min() < 0 or faces.max() >= n:
-        raise FacefitError(f"{path} has a face index outside its {n} vertices: re-export the OBJ")
-    ft = np.asarray(FT, np.int64)
-    face_uv = None
-    if uv is not None and (ft != 0).all():
-        ft = np.where(ft < 0, ft + len(uv), ft - 1)
-        if ft.min() < 0 or ft.max() >= len(uv):
-            raise FacefitError(f"{path} has a texture index outside its {len(uv)} vt lines: re-export the OBJ")
-        face_uv = uv[ft]
-    fm = np.asarray(FM, np.int64)
-    if (fm < 0).any():
-        mat_names.append("")
-        fm = np.where(fm < 0, len(mat_names) - 1, fm)
-    maps: dict[str, Path] = {}
-    declared_order: list[str] = []
-    for lib in libs:
-        mtl = path.parent / lib
-        if not mtl.is_file():
-            continue
-        name = None
-        for line in mtl.read_text(errors="replace").splitlines():
-            parts = line.strip().split(maxsplit=1)
-            if len(parts) == 2 and parts[0] == "newmtl":
-                name = parts[1].strip()
-                declared_order.append(name)
-            elif len(parts) == 2 and parts[0] == "map_Kd" and name is not None:
-                maps[name] = mtl.parent / parts[1].strip().replace("\\", "/").split()[-1]
-    # materials in the material library's order (a writer's own order), then any it does not list
-    declared = [n for n in declared_order if n in mat_names] + [n for n in mat_names if n not in declared_order]
-    remap = np.array([declared.index(n) for n in mat_names], np.int64)
-    fm, mat_names = remap[fm], declared
-    images = [read_image_rgb(maps[m]) if m in maps and maps[m].is_file() else None for m in mat_names]
-    return vertices, faces, face_uv, fm, mat_names, images
-
-
+# OBJ with per-corner uv and materials (read back by export.read_textured_obj)
 def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, layout: Layout, images: list,
                        image_names: list[str]) -> list[Path]:
     """Write obj_path (+ .mtl beside it, + images named image_names, PNG, in the same folder): the
@@ -387,7 +308,11 @@ def load_head(folder: str | Path) -> MorphHead:
         raise FacefitError(f"head folder {folder} not found: give a facefit fit, process or synthesize output folder")
     head = load_generic_head()
     if (folder / "head.obj").is_file():
-        V, F, fuv, fm, names, images = read_textured_obj(folder / "head.obj")
+        from .export import read_textured_obj
+
+        obj = read_textured_obj(folder / "head.obj")
+        V, F, fuv, fm, names = obj.vertices, obj.faces, obj.face_uv, obj.face_material, obj.materials
+        images = [obj.images.get(n) for n in names]
         _generic_check(V, None, str(folder / "head.obj"))
         if not np.array_equal(F, head.faces):
             _generic_check(V, F, str(folder / "head.obj"))
