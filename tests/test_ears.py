@@ -100,7 +100,7 @@ def test_ear_textures_on_a_simulated_scan(fitted_scan, ear_cfg, small_db):
     from facefit.generic import load_generic_head
     from facefit.io.images import read_image_rgb
     from facefit.texture.ears import ear_textures, ear_topology
-    from facefit.texture.morph import sample_bilinear
+    from facefit.texture.binding import sample_image
 
     fit, scan, sid = fitted_scan
     ears = ear_textures(fit, scan, scan.texture, ear_cfg)
@@ -112,8 +112,8 @@ def test_ear_textures_on_a_simulated_scan(fitted_scan, ear_cfg, small_db):
         assert e.face_uv.shape == (len(e.faces), 3, 2) and (e.face_uv >= 0).all() and (e.face_uv <= 1).all()
         assert e.image.dtype == np.uint8 and e.image.ndim == 3 and e.report["mode"] in ("scan", "mirror", "skin")
         # the ear's colour against the true albedo (one gain: the scan image is lit)
-        ours = sample_bilinear(e.image, e.face_uv.mean(1))
-        truth = sample_bilinear(albedo, head.face_uv[e.faces].mean(1))
+        ours = 255 * sample_image(e.image, e.face_uv.mean(1))
+        truth = 255 * sample_image(albedo, head.face_uv[e.faces].mean(1))
         gain = (ours * truth).sum() / (ours * ours).sum()
         assert np.abs(gain * ours - truth).mean() < 25.0, e.report
 

@@ -304,3 +304,30 @@ def test_textured_obj_reader_takes_polygons_relative_indices_and_missing_images(
     assert read_textured_obj(tmp_path / "n.obj").face_uv is None
     with pytest.raises(Exception, match="not found"):
         read_textured_obj(tmp_path / "none.obj")
+
+
+def test_the_image_sampler_wraps_u_and_clamps_v():
+    """binding.sample_image, the one sampler (texture, ears, morph): bilinear at the pixel centres, u
+    periodic (the first and last columns meet), v clamped (the top row never mixes with the bottom)."""
+    from facefit.texture.binding import sample_image
+
+    img = np.zeros((4, 8, 3), np.uint8)
+    img[:, 0], img[:, 7] = 200, 100  # first and last columns
+    img[0, :, 1], img[3, :, 1] = 240, 40  # top and bottom rows, green
+    centre = lambda i, j: ((i + 0.5) / 8, 1 - (j + 0.5) / 4)  # noqa: E731
+    u0, v1 = centre(0, 1)
+    got = sample_image(img, np.array([[u0, v1], [0.0, v1], [1.0, v1], [-1.0, v1]]))
+    assert np.allclose(got[0, 0] * 255, 200, atol=0.5)  # a pixel centre: the pixel
+    assert np.allclose(got[1:, 0] * 255, 150, atol=0.6)  # u = 0 = 1 = -1: half way between columns 7 and 0
+    top = sample_image(img, np.array([[0.3, 1.0], [0.3, 0.999], [0.3, 0.0]]))
+    assert np.allclose(top[:2, 1] * 255, 240, atol=0.5) and np.allclose(top[2, 1] * 255, 40, atol=0.5)
+    rng = np.random.default_rng(1)
+    im = rng.integers(0, 256, (16, 16, 3)).astype(np.uint8)
+    uv = rng.uniform(0.05, 0.95, (200, 2))
+    x, y = uv[:, 0] * 16 - 0.5, (1 - uv[:, 1]) * 16 - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    f = im.astype(float)
+    want = (f[y0, x0] * (1 - fx) + f[y0, x0 + 1] * fx) * (1 - fy) + (f[y0 + 1, x0] * (1 - fx) + f[y0 + 1, x0 + 1] * fx) * fy
+    assert np.abs(sample_image(im, uv) * 255 - want).max() < 0.5 + 255 / 64  # uint8 rounding, 1/32 px weights
+

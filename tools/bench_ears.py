@@ -32,10 +32,10 @@ BARY /= BARY.sum(1, keepdims=True)
 
 def ear_colour_error(ear, head, albedo: np.ndarray) -> float:
     """Mean |RGB| error after one least-squares gain of an EarTexture against the true albedo."""
-    from facefit.texture.morph import sample_bilinear
+    from facefit.texture.binding import sample_image
 
-    ours = sample_bilinear(ear.image, np.einsum("bj,fjk->fbk", BARY, ear.face_uv).reshape(-1, 2))
-    truth = sample_bilinear(albedo, np.einsum("bj,fjk->fbk", BARY, head.face_uv[ear.faces]).reshape(-1, 2))
+    ours = 255 * sample_image(ear.image, np.einsum("bj,fjk->fbk", BARY, ear.face_uv).reshape(-1, 2))
+    truth = 255 * sample_image(albedo, np.einsum("bj,fjk->fbk", BARY, head.face_uv[ear.faces]).reshape(-1, 2))
     gain = float((ours * truth).sum() / max((ours * ours).sum(), 1e-9))
     return float(np.abs(gain * ours - truth).mean())
 

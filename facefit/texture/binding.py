@@ -18,10 +18,15 @@ from ..mesh import vertex_adjacency
 
 
 def sample_image(image: np.ndarray, uv: np.ndarray, blur_px: float = 0.0) -> np.ndarray:
-    """(k, 3) float RGB in [0, 1]: bilinear samples of image (h, w, 3) uint8 at uv (k, 2) (v up).
-    blur_px > 0: the mean of five samples, at uv and blur_px pixels either side along u and v (a
-    cheap blur that costs nothing on a large photograph). u wraps around (a cylindrical scan's image
-    is periodic in u; elsewhere the last column simply meets the first)."""
+    """(k, 3) float RGB in [0, 1]: bilinear samples of image (h, w, 3) uint8 at uv (k, 2) (v up; the
+    pixel centres at (i + 0.5) / w, (j + 0.5) / h). blur_px > 0: the mean of five samples, at uv and
+    blur_px pixels either side along u and v (a cheap blur that costs nothing on a large photograph).
+
+    The toolkit's one image sampler, with one edge rule: u wraps around (a cylindrical texture and a
+    cylindrical scan's image are periodic in u; elsewhere the last column simply meets the first),
+    v clamps to the first and last rows (the top and bottom of an image never meet). OpenCV's remap
+    on the uint8 image: no float copy of a large photograph; its weights are exact to 1/32 pixel and
+    its samples rounded to whole levels (within 0.5/255 of exact bilinear)."""
     import cv2
 
     img = np.ascontiguousarray(image[..., :3])
@@ -37,7 +42,8 @@ def sample_image(image: np.ndarray, uv: np.ndarray, blur_px: float = 0.0) -> np.
     for dx, dy in offsets:
         x = np.zeros(rows * cols, np.float32)
         y = np.zeros(rows * cols, np.float32)
-        x[:n], y[:n] = x0 + dx, y0 + dy
+        # x past either edge wraps (BORDER_WRAP); y is clamped here, so the wrap never reaches it
+        x[:n], y[:n] = x0 + dx, np.clip(y0 + dy, 0.0, h - 1)
         s = cv2.remap(img, x.reshape(rows, cols), y.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         out += s.reshape(-1, 3)[:n]
     return out / (255.0 * len(offsets))

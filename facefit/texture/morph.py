@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import FacefitError
 from ..mesh import Mesh, procrustes, uniform_laplacian
+from .binding import sample_image
 from .ears_config import MorphConfig
 
 HEAD_KINDS = ("process", "fit", "synthesized")
@@ -123,20 +124,6 @@ def texel_faces(face_uv: np.ndarray, width: int, height: int) -> tuple[np.ndarra
     return face, np.where(hit[:, None], bary, 0.0)
 
 
-def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(n, 3) float colours 0-255 of image (h, w, 3) at uv (n, 2) (v up; u wraps, v clamps)."""
-    h, w = image.shape[:2]
-    x = np.mod(uv[:, 0], 1.0) * w - 0.5
-    y = np.clip((1.0 - uv[:, 1]) * h - 0.5, 0, h - 1)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 1)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0m, x1m = np.mod(x0, w), np.mod(x0 + 1, w)
-    y1 = np.minimum(y0 + 1, h - 1)
-    im = image.astype(np.float64)
-    return ((im[y0, x0m] * (1 - fx) + im[y0, x1m] * fx) * (1 - fy) + (im[y1, x0m] * (1 - fx) + im[y1, x1m] * fx) * fy)
-
-
 def fill_gutters(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """image (h, w, 3) with every texel outside `covered` (h, w) bool given its nearest covered texel's
     colour, so that filtering at a chart's border does not bleed the background in."""
@@ -188,7 +175,7 @@ def head_in_layout(head: MorphHead, layout: Layout, faces: np.ndarray, rasters, 
             c = np.zeros((len(f), 3))
             for k, img in enumerate(head.images):
                 s = mat == k
-                c[s] = sample_bilinear(img, uv[s]) if img is not None else np.asarray(grey) * 255
+                c[s] = sample_image(img, uv[s]) * 255 if img is not None else np.asarray(grey) * 255
             col[hit] = c
         elif head.vertex_colors is not None:
             col[hit] = np.einsum("ij,ijk->ik", b, head.vertex_colors[faces[f]]) * 255
@@ -252,7 +239,7 @@ def fit_vertex_colors(fit, texture: np.ndarray) -> np.ndarray:
     col = np.zeros((n, 3))
     if not ok.any():
         return np.full((n, 3), 0.7)
-    col[ok] = sample_bilinear(texture, fit.uv[ok]) / 255.0
+    col[ok] = sample_image(texture, fit.uv[ok])
     free = np.flatnonzero(~ok)
     if len(free):
         L = uniform_laplacian(n, fit.faces).tocsr()
