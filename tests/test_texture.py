@@ -331,3 +331,23 @@ def test_the_image_sampler_wraps_u_and_clamps_v():
     want = (f[y0, x0] * (1 - fx) + f[y0, x0 + 1] * fx) * (1 - fy) + (f[y0 + 1, x0] * (1 - fx) + f[y0 + 1, x0 + 1] * fx) * fy
     assert np.abs(sample_image(im, uv) * 255 - want).max() < 0.5 + 255 / 64  # uint8 rounding, 1/32 px weights
 
+
+def test_read_scan_gives_the_corner_uv_of_an_obj_with_uv_seams(tmp_path):
+    """The texture step's per-corner uv (ScanLookup's corner_uv) come from the one read of the scan:
+    read_scan's info["corner_uv"], each face corner's vt, where vertices have several (a seam);
+    none without seams."""
+    from facefit.io import read_scan
+
+    rng = np.random.default_rng(0)
+    V = np.column_stack([rng.uniform(-80, 80, (4, 2)), np.zeros(4)])
+    seam = ("v " + "\nv ".join(" ".join(f"{x:.3f}" for x in p) for p in V) + "\n"
+            "vt 0.1 0.1\nvt 0.9 0.1\nvt 0.9 0.9\nvt 0.1 0.9\nvt 0.5 0.5\n"
+            "f 1/1 2/2 3/3\nf 1/5 3/3 4/4\n")  # vertex 1 has vt 1 in one face, vt 5 in the other
+    (tmp_path / "s.obj").write_text(seam)
+    _, info = read_scan(tmp_path / "s.obj", units="mm", check_size=False)
+    assert info["uv_seam_vertices"] == 1
+    np.testing.assert_allclose(info["corner_uv"], [[[0.1, 0.1], [0.9, 0.1], [0.9, 0.9]],
+                                                   [[0.5, 0.5], [0.9, 0.9], [0.1, 0.9]]])
+    (tmp_path / "n.obj").write_text(seam.replace("f 1/5", "f 1/1"))
+    _, info = read_scan(tmp_path / "n.obj", units="mm", check_size=False)
+    assert info["uv_seam_vertices"] == 0 and "corner_uv" not in info

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     from facefit.io import read_scan
     from facefit.register.fit import FitResult, fit_scan
     from facefit.texture.fill import texture_layout
-    from facefit.texture.head import scan_corner_uv, texture_config
+    from facefit.texture.head import texture_config
 
     cfg_all = load_config()
     base_cfg = texture_config(cfg_all)
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             lone.append(lone_command(fd, scan_path))
             print(f"{sid} a lone command: texture {lone[-1]['texture']:.3f} s, ears {lone[-1]['ears']:.3f} s, "
                   f"wall {lone[-1]['wall']:.2f} s", flush=True)
-        corner_uv = scan_corner_uv(scan_path, scan) if info.get("uv_seam_vertices") else None
+        corner_uv = info.get("corner_uv")
         for name in args.variants.split(","):
             r = measure(fit, scan, info, args.db / "truth" / sid, cfg_all, variants[name], corner_uv,
                         time_ears=name == args.variants.split(",")[0])

@@ -56,13 +56,13 @@ def main(argv: list[str] | None = None) -> int:
     from facefit.render import montage, save_png
     from facefit.texture.figures import render_views
     from facefit.texture.fill import ScanLookup, fill_texture
-    from facefit.texture.head import bind_fit, scan_corner_uv, texture_config, texture_fit
+    from facefit.texture.head import bind_fit, texture_config, texture_fit
 
     cfg = load_config()
     tc = texture_config(cfg)
     fit = FitResult.load(args.fit)
     scan, info = read_scan(args.scan, units=(fit.report.get("scan") or {}).get("units", "auto"))
-    corner = scan_corner_uv(args.scan, scan) if info.get("uv_seam_vertices") else None
+    corner = info.get("corner_uv")
     result = texture_fit(fit, scan, scan.texture, cfg, corner_uv=corner)
     tex = result.texture
     H, W = tex.image.shape[:2]

@@ -57,7 +57,9 @@ def read_scan(
     texture: False leaves the texture image unread (OBJ and PLY; mesh.texture None, uv kept).
 
     Returns (mesh, info) with info = {"units", "scale_to_mm", "units_detected", "units_source"
-    ("given" | "file" | "detected"), "format", "path", "n_vertices", "n_faces", "warnings"}.
+    ("given" | "file" | "detected"), "format", "path", "n_vertices", "n_faces", "warnings"}, and for an
+    OBJ with vt "uv_seam_vertices" and, where vertices have several uv, "corner_uv" ((m, 3, 2) float:
+    each face corner's uv, which mesh.uv keeps one of).
     """
     path = Path(path)
     if units != "auto":
@@ -98,6 +100,8 @@ def read_scan(
     }
     if "uv_seam_vertices" in meta:
         info["uv_seam_vertices"] = meta["uv_seam_vertices"]
+    if "corner_uv" in meta:
+        info["corner_uv"] = meta["corner_uv"]  # (m, 3, 2) per-corner uv of an OBJ with uv seams
     return mesh, info
 
 

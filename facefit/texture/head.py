@@ -122,35 +122,6 @@ def staged_output(out: Path):
         shutil.rmtree(stage, ignore_errors=True)
 
 
-def scan_corner_uv(path, scan: Mesh) -> np.ndarray | None:
-    """(m, 3, 2) the texture coordinates of each face corner of an OBJ scan whose vertices have
-    several (read_scan keeps one per vertex: at a seam between two images the last corner's wins),
-    or None when the file is not an OBJ, has no such seams, or its faces are not scan.faces."""
-    path = Path(path)
-    if path.suffix.lower() != ".obj" or scan.is_point_cloud:
-        return None
-    vt, fv, ft = [], [], []
-    with open(path, "rb") as fh:
-        for line in fh:
-            if line.startswith(b"vt "):
-                vt.append(line[3:].split()[:2])
-            elif line.startswith(b"f "):
-                corners = [c.split(b"/") for c in line[2:].split()]
-                if len(corners) != 3 or any(len(c) < 2 or not c[1] for c in corners):
-                    return None  # polygons or corners without vt: leave the per-vertex uv
-                fv.append([int(c[0]) for c in corners])
-                ft.append([int(c[1]) for c in corners])
-    if not vt or len(fv) != len(scan.faces):
-        return None
-    VT = np.asarray(vt, np.float64)
-    fv, ft = np.asarray(fv, np.int64), np.asarray(ft, np.int64)
-    fv = np.where(fv > 0, fv - 1, scan.n_vertices + fv)
-    ft = np.where(ft > 0, ft - 1, len(VT) + ft)
-    if not np.array_equal(fv, scan.faces) or ft.min() < 0 or ft.max() >= len(VT):
-        return None
-    return VT[ft]
-
-
 # --------------------------------------------------------------------------------------------
 # the stage
 
@@ -227,7 +198,7 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
     """The full-head texture and the ear textures of a fit (register.fit.FitResult) made from scan
     (its Mesh with per-vertex uv, mm) with colour image (h, w, 3) uint8 (None: grey, no ears).
     ear_points: given ear feature points in pixels ({"ear_l_sa": (x, y), ...}, ears.read_ear_points).
-    corner_uv (m, 3, 2): the scan's uv per face corner where it has seams (scan_corner_uv)."""
+    corner_uv (m, 3, 2): the scan's uv per face corner where it has seams (read_scan's info["corner_uv"])."""
     from ..config import load_config
     from .export import head_materials
     from .fill import ScanLookup, fill_texture

@@ -38,7 +38,6 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
         check_scan_image,
         check_scan_matches_fit,
         save_textured_head,
-        scan_corner_uv,
         staged_output,
         stderr,
         texture_config,
@@ -64,7 +63,7 @@ def texture_one(fit, scan_path, out, units: str, ear_points_path=None, scan=None
         from .ears import read_ear_points
 
         ear_points = read_ear_points(ear_points_path, image.shape)
-    corner_uv = scan_corner_uv(scan_path, scan) if (info or {}).get("uv_seam_vertices") else None
+    corner_uv = (info or {}).get("corner_uv")  # an OBJ scan's uv per face corner, where it has seams
     result = texture_fit(fit, scan, image, cfg, ear_points, corner_uv=corner_uv)
     result.report["scan"] = {"path": str(scan_path), "image": None if image is None else [int(image.shape[1]), int(image.shape[0])]}
     result.report["seconds"]["read_scan"] = round(t_read, 4)
