@@ -152,36 +152,49 @@ def isolated_vertices(vertices: np.ndarray, faces: np.ndarray, max_shortest_edge
     return np.isfinite(shortest) & (shortest > max_shortest_edge)
 
 
+@dataclass(frozen=True)
+class SmallPieces:
+    """small_piece_triangles' result: small (m,) bool, the triangles of the pieces to remove; large
+    (m,) bool, those of the pieces of at least min_fraction x the largest piece's area (neither small
+    nor kept near); pieces, how many pieces are removed; near, how many smaller pieces are kept for
+    being near a large one."""
+
+    small: np.ndarray
+    large: np.ndarray
+    pieces: int
+    near: int
+
+
 def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction: float,
                           areas: np.ndarray | None = None, near_fraction: float | None = None,
-                          near_gap: float = 0.0) -> tuple[np.ndarray, int, int]:
-    """((m,) bool, pieces, near): triangles of connected pieces whose area is below min_fraction x the
-    largest piece's, how many such pieces, and how many smaller pieces were kept as near (below).
-    areas (m,) float if known.
+                          near_gap: float = 0.0) -> SmallPieces:
+    """The triangles of connected pieces whose area is below min_fraction x the largest piece's (and
+    of the pieces at least that large), from one labelling of the pieces. areas (m,) float if known.
     near_fraction, near_gap (mm): a piece of at least near_fraction x the largest that comes within
     near_gap of a large piece is kept (a frontal scan sees an ear as a piece of its own, tens of mm
     behind the cheek; floating junk further off goes)."""
     if len(faces) == 0:
-        return np.zeros(0, bool), 0, 0
+        return SmallPieces(np.zeros(0, bool), np.zeros(0, bool), 0, 0)
     component = connected_components(len(vertices), faces)
     label = component[faces[:, 0]]
     area = np.bincount(label, weights=triangle_areas(vertices, faces) if areas is None else areas)
     used = np.bincount(label) > 0  # labels that own a face (isolated vertices have labels too)
     small = area < min_fraction * area.max()
+    large = ~small[label]
     kept_near = 0
     if near_fraction is not None and near_gap > 0:
         candidate = small & (area >= near_fraction * area.max())
         if candidate.any():
             from scipy.spatial import cKDTree
 
-            big_v = np.unique(faces[~small[label]])
+            big_v = np.unique(faces[large])
             cand_v = np.unique(faces[candidate[label]])
             gap, _ = cKDTree(vertices[big_v]).query(vertices[cand_v], distance_upper_bound=near_gap)
             near = np.zeros(len(area), bool)
             near[component[cand_v[np.isfinite(gap)]]] = True
             kept_near = int((candidate & near).sum())
             small &= ~(candidate & near)
-    return small[label], int(small[used].sum()), kept_near
+    return SmallPieces(small[label], large, int(small[used].sum()), kept_near)
 
 
 def cloud_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
@@ -246,8 +259,8 @@ def large_piece_faces(mesh: Mesh, min_piece_area_fraction: float) -> np.ndarray 
     largest piece's area, or None when that is all of them (or a point cloud, or the fraction is 0)."""
     if mesh.is_point_cloud or not min_piece_area_fraction:
         return None
-    small, _, _ = small_piece_triangles(mesh.vertices, mesh.faces, float(min_piece_area_fraction))
-    return ~small if small.any() else None
+    large = small_piece_triangles(mesh.vertices, mesh.faces, float(min_piece_area_fraction)).large
+    return None if large.all() else large
 
 
 def clean_scan(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> tuple[Mesh, dict]:
@@ -273,6 +286,7 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
     removed = report["removed"]
     is_cloud = mesh.is_point_cloud
     kept_near = 0  # pieces kept for being near a large one (meshes only)
+    large = None  # then the faces of the large pieces (CleanedScan.large_faces)
 
     bad = nonfinite_vertices(mesh.vertices)
     nf = 0
@@ -329,13 +343,19 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
             mesh, L, area = keep_faces(mesh, ~spike), L[~spike], area[~spike]
         removed["spike_triangles"] = int(spike.sum())
 
-        small, pieces, near = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg.min_piece_area_fraction), area,
-                                                    float(cfg.near_piece_area_fraction), float(cfg.near_piece_gap_mm))
+        pieces = small_piece_triangles(mesh.vertices, mesh.faces, float(cfg.min_piece_area_fraction), area,
+                                       float(cfg.near_piece_area_fraction), float(cfg.near_piece_gap_mm))
+        small = pieces.small
         if small.any():
             mesh = keep_faces(mesh, ~small)
         removed["small_piece_triangles"] = int(small.sum())
-        removed["small_pieces"] = pieces
-        report["near_pieces_kept"] = kept_near = near  # smaller than min_piece_area_fraction, near a large piece
+        removed["small_pieces"] = pieces.pieces
+        report["near_pieces_kept"] = kept_near = pieces.near  # smaller than min_piece_area_fraction, near a large piece
+        if kept_near:
+            # the pieces kept only for being near a large one: the rest of the scan, without them, is
+            # what decides its orientation (keep_faces and the unreferenced vertices' removal below
+            # keep the surviving faces in order, and removing whole pieces joins or splits none)
+            large = pieces.large[~small]
 
         used = np.zeros(mesh.n_vertices, bool)
         used[mesh.faces.ravel()] = True
@@ -346,9 +366,6 @@ def clean(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> CleanedScan:
     if mesh.n_vertices == 0 or (not is_cloud and len(mesh.faces) == 0):
         raise FacefitError("cleanup removed the whole scan: loosen the [cleanup] thresholds in the config")
     report["output"] = {"vertices": mesh.n_vertices, "faces": len(mesh.faces)}
-    # the pieces kept only for being near a large one: the rest of the scan, without them, is what
-    # decides its orientation (none kept: nothing to find, 50 ms of connected components spared)
-    large = large_piece_faces(mesh, cfg.min_piece_area_fraction) if kept_near else None
     return CleanedScan(mesh, large, report)
 
 

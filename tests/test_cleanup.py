@@ -209,3 +209,24 @@ def test_small_junk_wound_the_other_way_does_not_turn_the_scan_inside_out():
     assert cleaned.report["near_pieces_kept"] == 1
     np.testing.assert_array_equal(cleaned.large_faces, large_piece_faces(cleaned.mesh, 0.05))
     assert clean(good).large_faces is None  # nothing kept for being near: no second look
+
+
+def test_large_faces_come_from_the_one_labelling_of_the_pieces():
+    """clean() labels the pieces once: its large_faces (the faces of the pieces that decide the
+    orientation) equal a fresh labelling of the cleaned mesh's, with far junk removed before them
+    in the face list and a near piece kept among them (faces and vertices renumbered)."""
+    from facefit.cleanup import clean, large_piece_faces
+
+    good = good_mesh()
+    side = float(np.sqrt(0.01 * 200.0 * 260.0))
+    far_p, far_f = _patch([-side / 2, 130.0, 400.0], side)  # 300 mm in front: junk
+    near_p, near_f = _patch([-side / 2, 130.0 - side / 2, 100.0], side)  # 40 mm in front: kept
+    n = good.n_vertices
+    V = np.vstack([far_p, good.vertices, near_p])
+    F = np.vstack([far_f, good.faces + 16, near_f + 16 + n])
+    cleaned = clean(Mesh(V, F))
+    assert cleaned.report["near_pieces_kept"] == 1 and cleaned.report["removed"]["small_pieces"] == 1
+    assert len(cleaned.mesh.faces) == len(good.faces) + len(near_f)
+    fresh = large_piece_faces(cleaned.mesh, 0.05)
+    np.testing.assert_array_equal(cleaned.large_faces, fresh)
+    assert fresh.sum() == len(good.faces) and not fresh[len(good.faces):].any()
