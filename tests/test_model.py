@@ -484,3 +484,30 @@ def test_model_json_path_names_its_folder(model_dir, capsys):
     assert set(doc) >= {"regions", "measurements"}
     for m in doc["measurements"].values():
         assert set(m) >= {"feature", "type", "unit", "landmarks", "min", "max"} and m["min"] <= m["max"]
+
+
+def test_output_folders_are_checked_before_the_work(model_dir, model_fits, tmp_path, capsys):
+    """build-model, synthesize and model-info --export-eigenmeshes check --out with the toolkit's one
+    check (pipeline.cache.check_writable_folder, marker): a file, or a user's non-empty folder, is
+    refused at once and kept as it was; the command's own earlier output is replaced; a new folder
+    appears only when the work succeeds."""
+    from facefit.cli import main
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "keep.txt").write_text("mine")
+    cases = [["build-model", str(model_fits), "--out", "{o}"], ["synthesize", str(model_dir), "--out", "{o}"],
+             ["model-info", str(model_dir), "--export-eigenmeshes", "{o}"]]
+    for argv in cases:
+        for out, needle in ((a_file, "is a file"), (mine, "not a folder this command wrote")):
+            assert main([a.format(o=out) for a in argv]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and needle in err[0], err
+        assert a_file.read_text() == "x" and sorted(p.name for p in mine.iterdir()) == ["keep.txt"]
+    syn = tmp_path / "deeper" / "syn"  # parents made by the writer, once the work is done
+    assert main(["synthesize", str(model_dir), "--out", str(syn)]) == 0
+    assert main(["synthesize", str(model_dir), "--out", str(syn), "--set", "nose.width=30"]) == 0  # its own folder
+    assert (syn / "measurements.json").is_file()
+    capsys.readouterr()

@@ -11,12 +11,13 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from .common import check_output_folder, model_config
+    from ..pipeline.cache import check_writable_folder
+    from .common import model_config
     from .heads import load_fits
     from .shape_model import ShapeModel
 
     cfg = model_config()
-    out = check_output_folder(args.out, "build-model --out", marker="model.json")
+    out = check_writable_folder(args.out, "build-model --out", marker="model.json", make=False)
     heads, ids, excluded = load_fits(args.input, cfg.min_confidence, progress=sys.stderr.isatty())
     for e in excluded:
         print(f"build-model: left out {e['id']}: {e['reason']}", file=sys.stderr)

@@ -66,11 +66,12 @@ def export_eigenmeshes(model, out: Path, sd: float, n_picture: int) -> Path:
 
 
 def run(args) -> int:
-    from .common import check_output_folder, model_config, print_result
+    from ..pipeline.cache import check_writable_folder
+    from .common import model_config, print_result
     from .shape_model import ShapeModel
 
     if args.export_eigenmeshes:
-        check_output_folder(args.export_eigenmeshes, "--export-eigenmeshes", marker="eigenmeshes.png")
+        check_writable_folder(args.export_eigenmeshes, "--export-eigenmeshes", marker="eigenmeshes.png", make=False)
     model = ShapeModel.load(args.model)
     summary = model.summary()
     if args.export_eigenmeshes:

@@ -184,12 +184,12 @@ def synthesize_folder(model, out: Path, requests: dict[str, float], start_path=N
 
 
 def run(args) -> int:
-    from .common import check_output_folder
+    from ..pipeline.cache import check_writable_folder
     from .heads import read_head
     from .shape_model import ShapeModel
 
     params, sets = read_params(args.params), parse_sets(args.set)
-    out = check_output_folder(args.out, "synthesize --out", marker="measurements.json")
+    out = check_writable_folder(args.out, "synthesize --out", marker="measurements.json", make=False)
     model = ShapeModel.load(args.model)
     start = read_head(args.start, args.units) if args.start else None
     margin = model.config["range_margin"]

@@ -156,12 +156,32 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def check_writable_folder(path: str | os.PathLike, what: str = "the output folder") -> Path:
-    """Make folder `path` (with its parents) and check that files can be made in it, before any work:
-    a FacefitError naming `what` (e.g. "--out") when it is a file or cannot be written."""
+def check_writable_folder(path: str | os.PathLike, what: str = "the output folder", marker: str | None = None,
+                          make: bool = True) -> Path:
+    """Check output folder `path` before any work (every command's one check): a FacefitError naming
+    `what` (e.g. "--out") when it is a file, when it cannot be written, or, with `marker` (a file the
+    command itself writes there), when it is a non-empty folder without that file: a command that
+    replaces its folder whole must never take a user's other folder.
+
+    make=True: the folder is made (with its parents) and a file tried in it. make=False: nothing is
+    made (an atomic_dir or staged writer makes it when the work succeeds, so a failed command leaves
+    no folder behind); the nearest existing folder above `path`, where that writer puts its temporary
+    folder, and `path` itself when it exists must be writable."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise FacefitError(f"{what} {path} is a file: give a folder (a new or an existing one)")
+    if marker and path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
+        raise FacefitError(f"{what} {path} exists and is not a folder this command wrote (no {marker} in it): give a "
+                           "new or empty folder")
+    if not make:
+        parent = path.resolve().parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        for folder in [parent] + ([path] if path.is_dir() else []):
+            if not os.access(folder, os.W_OK):
+                raise FacefitError(f"{what} {path} cannot be written (no write access to {folder}): give a folder you "
+                                   "may write")
+        return path
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = _temp_sibling(path / ".write-test")

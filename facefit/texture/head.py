@@ -91,16 +91,11 @@ def check_scan_matches_fit(fit, scan: Mesh, scan_path) -> None:
 
 
 def check_out_dir(out) -> Path:
-    """The output folder: absent (made) or a folder; its parent must be writable."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise FacefitError(f"--out {out} is a file: give a folder")
-    parent = out if out.exists() else out.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not os.access(parent, os.W_OK):
-        raise FacefitError(f"cannot write into {parent}: give a writable --out folder")
-    return out
+    """The output folder: absent (made when the texture is done, staged_output) or a folder (its
+    other files kept); the nearest existing folder above it must be writable."""
+    from ..pipeline.cache import check_writable_folder
+
+    return check_writable_folder(out, "--out", make=False)
 
 
 @contextmanager

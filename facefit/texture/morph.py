@@ -382,23 +382,14 @@ def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, ima
 def _check_out(out: Path, a: Path, b: Path) -> None:
     """Refuse an --out that is a file, holds an input, or is a non-empty folder other than an earlier
     morph's (the whole folder is replaced: nothing else may be lost)."""
-    if out.exists() and not out.is_dir():
-        raise FacefitError(f"--out {out} is a file: give a folder")
+    from ..pipeline.cache import check_writable_folder
+
+    check_writable_folder(out, "--out", marker="morph.json", make=False)
     o = out.resolve()
     for head in (a, b):
         h = head.resolve()
         if h == o or o in h.parents:
             raise FacefitError(f"--out {out} holds the input head {head}: give a new folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "morph.json").is_file():
-        raise FacefitError(f"--out {out} is a folder with other files in it: give a new folder (a morph replaces its "
-                           "--out folder whole)")
-    parent = out.resolve().parent
-    while not parent.exists():
-        parent = parent.parent
-    import os
-
-    if not os.access(parent, os.W_OK):
-        raise FacefitError(f"cannot write under {parent}: give a writable --out folder")
 
 
 def morph(a_dir: str | Path, b_dir: str | Path, frames: int, out_dir: str | Path, cfg: MorphConfig,
