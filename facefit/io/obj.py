@@ -136,9 +136,7 @@ def _parse_obj_faces(blocks: dict, n_v: int, n_vt: int) -> tuple[np.ndarray, np.
 
 
 def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
-    """The OBJ's mesh (one uv per vertex) and meta {"format", "units", "warnings", "uv_seam_vertices"
-    (with vt), "corner_uv" ((m, 3, 2) float, each face corner's uv, only when vertices have several)}.
-    texture=False: the texture image is not decoded (a fit needs the uv only: james' 2400 x 1600 JPEG
+    """texture=False: the texture image is not decoded (a fit needs the uv only: james' 2400 x 1600 JPEG
     and OpenCV's import cost 0.1-0.2 s of a command)."""
     data = path.read_bytes()
     units = declared_units(data[:4096])
@@ -177,10 +175,11 @@ def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
         uv[fv.ravel()] = VT[ft.ravel()]  # one uv per vertex; at seams the last corner wins
         seam = np.abs(uv[fv.ravel()] - VT[ft.ravel()]).max(axis=1) > 1e-9
         meta["uv_seam_vertices"] = int(len(np.unique(fv.ravel()[seam])))
-        if meta["uv_seam_vertices"]:
-            meta["corner_uv"] = VT[ft]  # (m, 3, 2): the uv of each face corner, which the per-vertex uv loses at seams
     elif VT is not None and len(VT) == len(vertices):
         uv = VT.copy()  # a textured point set: vt in vertex order
+    if meta.get("uv_seam_vertices"):
+        # each face corner's uv (m, 3, 2), for the texture step: the per-vertex uv keeps one at a seam
+        meta["corner_uv"] = VT[ft]
     image = None
     if uv is not None and texture:
         mtllibs = [s.strip() for s in _lines(blocks[b"mtllib"], b"mtllib")]
