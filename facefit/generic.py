@@ -156,24 +156,36 @@ class GenericHead:
         return {"axis_point": origin, "axis_dir": R[1].copy(), "seam_dir": -R[2].copy()}
 
 
+def head_frame_rotations(t_l: np.ndarray, t_r: np.ndarray, or_l: np.ndarray,
+                         or_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The head frames of one or k heads (see GenericHead.head_frame) from their tragions and
+    orbitales, each (3,) or (k, 3): (R (3, 3) or (k, 3, 3), rows x, y, z in the input frame;
+    origin (3,) or (k, 3)). Batched for the measurements of many heads; no checks (NaN where the
+    landmarks are degenerate: head_frame_from_landmarks checks one head's)."""
+    origin = 0.5 * (t_l + t_r)
+    x = t_l - t_r
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    fwd = 0.5 * (or_l + or_r) - origin
+    z = fwd - (fwd * x).sum(-1, keepdims=True) * x
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-2), origin
+
+
 def head_frame_from_landmarks(landmarks: dict[str, np.ndarray]) -> np.ndarray:
     """4x4 rigid transform to the head frame from landmarks {t_l, t_r, or_l, or_r: (3,)} (see GenericHead.head_frame)."""
     missing = [k for k in ("t_l", "t_r", "or_l", "or_r") if k not in landmarks]
     if missing:
         raise FacefitError(f"the head frame needs landmarks {missing}: give tragions and orbitales")
     t_l, t_r, or_l, or_r = (np.asarray(landmarks[k], np.float64) for k in ("t_l", "t_r", "or_l", "or_r"))
-    origin = 0.5 * (t_l + t_r)
     x = t_l - t_r
     if np.linalg.norm(x) < 1e-9:
         raise FacefitError("the tragions t_l and t_r coincide: check the landmarks")
-    x /= np.linalg.norm(x)
-    fwd = 0.5 * (or_l + or_r) - origin
-    z = fwd - (fwd @ x) * x
-    if np.linalg.norm(z) < 1e-9:
+    x = x / np.linalg.norm(x)
+    fwd = 0.5 * (or_l + or_r) - 0.5 * (t_l + t_r)
+    if np.linalg.norm(fwd - (fwd * x).sum() * x) < 1e-9:
         raise FacefitError("the orbitales lie on the tragion line: check the landmarks")
-    z /= np.linalg.norm(z)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
+    R, origin = head_frame_rotations(t_l, t_r, or_l, or_r)
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = -R @ origin

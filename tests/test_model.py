@@ -511,3 +511,20 @@ def test_output_folders_are_checked_before_the_work(model_dir, model_fits, tmp_p
     assert main(["synthesize", str(model_dir), "--out", str(syn), "--set", "nose.width=30"]) == 0  # its own folder
     assert (syn / "measurements.json").is_file()
     capsys.readouterr()
+
+
+def test_measurements_use_the_generic_heads_own_frame_batched():
+    """anthropometry measures in generic.head_frame_rotations' frames, batched over heads: each the
+    frame GenericHead.head_frame gives that head alone."""
+    from facefit.generic import head_frame_rotations, load_generic_head
+
+    head = load_generic_head()
+    lm = head.points("landmarks")
+    rng = np.random.default_rng(3)
+    heads = head.vertices[None] + rng.normal(0, 4.0, (5,) + head.vertices.shape)
+    R, origin = head_frame_rotations(*(heads[:, lm[n]] for n in ("t_l", "t_r", "or_l", "or_r")))
+    for k in range(5):
+        T = head.head_frame(heads[k])
+        np.testing.assert_allclose(R[k], T[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(-R[k] @ origin[k], T[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(R[k] @ R[k].T, np.eye(3), atol=1e-12)

@@ -128,19 +128,6 @@ def measured_points(head) -> dict[str, int]:
 
 # ----------------------------------------------------------------------------------------------------
 # geometric helpers
-def head_frame_rotation(t_l: np.ndarray, t_r: np.ndarray, or_l: np.ndarray, or_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Head frames of k heads from (k, 3) landmark positions: (R (k, 3, 3) rows x, y, z; origin (k, 3)).
-    The same frame as facefit.generic.head_frame_from_landmarks, batched."""
-    origin = 0.5 * (t_l + t_r)
-    x = t_l - t_r
-    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
-    fwd = 0.5 * (or_l + or_r) - origin
-    z = fwd - (fwd * x).sum(-1, keepdims=True) * x
-    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=-2), origin
-
-
 def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Angles (deg) between vectors u, v (..., d): atan2 of |u x v| and u . v, accurate near 0 and 180."""
     if u.shape[-1] == 2:
@@ -423,7 +410,9 @@ class Measurer:
         k = S.shape[0]
         out = np.empty((k, len(self.catalog)))
         F = S[:, self._frame]
-        R, origin = head_frame_rotation(F[:, 0], F[:, 1], F[:, 2], F[:, 3])
+        from ..generic import head_frame_rotations  # the generic head's own frame, batched
+
+        R, origin = head_frame_rotations(F[:, 0], F[:, 1], F[:, 2], F[:, 3])
         g = self._groups.get("shortest")
         if g is not None:
             L = g["lm"]
