@@ -75,9 +75,9 @@ def read_head(path: str | os.PathLike, units: str = "auto") -> Head:
         if not np.isfinite(fit.vertices).all():
             raise FacefitError(f"fit {path} has NaN or infinite vertices: fit that scan again")
         T = procrustes(fit.vertices, head.vertices)
-        with np.load(path / "fit.npz", allow_pickle=False) as z:
-            fit_units = str(z["units"]) if "units" in z else "mm"
-        return Head(fit.vertices, T, fit_units, str(path))
+        # the fit's units as its landmarks.json records them (FitResult.save writes the same units into
+        # fit.npz and landmarks.json), as for a synthesised head: fit.npz is opened once, by FitResult.load
+        return Head(fit.vertices, T, _declared_units(path / "landmarks.json"), str(path))
     if not path.exists():
         raise FacefitError(f"{path} not found: give a `facefit fit` output folder or a PLY/OBJ mesh")
     if path.suffix.lower() not in (".ply", ".obj"):
