@@ -160,3 +160,21 @@ def test_morph_fit_to_synthesized_head_mp4(two_fits, tmp_path):
     np.testing.assert_allclose(t.vertices, head.vertices, atol=1e-3)  # B is the generic head itself
     med = np.median(t.images[t.materials[0]].reshape(-1, 3), 0)
     assert med[0] > 200 and med[1] < 80  # B's red vertex colours, baked
+
+
+def test_a_head_is_baked_into_a_texture_layout_as_the_texture_step_rasterises_it(facefit_home):
+    """morph resamples a head into another's layout through cylinder.rasterize_face_uv, the texture
+    step's own raster, with its rule where faces overlap in the cylinder (fill.overlap_priority: the
+    outer sheet, not the ears or the mouth's inside): every texel of a facefit texture's layout takes
+    the face the texture step gave it. (Before, the overlapping faces' order was left to the ray
+    caster: lip-coloured triangles of the mouth's inside showed through the cheeks of a baked fit.)"""
+    from facefit.texture.fill import texture_layout
+    from facefit.texture.head import texture_config
+    from facefit.texture.morph import Layout, _LazyRasters
+
+    tl = texture_layout(texture_config())
+    layout = Layout(tl.face_uv, np.zeros(len(tl.face_uv), np.int64), ("skin",), ((tl.width, tl.height),))
+    face, bary, covered = _LazyRasters(layout)[0]
+    assert covered.sum() == (tl.texel_face >= 0).sum() > 0
+    assert np.array_equal(face, tl.texel_face)
+    np.testing.assert_allclose(bary, tl.texel_bary, atol=1e-6)

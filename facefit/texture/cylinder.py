@@ -99,7 +99,7 @@ def rasterize_face_uv(face_uv: np.ndarray, width: int, height: int,
     m = len(face_uv)
     pri = np.zeros(m) if priority is None else np.asarray(priority, np.float64)
     span = max(float(np.ptp(pri)) if m else 0.0, 1e-9)
-    z = 1.0 + (pri - pri.min(initial=0.0)) / span  # in [1, 2]: the rays come from above
+    z = 1.0 + (pri - (pri.min() if m else 0.0)) / span  # in [1, 2]: the rays come from above
     over = np.flatnonzero(face_uv[:, :, 0].max(1) > 1.0)
     src = np.concatenate([np.arange(m), over])
     tri = face_uv[src].copy()

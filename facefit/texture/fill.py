@@ -119,6 +119,14 @@ def texture_layout(cfg, head=None) -> TextureLayout:
     return _layout(int(cfg.width), int(cfg.height), float(cfg.v_margin), cfg)
 
 
+def overlap_priority(head) -> np.ndarray:
+    """(m,) float for rasterize_face_uv: where the generic head's faces overlap in the cylinder (ears,
+    the underside of the chin and nose), the skull and skin further from the axis win: the ears have
+    their own texture, and the outer sheet is the one seen."""
+    _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
+    return radius[head.faces].mean(1) / max(float(radius.max()), 1e-9) + np.where(ear_faces(head), 0.0, 1.0)
+
+
 _LAYOUT_ARRAYS = ("texel_face", "texel_bary", "cov_idx", "tface", "tbary", "nearest", "feature", "socket")
 
 
@@ -143,11 +151,7 @@ def _layout(width: int, height: int, v_margin: float, cfg) -> TextureLayout:
         return TextureLayout(face_uv, width, height, *(a[n] for n in _LAYOUT_ARRAYS))
     except (OSError, ValueError):
         pass  # not made yet (or damaged): made again below
-    # where faces overlap in the cylinder (ears, the underside of the chin and nose), the skull and
-    # skin further from the axis win: the ears have their own texture, and the outer sheet is the one seen
-    _, _, radius = cylindrical_coordinates(head.vertices, cylinder_axes(head.vertices))
-    pri = radius[head.faces].mean(1) / max(float(radius.max()), 1e-9) + np.where(ear_faces(head), 0.0, 1.0)
-    face, bary = rasterize_face_uv(face_uv, width, height, pri)
+    face, bary = rasterize_face_uv(face_uv, width, height, overlap_priority(head))
     layout = _derived(face_uv, width, height, face, bary, head)
     try:
         save_arrays(cache, {n: getattr(layout, n) for n in _LAYOUT_ARRAYS})

@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import FacefitError
 from ..mesh import Mesh, procrustes, uniform_laplacian
 from .binding import sample_image
+from .cylinder import rasterize_face_uv
 from .ears_config import MorphConfig
 
 HEAD_KINDS = ("process", "fit", "synthesized")
@@ -98,32 +99,6 @@ def write_textured_obj(obj_path: Path, vertices: np.ndarray, faces: np.ndarray, 
 
 # --------------------------------------------------------------------------------------------------
 # texture space
-def texel_faces(face_uv: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Which face covers each texel of a (height, width) image laid out by face_uv (k, 3, 2) (v up; u
-    past 1 wraps to the left edge). Returns (face (height * width,) int, -1 where none; barycentric
-    (height * width, 3) float), by Open3D ray casting of the flat texture mesh."""
-    import open3d as o3d
-
-    k = len(face_uv)
-    P = np.stack([face_uv[..., 0] * width - 0.5, (1.0 - face_uv[..., 1]) * height - 0.5], -1)
-    wrap = np.flatnonzero(face_uv[..., 0].max(1) > 1.0)
-    P = np.concatenate([P, P[wrap] - [width, 0.0]])
-    ids = np.concatenate([np.arange(k), wrap])
-    tri = np.concatenate([P, np.zeros(P.shape[:2] + (1,))], -1).reshape(-1, 3)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(tri.astype(np.float32), np.arange(len(tri), dtype=np.uint32).reshape(-1, 3))
-    jj, ii = np.mgrid[0:height, 0:width]
-    rays = np.zeros((height * width, 6), np.float32)
-    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = ii.ravel(), jj.ravel(), 1.0, -1.0
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
-    hit = np.isfinite(ans["t_hit"].numpy())
-    prim = ans["primitive_ids"].numpy().astype(np.int64)
-    buv = ans["primitive_uvs"].numpy().astype(np.float64)
-    face = np.where(hit, ids[np.where(hit, prim, 0)], -1)
-    bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
-    return face, np.where(hit[:, None], bary, 0.0)
-
-
 def fill_gutters(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """image (h, w, 3) with every texel outside `covered` (h, w) bool given its nearest covered texel's
     colour, so that filtering at a chart's border does not bleed the background in."""
@@ -136,17 +111,25 @@ def fill_gutters(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
 
 
 class _LazyRasters:
-    """A layout's per-material rasters (_layout_rasters), each made on first use only."""
+    """A layout's per-material rasters (face, barycentric, covered: cylinder.rasterize_face_uv, the
+    texture step's own), each made on first use only. Where faces overlap in a chart, the texture
+    step's rule decides (fill.overlap_priority: the outer sheet, not the ears), so a head baked into
+    a facefit texture's layout takes the surface that texture shows there."""
 
     def __init__(self, layout: Layout):
-        self.layout, self.done = layout, {}
+        self.layout, self.done, self.priority = layout, {}, None
 
     def __getitem__(self, k: int):
         if k not in self.done:
+            if self.priority is None:
+                from ..generic import load_generic_head
+                from .fill import overlap_priority
+
+                self.priority = overlap_priority(load_generic_head())
             lay = self.layout
             w, h = lay.sizes[k]
             sel = np.flatnonzero(lay.face_material == k)
-            face, bary = texel_faces(lay.face_uv[sel], int(w), int(h))
+            face, bary = rasterize_face_uv(lay.face_uv[sel], int(w), int(h), self.priority[sel])
             face = np.where(face >= 0, sel[np.maximum(face, 0)], -1)
             self.done[k] = (face, bary, (face >= 0).reshape(int(h), int(w)))
         return self.done[k]
