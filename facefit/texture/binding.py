@@ -152,6 +152,17 @@ def forehead_vertices(head, fit_vertices: np.ndarray, cfg) -> np.ndarray:
             & (P[:, 2] > g[2] - 40.0))
 
 
+def feature_vertices(head) -> np.ndarray:
+    """(n,) bool: the generic head's vertices in its eyes, nose and mouth regions (those annotated)."""
+    feature = np.zeros(head.n_vertices, bool)
+    for name in ("eyes", "nose", "mouth"):
+        try:
+            feature[head.region(name)] = True
+        except FacefitError:
+            pass
+    return feature
+
+
 @dataclass(frozen=True)
 class Binding:
     """The vertex binding of a fit to its scan's colour image.
@@ -189,13 +200,7 @@ def bind_to_image(fit_vertices: np.ndarray, faces: np.ndarray, fit_uv: np.ndarra
     if fore.sum() < cfg.forehead_min_vertices:
         # a scan cut off above the brows (or a fringe over the forehead): the cheeks and chin, the
         # face's skin outside the eyes, nose and mouth, stand in for the forehead
-        feature = np.zeros(len(uv), bool)
-        for name in ("eyes", "nose", "mouth"):
-            try:
-                feature[head.region(name)] = True
-            except FacefitError:
-                pass
-        cheeks = scan_bound & ~scalp & ~feature
+        cheeks = scan_bound & ~scalp & ~feature_vertices(head)
         if cheeks.sum() > fore.sum():
             fore, sample = cheeks, "cheeks (the forehead is not bound)"
     skin = skin_model(colours[fore], cfg)

@@ -35,7 +35,7 @@ import scipy.sparse as sp
 
 from ..errors import FacefitError
 from ..mesh import Mesh, edges_unique
-from .binding import Binding, sample_image
+from .binding import Binding, feature_vertices, sample_image
 from .cylinder import cylinder_axes, cylindrical_coordinates, cylindrical_face_uv, rasterize_face_uv
 
 # --------------------------------------------------------------------------------------------
@@ -73,14 +73,8 @@ def _derived(face_uv, width, height, face, bary, head) -> TextureLayout:
 
     cov = face >= 0
     _, (ri, ci) = distance_transform_edt(~cov.reshape(height, width), return_indices=True)
-    feature_v = np.zeros(head.n_vertices, bool)
-    for name in ("eyes", "nose", "mouth"):
-        try:
-            feature_v[head.region(name)] = True
-        except FacefitError:
-            pass
     feature = np.zeros(height * width, bool)
-    feature[cov] = feature_v[head.faces].any(1)[face[cov]]
+    feature[cov] = feature_vertices(head)[head.faces].any(1)[face[cov]]
     socket = np.zeros(height * width, bool)
     socket[cov] = socket_faces(head)[face[cov]]
     idx = np.flatnonzero(cov)
