@@ -351,3 +351,20 @@ def test_read_scan_gives_the_corner_uv_of_an_obj_with_uv_seams(tmp_path):
     (tmp_path / "n.obj").write_text(seam.replace("f 1/5", "f 1/1"))
     _, info = read_scan(tmp_path / "n.obj", units="mm", check_size=False)
     assert info["uv_seam_vertices"] == 0 and "corner_uv" not in info
+
+
+def test_the_eye_sockets_are_behind_the_eyes_not_the_back_of_the_skull(head):
+    """fill.socket_faces: the closed eye sockets, between each eye's corners and behind them (they
+    read the scanned eyeballs, bound or not); the back of the skull at the eyes' height and width
+    lies behind the eyes too, and is not one (18 of its faces were)."""
+    from facefit.texture.fill import socket_faces
+
+    sock = socket_faces(head)
+    T = head.head_frame()
+    P = head.vertices @ T[:3, :3].T + T[:3, 3]
+    C = P[head.faces].mean(1)
+    lm = head.points("landmarks")
+    assert 200 < sock.sum() < 400
+    corners_z = min(P[lm[n], 2] for n in ("en_l", "ex_l", "en_r", "ex_r"))
+    assert (C[sock, 2] > corners_z - 45.0).all() and (C[sock, 2] < corners_z).all()
+    assert (C[sock, 0] > 0).sum() > 50 and (C[sock, 0] < 0).sum() > 50  # both eyes

@@ -84,8 +84,9 @@ def _derived(face_uv, width, height, face, bary, head) -> TextureLayout:
 
 def socket_faces(head, depth_mm: float = 3.0, half_height_mm: float = 9.0) -> np.ndarray:
     """(m,) bool: the generic head's faces inside an eye opening (between the eye's corners en, ex
-    sideways, within half_height_mm of their height) and wholly more than depth_mm behind them
-    (head frame): the closed eye sockets, some 5-30 mm behind a scan's eyeballs."""
+    sideways, within half_height_mm of their height) and wholly more than depth_mm behind them, in
+    front of the tragions (head frame): the closed eye sockets, some 5-30 mm behind a scan's
+    eyeballs (not the back of the skull, which lies behind the eyes too)."""
     T = head.head_frame()
     P = head.vertices @ T[:3, :3].T + T[:3, 3]
     lm = head.points("landmarks")
@@ -97,7 +98,7 @@ def socket_faces(head, depth_mm: float = 3.0, half_height_mm: float = 9.0) -> np
         lo, hi = min(en[0], ex[0]), max(en[0], ex[0])
         y = 0.5 * (en[1] + ex[1])
         out |= ((C[:, 0] > lo) & (C[:, 0] < hi) & (np.abs(C[:, 1] - y) < half_height_mm)
-                & (zmax < min(en[2], ex[2]) - depth_mm))
+                & (zmax < min(en[2], ex[2]) - depth_mm) & (C[:, 2] > 0.0))
     return out
 
 
