@@ -368,3 +368,38 @@ def test_the_eye_sockets_are_behind_the_eyes_not_the_back_of_the_skull(head):
     corners_z = min(P[lm[n], 2] for n in ("en_l", "ex_l", "en_r", "ex_r"))
     assert (C[sock, 2] > corners_z - 45.0).all() and (C[sock, 2] < corners_z).all()
     assert (C[sock, 0] > 0).sum() > 50 and (C[sock, 0] < 0).sum() > 50  # both eyes
+
+
+def test_the_eyes_textures_show_the_scan_straight_in_front_of_the_sockets(head, cfg):
+    """facefit.texture.eyes: each closed eye socket gets its own chart (its frontal projection), and
+    each texel the scan's colour straight in front of its point on the socket; on a plane in front
+    of the eyes whose colour is a known function of (x, y), every texel holds that function at its
+    own point. A scan beyond eye_chart_reach_mm gives no eye textures (the cylinder keeps them)."""
+    from facefit.texture.eyes import eye_charts, eye_textures
+    from facefit.texture.fill import ScanLookup
+
+    T = head.head_frame()
+    P = head.vertices @ T[:3, :3].T + T[:3, 3]  # the generic head in its own frame: forward is +z
+    lm = head.points("landmarks")
+    z_eyes = max(P[lm[n], 2] for n in ("en_l", "ex_l", "en_r", "ex_r"))
+    img = _gradient_image(200, 240)
+    for gap, want in ((5.0, 2), (200.0, 0)):
+        plane = _plane_scan(61)
+        V = np.column_stack([plane.vertices[:, 0] * 1.2 - 60.0, plane.vertices[:, 1] - 40.0,
+                             np.full(plane.n_vertices, z_eyes + gap)])
+        lookup = ScanLookup.build(Mesh(V, plane.faces, uv=plane.uv), img)
+        eyes = eye_textures(P, head.faces, lookup, cfg, np.array([0.0, 0.0, 1.0]))
+        assert len(eyes) == want
+    charts = {c.side: c for c in eye_charts(float(cfg.eye_chart_px_per_mm))}
+    for e in eyes:
+        chart = charts[e.side]
+        w, h = chart.size
+        assert e.material == f"eye_{e.side}" and e.image.shape == (h, w, 3) and e.report["seen"] == 1.0
+        assert np.array_equal(e.faces, chart.faces) and (e.face_uv >= 0).all() and (e.face_uv <= 1).all()
+        assert np.sign(P[head.faces[e.faces]][..., 0].mean()) == (1 if e.side == "l" else -1)  # x: the subject's left
+        on = np.flatnonzero(chart.texel_face >= 0)
+        b, f = chart.texel_bary[on], head.faces[chart.texel_face[on]]
+        xy = np.einsum("kc,kcj->kj", b, P[f][..., :2])
+        want_rg = np.column_stack([(xy[:, 0] + 60.0) / 120.0, (xy[:, 1] + 40.0) / 100.0])
+        got = e.image.reshape(-1, 3)[on, :2] / 255.0
+        assert np.abs(got - want_rg).max() < 3.0 / 255

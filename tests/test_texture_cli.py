@@ -85,7 +85,8 @@ def test_obj_reads_back_with_materials(textured):
     t = read_textured_obj(textured / "head.obj")
     assert t.materials[0] == "skin" and t.images["skin"].shape == (500, 800, 3)
     # the ear step (facefit.texture.ears): each ear its own material and image
-    assert set(t.materials[1:]) <= {"ear_l", "ear_r"} and all(t.images[m].ndim == 3 for m in t.materials)
+    assert set(t.materials[1:]) <= {"ear_l", "ear_r", "eye_l", "eye_r"} and all(t.images[m].ndim == 3 for m in t.materials)
+    assert {"eye_l", "eye_r"} <= set(t.materials)  # the eyes: a texture each (facefit.texture.eyes)
     assert len(t.vertices) == head.n_vertices and np.array_equal(t.faces, head.faces)
     assert (t.face_uv[..., 0] >= 0).all() and (t.face_uv[..., 0] < 1.5).all()
     # the generic reader takes it too (one uv per vertex there)

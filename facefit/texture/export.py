@@ -1,5 +1,5 @@
-"""The textured head's files: head.obj + head.mtl + head_texture.png (+ ear_l.png, ear_r.png, the ears
-as their own materials), head.glb (one file, the images embedded) and head_colours.ply (vertex colours).
+"""The textured head's files: head.obj + head.mtl + head_texture.png (+ ear_l.png, ear_r.png, eye_l.png,
+eye_r.png: the ears and eyes as their own materials), head.glb (one file, the images embedded) and head_colours.ply (vertex colours).
 
 Texture coordinates are per face corner (the cylinder's seam and the ears need their own), so the
 OBJ writes one `vt` per distinct (u, v) and the GLB one vertex per distinct (vertex, uv) pair in
@@ -34,8 +34,9 @@ class Material:
 
 
 def head_materials(n_faces: int, face_uv: np.ndarray, image: np.ndarray, ears: list | None = None) -> list[Material]:
-    """The head's materials: the skin (every face the ears do not take, the cylindrical face_uv
-    (m, 3, 2) and image) and one per ear texture (EarTexture: side, faces, face_uv, image)."""
+    """The head's materials: the skin (every face the parts do not take, the cylindrical face_uv
+    (m, 3, 2) and image) and one per part with a texture of its own (ears.EarTexture, eyes.EyeTexture:
+    side, faces, face_uv, image; named by its `material`, else ear_<side>)."""
     taken = np.zeros(n_faces, bool)
     mats = []
     for ear in ears or []:
@@ -46,8 +47,8 @@ def head_materials(n_faces: int, face_uv: np.ndarray, image: np.ndarray, ears: l
             raise FacefitError(f"ear texture '{ear.side}' names faces outside the head or has no uv for each: "
                                "check the ear step")
         taken[f] = True
-        mats.append(Material(f"ear_{ear.side}", np.asarray(ear.image, np.uint8), f, np.asarray(ear.face_uv, np.float64),
-                             f"ear_{ear.side}.png"))
+        name = getattr(ear, "material", None) or f"ear_{ear.side}"
+        mats.append(Material(name, np.asarray(ear.image, np.uint8), f, np.asarray(ear.face_uv, np.float64), f"{name}.png"))
     skin = np.flatnonzero(~taken)
     return [Material(SKIN, np.asarray(image, np.uint8), skin, np.asarray(face_uv, np.float64)[skin], TEXTURE_FILE)] + mats
 

@@ -123,12 +123,14 @@ def staged_output(out: Path):
 
 @dataclass
 class TexturedHead:
-    """A textured fit: texture (fill.CylindricalTexture), ears [EarTexture], materials [export.Material], report."""
+    """A textured fit: texture (fill.CylindricalTexture), ears [EarTexture], materials [export.Material],
+    report, eyes [eyes.EyeTexture]."""
 
     texture: object
     ears: list
     materials: list
     report: dict = field(default_factory=dict)
+    eyes: list = field(default_factory=list)
 
 
 def warm_opencv_lab():
@@ -157,6 +159,19 @@ def _ear_step(fit, scan: Mesh, image: np.ndarray, cfg: dict, points, report: dic
         warm.join()
     out = ears_mod.ear_textures(fit, scan, image, ears_mod.ear_config(cfg), points)
     report["ears"] = {"done": True, "sides": [e.side for e in out], "seconds": round(time.perf_counter() - t0, 4),
+                      "reports": {e.side: e.report for e in out}}
+    return out
+
+
+def _eye_step(fit, lookup, tc, report: dict) -> list:
+    """The eyes' own textures (facefit.texture.eyes), their report in report["eyes"]."""
+    from ..generic import load_generic_head
+    from .eyes import eye_textures
+
+    t0 = time.perf_counter()
+    forward = load_generic_head().head_frame(fit.vertices)[2, :3]  # the head frame's z in the scan's frame
+    out = eye_textures(fit.vertices, fit.faces, lookup, tc, forward)
+    report["eyes"] = {"sides": [e.side for e in out], "seconds": round(time.perf_counter() - t0, 4),
                       "reports": {e.side: e.report for e in out}}
     return out
 
@@ -219,8 +234,9 @@ def texture_fit(fit, scan: Mesh, image: np.ndarray | None, cfg: dict | None = No
     ear_list = _ear_step(fit, scan, image, cfg, ear_points, report, warm) if (ears and image is not None) else []
     if image is None:
         report["ears"] = {"done": False, "reason": "no colour image"}
-    mats = head_materials(len(fit.faces), tex.face_uv, tex.image, ear_list)
-    return TexturedHead(tex, ear_list, mats, report)
+    eye_list = _eye_step(fit, lookup, tc, report) if (image is not None and tc.eye_chart) else []
+    mats = head_materials(len(fit.faces), tex.face_uv, tex.image, ear_list + eye_list)
+    return TexturedHead(tex, ear_list, mats, report, eye_list)
 
 
 def save_textured_head(out_dir, fit, result: TexturedHead, units: str = "mm") -> list[Path]:

@@ -330,7 +330,7 @@ def normalise_rigidly(vertices: np.ndarray, reference: np.ndarray) -> np.ndarray
 
 
 def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, images: list, view: str,
-                    size: int, center: np.ndarray, extent: float) -> np.ndarray:
+                    size: int, center: np.ndarray, extent: float, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     """(size, size, 3) uint8 render (facefit.render, smooth shading) of a mesh with per-corner uv and
     several images: the images are stacked into one atlas (each followed by a copy of its left half,
     for u past 1 at a cylindrical seam) and the vertices split where their atlas uv differ."""
@@ -359,7 +359,7 @@ def render_textured(vertices: np.ndarray, faces: np.ndarray, layout: Layout, ima
     key = np.column_stack([faces.reshape(-1).astype(np.float64), np.round(out, 7)])
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
     mesh = Mesh(vertices[uniq[:, 0].astype(np.int64)], inv.reshape(-1, 3), uv=uniq[:, 1:], texture=atlas)
-    return render(mesh, view=view, size=(size, size), center=center, extent=extent, mode="color", smooth=True)
+    return render(mesh, view=view, size=(size, size), center=center, extent=extent, mode="color", smooth=True, up=up)
 
 
 def _check_out(out: Path, a: Path, b: Path) -> None:

@@ -1,6 +1,7 @@
 """`facefit texture FIT --scan SCAN --out DIR [--ear-points FILE] [--units auto|mm|cm|m]`: the full-head
 cylindrical texture and the ear textures of a fit already made (paper section 6). Writes head.obj,
-head.mtl, head_texture.png, ear_l.png / ear_r.png, head.glb, head_colours.ply and texture.json into DIR.
+head.mtl, head_texture.png, ear_l.png / ear_r.png, eye_l.png / eye_r.png, head.glb, head_colours.ply and
+texture.json into DIR.
 
 `facefit texture DB [--workers W] [--force]`: FIT a database folder: every ok fit DB/fits/<id>/ is
 textured with its own scan into DB/textures/<id>/ (the same files) through the stage runner
