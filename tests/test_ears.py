@@ -99,8 +99,8 @@ def test_ear_points_file(tmp_path):
 def test_ear_textures_on_a_simulated_scan(fitted_scan, ear_cfg, small_db):
     from facefit.generic import load_generic_head
     from facefit.io.images import read_image_rgb
-    from facefit.texture.ears import ear_textures, ear_topology
     from facefit.texture.binding import sample_image
+    from facefit.texture.ears import ear_textures, ear_topology
 
     fit, scan, sid = fitted_scan
     ears = ear_textures(fit, scan, scan.texture, ear_cfg)
