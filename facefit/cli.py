@@ -25,7 +25,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 from . import __version__
-from .deferred_imports import deferred_plotting_imports
+from .deferred_imports import defer_numpy_submodules, deferred_plotting_imports, plain_scipy_docstrings
 from .errors import FacefitError
 
 # (command, module, one-line help); modules are imported only when their command runs
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         from .config import load_config
 
         load_config()  # a bad configuration is refused before any work
-        with deferred_plotting_imports():  # 0.35 s of every command's start
+        defer_numpy_submodules()  # before scipy loads: 0.05-0.07 s of CPU
+        with deferred_plotting_imports(), plain_scipy_docstrings():  # 0.35 s and 0.07 s of every command's start
             return int(importlib.import_module(args._module).run(args) or 0)
     except FacefitError as exc:
         print(f"facefit {args.command}: error: {exc}", file=sys.stderr)

@@ -135,6 +135,22 @@ def _parse_obj_faces(blocks: dict, n_v: int, n_vt: int) -> tuple[np.ndarray, np.
     return _parse_obj_faces_slow(_lines(chunks, b"f"), n_v, n_vt)
 
 
+def vertex_uv(n_vertices: int, fv: np.ndarray, vt: np.ndarray, ft: np.ndarray) -> tuple[np.ndarray, int]:
+    """(uv (n_vertices, 2) float: one texture coordinate per vertex, 0 where no face uses the vertex;
+    the number of seam vertices, whose corners disagree) from faces fv (m, 3) into the vertices and
+    ft (m, 3) into vt (k, 2). At a seam the last corner wins."""
+    if len(vt) == n_vertices and np.array_equal(fv, ft):
+        # vt in vertex order (facefit's own files): no seam, no per-corner gather (0.09 s at 158k)
+        uv = np.zeros((n_vertices, 2))
+        used = np.bincount(fv.ravel(), minlength=n_vertices) > 0
+        uv[used] = vt[used]
+        return uv, 0
+    uv = np.zeros((n_vertices, 2))
+    uv[fv.ravel()] = vt[ft.ravel()]
+    seam = np.abs(uv[fv.ravel()] - vt[ft.ravel()]).max(axis=1) > 1e-9
+    return uv, int(len(np.unique(fv.ravel()[seam])))
+
+
 def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
     """texture=False: the texture image is not decoded (a fit needs the uv only: james' 2400 x 1600 JPEG
     and OpenCV's import cost 0.1-0.2 s of a command)."""
@@ -171,10 +187,7 @@ def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
     if VT is not None and ft is not None and len(fv):
         if ft.min() < 0 or ft.max() >= len(VT):
             raise FacefitError(f"{path} has faces indexing missing texture coordinates: the file is corrupt")
-        uv = np.zeros((len(vertices), 2))
-        uv[fv.ravel()] = VT[ft.ravel()]  # one uv per vertex; at seams the last corner wins
-        seam = np.abs(uv[fv.ravel()] - VT[ft.ravel()]).max(axis=1) > 1e-9
-        meta["uv_seam_vertices"] = int(len(np.unique(fv.ravel()[seam])))
+        uv, meta["uv_seam_vertices"] = vertex_uv(len(vertices), fv, VT, ft)
     elif VT is not None and len(VT) == len(vertices):
         uv = VT.copy()  # a textured point set: vt in vertex order
     image = None

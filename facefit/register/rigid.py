@@ -74,24 +74,58 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices[idx]))
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
         return PointSet(mesh.vertices[idx], orient_normals_outward(mesh.vertices[idx], np.asarray(pc.normals)))
+    if face_normal is not None:
+        # the fit samples its scan surface three times (pose search, prior, refinement): the areas
+        # of its triangles are computed once (0.04 s of a 300k-triangle scan each time otherwise)
+        area = _scan_face_areas(mesh, face_normal)
+        f = _area_weighted_faces(rng, area, n)
+        tri_f = mesh.vertices[mesh.faces[f]]
+        return PointSet(_barycentric_points(rng, n, tri_f), face_normal[f])
     # one gather and one cross product over all faces serve the areas and the sampled normals
     tri = mesh.vertices[mesh.faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = 0.5 * np.linalg.norm(fn, axis=1)
-    if not (area.sum() > 0):
-        raise FacefitError("scan has no surface area (all triangles degenerate): give a real mesh or point cloud")
-    f = rng.choice(len(area), n, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-    b = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
-    pts = np.einsum("ij,ijk->ik", b, tri[f])
-    if face_normal is not None:
-        return PointSet(pts, face_normal[f])
+    f = _area_weighted_faces(rng, area, n)
+    pts = _barycentric_points(rng, n, tri[f])
     nrm = fn[f] / np.maximum(2 * area[f], 1e-300)[:, None]
     if outward is None:
         outward = winding_points_outward(mesh.vertices, mesh.faces)
     if not outward:
         nrm = -nrm
     return PointSet(pts, nrm)
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) float areas of the triangles faces (m, 3) int of vertices (n, 3) float."""
+    tri = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+_AREAS: dict = {}  # the last scan's triangle areas, keyed by the very arrays they were computed from
+
+
+def _scan_face_areas(mesh: Mesh, face_normal: np.ndarray) -> np.ndarray:
+    """triangle_areas of mesh, cached for as long as the same vertex, face and face-normal arrays
+    (a ScanSurface's: made once per scan and not changed) are passed."""
+    keys = (mesh.vertices, mesh.faces, face_normal)
+    if not (len(_AREAS.get("keys", ())) == 3 and all(a is b for a, b in zip(_AREAS["keys"], keys))):
+        _AREAS.clear()
+        _AREAS.update(keys=keys, area=triangle_areas(mesh.vertices, mesh.faces))
+    return _AREAS["area"]
+
+
+def _area_weighted_faces(rng: np.random.Generator, area: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int: faces drawn with probability proportional to area (m,)."""
+    if not (area.sum() > 0):
+        raise FacefitError("scan has no surface area (all triangles degenerate): give a real mesh or point cloud")
+    return rng.choice(len(area), n, p=area / area.sum())
+
+
+def _barycentric_points(rng: np.random.Generator, n: int, tri: np.ndarray) -> np.ndarray:
+    """(n, 3) uniform random points in the triangles tri (n, 3, 3)."""
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    b = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
+    return np.einsum("ij,ijk->ik", b, tri)
 
 
 def face_template(head, cfg: RigidConfig, n: int) -> PointSet:

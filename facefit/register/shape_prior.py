@@ -126,8 +126,9 @@ _PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are the
 _LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
 
 
-def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
-    """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
+def _prior_cache_path(head, cfg: PriorConfig):
+    """FACEFIT_HOME/cache/shape_prior_<key>: a folder of .npy files (array_cache), keyed by what the
+    prior is built from (its settings, the generic head's vertices, the format and facefit's version)."""
     import facefit
 
     from ..assets import facefit_home
@@ -136,7 +137,12 @@ def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
     half = [] if cfg.targets_half == "all" else [cfg.targets_half, cfg.targets_split_seed]
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, list(cfg.folders), cfg.components, cfg.energy,
                                      head.n_vertices, float(head.vertices.sum()), facefit.__version__, *half]).encode())
-    path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"  # a folder of .npy (array_cache)
+    return facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"
+
+
+def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
+    """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
+    path = _prior_cache_path(head, cfg)
     if path not in _LOADED:  # a batch worker fits many scans with one prior
         _LOADED.clear()
         _LOADED[path] = _read_or_build(path, head, cfg)
