@@ -1,10 +1,12 @@
 #!/usr/bin/env python
 """Wall time of the whole `facefit fit` command (a fresh process: interpreter, imports, reading,
 fit, writing), the current code against a reference version, in ONE run, on a 150k-vertex scan and
-the same scan subdivided to ~2.5M vertices, and on the real scan james (and james subdivided).
+the same scan subdivided to ~2.5M vertices, a simulated structured-light scan (`sl`), and on the real
+scan james (and james subdivided).
 
-    python tools/bench_fit_wall.py --work /tmp/fitwall [--reference b3b5187] [--repeat 3] [--large-repeat 2]
-        [--modes given automatic] [--james ../shared/real-scans/james] [--out docs/fit_speed.md]
+    python tools/bench_fit_wall.py --work /tmp/fitwall [--reference b3b5187] [--current HEAD] [--repeat 3]
+        [--large-repeat 2] [--modes given automatic] [--scans sim sim_dense sl james james_dense]
+        [--james ../shared/real-scans/james] [--out docs/fit_speed.md]
 
 The reference is a `git worktree` of the given commit (made in WORK/ref), run with PYTHONPATH pointing
 at it; the current code is this script's checkout. The two versions alternate run by run, so a
@@ -87,6 +89,17 @@ def make_scans(work: Path, james: Path | None, large_times: int, james_times: in
         return dst
 
     scans["sim_dense"] = {"scan": dense(small, out / "sim_dense.ply", large_times), "truth": truth, "given": sim_given}
+    # a frontal structured-light scan (one side of the head, ~100k vertices) of another subject
+    db_sl = work / "db_sl"
+    if not (db_sl / "scans" / "s0000").is_dir():
+        subprocess.run([sys.executable, "-m", "facefit.cli", "make-db", "--out", str(db_sl), "--n", "1", "--workers", "1",
+                        "--scanner", "structured-light", "--seed", "5"], check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    truth_sl = json.loads((db_sl / "truth" / "s0000" / "landmarks.json").read_text())["landmarks"]
+    truth_sl = {k: np.asarray(v, float) for k, v in truth_sl.items()}
+    sl_given = out / "sl_given.json"
+    atomic_write_json(sl_given, {"units": "mm", "landmarks": {n: truth_sl[n].tolist() for n in GIVEN}})
+    scans["sl"] = {"scan": next(p for p in (db_sl / "scans" / "s0000").glob("scan.*") if p.suffix in (".obj", ".ply")),
+                   "truth": truth_sl, "given": sl_given}
     if james is not None:
         pts = np.asarray(json.loads((james / "james.ljson").read_text())["groups"]["LJSON"]["landmarks"]["points"], float)
         j_given = out / "james_given.json"
@@ -163,6 +176,8 @@ def main(argv=None) -> int:
     p.add_argument("--subdivide", type=int, default=2, help="midpoint subdivisions of the simulated scan (2: 158k -> 2.5M vertices)")
     p.add_argument("--james", type=Path, default=None, help="the real scan's folder (james.obj, james.ljson)")
     p.add_argument("--james-subdivide", type=int, default=4, help="midpoint subdivisions of james (4: 6.4k -> 1.6M vertices; 0: none)")
+    p.add_argument("--scans", nargs="+", choices=["sim", "sim_dense", "sl", "james", "james_dense"],
+                   help="time only these scans (default: all that are made)")
     p.add_argument("--out", type=Path, help="write the markdown table here")
     p.add_argument("--only-make-scans", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -182,6 +197,8 @@ def main(argv=None) -> int:
     scans = make_scans(work, james, args.subdivide, args.james_subdivide)  # made: only looked up
     if args.only_make_scans:
         return 0
+    if args.scans:
+        scans = {k: v for k, v in scans.items() if k in args.scans}
     load_start = os.getloadavg()
     versions = {"current": current, "reference": ref}
     first = next(iter(scans.values()))
@@ -204,7 +221,7 @@ def main(argv=None) -> int:
                     cpus[v].append(cpu)
                     fits[v] = (lms, rep)
                     n_vertices = rep.get("scan_vertices", n_vertices)
-            row = {"vertices": n_vertices, "wall": {v: float(np.median(w)) for v, w in walls.items()},
+            row = {"vertices": n_vertices, "load": os.getloadavg()[0], "wall": {v: float(np.median(w)) for v, w in walls.items()},
                    "cpu": {v: float(np.median(c)) for v, c in cpus.items()}, "walls": walls, "landmarks": {v: f[0] for v, f in fits.items()},
                    "seconds": {v: f[1].get("seconds", {}) for v, f in fits.items()},
                    "scan_resolution": fits["current"][1].get("scan_resolution"),
@@ -224,13 +241,14 @@ def main(argv=None) -> int:
          f"{load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end. Medians of {args.repeat} runs per version "
          f"({args.large_repeat} on the dense scans), the versions alternating, after an untimed run of each "
          f"(compiled modules and caches in place, as in a user's install).", "",
-         "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | peak MB current / reference | current landmarks vs truth mm | reference vs truth mm |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "| scan | mode | vertices | current s | reference s | reference / current | CPU s current / reference | reference / current CPU | load | peak MB current / reference | current landmarks vs truth mm | reference vs truth mm |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (label, mode), r in rows.items():
         t = r.get("truth_mm") or {}
         cur, ref_t = (f"{t[v]:.3f}" if v in t else "" for v in ("current", "reference"))
         L.append(f"| {label} | {mode} | {r['vertices']} | {r['wall']['current']:.2f} | {r['wall']['reference']:.2f} | "
                  f"{r['wall']['reference'] / r['wall']['current']:.2f} | {r['cpu']['current']:.2f} / {r['cpu']['reference']:.2f} | "
+                 f"{r['cpu']['reference'] / r['cpu']['current']:.2f} | {r['load']:.1f} | "
                  f"{r['peak_mb']['current']:.0f} / {r['peak_mb']['reference']:.0f} | {cur} | {ref_t} |")
     L += ["", "Dense scan against the original (large / small wall time of each version; landmark distances, "
           "mean / max over every model landmark, and over the inner face: all but " + ", ".join(OUTER) + "; mm):", "",
@@ -248,13 +266,14 @@ def main(argv=None) -> int:
         L.append(f"| {label} | {mode} | {r['wall']['current'] / s['wall']['current']:.2f} "
                  f"({r['cpu']['current'] / s['cpu']['current']:.2f}) | {r['wall']['reference'] / s['wall']['reference']:.2f} "
                  f"({r['cpu']['reference'] / s['cpu']['reference']:.2f}) | {cells} |")
-    L += ["", "Steps of the current version (report.json seconds of the last run):", ""]
+    L += ["", "Steps of each version (report.json seconds of its last run; wall, so the load weighs on them):", ""]
     keys = ["imports", "read", "decimate", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points",
             "local_deformation", "full_resolution", "write"]
-    L += ["| scan | mode | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+    L += ["| scan | mode | version | " + " | ".join(keys) + " |", "|---|---|---|" + "---|" * len(keys)]
     for (label, mode), r in rows.items():
-        sec = r["seconds"]["current"]
-        L.append(f"| {label} | {mode} | " + " | ".join(f"{sec[k]:.2f}" if k in sec else "" for k in keys) + " |")
+        for v in versions:
+            sec = r["seconds"][v]
+            L.append(f"| {label} | {mode} | {v} | " + " | ".join(f"{sec[k]:.2f}" if k in sec else "" for k in keys) + " |")
     text = "\n".join(L) + "\n"
     print(text)
     if args.out:
