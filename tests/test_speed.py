@@ -131,13 +131,16 @@ def test_shape_prior_cache_rebuilds_on_a_changed_config_or_a_broken_file(head):
     path6 = next(iter(sp._LOADED))
     assert path4 != path6 and path4.is_dir() and path6.is_dir()
     assert (p4.n_components, p6.n_components) == (4, 6)
-    # a damaged cache file: rebuilt with the same content
+    # a damaged cache file: rebuilt with the same content. (A new file in its place, as another program
+    # would leave it: truncating the file in place would pull the pages from under p4's memory map.)
+    basis4 = np.array(p4.basis)
+    (path4 / "basis.npy").unlink()
     (path4 / "basis.npy").write_bytes(b"not a numpy file")
     sp._LOADED.clear()
     again = sp.load_shape_prior(head, small)
     assert again.n_components == 4
-    np.testing.assert_array_equal(np.asarray(again.basis), np.asarray(p4.basis))
-    assert np.load(path4 / "basis.npy").shape == np.asarray(p4.basis).shape
+    np.testing.assert_array_equal(np.asarray(again.basis), basis4)
+    assert np.load(path4 / "basis.npy").shape == basis4.shape
     # another generic head (moved vertices) is another key as well
     class Moved:
         n_vertices = head.n_vertices

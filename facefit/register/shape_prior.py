@@ -168,7 +168,9 @@ def _read_or_build(path, head, cfg: PriorConfig) -> ShapePrior:
                              cfg.targets_split_seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
-    return prior
+    # read back: the run that builds the prior fits with the very arrays (float32-rounded bases) that
+    # every later run maps from the cache
+    return ShapePrior.load(path)
 
 
 def similarity_jacobian(X: np.ndarray, center: np.ndarray) -> np.ndarray:
