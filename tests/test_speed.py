@@ -141,12 +141,14 @@ def test_shape_prior_cache_rebuilds_on_a_changed_config_or_a_broken_file(head):
     assert again.n_components == 4
     np.testing.assert_array_equal(np.asarray(again.basis), basis4)
     assert np.load(path4 / "basis.npy").shape == basis4.shape
-    # another generic head (moved vertices) is another key as well
+    # another generic head is another key as well, even one whose vertex sum is the same
     class Moved:
         n_vertices = head.n_vertices
-        vertices = head.vertices + 1.0
+        vertices = head.vertices.copy()
         weights = head.weights
 
+    Moved.vertices[0, 0] += 1.0
+    Moved.vertices[1, 0] -= 1.0
     key_moved = sp._prior_cache_path(Moved, small)
     assert key_moved != path4 == sp._prior_cache_path(head, small)
     sp._LOADED.clear()

@@ -135,8 +135,10 @@ def _prior_cache_path(head, cfg: PriorConfig):
 
     # a half of the targets is its own prior ("all" keeps the key of the full prior's cache file)
     half = [] if cfg.targets_half == "all" else [cfg.targets_half, cfg.targets_split_seed]
+    # the head by a digest of its vertices (a sum would miss an edit that keeps it)
+    head_key = hashlib.sha256(np.ascontiguousarray(head.vertices, np.float64).tobytes()).hexdigest()[:16]
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, list(cfg.folders), cfg.components, cfg.energy,
-                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__, *half]).encode())
+                                     head.n_vertices, head_key, facefit.__version__, *half]).encode())
     return facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"
 
 
