@@ -126,17 +126,25 @@ _PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are the
 _LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
 
 
-def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
-    """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
+def _prior_cache_path(head, cfg: PriorConfig):
+    """FACEFIT_HOME/cache/shape_prior_<key>: a folder of .npy files (array_cache), keyed by what the
+    prior is built from (its settings, the generic head's vertices, the format and facefit's version)."""
     import facefit
 
     from ..assets import facefit_home
 
     # a half of the targets is its own prior ("all" keeps the key of the full prior's cache file)
     half = [] if cfg.targets_half == "all" else [cfg.targets_half, cfg.targets_split_seed]
+    # the head by a digest of its vertices (a sum would miss an edit that keeps it)
+    head_key = hashlib.sha256(np.ascontiguousarray(head.vertices, np.float64).tobytes()).hexdigest()[:16]
     key = hashlib.sha256(json.dumps([_PRIOR_FORMAT, list(cfg.folders), cfg.components, cfg.energy,
-                                     head.n_vertices, float(head.vertices.sum()), facefit.__version__, *half]).encode())
-    path = facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"  # a folder of .npy (array_cache)
+                                     head.n_vertices, head_key, facefit.__version__, *half]).encode())
+    return facefit_home() / "cache" / f"shape_prior_{key.hexdigest()[:16]}"
+
+
+def load_shape_prior(head, cfg: PriorConfig) -> ShapePrior:
+    """The shape prior of the [register.prior] section, built once and cached in FACEFIT_HOME/cache."""
+    path = _prior_cache_path(head, cfg)
     if path not in _LOADED:  # a batch worker fits many scans with one prior
         _LOADED.clear()
         _LOADED[path] = _read_or_build(path, head, cfg)
@@ -162,7 +170,9 @@ def _read_or_build(path, head, cfg: PriorConfig) -> ShapePrior:
                              cfg.targets_split_seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     prior.save(path)
-    return prior
+    # read back: the run that builds the prior fits with the very arrays (float32-rounded bases) that
+    # every later run maps from the cache
+    return ShapePrior.load(path)
 
 
 def similarity_jacobian(X: np.ndarray, center: np.ndarray) -> np.ndarray:
