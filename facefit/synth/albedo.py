@@ -2,7 +2,8 @@
 
 The albedo is painted per texel from the texel's 3D position on the subject (a UV-space raster
 of the base mesh's body faces, made once per image size): skin tone with low-frequency variation,
-lips and eyelids from MakeHuman's UV masks, eyebrow strokes above the eyes. The cap and the hair
+lips bounded by the geometric vermilion line (synth/vermilion.py; or MakeHuman's lips mask),
+eyelids from MakeHuman's UV mask, eyebrow strokes above the eyes. The cap and the hair
 showing under it are not in the albedo (the texture stage must remove them): `cap_hair_masks`
 decides them for scan points in 3D.
 """
@@ -183,17 +184,18 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     """(n, 3) RGB albedo in [0, 1] of skin points: subject-frame positions (n, 3) mm with MakeHuman uv (n, 2).
 
     eyes (2, 3): the eyeball centres. The same function paints the UV-space albedo and colours scan hits,
-    so the scan image and the truth albedo agree. masks: the lips and eyelids masks (sample_mask) at uv,
-    (n,) each, when the caller has them already.
+    so the scan image and the truth albedo agree. masks: the lips' weight (vermilion.lip_weight) and
+    the eyelids mask (sample_mask) at uv, (n,) each, when the caller has them already.
     """
+    from .vermilion import lip_weight
+
     cfg = cfg if cfg is not None else section(load_config(), "synth", SynthConfig)
     rng = np.random.default_rng(int(params["albedo_seed"]))
     skin = skin_color(float(params["skin_tone"]), cfg)
     var = 1.0 + cfg.skin_variation * np.clip(smooth_field(points, rng), -1.5, 1.5)
     img = skin[None, :] * var[:, None]
-    lo, hi = cfg.lip_mask_edges
-    lips_raw, lids_raw = masks if masks is not None else (sample_mask("lips", uv), sample_mask("eyelids", uv))
-    lips = np.clip((lips_raw - lo) / (hi - lo), 0, 1)[:, None]  # a crisp vermilion border
+    lips_w, lids_raw = masks if masks is not None else (lip_weight(uv, cfg), sample_mask("eyelids", uv))
+    lips = np.asarray(lips_w)[:, None]
     lids = np.asarray(lids_raw)[:, None]
     img *= (1 - lips) + lips * np.asarray(cfg.lip_tint)
     img *= (1 - lids) + lids * np.asarray(cfg.eyelid_tint)
@@ -230,13 +232,16 @@ def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = Non
     size = int(size or cfg.albedo_size)
     if size < 16:
         raise FacefitError(f"albedo size {size} is too small: give at least 16 texels")
-    texels, weights, uv, lips, lids = texel_samples(size)  # per process: raster, uv and masks
+    from .vermilion import lip_weight
+
+    texels, weights, uv, _, lids = texel_samples(size)  # per process: raster, uv and masks
     pos = weights @ np.asarray(base_vertices, np.float64)
     img = np.broadcast_to(skin_color(float(params["skin_tone"]), cfg), (size * size, 3)).copy()
     eyes = eye_centers(base_vertices)
     # only the head and neck are painted in detail (the scanner sees nothing else); the body is plain skin
     head = np.flatnonzero(pos[:, 1] > eyes[:, 1].mean() - cfg.albedo_below_eyes_mm)
-    img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, (lips[head], lids[head]))
+    masks = (lip_weight(uv[head], cfg), lids[head])
+    img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, masks)
     return (img.reshape(size, size, 3) * 255 + 0.5).astype(np.uint8)
 
 

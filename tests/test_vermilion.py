@@ -1,0 +1,86 @@
+"""The simulated lips' colour border agrees with the annotated ls, li, ch (synth/vermilion.py).
+
+A colour detector of the vermilion border (register/evidence.py) must find, on a simulated scan,
+the point the simulated truth calls ls / li / ch: the albedo's lip border has to pass through the
+annotated vertices on every generated subject, not only on the base head.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+# the border (lip_weight = 0.5) within this of the annotated vertex, and ch at the lip colour's lateral end
+TOLERANCE_MM = 0.3
+
+
+@pytest.fixture(scope="module")
+def synth_cfg(facefit_home):
+    from facefit.config import load_config, section
+    from facefit.synth.config import SynthConfig
+
+    return section(load_config(), "synth", SynthConfig)
+
+
+@pytest.fixture(scope="module")
+def subjects(facefit_home):
+    """The base head and three generated subjects: two of the default population, one of the
+    out-of-distribution benchmark's (half b of the targets, free-form bumps of 3-8 mm)."""
+    from facefit import makehuman as mh
+    from facefit.config import load_config
+    from facefit.synth.population import sample_subject, subject_base_vertices
+
+    sc = load_config()["synth"]
+    ood = dict(sc, targets_half="b", free_form_amplitude_mm=[3.0, 8.0])
+    out = [("base head", mh.load_base_mesh()["vertices"])]
+    out += [(f"s{i}", subject_base_vertices(sample_subject(i, 31, sc), sc)) for i in (0, 1)]
+    out += [("ood s2", subject_base_vertices(sample_subject(2, 31, ood), ood))]
+    return out
+
+
+def test_lip_border_passes_through_annotated_points(synth_cfg, subjects):
+    from facefit.synth.vermilion import lip_border_offsets
+
+    assert synth_cfg.lip_region == "vermilion"
+    for name, V in subjects:
+        off = lip_border_offsets(V, synth_cfg)
+        for k in ("ls", "li", "ch_l", "ch_r"):
+            assert off[k] <= TOLERANCE_MM, (name, k, off)
+        for k in ("ch_l_lateral", "ch_r_lateral"):
+            assert abs(off[k]) <= TOLERANCE_MM, (name, k, off)
+
+
+def test_makehuman_mask_border_misses_ls(synth_cfg, subjects):
+    """The former simulation (MakeHuman's painted lips mask) fails the same check: its upper border
+    lies 1.4 mm (base head) to 2 mm (subjects) above the annotated ls."""
+    from facefit.synth.vermilion import lip_border_offsets
+
+    old = dataclasses.replace(synth_cfg, lip_region="makehuman_mask")
+    for name, V in subjects[:2]:
+        assert lip_border_offsets(V, old)["ls"] > 1.0, name
+
+
+def test_scan_colour_is_lip_below_ls_and_skin_above(synth_cfg, subjects):
+    """albedo_at (what the scanner paints) turns from skin to lip across ls along the midline."""
+    from facefit.generic import load_generic_head
+    from facefit.synth import albedo as alb
+
+    head = load_generic_head()
+    ls = int(head.base_index[head.points("landmarks")["ls"]])
+    tris, tri_uv = alb.body_triangles()
+    _, V = subjects[1]
+    # the midline triangles at ls: sample their uv 1 mm above and below ls along the surface
+    near = np.flatnonzero((tris == ls).any(1))
+    from facefit.synth.vermilion import surface_samples
+
+    pts, uv = surface_samples(V, tris[near], tri_uv[near], 30)
+    params = {"albedo_seed": 0, "skin_tone": 0.2, "brow_darkness": 0.0, "hair_color": [0.1, 0.1, 0.1]}
+    col = alb.albedo_at(pts, uv, alb.eye_centers(V), params, synth_cfg)
+    mid = np.abs(pts[:, 0] - V[ls, 0]) < 0.3
+    above = mid & (pts[:, 1] > V[ls, 1] + 0.8)
+    below = mid & (pts[:, 1] < V[ls, 1] - 0.8)
+    assert above.sum() > 5 and below.sum() > 5
+    # lip_tint lowers green most: the lip side is redder than the skin side
+    red = col[:, 0] / np.maximum(col[:, 1], 1e-6)
+    assert red[below].min() > red[above].max()
