@@ -84,3 +84,48 @@ def test_scan_colour_is_lip_below_ls_and_skin_above(synth_cfg, subjects):
     # lip_tint lowers green most: the lip side is redder than the skin side
     red = col[:, 0] / np.maximum(col[:, 1], 1e-6)
     assert red[below].min() > red[above].max()
+
+
+def _mouth_plane(slit_half_mm: float, lips_half_mm: float):
+    """A flat textured grid (1 mm cells, z = 0, x -40..40, y -20..20) with lips drawn as an ellipse of
+    half-width lips_half_mm and, along y = 0, a slit 1 mm tall and slit_half_mm long cut out of the
+    mesh (a scanner's unreached mouth corners). Returns (vertices, faces, uv, texture)."""
+    import cv2
+
+    x0, x1, y0, y1, px = -40.0, 40.0, -20.0, 20.0, 0.1
+    tex = np.zeros((int((y1 - y0) / px), int((x1 - x0) / px), 3), np.uint8)
+    tex[:] = (200, 150, 120)
+    cv2.ellipse(tex, (int(-x0 / px), int(y1 / px)), (int(lips_half_mm / px), int(7.0 / px)), 0, 0, 360,
+                (150, 70, 70), -1)
+    gx, gy = np.meshgrid(np.linspace(x0, x1, 81), np.linspace(y0, y1, 41))
+    V = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    uv = np.stack([(V[:, 0] - x0) / (x1 - x0), (V[:, 1] - y0) / (y1 - y0)], 1)
+    i = (np.arange(80)[None, :] + 81 * np.arange(40)[:, None]).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + 82], 1), np.stack([i, i + 82, i + 81], 1)])
+    c = V[F].mean(1)
+    slit = (np.abs(c[:, 1]) < 0.5) & (np.abs(c[:, 0]) < slit_half_mm)
+    return V, F[~slit], uv, tex
+
+
+def test_mouth_corners_at_the_slit_ends_beyond_the_lip_colour():
+    """ch is the slit's lateral end (a hole of the scan), 3 mm beyond the lip colour's tips; without
+    joining the holes the detector stops at the colour's tip (the simulated scans' 1.8 mm ch error)."""
+    from facefit.config import load_config, section
+    from facefit.register.config import EvidenceConfig
+    from facefit.register.evidence import colour_features
+
+    cfg = section(load_config(), "register.evidence", EvidenceConfig)
+    assert cfg.mouth_holes_join
+    V, F, uv, tex = _mouth_plane(slit_half_mm=24.0, lips_half_mm=21.0)
+    truth = {"ch_l": np.array([24.0, 0.0, 0.0]), "ch_r": np.array([-24.0, 0.0, 0.0]),
+             "ls": np.array([0.0, 7.0, 0.0]), "li": np.array([0.0, -7.0, 0.0])}
+    eyes = {"en_l": [30.0, 30.0, 0.0], "ex_l": [40.0, 30.0, 0.0], "en_r": [-30.0, 30.0, 0.0], "ex_r": [-40.0, 30.0, 0.0]}
+    prior = {n: p + np.array([1.0, 1.0, 0.0]) for n, p in truth.items()} | {n: np.array(p) for n, p in eyes.items()}
+    for join, within in ((True, 0.8), (False, None)):
+        dets, _ = colour_features(V, F, uv, tex, prior, dataclasses.replace(cfg, mouth_holes_join=join))
+        got = {d.name: d for d in dets if d.name in truth}
+        for n in ("ls", "li"):
+            assert got[n].accepted and np.linalg.norm(got[n].point - truth[n]) < 0.8, (join, n, got[n])
+        for n in ("ch_l", "ch_r"):
+            err = np.linalg.norm(got[n].point - truth[n])
+            assert (err < within) if join else (err > 2.0), (join, n, err)

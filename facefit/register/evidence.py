@@ -308,9 +308,17 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
     mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
     mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
     centre = img.pixel(((prior["ls"] + prior["li"]) / 2)[None])[0] - [rs.start, cs.start]
-    comp = _component_near(mask, centre, cfg.seed_mm / img.pixel_mm)
-    if comp is None:
+    lips = _component_near(mask, centre, cfg.seed_mm / img.pixel_mm)
+    if lips is None:
         return _reject(names, "no lips near the prior's mouth")
+    comp = lips
+    holes = enclosed_holes(valid) if cfg.mouth_holes_join else np.zeros_like(valid)
+    if (holes & ~lips).any():
+        # the slit between the lips is often a hole (a scanner does not see into the mouth's corners):
+        # the mouth is the lips with the holes they touch, and its lateral ends are the commissures,
+        # beyond the vermilion's tips (ls and li stay the lip colour's)
+        _, pieces = cv2.connectedComponents((lips | holes).astype(np.uint8), connectivity=8)
+        comp = pieces == pieces[lips][0]
     rr, cc = np.nonzero(comp)
     xy = img.xy(rr + rs.start, cc + cs.start)
     width = float(np.ptp(xy[:, 0]))
@@ -318,9 +326,12 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
     fit = float(np.clip(1.0 - abs(width / prior_width - 1.0) / cfg.mouth_width_tolerance, 0.0, 1.0))
     conf = float(np.clip(sep / cfg.separation_full, 0.0, 1.0)) * fit
     why = f"lips {width:.1f} mm wide (prior {prior_width:.1f}), separation {sep:.2f}"
-    mid = (xy[:, 0].max() + xy[:, 0].min()) / 2
-    column = np.abs(xy[:, 0] - mid) <= cfg.midline_mm
-    picks = {"ch_l": int(np.argmax(xy[:, 0])), "ch_r": int(np.argmin(xy[:, 0]))}
+    picks = {"ch_l": (rr[np.argmax(xy[:, 0])], cc[np.argmax(xy[:, 0])]),
+             "ch_r": (rr[np.argmin(xy[:, 0])], cc[np.argmin(xy[:, 0])])}
+    lr, lc = np.nonzero(lips)
+    lxy = img.xy(lr + rs.start, lc + cs.start)
+    mid = (lxy[:, 0].max() + lxy[:, 0].min()) / 2
+    column = np.abs(lxy[:, 0] - mid) <= cfg.midline_mm
     if column.any():
         # ls: the lowest of the columns' tops (the vermilion border dips at the philtrum between the
         # cupid's bow's peaks); li: the lowest of their bottoms
@@ -328,24 +339,40 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
         top = {}
         bottom = {}
         for i in ids:
-            c = int(cc[i])
-            if c not in top or rr[i] < rr[top[c]]:
+            c = int(lc[i])
+            if c not in top or lr[i] < lr[top[c]]:
                 top[c] = i
-            if c not in bottom or rr[i] > rr[bottom[c]]:
+            if c not in bottom or lr[i] > lr[bottom[c]]:
                 bottom[c] = i
-        picks["ls"] = int(max(top.values(), key=lambda i: (rr[i], -abs(xy[i, 0] - mid))))
-        picks["li"] = int(max(bottom.values(), key=lambda i: (rr[i], -abs(xy[i, 0] - mid))))
+        k = int(max(top.values(), key=lambda i: (lr[i], -abs(lxy[i, 0] - mid))))
+        picks["ls"] = (lr[k], lc[k])
+        k = int(max(bottom.values(), key=lambda i: (lr[i], -abs(lxy[i, 0] - mid))))
+        picks["li"] = (lr[k], lc[k])
     out = []
     for name in names:
         if name not in picks:
             out += _reject([name], "no lip pixels at the midline")
             continue
-        k = picks[name]
-        if _on_edge(rr[k], cc[k], comp.shape):
+        r, c = (int(v) for v in picks[name])
+        if _on_edge(r, c, comp.shape):
             out += _reject([name], "the lips run to the window's edge (the prior's mouth is far off)")
             continue
-        p = _point_at(img, (int(rr[k] + rs.start), int(cc[k] + cs.start)))
+        rc = (r + rs.start, c + cs.start)
+        # a corner at a hole's end: the surface at the hole's rim next to it
+        p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
         out.append(_checked(name, p, prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why))
+    return out
+
+
+def enclosed_holes(valid: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the pixels without surface (not valid (h, w)) whose connected piece does not touch
+    the window's border (holes inside the face, not the background around it)."""
+    import cv2
+
+    n, lab_img = cv2.connectedComponents((~valid).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([lab_img[0], lab_img[-1], lab_img[:, 0], lab_img[:, -1]]))
+    out = ~valid & (lab_img > 0)
+    out &= ~np.isin(lab_img, border[border > 0])
     return out
 
 
