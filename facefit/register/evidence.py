@@ -254,6 +254,11 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     across = np.abs((xy - en[:2]) @ np.array([-axis[1], axis[0]]))
     # the fissure lies along the prior's en-ex line: lid creases and brows above it are not searched
     mask = valid & (score > thr) & (across <= cfg.eye_band_mm)
+    if cfg.eye_redness > 0:
+        # the caruncle (pink, between the sclera's end and the inner canthus) and the lids' rims are
+        # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure
+        red = _smooth((L[..., 1] - med[1]) / mad[1], valid, cfg.smooth_mm / img.pixel_mm)
+        mask |= valid & (red > cfg.eye_redness) & (across <= cfg.eye_band_mm)
     import cv2
 
     k = max(1, int(round(cfg.eye_close_mm / img.pixel_mm)))

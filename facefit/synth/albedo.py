@@ -3,7 +3,8 @@
 The albedo is painted per texel from the texel's 3D position on the subject (a UV-space raster
 of the base mesh's body faces, made once per image size): skin tone with low-frequency variation,
 lips bounded by the geometric vermilion line (synth/vermilion.py; or MakeHuman's lips mask),
-eyelids from MakeHuman's UV mask, eyebrow strokes above the eyes. The cap and the hair
+eyelids from MakeHuman's UV mask, the skin inside the lid margins pink (synth/fissure.py: the
+caruncle), eyebrow strokes above the eyes. The cap and the hair
 showing under it are not in the albedo (the texture stage must remove them): `cap_hair_masks`
 decides them for scan points in 3D.
 """
@@ -199,6 +200,10 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     lids = np.asarray(lids_raw)[:, None]
     img *= (1 - lips) + lips * np.asarray(cfg.lip_tint)
     img *= (1 - lids) + lids * np.asarray(cfg.eyelid_tint)
+    from .fissure import caruncle_weight
+
+    car = caruncle_weight(uv, cfg)[:, None]  # the skin inside the lid margins: caruncle and lid rims
+    img *= (1 - car) + car * np.asarray(cfg.caruncle_tint)
     bcfg = cfg
     if brow_height_mm is not None:
         bcfg = dataclasses.replace(cfg, brow_height_mm=float(brow_height_mm))

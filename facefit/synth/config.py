@@ -59,6 +59,8 @@ class SynthConfig(Section):
     lip_line_smooth_mm: float = spec(range=(0.0, 20.0))
     lip_mask_edges: tuple[float, ...] = spec(range=(0.0, 1.0))
     eyelid_tint: RGB = spec(range=(0.0, 1.0))
+    caruncle_tint: RGB = spec(range=(0.0, 1.0))
+    caruncle_edge_mm: float = spec(range=(0.0, 10.0))
     brow_height_mm: float = spec()
     brow_half_width_mm: float = spec(range=(0.0, None))
     brow_thickness_mm: float = spec(range=(0.0, None))

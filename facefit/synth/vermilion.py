@@ -269,32 +269,40 @@ def surface_samples(vertices: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray, 
     return pts, uv
 
 
-def lip_border_offsets(base_vertices: np.ndarray, cfg: SynthConfig, radius_mm: float = 4.0,
-                       grid: int = 24) -> dict[str, float]:
-    """How far the simulated lip colour border lies from the annotated ls, li, ch_l, ch_r of a subject.
+def colour_border_offsets(base_vertices: np.ndarray, weight, vertices: dict[str, int], radius_mm: float = 4.0,
+                          grid: int = 24) -> dict[str, float]:
+    """How far a painted region's border lies from named base-mesh vertices of a subject.
 
-    base_vertices (19158, 3) mm (subject_base_vertices). The body triangles within radius_mm of each
-    landmark are sampled on a grid x grid barycentric grid; the border is where lip_weight crosses 0.5.
-    Returns {name: mm from the landmark to the nearest border sample} and, for ch, {"ch_l_lateral":
-    mm by which the lip colour reaches beyond ch along x (+: lip colour lateral of ch, -: short of it)}.
+    base_vertices (19158, 3) mm (subject_base_vertices); weight: uv (n, 2) -> (n,) in [0, 1] (e.g.
+    lip_weight); vertices {name: base vertex}. The body triangles within radius_mm of each vertex are
+    sampled on a grid x grid barycentric grid; the border is where the weight crosses 0.5 (samples
+    within 0.05 of it). Returns {name: mm from the vertex to the nearest border sample} and
+    {name + "_lateral": mm by which weight >= 0.5 reaches beyond the vertex along x, away from the
+    midline (+: beyond, -: short of it)}.
     """
     from .albedo import body_triangles
 
     tris, tri_uv = body_triangles()
     V = np.asarray(base_vertices, np.float64)
-    lm = _landmark_base_vertices()
     out = {}
-    for name in ("ls", "li", "ch_l", "ch_r"):
-        p = V[lm[name]]
+    for name, v in vertices.items():
+        p = V[v]
         near = np.flatnonzero((np.linalg.norm(V[tris] - p, axis=2) < radius_mm).any(1))
         pts, uv = surface_samples(V, tris[near], tri_uv[near], grid)
-        w = lip_weight(uv, cfg)
-        # the border: samples whose weight is within 5 % of the ramp of 0.5 (within 0.05 ramp widths)
+        w = weight(uv)
         on = np.abs(w - 0.5) < 0.05
         out[name] = float(np.linalg.norm(pts[on] - p, axis=1).min()) if on.any() else float("inf")
-        if name.startswith("ch"):
-            side = np.sign(p[0])
-            lip = w >= 0.5
-            reach = float((side * pts[lip, 0]).max()) if lip.any() else -np.inf
-            out[name + "_lateral"] = reach - side * p[0]
+        side = np.sign(p[0]) if abs(p[0]) > 1e-6 else 1.0
+        inside = w >= 0.5
+        reach = float((side * pts[inside, 0]).max()) if inside.any() else -np.inf
+        out[name + "_lateral"] = reach - side * p[0]
     return out
+
+
+def lip_border_offsets(base_vertices: np.ndarray, cfg: SynthConfig, radius_mm: float = 4.0,
+                       grid: int = 24) -> dict[str, float]:
+    """colour_border_offsets of the lips' colour (lip_weight) at the annotated ls, li, ch_l, ch_r."""
+    lm = _landmark_base_vertices()
+    out = colour_border_offsets(base_vertices, lambda uv: lip_weight(uv, cfg),
+                                {k: lm[k] for k in ("ls", "li", "ch_l", "ch_r")}, radius_mm, grid)
+    return {k: v for k, v in out.items() if not k.endswith("_lateral") or k.startswith("ch")}
