@@ -10,6 +10,12 @@ annotated ls, li, ch (magenta) and sto (cyan). Printed: the border's distance fr
 both lip regions, and, on the midline, the crest's height against ls.
 
     python tools/figure_lips.py --out docs/figures/lips_vermilion.png
+
+With --scans BEFORE_DB AFTER_DB (two databases of `facefit make-db`, made before and after the
+simulation's change, e.g. bench_ood.py's WORK/db_id), a second figure (--scans-out) shows scan
+--scan of each from the front as the colour detector sees it (register/evidence.py's frontal image,
+the truth head as the prior): the mouth and the left eye, the truth ls, li, ch, en, ex (magenta) and
+the detections (yellow; before: the detector without mouth_holes_join and eye_redness).
 """
 from __future__ import annotations
 
@@ -79,6 +85,47 @@ def panel(V: np.ndarray, cfg, title: str, lm: dict[str, int], scale: float = 10.
     return bgr[..., ::-1].copy(), {"crest_minus_ls": crest - V[lm["ls"], 1], "front_minus_ls": front - V[lm["ls"], 1]}
 
 
+def scan_windows(db: Path, scan_id: str, ecfg) -> tuple[list[np.ndarray], dict[str, float]]:
+    """The mouth and left-eye windows of a simulated scan (the detector's frontal image, the truth head
+    as the prior) with the truth (magenta) and detected (yellow) points, and the detections' errors."""
+    import json
+
+    import cv2
+
+    from facefit.generic import load_generic_head
+    from facefit.io import read_mesh, read_scan
+    from facefit.mesh import apply_transform
+    from facefit.register.evidence import colour_features, frontal_image
+
+    head = load_generic_head()
+    lm = head.points("landmarks")
+    scan, _ = read_scan(db / "scans" / scan_id / "scan.obj", units="mm")
+    T = np.array(json.loads((db / "truth" / scan_id / "pose.json").read_text())["scan_from_subject"])
+    Tinv = np.linalg.inv(T)
+    V = apply_transform(Tinv, scan.vertices)
+    H = apply_transform(Tinv, read_mesh(db / "truth" / scan_id / "head.ply").vertices)
+    names = ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "ls", "li")
+    truth = {n: H[lm[n]] for n in names}
+    dets, _ = colour_features(V, scan.faces, scan.uv, scan.texture, truth, ecfg)
+    found = {d.name: d.point for d in dets if d.point is not None}
+    tiles = []
+    for group, margin in ((("ch_l", "ch_r", "ls", "li"), 4.0), (("en_l", "ex_l"), 4.0)):
+        Q = np.array([truth[n] for n in group])
+        half = (Q.max(0) - Q.min(0)) / 2 + margin
+        img = frontal_image(V, scan.faces, scan.uv, scan.texture, (Q.min(0) + Q.max(0)) / 2, float(half[0]),
+                            float(half[1]), 0.1)
+        im = np.ascontiguousarray((img.rgb * 255).astype(np.uint8))
+        im = cv2.resize(im, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        for n in group:
+            for pts, colour in ((truth, (255, 0, 255)), (found, (255, 220, 0))):
+                if n in pts:
+                    r, c = img.pixel(pts[n][None])[0]
+                    cv2.circle(im, (int(round(2 * c)), int(round(2 * r))), 6, colour, 2, cv2.LINE_AA)
+        tiles.append(im)
+    err = {n: float(np.linalg.norm(found[n] - truth[n])) for n in names if n in found}
+    return tiles, err
+
+
 def main(argv=None) -> int:
     from facefit import makehuman as mh
     from facefit.config import load_config, section
@@ -91,7 +138,28 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=REPO / "docs" / "figures" / "lips_vermilion.png")
     p.add_argument("--subjects", type=int, default=3, help="generated subjects (seed 31) besides the base head")
+    p.add_argument("--scans", type=Path, nargs=2, metavar=("BEFORE_DB", "AFTER_DB"))
+    p.add_argument("--scan", default="s0000")
+    p.add_argument("--scans-out", type=Path, default=REPO / "docs" / "figures" / "lips_eyes_detections.png")
     args = p.parse_args(argv)
+    if args.scans:
+        from facefit.register.config import EvidenceConfig
+
+        ecfg = section(load_config(), "register.evidence", EvidenceConfig)
+        before = dataclasses.replace(ecfg, mouth_holes_join=False, eye_redness=0.0)
+        tiles, titles = [], []
+        for label, db, c in (("before", args.scans[0], before), ("after", args.scans[1], ecfg)):
+            ims, err = scan_windows(db, args.scan, c)
+            print(f"{label} {args.scan}: " + ", ".join(f"{k} {v:.2f}" for k, v in err.items()) + " mm from the truth")
+            tiles += ims
+            titles += [f"{label}: mouth", f"{label}: left eye"]
+        # montage wants one tile size: pad each to the largest
+        h = max(t.shape[0] for t in tiles)
+        w = max(t.shape[1] for t in tiles)
+        tiles = [np.pad(t, ((0, h - t.shape[0]), (0, w - t.shape[1]), (0, 0)), constant_values=255) for t in tiles]
+        save_png(args.scans_out, montage(tiles, columns=2, titles=titles))
+        print(f"figure: {args.scans_out}", file=sys.stderr)
+        return 0
     cfg = section(load_config(), "synth", SynthConfig)
     old = dataclasses.replace(cfg, lip_region="makehuman_mask")
     head = load_generic_head()
