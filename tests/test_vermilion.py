@@ -148,3 +148,16 @@ def test_caruncle_colour_ends_at_the_annotated_eye_corners(synth_cfg, subjects):
         # ex: the pink's lateral end (en is its medial end, checked by the border distance above)
         for k in ("ex_l", "ex_r"):
             assert abs(off[k + "_lateral"]) <= TOLERANCE_MM, (name, k, off)
+
+
+def test_cached_line_equals_a_fresh_search(synth_cfg):
+    from facefit import makehuman as mh
+    from facefit.synth import vermilion
+
+    vermilion._base_head_line.cache_clear()
+    cached = vermilion.base_head_vermilion_line(synth_cfg)  # from FACEFIT_HOME/cache after the first build
+    fresh = vermilion.find_vermilion_line(mh.load_base_mesh()["vertices"], synth_cfg)
+    np.testing.assert_array_equal(cached.uv, fresh.uv)
+    np.testing.assert_array_equal(cached.points, fresh.points)
+    assert cached.mm_per_uv == fresh.mm_per_uv
+    assert vermilion._line_cache_path(mh.load_base_mesh()["vertices"], synth_cfg).is_dir()

@@ -201,9 +201,37 @@ def find_vermilion_line(vertices: np.ndarray, cfg: SynthConfig) -> VermilionLine
     return VermilionLine(puv, pts, float(d3.sum() / max(duv.sum(), 1e-12)))
 
 
+def _line_cache_path(base_vertices: np.ndarray, cfg: SynthConfig):
+    """FACEFIT_HOME/cache/vermilion_<key>: keyed by the settings, the base head and facefit's version."""
+    import dataclasses
+    import hashlib
+    import json
+
+    import facefit
+
+    from ..assets import facefit_home
+
+    head_key = hashlib.sha256(np.ascontiguousarray(base_vertices, np.float64).tobytes()).hexdigest()
+    settings = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
+    key = hashlib.sha256(json.dumps([settings, head_key, facefit.__version__]).encode()).hexdigest()[:16]
+    return facefit_home() / "cache" / f"vermilion_{key}"
+
+
 @lru_cache(maxsize=4)
 def _base_head_line(cfg: SynthConfig) -> VermilionLine:
-    return find_vermilion_line(mh.load_base_mesh()["vertices"], cfg)
+    # finding the line costs about 1 s; every make-db worker and test process would pay it
+    from ..array_cache import load_arrays, save_arrays
+
+    base = mh.load_base_mesh()["vertices"]
+    path = _line_cache_path(base, cfg)
+    try:
+        a = load_arrays(path, ("uv", "points", "mm_per_uv"), mmap=False)
+        return VermilionLine(a["uv"], a["points"], float(a["mm_per_uv"].reshape(-1)[0]))
+    except (FileNotFoundError, ValueError):
+        pass
+    line = find_vermilion_line(base, cfg)
+    save_arrays(path, {"uv": line.uv, "points": line.points, "mm_per_uv": np.array(line.mm_per_uv)})
+    return line
 
 
 def base_head_vermilion_line(cfg: SynthConfig) -> VermilionLine:
