@@ -45,6 +45,8 @@ COMMANDS = [
     ("texture", "facefit.texture.texture_cmd", "the full-head cylindrical texture and ear textures of a fit (head.obj, head.glb, ...)"),
     ("process", "facefit.texture.process_cmd", "fit + texture + ears of one scan in one go"),
     ("morph", "facefit.texture.morph_cmd", "morph between two heads (geometry and texture): OBJ frames, renders, GIF/MP4"),
+    ("studio", "facefit.studio.studio_cmd", "the anthropometric slider window: make or edit a head by its measurements (Open3D)"),
+    ("view", "facefit.studio.view_cmd", "inspect a scan, a fit over its scan, a textured head or a database's fits (Open3D)"),
 ]
 
 

@@ -65,6 +65,8 @@ SECTION_CLASSES: dict[str, str] = {
     "texture": "facefit.texture.config:TextureConfig",
     "texture.ears": "facefit.texture.ears_config:EarConfig",
     "morph": "facefit.texture.ears_config:MorphConfig",
+    "studio": "facefit.studio.config:StudioConfig",
+    "view": "facefit.studio.config:ViewConfig",
 }
 
 # "module:NAME" of dicts {old dotted key: its new dotted key}: a user file with a key that moved is told
