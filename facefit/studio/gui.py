@@ -35,13 +35,14 @@ class StudioWindow:
         self.synth_seconds: list[float] = []
         self.messages: list[str] = []
         self._refreshing = False
+        self._shown: dict[str, float] = {}  # the value each slider was last set to by the panel
 
         w = self.window
         em = w.theme.font_size
         self.scene_widget = gui.SceneWidget()
         self.scene_widget.scene = rendering.Open3DScene(w.renderer)
         self.scene_widget.scene.set_background(list(cfg.background))
-        self.meshes = sc.head_meshes(state.vertices, self.faces, self._materials(), cfg.head_colour)
+        self.meshes = sc.head_meshes(state.vertices, self.faces, self._materials(), cfg.head_colour, v_down=False)
         self.mesh_materials = [self._material_record(m) for _n, m in self.meshes]
         self._add_head()
         self._setup_camera()
@@ -61,7 +62,10 @@ class StudioWindow:
         mat = self.rendering.MaterialRecord()
         mat.shader = "defaultLit"
         if mesh.has_textures():
-            mat.albedo_img = mesh.textures[0]
+            import open3d as o3d
+
+            # a new Image: the mesh's own list element cannot be handed over (pybind11 holder)
+            mat.albedo_img = o3d.geometry.Image(np.ascontiguousarray(np.asarray(mesh.textures[0])))
         return mat
 
     def _add_head(self) -> None:
@@ -164,7 +168,8 @@ class StudioWindow:
         try:
             for spec in st.sliders:
                 v = st.value(spec.name)
-                self.sliders[spec.name].double_value = float(np.clip(v, spec.lo, spec.hi))
+                self._shown[spec.name] = float(np.clip(v, spec.lo, spec.hi))
+                self.sliders[spec.name].double_value = self._shown[spec.name]
                 mark = " *" if spec.name in st.requests else ""
                 self.value_labels[spec.name].text = f"{v:.1f}{mark}"
             self.start_label.text = f"Start: {st.start_label}"
@@ -199,7 +204,9 @@ class StudioWindow:
 
     # -- handlers ------------------------------------------------------------------------------------
     def on_slider(self, name: str, value: float) -> None:
-        if self._refreshing:
+        shown = self._shown.get(name)
+        if self._refreshing or (shown is not None and abs(value - shown) <= 1e-5 * max(1.0, abs(shown))):
+            # a slider drawn for the first time reports the value the panel set, rounded to float32: no move
             return
         t0 = time.perf_counter()
         try:

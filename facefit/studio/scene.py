@@ -31,12 +31,14 @@ def triangle_mesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray |
 
 
 def textured_mesh(vertices: np.ndarray, faces: np.ndarray, face_uv: np.ndarray, image: np.ndarray,
-                  normals: np.ndarray | None = None):
-    """A legacy TriangleMesh with one texture: faces (k, 3), face_uv (k, 3, 2) (v up), image (h, w, 3) uint8."""
+                  normals: np.ndarray | None = None, v_down: bool = True):
+    """A legacy TriangleMesh with one texture: faces (k, 3), face_uv (k, 3, 2) (v up), image (h, w, 3) uint8.
+    v_down: flip v for the legacy Visualizer; the gui's Filament scene takes v up as it is."""
     o3d = _o3d()
     mesh = triangle_mesh(vertices, faces, normals)
     uv = np.asarray(face_uv, np.float64).reshape(-1, 2).copy()
-    uv[:, 1] = 1.0 - uv[:, 1]
+    if v_down:
+        uv[:, 1] = 1.0 - uv[:, 1]
     image = np.asarray(image, np.uint8)[..., :3]
     if len(uv) and uv[:, 0].max() > 1.0:
         # faces across the cylinder's seam run past u = 1 (the file formats repeat the image there); the
@@ -51,15 +53,17 @@ def textured_mesh(vertices: np.ndarray, faces: np.ndarray, face_uv: np.ndarray, 
     return mesh
 
 
-def head_meshes(vertices: np.ndarray, faces: np.ndarray, materials=None, colour=(0.8, 0.68, 0.6)) -> list:
+def head_meshes(vertices: np.ndarray, faces: np.ndarray, materials=None, colour=(0.8, 0.68, 0.6),
+                v_down: bool = True) -> list:
     """[(name, TriangleMesh)] of a head: one mesh per material (texture.export.Material: its faces, uv and
-    image; the ears keep their own textures) sharing the head's vertex normals, or one mesh in `colour`."""
+    image; the ears keep their own textures) sharing the head's vertex normals, or one mesh in `colour`
+    (v_down: textured_mesh's)."""
     from ..mesh import vertex_normals
 
     N = vertex_normals(vertices, faces)
     if not materials:
         return [("head", triangle_mesh(vertices, faces, N, np.tile(np.asarray(colour[:3], np.float64), (len(vertices), 1))))]
-    return [(f"head_{m.name}", textured_mesh(vertices, np.asarray(faces)[m.faces], m.face_uv, m.image, N))
+    return [(f"head_{m.name}", textured_mesh(vertices, np.asarray(faces)[m.faces], m.face_uv, m.image, N, v_down))
             for m in materials]
 
 
@@ -110,7 +114,7 @@ def camera_pose(centre: np.ndarray, frame: np.ndarray, view: str) -> tuple[np.nd
 
 
 def render_headless(geometries: list, width: int, height: int, centre: np.ndarray, front: np.ndarray,
-                    up: np.ndarray, zoom: float, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+                    up: np.ndarray, zoom: float, background=(1.0, 1.0, 1.0), point_size: float = 2.0) -> np.ndarray:
     """(height, width, 3) uint8: the legacy o3d geometries rendered offscreen (the legacy Visualizer
     with visible=False: EGL without a display), the camera at `front` of `centre`, `up` its up."""
     from ..errors import FacefitError
@@ -127,6 +131,7 @@ def render_headless(geometries: list, width: int, height: int, centre: np.ndarra
         opt.background_color = np.asarray(background[:3], np.float64)
         opt.mesh_show_back_face = True
         opt.light_on = True
+        opt.point_size = float(point_size)
         ctl = vis.get_view_control()
         ctl.set_lookat(np.asarray(centre, np.float64))
         ctl.set_front(np.asarray(front, np.float64))

@@ -107,6 +107,7 @@ class StudioState:
         self.synthesis = None
         self.last_seconds = 0.0
         self.sliders = self._slider_specs()
+        model._gains()  # the refinement's geometry, built once here rather than in the first slider move (0.3 s)
         self._set_start(start)
 
     # -- what the panel shows ----------------------------------------------------------------------
