@@ -9,9 +9,12 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
 # system packages: Open3D needs libusb, libGL/EGL and OpenMP even headless; xvfb and xdotool run the
-# picking window (`facefit landmarks edit`) on a virtual screen in the tests
+# picking window (`facefit landmarks edit`) on a virtual screen in the tests; Open3D's gui (Filament,
+# `facefit studio`) runs on Vulkan (llvmpipe from mesa-vulkan-drivers without a GPU), and the headless
+# screenshots (`facefit view/studio --screenshot`) on Mesa's EGL (libegl-mesa0, libgl1-mesa-dri), which
+# --no-install-recommends would leave out
 missing=()
-for pkg in libusb-1.0-0 libgl1 libegl1 libgomp1 xvfb xdotool; do
+for pkg in libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libgomp1 libvulkan1 mesa-vulkan-drivers xvfb xdotool; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "ok installed" || missing+=("$pkg")
 done
 command -v python3 >/dev/null 2>&1 || missing+=(python3)
