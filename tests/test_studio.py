@@ -219,19 +219,23 @@ def _picture_checks(path: Path) -> float:
     return float(fg.mean())
 
 
-def test_screenshot_headless(studio_model, tmp_path):
+def test_screenshot_headless(studio_model, tmp_path, monkeypatch, capfd):
+    from facefit.cli import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)  # the picture needs no display (EGL)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     shot = tmp_path / "studio.png"
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    cmd = [sys.executable, "-m", "facefit.cli", "studio", str(studio_model["model"]), "--texture",
-           str(studio_model["texture"]), "--set", "nose.width=30", "--screenshot", str(shot)]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stderr
-    assert "1 measurements set" in r.stdout
+    args = ["studio", str(studio_model["model"]), "--texture", str(studio_model["texture"]), "--set", "nose.width=30"]
+    capfd.readouterr()
+    assert main(args + ["--screenshot", str(shot)]) == 0
+    out, err = capfd.readouterr()
+    assert "1 measurements set" in out, out + err
     share = _picture_checks(shot)
     assert 0.1 < share < 0.9, f"the head covers {share:.0%} of the picture"
     # without a display and without --screenshot: one line, exit 2
-    r = subprocess.run(cmd[:-2], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "needs a display" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert main(args) == 2
+    out, err = capfd.readouterr()
+    assert "needs a display" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.fixture

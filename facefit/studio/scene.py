@@ -120,6 +120,9 @@ def render_headless(geometries: list, width: int, height: int, centre: np.ndarra
     from ..errors import FacefitError
 
     o3d = _o3d()
+    # Open3D logs its EGL fallback and GLFW's "no platform" to stdout, where the command's results go
+    level = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     vis = o3d.visualization.Visualizer()
     if not vis.create_window(window_name="facefit render", width=int(width), height=int(height), visible=False):
         raise FacefitError("Open3D could not open an offscreen render context (EGL): install libegl1 and "
@@ -142,6 +145,7 @@ def render_headless(geometries: list, width: int, height: int, centre: np.ndarra
         img = np.asarray(vis.capture_screen_float_buffer(do_render=True))
     finally:
         vis.destroy_window()
+        o3d.utility.set_verbosity_level(level)
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 

@@ -37,13 +37,13 @@ def run(args) -> int:
         if shot.suffix.lower() != ".png":
             raise FacefitError(f"--screenshot {shot}: give a .png file")
         _check_file_target(shot, "--screenshot")
-    elif sys.platform.startswith("linux"):
+    kind, items = view_items(args.path, cfg, args.scan, args.units)
+    if shot is None and sys.platform.startswith("linux"):
         import os
 
         if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
             raise FacefitError("facefit view needs a display ($DISPLAY is not set): run it on a desktop or under "
                                "xvfb-run, or give --screenshot PNG")
-    kind, items = view_items(args.path, cfg, args.scan, args.units)
     start = 0
     if args.id is not None:
         labels = [label for label, _ in items]
