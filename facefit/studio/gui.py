@@ -143,12 +143,9 @@ class StudioWindow:
             b.set_on_clicked(lambda r=region: self.on_reset(r))
             box.add_child(b)
             for spec in st.sliders_of(region):
-                head = gui.Horiz(0.25 * em)
-                head.add_child(gui.Label(spec.label))
-                head.add_stretch()
-                vl = gui.Label("")
-                head.add_child(vl)
-                box.add_child(head)
+                vl = gui.Label(self._label(spec))  # the slider draws its own value; a set one is marked in its label
+                vl.tooltip = spec.name
+                box.add_child(vl)
                 s = gui.Slider(gui.Slider.DOUBLE)
                 s.set_limits(spec.lo, spec.hi)
                 s.tooltip = f"{spec.name}: database range {spec.lo:.2f} - {spec.hi:.2f} {spec.unit}"
@@ -161,6 +158,12 @@ class StudioWindow:
             p.add_child(box)
         self._refresh_panel()
 
+    def _label(self, spec, requested: bool = False) -> str:
+        """A slider's label, wrapped to the panel's width (about 2 characters per font height), "* " when set."""
+        import textwrap
+
+        return "\n".join(textwrap.wrap(("* " if requested else "") + spec.label, int(1.8 * self.cfg.panel_width_em)))
+
     def _refresh_panel(self) -> None:
         """Every slider at the current head's value (setting double_value does not call the handler)."""
         st = self.state
@@ -170,8 +173,7 @@ class StudioWindow:
                 v = st.value(spec.name)
                 self._shown[spec.name] = float(np.clip(v, spec.lo, spec.hi))
                 self.sliders[spec.name].double_value = self._shown[spec.name]
-                mark = " *" if spec.name in st.requests else ""
-                self.value_labels[spec.name].text = f"{v:.1f}{mark}"
+                self.value_labels[spec.name].text = self._label(spec, spec.name in st.requests)
             self.start_label.text = f"Start: {st.start_label}"
             self.correlated_box.checked = st.correlated
             syn = st.synthesis
@@ -183,6 +185,7 @@ class StudioWindow:
             self.status.text = text
         finally:
             self._refreshing = False
+        self.window.post_redraw()
 
     def _on_layout(self, ctx) -> None:
         r = self.window.content_rect
