@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """How fast the studio window updates the head, and (--figure) a picture of the whole window.
 
-    python tools/bench_studio.py MODEL [--texture SOURCE] [--start HEAD] [--moves 60] [--figure PNG] [--json FILE]
+    python tools/bench_studio.py MODEL [--texture SOURCE] [--start HEAD] [--moves 60] [--no-refine] [--figure PNG] [--json FILE]
 
 Opens the real `facefit studio` window (on $DISPLAY, else on an Xvfb it starts itself) and, on the
 gui thread, calls the slider handler `--moves` times, cycling through every measurement with random
@@ -61,6 +61,7 @@ def main() -> int:
     ap.add_argument("--start")
     ap.add_argument("--moves", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (the window's 'exact' off)")
     ap.add_argument("--figure", help="PNG of the whole window (Xvfb started here)")
     ap.add_argument("--json", help="write the figures as JSON")
     ap.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
@@ -90,7 +91,7 @@ def child(args) -> int:
 
     model = ShapeModel.load(args.model)
     state = StudioState(model, read_head(args.start) if args.start else None,
-                        load_head_texture(args.texture) if args.texture else None)
+                        load_head_texture(args.texture) if args.texture else None, refine=not args.no_refine)
     win = open_window(state, studio_config())
     app, rng, result = win.app, np.random.default_rng(args.seed), {}
 
@@ -105,6 +106,7 @@ def child(args) -> int:
         y = np.asarray(win.synth_seconds) * 1000
         result.update({"moves": int(len(u)), "update_ms_median": float(np.median(u)), "update_ms_p90": float(np.percentile(u, 90)),
                        "update_ms_max": float(u.max()), "synthesize_ms_median": float(np.median(y)),
+                       "scene_ms_median": float(np.median(u - y)), "refine": state.refine,
                        "textured": state.texture is not None, "load_1min": os.getloadavg()[0]})
         win.on_reset(None)
         if args.figure:

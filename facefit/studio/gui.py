@@ -118,6 +118,10 @@ class StudioWindow:
         self.correlated_box.checked = st.correlated
         self.correlated_box.set_on_checked(self.on_correlated)
         p.add_child(self.correlated_box)
+        self.refine_box = gui.Checkbox("exact (refine to the requested values; off: the paper's RBF alone, faster)")
+        self.refine_box.checked = st.refine
+        self.refine_box.set_on_checked(self.on_refine)
+        p.add_child(self.refine_box)
         row = gui.Horiz(0.25 * em)
         for text, fn in (("Reset all", lambda: self.on_reset(None)), ("Save head...", self.on_save_head_dialog),
                          ("Screenshot...", self.on_screenshot_dialog)):
@@ -176,6 +180,7 @@ class StudioWindow:
                 self.value_labels[spec.name].text = self._label(spec, spec.name in st.requests)
             self.start_label.text = f"Start: {st.start_label}"
             self.correlated_box.checked = st.correlated
+            self.refine_box.checked = st.refine
             syn = st.synthesis
             gave = [r for r, g in syn.gave_way.items() if g]
             text = (f"{len(st.requests)} set; head in {1000 * (self.update_seconds[-1] if self.update_seconds else st.last_seconds):.0f} ms"
@@ -229,6 +234,13 @@ class StudioWindow:
             return
         t0 = time.perf_counter()
         self.state.set_correlated(checked)
+        self.update_head(t0)
+
+    def on_refine(self, checked: bool) -> None:
+        if self._refreshing:
+            return
+        t0 = time.perf_counter()
+        self.state.set_refine(checked)
         self.update_head(t0)
 
     def on_start_selected(self, _text: str, index: int) -> None:

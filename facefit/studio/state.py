@@ -94,15 +94,18 @@ class StudioState:
     """What the studio shows and edits.
 
     model: shape_model.ShapeModel; start: model.heads.Head or None (the average head); texture:
-    HeadTexture or None. `requests` {name: value in the measurement's unit} is the current request;
+    HeadTexture or None; refine False: the paper's RBF alone (synthesize --no-refine: faster, the
+    requests met only roughly). `requests` {name: value in the measurement's unit} is the current request;
     `vertices` (n, 3) mm, model frame, the head it gives; `values` (m,) every measurement of that head
     in the catalogue's order (model.names). Every change calls apply(), which synthesises the head
     again from the start (model.synthesize: RBF + refinement, as `facefit synthesize`)."""
 
-    def __init__(self, model, start=None, texture: HeadTexture | None = None, correlated: bool = False):
+    def __init__(self, model, start=None, texture: HeadTexture | None = None, correlated: bool = False,
+                 refine: bool = True):
         self.model = model
         self.texture = texture
         self.correlated = bool(correlated)
+        self.refine = bool(refine)
         self.requests: dict[str, float] = {}
         self.synthesis = None
         self.last_seconds = 0.0
@@ -170,6 +173,11 @@ class StudioState:
         self.correlated = bool(on)
         self.apply()
 
+    def set_refine(self, on: bool) -> None:
+        """The refinement on (requests met exactly) or off (the paper's RBF alone: synthesize --no-refine)."""
+        self.refine = bool(on)
+        self.apply()
+
     def reset(self, region: str | None = None) -> None:
         """Drop every request (region None) or those of one region, and apply."""
         if region is None:
@@ -184,7 +192,8 @@ class StudioState:
     def apply(self) -> None:
         """Synthesise the head of the current request from the start (vertices, values, synthesis)."""
         t0 = time.perf_counter()
-        syn = self.model.synthesize(self.requests, self.start_model, correlated=self.correlated)
+        syn = self.model.synthesize(self.requests, self.start_model, refine=None if self.refine else False,
+                                    correlated=self.correlated)
         self.synthesis = syn
         self.vertices = syn.vertices
         self.values = np.array([syn.achieved[n] for n in self.model.names])
@@ -202,6 +211,7 @@ class StudioState:
         """The slider settings as JSON: `facefit synthesize --params` reads its "requested"."""
         return {"format": PARAMS_FORMAT, "units": {"length": "mm", "angle": "deg"},
                 "requested": {n: round(v, 6) for n, v in self.requests.items()}, "correlated": self.correlated,
+                "refine": self.refine,
                 "start": None if self.start is None else str(self.start.source)}
 
     def save_params(self, path: str | os.PathLike) -> Path:
@@ -224,6 +234,8 @@ class StudioState:
         requests = self.model.check_request(requests)
         if isinstance(doc, dict) and isinstance(doc.get("correlated"), bool):
             self.correlated = doc["correlated"]
+        if isinstance(doc, dict) and isinstance(doc.get("refine"), bool):
+            self.refine = doc["refine"]
         self.set_many(requests)
         return requests
 
@@ -252,7 +264,7 @@ class StudioState:
             atomic_write_json(tmp / "landmarks.json", {"units": units, "landmarks": lm})
             atomic_write_json(tmp / "measurements.json", {
                 "units": {"length": "mm", "angle": "deg"}, "requested": dict(self.requests),
-                "achieved": syn.achieved, "targets": syn.requested, "correlated": self.correlated,
+                "achieved": syn.achieved, "targets": syn.requested, "correlated": self.correlated, "refine": self.refine,
                 "start": None if self.start is None else str(self.start.source)})
             if texture is not None:
                 write_textured_head(tmp, V, faces, list(texture.materials), units)

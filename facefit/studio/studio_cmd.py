@@ -1,5 +1,5 @@
 """`facefit studio MODEL [--start HEAD] [--texture SOURCE] [--params FILE] [--set NAME=VALUE ...]
-[--correlated] [--screenshot PNG]`: the anthropometric modelling window.
+[--correlated] [--no-refine] [--screenshot PNG]`: the anthropometric modelling window.
 
 Sliders per measurement of the model (grouped by region), the head updated on every move
 (ShapeModel.synthesize, as `facefit synthesize`), reset, correlated, start from the average or a
@@ -28,6 +28,8 @@ def add_arguments(parser) -> None:
                         help="an initial slider setting in the measurement's unit; repeat for more; wins over --params")
     parser.add_argument("--correlated", action="store_true", help="unset measurements follow the set ones as the "
                         "database's covariance predicts (the window's checkbox)")
+    parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone, no refinement (faster "
+                        "updates, requests met only roughly; the window's 'exact' checkbox)")
     parser.add_argument("--screenshot", metavar="PNG", help="render the head headlessly into PNG and exit (no window)")
 
 
@@ -42,7 +44,7 @@ def build_state(args):
     model = ShapeModel.load(args.model)
     start = read_head(args.start, args.units) if args.start else None
     texture = load_head_texture(args.texture) if args.texture else None
-    state = StudioState(model, start, texture, correlated=args.correlated)
+    state = StudioState(model, start, texture, correlated=args.correlated, refine=not args.no_refine)
     if params:
         import json
 
@@ -54,7 +56,7 @@ def build_state(args):
         if uncontrolled:
             print(f"studio: --params: {len(uncontrolled)} measurements of features this model has no region for left "
                   "as they are", file=sys.stderr)
-    if params or sets or state.correlated:
+    if params or sets or state.correlated or not state.refine:
         state.set_many({**params, **sets})
     return state
 
@@ -78,9 +80,8 @@ def render_state(state, cfg):
                             cfg.head_colour)
     centre = 0.5 * (V.min(0) + V.max(0))
     front, up = sc.camera_pose(centre, np.eye(3), cfg.view)
-    # the window's camera (fov, distance) as the legacy view's zoom: the share of the default view's extent
     return sc.render_headless([m for _n, m in meshes], cfg.screenshot_width, cfg.screenshot_height, centre, front, up,
-                              zoom=0.62, background=cfg.background)
+                              zoom=cfg.screenshot_zoom, background=cfg.background)
 
 
 def run(args) -> int:

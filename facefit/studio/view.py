@@ -295,7 +295,7 @@ def render_item(item: ViewItem, cfg) -> np.ndarray:
     if not geoms:
         raise FacefitError(f"nothing to draw: every layer of {item.title} is hidden")
     return sc.render_headless(geoms, cfg.screenshot_width, cfg.screenshot_height, item.centre, front, up, cfg.zoom,
-                              cfg.background)
+                              cfg.background, cfg.point_size)
 
 
 def describe(item: ViewItem) -> str:
@@ -371,6 +371,7 @@ def run_window(items: list[tuple[str, Callable]], cfg, layers: list[str] | None 
     opt = vis.get_render_option()
     opt.background_color = np.asarray(cfg.background[:3], np.float64)
     opt.mesh_show_back_face = True
+    opt.point_size = float(cfg.point_size)
     for key, names in (("F", ("fit", "head")), ("T", ("texture",)), ("S", ("scan",)), ("L", ("landmarks",))):
         def cb(v, names=names) -> bool:
             item = state["item"]
