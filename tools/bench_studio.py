@@ -64,8 +64,12 @@ def main() -> int:
     ap.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (the window's 'exact' off)")
     ap.add_argument("--figure", help="PNG of the whole window (Xvfb started here)")
     ap.add_argument("--json", help="write the figures as JSON")
+    ap.add_argument("--no-window", action="store_true", help="the same moves on the StudioState alone (no gui): the "
+                    "synthesis without the scene")
     ap.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.no_window:
+        return state_only(args)
     if not args._child and (args.figure or not os.environ.get("DISPLAY")):
         # the window runs in a child on our own Xvfb, whose framebuffer file gives the whole window's picture
         with tempfile.TemporaryDirectory() as fbdir:
@@ -82,6 +86,34 @@ def main() -> int:
     return child(args)
 
 
+def moves(state, n: int, rng):
+    """n slider moves as (name, value): every measurement in turn, random values inside its range."""
+    specs = state.sliders
+    for k in range(n):
+        s = specs[k % len(specs)]
+        yield k, s.name, float(rng.uniform(s.lo + 0.1 * (s.hi - s.lo), s.hi - 0.1 * (s.hi - s.lo)))
+
+
+def state_only(args) -> int:
+    from facefit.model.heads import read_head
+    from facefit.model.shape_model import ShapeModel
+    from facefit.studio.state import StudioState
+
+    state = StudioState(ShapeModel.load(args.model), read_head(args.start) if args.start else None, None,
+                        refine=not args.no_refine)
+    t = []
+    for k, name, value in moves(state, args.moves, np.random.default_rng(args.seed)):
+        state.set(name, value)
+        t.append(state.last_seconds)
+        if k % 10 == 9:
+            state.reset(None)
+    t = np.asarray(t) * 1000
+    result = {"moves": len(t), "synthesize_ms_median": float(np.median(t)), "synthesize_ms_p90": float(np.percentile(t, 90)),
+              "refine": state.refine, "window": False, "load_1min": os.getloadavg()[0]}
+    print(json.dumps(result, indent=1))
+    return 0
+
+
 def child(args) -> int:
     from facefit.model.heads import read_head
     from facefit.model.shape_model import ShapeModel
@@ -96,10 +128,8 @@ def child(args) -> int:
     app, rng, result = win.app, np.random.default_rng(args.seed), {}
 
     def measure():
-        specs = state.sliders
-        for k in range(args.moves):
-            s = specs[k % len(specs)]
-            win.on_slider(s.name, float(rng.uniform(s.lo + 0.1 * (s.hi - s.lo), s.hi - 0.1 * (s.hi - s.lo))))
+        for k, name, value in moves(state, args.moves, rng):
+            win.on_slider(name, value)
             if k % 10 == 9:
                 win.on_reset(None)  # keep the request small, as a user moving a few sliders does
         u = np.asarray(win.update_seconds) * 1000
@@ -132,6 +162,8 @@ def child(args) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
         app.post_to_main_thread(win.window, app.quit)
+        time.sleep(10.0)
+        os._exit(0)  # a quit posted while llvmpipe is busy can go unserved: the figures are out, end here
 
     def later():
         time.sleep(2.0)

@@ -23,6 +23,7 @@ def triangle_mesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray |
                                      o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
     if normals is not None:
         mesh.vertex_normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+        mesh.compute_triangle_normals()  # the legacy renderer lights nothing without them
     else:
         mesh.compute_vertex_normals()
     if colours is not None:
@@ -77,6 +78,7 @@ def move_vertices(meshes: list, vertices: np.ndarray, faces: np.ndarray) -> None
     for _name, mesh in meshes:
         mesh.vertices = V
         mesh.vertex_normals = N
+        mesh.compute_triangle_normals()
 
 
 def spheres(points: np.ndarray, radius: float, colour, resolution: int = 8):
@@ -133,6 +135,7 @@ def render_headless(geometries: list, width: int, height: int, centre: np.ndarra
         opt = vis.get_render_option()
         opt.background_color = np.asarray(background[:3], np.float64)
         opt.mesh_show_back_face = True
+        opt.mesh_shade_option = o3d.visualization.MeshShadeOption.Color  # smooth: the vertex normals
         opt.light_on = True
         opt.point_size = float(point_size)
         ctl = vis.get_view_control()

@@ -372,6 +372,7 @@ def run_window(items: list[tuple[str, Callable]], cfg, layers: list[str] | None 
     opt.background_color = np.asarray(cfg.background[:3], np.float64)
     opt.mesh_show_back_face = True
     opt.point_size = float(cfg.point_size)
+    opt.mesh_shade_option = o3d.visualization.MeshShadeOption.Color  # smooth shading from the vertex normals
     for key, names in (("F", ("fit", "head")), ("T", ("texture",)), ("S", ("scan",)), ("L", ("landmarks",))):
         def cb(v, names=names) -> bool:
             item = state["item"]
