@@ -121,6 +121,10 @@ def test_a_request_changes_that_measurement_and_reset_restores(loaded_model):
     assert list(st.requests) == ["nose.width"]
     st.reset()
     assert st.requests == {} and np.array_equal(st.vertices, V0)
+    st.set(spec.name, _target(spec), preview=True)  # the paper's RBF alone, as while a slider is dragged
+    assert not st.exact
+    st.apply()
+    assert st.exact and abs(st.value(spec.name) - _target(spec)) < 0.02 * rng
 
 
 def test_person_start_and_correlated(loaded_model, studio_model):
@@ -279,6 +283,9 @@ DRIVER = textwrap.dedent('''
     def finish():
         time.sleep(1.0)  # a few more frames: a stray slider event would show up as a request
         out["requests_after_frames"] = dict(state.requests)
+        out["exact_after_settle"] = state.exact  # the settle timer replaced the drag's preview
+        spec = next(s for s in state.sliders if s.name == "nose.width")
+        out["settled_error"] = abs(state.value("nose.width") - state.requests["nose.width"]) / (spec.hi - spec.lo)
         print("RESULT " + json.dumps(out), flush=True)
         app.post_to_main_thread(win.window, app.quit)
 
@@ -291,6 +298,7 @@ DRIVER = textwrap.dedent('''
         after = [np.asarray(m.vertices) for _n, m in win.meshes]
         out["moved_mm"] = float(max(np.abs(a - b).max() for a, b in zip(after, before)))
         out["state_matches_scene"] = bool(np.allclose(after[0], state.vertices))
+        out["preview"] = not state.exact
         out["requested"] = dict(state.requests)
         out["slider_value"] = win.sliders[name].double_value
         out["measured"] = state.value(name)
@@ -327,5 +335,7 @@ def test_window_handlers_change_the_scene(studio_model, tmp_path, display):
     assert out["after_reset_requests"] == {} and out["after_reset_at_start"]
     # drawing the panel does not turn the sliders' own (float32) values into requests
     assert list(out["requests_after_frames"]) == ["nose.width"]
+    # a slider move shows the fast preview; once the slider rests the exact head meets the request
+    assert out["preview"] and out["exact_after_settle"] and out["settled_error"] < 0.02, out
     share = _picture_checks(shot)
     assert 0.1 < share < 0.9, f"the head covers {share:.0%} of the window's picture"

@@ -17,6 +17,8 @@ class StudioConfig(Section):
     screenshot_height: int = spec(range=(64, 8192), doc="height of a --screenshot picture")
     background: tuple[float, ...] = spec(range=(0.0, 1.0), doc="RGBA background colour of the 3D view, each in [0, 1]")
     head_colour: tuple[float, ...] = spec(range=(0.0, 1.0), doc="RGB colour of an untextured head, each in [0, 1]")
+    settle_seconds: float = spec(range=(0.0, 10.0), doc="after this long without a slider move the exact (refined) head "
+                                 "replaces the fast preview shown while dragging; 0: every move exact")
     grey_texture_size: int = spec(range=(1, 4096), doc="pixels of the plain grey texture an untextured head is saved with")
     screenshot_zoom: float = spec(range=(0.05, 5.0), doc="Open3D view zoom of a --screenshot picture (smaller: closer)")
     camera_fov_deg: float = spec(range=(5.0, 120.0), doc="vertical field of view of the camera")

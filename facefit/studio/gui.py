@@ -36,6 +36,8 @@ class StudioWindow:
         self.messages: list[str] = []
         self._refreshing = False
         self._shown: dict[str, float] = {}  # the value each slider was last set to by the panel
+        self._generation = 0  # slider moves so far: a settle timer acts only if no move came after it
+        self.settle_seconds: list[float] = []
 
         w = self.window
         em = w.theme.font_size
@@ -183,7 +185,7 @@ class StudioWindow:
             self.refine_box.checked = st.refine
             syn = st.synthesis
             gave = [r for r, g in syn.gave_way.items() if g]
-            text = (f"{len(st.requests)} set; head in {1000 * (self.update_seconds[-1] if self.update_seconds else st.last_seconds):.0f} ms"
+            text = (f"{len(st.requests)} set{'' if st.exact else ' (preview: exact on release)'}; head in {1000 * (self.update_seconds[-1] if self.update_seconds else st.last_seconds):.0f} ms"
                     + (f"; bound gave way: {', '.join(gave)}" if gave else ""))
             if self.messages:
                 text += f"\n{self.messages[-1]}"
@@ -217,12 +219,38 @@ class StudioWindow:
             # a slider drawn for the first time reports the value the panel set, rounded to float32: no move
             return
         t0 = time.perf_counter()
+        preview = self.state.refine and self.cfg.settle_seconds > 0
         try:
-            self.state.set(name, value)
+            self.state.set(name, value, preview=preview)
         except FacefitError as exc:
             self._note(str(exc))
             return
         self.update_head(t0)
+        if preview:
+            self._schedule_settle()
+
+    def _schedule_settle(self) -> None:
+        """After [studio] settle_seconds without another move, the exact (refined) head replaces the preview."""
+        import threading
+
+        self._generation += 1
+        generation = self._generation
+
+        def fire() -> None:
+            self.app.post_to_main_thread(self.window, lambda: self.settle(generation))
+
+        timer = threading.Timer(self.cfg.settle_seconds, fire)
+        timer.daemon = True
+        timer.start()
+
+    def settle(self, generation: int | None = None) -> None:
+        """Replace a preview head by the exact one (skipped when a newer move has come since: generation)."""
+        if (generation is not None and generation != self._generation) or self.state.exact:
+            return
+        t0 = time.perf_counter()
+        self.state.apply()
+        self.update_head(None)
+        self.settle_seconds.append(time.perf_counter() - t0)
 
     def on_reset(self, region: str | None) -> None:
         t0 = time.perf_counter()

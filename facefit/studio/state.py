@@ -157,11 +157,12 @@ class StudioState:
         self.requests = {}
         self._set_start(start)
 
-    def set(self, name: str, value: float) -> None:
-        """Request measurement `name` = value (its unit; checked against the database range) and apply."""
+    def set(self, name: str, value: float, preview: bool = False) -> None:
+        """Request measurement `name` = value (its unit; checked against the database range) and apply;
+        preview: with the paper's RBF alone (under a millisecond, the request met roughly), until apply()."""
         self.model.check_request({name: float(value)})
         self.requests[name] = float(value)
-        self.apply()
+        self.apply(preview)
 
     def set_many(self, values: dict[str, float]) -> None:
         """Replace the whole request by values {name: value} (checked) and apply."""
@@ -189,11 +190,14 @@ class StudioState:
             self.requests = {n: v for n, v in self.requests.items() if n not in names}
         self.apply()
 
-    def apply(self) -> None:
-        """Synthesise the head of the current request from the start (vertices, values, synthesis)."""
+    def apply(self, preview: bool = False) -> None:
+        """Synthesise the head of the current request from the start (vertices, values, synthesis); preview:
+        without the refinement whatever `refine` says (`exact` tells which the current head is)."""
         t0 = time.perf_counter()
-        syn = self.model.synthesize(self.requests, self.start_model, refine=None if self.refine else False,
+        refine = self.refine and not preview
+        syn = self.model.synthesize(self.requests, self.start_model, refine=None if refine else False,
                                     correlated=self.correlated)
+        self.exact = refine or not self.refine
         self.synthesis = syn
         self.vertices = syn.vertices
         self.values = np.array([syn.achieved[n] for n in self.model.names])
@@ -253,6 +257,8 @@ class StudioState:
         from ..texture.export import write_textured_head
 
         out = check_output_folder(out, "studio save", marker="measurements.json")
+        if not self.exact:
+            self.apply()  # a slider's preview head is not what is saved
         texture = self.texture or grey
         V, units = self.own_vertices()
         faces = load_generic_head().faces
