@@ -130,13 +130,16 @@ def child(args) -> int:
     def measure():
         for k, name, value in moves(state, args.moves, rng):
             win.on_slider(name, value)
+            win.settle()  # what the settle timer does once the slider rests (nothing when the move was exact)
             if k % 10 == 9:
                 win.on_reset(None)  # keep the request small, as a user moving a few sliders does
-        u = np.asarray(win.update_seconds) * 1000
+        u = np.asarray(win.update_seconds) * 1000  # the handlers' updates (the settles' are in settle_seconds)
         y = np.asarray(win.synth_seconds) * 1000
         result.update({"moves": int(len(u)), "update_ms_median": float(np.median(u)), "update_ms_p90": float(np.percentile(u, 90)),
                        "update_ms_max": float(u.max()), "synthesize_ms_median": float(np.median(y)),
                        "scene_ms_median": float(np.median(u - y)), "refine": state.refine,
+                       "settle_ms_median": float(np.median(win.settle_seconds) * 1000) if win.settle_seconds else None,
+                       "settle_ms_p90": float(np.percentile(win.settle_seconds, 90) * 1000) if win.settle_seconds else None,
                        "textured": state.texture is not None, "load_1min": os.getloadavg()[0]})
         win.on_reset(None)
         if args.figure:

@@ -39,10 +39,10 @@ class ViewItem:
     notes: list = field(default_factory=list)
 
     def layer(self, name: str) -> Layer | None:
-        return next((l for l in self.layers if l.name == name), None)
+        return next((layer_ for layer_ in self.layers if layer_.name == name), None)
 
     def visible_geometries(self) -> list:
-        return [g for l in self.layers if l.visible for g in l.geometries]
+        return [g for layer_ in self.layers if layer_.visible for g in layer_.geometries]
 
 
 def view_config():
@@ -276,12 +276,12 @@ def set_visible(item: ViewItem, names: list[str] | None) -> None:
     """Show exactly the layers named (None: leave the defaults); an unknown name is an error."""
     if names is None:
         return
-    known = [l.name for l in item.layers]
+    known = [layer_.name for layer_ in item.layers]
     for n in names:
         if n not in known:
             raise FacefitError(f"layer '{n}' is not in this view: it has {', '.join(known)}")
-    for l in item.layers:
-        l.visible = l.name in names
+    for layer_ in item.layers:
+        layer_.visible = layer_.name in names
 
 
 def camera_of(item: ViewItem, view: str) -> tuple[np.ndarray, np.ndarray]:
@@ -299,7 +299,8 @@ def render_item(item: ViewItem, cfg) -> np.ndarray:
 
 
 def describe(item: ViewItem) -> str:
-    lines = [item.title] + [f"  [{l.key}] {l.name}: {l.help}{'' if l.visible else ' (hidden)'}" for l in item.layers]
+    lines = [item.title] + [f"  [{layer_.key}] {layer_.name}: {layer_.help}{'' if layer_.visible else ' (hidden)'}"
+                            for layer_ in item.layers]
     lines += [f"  note: {n}" for n in item.notes]
     return "\n".join(lines)
 
@@ -328,9 +329,9 @@ def run_window(items: list[tuple[str, Callable]], cfg, layers: list[str] | None 
         if first:
             set_visible(item, layers)
         elif old is not None:  # keep what the user toggled where the new item has that layer
-            shown = {l.name: l.visible for l in old.layers}
-            for l in item.layers:
-                l.visible = shown.get(l.name, l.visible)
+            shown = {layer_.name: layer_.visible for layer_ in old.layers}
+            for layer_ in item.layers:
+                layer_.visible = shown.get(layer_.name, layer_.visible)
         for g in item.visible_geometries():
             vis.add_geometry(g, reset_bounding_box=first)
         state["index"], state["item"] = index, item
