@@ -151,10 +151,3 @@ def render_headless(geometries: list, width: int, height: int, centre: np.ndarra
         o3d.utility.set_verbosity_level(level)
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
-
-def image_is_blank(image: np.ndarray, background=(1.0, 1.0, 1.0), min_share: float = 0.05) -> bool:
-    """Whether an (h, w, 3) uint8 picture shows (almost) nothing but the background: fewer than min_share of
-    its pixels differ from it by more than 10 of 255."""
-    bg = np.round(np.asarray(background[:3], np.float64) * 255)
-    diff = np.abs(np.asarray(image, np.float64)[..., :3] - bg).max(-1)
-    return bool((diff > 10).mean() < min_share)

@@ -223,7 +223,7 @@ class StudioState:
         from ..pipeline.cache import atomic_write_json
 
         path = Path(path)
-        _check_file_target(path, "params file")
+        check_file_target(path, "params file")
         return atomic_write_json(path, self.params_document())
 
     def load_params(self, path: str | os.PathLike) -> dict[str, float]:
@@ -277,7 +277,7 @@ class StudioState:
         return out
 
 
-def _check_file_target(path: Path, what: str) -> None:
+def check_file_target(path: Path, what: str) -> None:
     """A file path that may be written: not a folder, in a writable existing folder."""
     if path.is_dir():
         raise FacefitError(f"{what} {path} is a folder: give a file path")

@@ -85,14 +85,14 @@ def render_state(state, cfg):
 
 
 def run(args) -> int:
-    from .state import _check_file_target
+    from .state import check_file_target
 
     cfg = studio_config()
     if args.screenshot:
         shot = Path(args.screenshot)
         if shot.suffix.lower() != ".png":
             raise FacefitError(f"--screenshot {shot}: give a .png file")
-        _check_file_target(shot, "--screenshot")
+        check_file_target(shot, "--screenshot")
     else:
         from .gui import check_display
 

@@ -28,7 +28,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from .state import _check_file_target
+    from .state import check_file_target
     from .view import describe, render_item, run_window, set_visible, view_config, view_items
 
     cfg = view_config()
@@ -36,7 +36,7 @@ def run(args) -> int:
     if shot is not None:
         if shot.suffix.lower() != ".png":
             raise FacefitError(f"--screenshot {shot}: give a .png file")
-        _check_file_target(shot, "--screenshot")
+        check_file_target(shot, "--screenshot")
     kind, items = view_items(args.path, cfg, args.scan, args.units)
     if shot is None and sys.platform.startswith("linux"):
         import os
