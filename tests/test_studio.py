@@ -282,6 +282,10 @@ DRIVER = textwrap.dedent('''
 
     def finish():
         time.sleep(1.0)  # a few more frames: a stray slider event would show up as a request
+        for _ in range(300):  # the settle timer's exact head (0.25 s after the move; later on a busy machine)
+            if state.exact:
+                break
+            time.sleep(0.1)
         out["requests_after_frames"] = dict(state.requests)
         out["exact_after_settle"] = state.exact  # the settle timer replaced the drag's preview
         spec = next(s for s in state.sliders if s.name == "nose.width")
