@@ -59,6 +59,8 @@ SECTION_CLASSES: dict[str, str] = {
     "register.unfold": "facefit.register.config:UnfoldConfig",
     "register.quality": "facefit.register.config:QualityConfig",
     "register.evidence": "facefit.register.config:EvidenceConfig",
+    "register.hair": "facefit.register.hair_config:HairConfig",
+    "register.noise": "facefit.register.hair_config:NoiseConfig",
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
     "model": "facefit.model.config:ModelConfig",

@@ -321,6 +321,8 @@ class FitConfig:
     cleanup: CleanupConfig
     rbf: RBFConfig
     texture: object  # facefit.texture.config.TextureConfig: its cap and hair test unbinds hair ([register.local] hair_from_colour)
+    hair: object = None  # facefit.register.hair_config.HairConfig ([register.hair])
+    noise: object = None  # facefit.register.hair_config.NoiseConfig ([register.noise])
 
 
 # dotted path -> class, registered in facefit.config.SECTION_CLASSES (so a bad value fails when read)
@@ -472,5 +474,9 @@ def fit_config(cfg: dict) -> FitConfig:
     from ..texture.config import TextureConfig
 
     fields = {path.split(".")[-1]: section(cfg, path, cls) for path, cls in SECTIONS.items()}
+    from .hair_config import HairConfig, NoiseConfig
+
     fields["texture"] = section(cfg, "texture", TextureConfig)
+    fields["hair"] = section(cfg, "register.hair", HairConfig)
+    fields["noise"] = section(cfg, "register.noise", NoiseConfig)
     return FitConfig(**fields)

@@ -273,6 +273,7 @@ class Quality:
     evidence_mean: float | None = None
     visible_face_bound_fraction: float = 0.0  # the share of visible_face_vertices bound
     visible_face_vertices: int = 0
+    scan_noise: dict | None = None  # scan_noise_report: the scan's own noise and the scan-to-fit median over the face
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,7 @@ class PoseFit:
     quality: Quality
     seconds: dict
     evidence: "EvidenceRefit | None" = None
+    hair: dict | None = None  # the hair found after the prior's stiff rounds (HairRows.report), None: not looked for
 
 
 @dataclass(frozen=True)
@@ -395,6 +397,62 @@ def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, cfg: PriorConfig
     return fit_shape_prior(prior, head.faces, S, surface, cfg, bind_normal_deg, anchors=anchors,
                            vertex_weight=vertex_weight, coefficients=coefficients, first_round=first_round,
                            anchor_weight=anchor_weight, scan_points=scan_points, lambda_scale=lambda_scale)
+
+
+def points_away_from(points, vertices: np.ndarray, mask: np.ndarray):
+    """The scan samples (a rigid.PointSet, or None) whose nearest of vertices (n, 3) is not in mask (n,)
+    bool: the scan -> model rows of hair would pull the scalp out to it as the model -> scan rows do."""
+    from scipy.spatial import cKDTree
+
+    from .rigid import PointSet
+
+    if points is None or not mask.any():
+        return points
+    _, j = cKDTree(vertices).query(points.points)
+    keep = ~mask[j]
+    return PointSet(points.points[keep], points.normals[keep])
+
+
+def prior_under_hair(prior, head, surface: ScanSurface, S: np.ndarray, fc: FitConfig, bind_normal_deg: float,
+                     lambda_scale: float, anchors: dict | None, scan_points, vertex_weight: np.ndarray):
+    """The first shape prior fit, with hair kept out of it ([register.hair]): the hair is found
+    (hair.find_hair: colour, roughness) on the generic head at the rigid pose S (detect_round 0) or on a
+    fit of the prior's first detect_round (stiff) rounds, and the prior is then fitted from the rigid pose
+    with the hair vertices' rows at prior_weight and without the scan samples nearest them. (From the
+    rigid pose, not on from the stiff rounds: those already grew the skull and its scale to the hair,
+    and the later rounds keep that scale.) Returns (PriorFit, the vertex weights (n,) and scan samples
+    the later fits use, HairRows or None)."""
+    hc = fc.hair
+    p = fc.prior
+    if hc is None or not hc.enabled or not (0 <= int(hc.detect_round) < len(p.lambdas)):
+        fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, scan_points, vertex_weight)
+        return fit, vertex_weight, scan_points, None
+    from .hair import find_hair
+
+    k = int(hc.detect_round)
+    if k == 0:
+        probe = apply_transform(S, head.vertices)
+    else:
+        stiff_cfg = dataclasses.replace(p, lambdas=tuple(p.lambdas[:k]), max_mm=tuple(p.max_mm[:k]),
+                                        symmetric_weights=tuple(p.symmetric_weights[:k]))
+        stiff = fit_prior(prior, head, surface, S, stiff_cfg, bind_normal_deg, lambda_scale, anchors, scan_points,
+                          vertex_weight)
+        probe = stiff.vertices
+    hair = find_hair(probe, head.faces, surface, head, hc, fc.texture, tree=surface.vertex_tree())
+    factor = hair.weights(hc.prior_weight, hc.colour_prior_weight)
+    if (factor == 1.0).all():  # nothing to keep out: the fit goes on from the stiff rounds (the one-piece fit)
+        if k == 0:
+            fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, scan_points,
+                            vertex_weight)
+        else:
+            fit = fit_prior(prior, head, surface, stiff.similarity, p, bind_normal_deg, lambda_scale, anchors,
+                            scan_points, vertex_weight, coefficients=stiff.coefficients, first_round=k)
+            fit = dataclasses.replace(fit, report={**fit.report, "rounds": stiff.report["rounds"] + fit.report["rounds"]})
+        return fit, vertex_weight, scan_points, hair
+    vw = vertex_weight * factor
+    pts = points_away_from(scan_points, probe, factor < 1.0)
+    fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, pts, vw)
+    return fit, vw, pts, hair
 
 
 def profile_check(head, scan: Mesh, base: np.ndarray, S: np.ndarray, cfg: ProfileConfig) -> ProfileCheck:
@@ -553,7 +611,8 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
 
 
 def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
-              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float, texture_cfg=None) -> LocalFit:
+              cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float, texture_cfg=None,
+              hair_rows: np.ndarray | None = None) -> LocalFit:
     """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
     harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
     there is one: a re-fill against the generic head would flatten the prior's creases over a whole
@@ -562,10 +621,12 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
     them (between two mouth corners where the scan itself folds) they slide a fraction of an edge.
     With [register.local] hair_from_colour and a textured scan, the vertices the first projection put
     on hair or clothing (local.hair_vertices, texture_cfg the [texture] section's test) are projected
-    again unbound: the scalp under hair keeps the prior's shape."""
+    again unbound: the scalp under hair keeps the prior's shape. hair_rows (n,) bool: vertices found on
+    hair before the prior's later rounds ([register.hair] unbind), never bound."""
     faces = head.faces
     ref_n = face_normals(fold_ref, faces)
-    out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors)
+    out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
+                       exclude=hair_rows)
     hair = None
     scan = surface.mesh
     if cfg.hair_from_colour and texture_cfg is not None and scan.texture is not None and scan.uv is not None:
@@ -575,7 +636,7 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
             removed, hair = None, {"unbound": 0, "skipped": str(e)}
         if removed is not None and removed.any():
             out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
-                               exclude=removed)
+                               exclude=removed if hair_rows is None else removed | hair_rows)
     V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
     fixed = None if anchors is None else np.fromiter(anchors, np.int64)
     V, touched = repair_foldovers(V, fold_ref, faces, cfg.foldover_rings, cfg.foldover_passes, fixed=fixed)
@@ -719,8 +780,39 @@ def no_face_reason(quality: "Quality", cfg: QualityConfig) -> str | None:
     return None
 
 
+def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surface: ScanSurface, cfg) -> dict | None:
+    """The scan's own noise over the face against the fit there ([register.noise] cfg): the scan vertices
+    whose nearest fit vertex (V (n, 3)) is one of face (n,) bool and within 5 mm of it; their noise
+    (roughness.estimate_noise: local quadric fits at the scan's spacing) and their median distance to the
+    fit's surface (faces (m, 3)). excess_mm: that median less the median distance the noise alone puts a
+    point off a surface (the target: within 0.1 mm). None for a point cloud without faces or too few points."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from .roughness import estimate_noise
+
+    scan = surface.mesh
+    if cfg is None or not cfg.enabled or not face.any():
+        return None
+    P = scan.vertices
+    step = max(1, len(P) // (8 * cfg.max_points))  # an even subsample: the median needs no more
+    sub = np.arange(0, len(P), step)
+    d, j = cKDTree(V).query(P[sub])
+    on = sub[face[j] & (d < 5.0)]
+    if len(on) < 50:
+        return None
+    noise = estimate_noise(P, P[on], cfg.neighbours, float(np.median(surface.spacing)), cfg.max_points,
+                           tree=surface.vertex_tree())
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.ascontiguousarray(V, np.float32), np.ascontiguousarray(faces, np.uint32))
+    s2f = float(np.median(scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(P[on], np.float32))).numpy()))
+    return {**noise.report(), "scan_to_fit_median_mm": round(s2f, 4),
+            "excess_mm": round(s2f - noise.median_abs_mm, 4), "scan_points": int(len(on))}
+
+
 def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cfg: QualityConfig,
-                rigid_cfg: RigidConfig, bind_normal_deg: float, step: "FeatureStep | None" = None) -> Quality:
+                rigid_cfg: RigidConfig, bind_normal_deg: float, step: "FeatureStep | None" = None,
+                noise_cfg=None) -> Quality:
     """The quality of a local fit, measured against the generic head after its best rigid motion onto
     the fit (the benchmark's definition). A landmark whose vertex binds to the scan (near, normals
     agreeing) is observed; one the scan does not show (under a cap, behind a frontal camera's view) is
@@ -752,7 +844,7 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
                    float(np.quantile(distance[bound], 0.95)) if bound.any() else None, folds,
                    tuple(n for n in lm_idx if seen[n]), tuple(n for n in lm_idx if not seen[n]),
                    confidence(cfg, pose, regions, prn_mm, prior_mm, ev_mean, folds), H, regions, prn_mm, ev_mean,
-                   visible_bound, int(visible.sum()))
+                   visible_bound, int(visible.sum()), scan_noise_report(V, head.faces, visible & bound, surface, noise_cfg))
 
 
 def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
@@ -790,6 +882,7 @@ class FeatureStep:
     features: FeaturePoints
     evidence: EvidenceRefit | None = None
     plain_features: FeaturePoints | None = None  # the feature points without the colour detections
+    hair: "HairRows | None" = None  # hair found after the prior's stiff rounds (register/hair.py)
 
 
 def _automatic(points: dict, head) -> FeaturePoints:
@@ -824,7 +917,8 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
         vw = np.ones(head.n_vertices)
         vw[np.concatenate([head.ear_vertices("l"), head.ear_vertices("r")])] = fc.prior.ear_weight
         bind_deg = fc.surface.bind_normal_deg
-        fit = fit_prior(prior, head, surface, S, fc.prior, bind_deg, lam_scale, anchors, prior_points, vw)
+        fit, vw, prior_points, hair = prior_under_hair(prior, head, surface, S, fc, bind_deg, lam_scale, anchors,
+                                                       prior_points, vw)
         checks: tuple[ProfileRefit, ...] = ()
         if given is None:
             for _ in range(fc.profile.passes if fc.profile.enabled else 0):
@@ -841,7 +935,7 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
         plain = features
         if evidence.pinned:
             features = with_evidence(features, evidence.used, head)
-        return FeatureStep(fit.vertices, fit, checks, None, features, evidence, plain)
+        return FeatureStep(fit.vertices, fit, checks, None, features, evidence, plain, hair)
     if given is not None:
         return FeatureStep(G, None, (), None, features)
     nr, bind_deg = fc.nonrigid, fc.surface.bind_normal_deg
@@ -889,8 +983,12 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         if (not use_prior and (step.nonrigid is None or nr.refine_after_rbf)) or (use_prior and fc.prior.refine):
             start, refinement = nonrigid_refine(W, head.faces, surface, nr, fc.surface.bind_normal_deg,
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
+        hair_rows = None
+        if step.hair is not None and fc.hair.unbind:  # the rows the prior kept out are kept out here too
+            hair_rows = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight) < 1.0
+            hair_rows = hair_rows if hair_rows.any() else None
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
-                          fc.surface.bind_normal_deg, fc.texture)
+                          fc.surface.bind_normal_deg, fc.texture, hair_rows)
         ev = step.evidence
         if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
             repaired = local.foldover_repaired
@@ -898,7 +996,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
             plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
             local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
-                              fc.surface.bind_normal_deg, fc.texture)
+                              fc.surface.bind_normal_deg, fc.texture, hair_rows)
             warp = plain
             step = dataclasses.replace(step, features=step.plain_features,
                                        evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
@@ -906,10 +1004,10 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
-    quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg, step)
+    quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg, step, fc.noise)
     scan_from_head = step.prior.similarity if step.prior is not None else S
     return PoseFit(pose, scan_from_head, step.prior, step.profile, step.nonrigid, step.features, warp, local,
-                   quality, seconds, step.evidence)
+                   quality, seconds, step.evidence, None if step.hair is None else step.hair.report)
 
 
 def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tuple[PoseFit, PoseRetry]:
@@ -1083,13 +1181,15 @@ def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit:
         report["foldover_repaired_vertices"] = loc.foldover_repaired
         if loc.hair is not None:
             report["hair_unbound"] = loc.hair
+    if fit.hair is not None:
+        report["hair"] = fit.hair
     q = fit.quality
     report.update({
         "bound": int(loc.bound.sum()), "vertices": len(loc.vertices), "face_bound_fraction": q.face_bound_fraction,
         "visible_face_bound_fraction": q.visible_face_bound_fraction, "visible_face_vertices": q.visible_face_vertices,
         "region_bound_fraction": {k: round(v, 3) for k, v in q.region_bound.items()},
         "residual_mm": {"median_face": q.median_face_mm, "mean_bound": q.mean_bound_mm, "p95_bound": q.p95_bound_mm},
-        "foldovers": q.foldovers, "scale": fit.pose.scale,
+        "foldovers": q.foldovers, "scale": fit.pose.scale, "scan_noise": q.scan_noise,
         "landmarks_observed": list(q.observed), "landmarks_predicted": list(q.predicted), "confidence": q.confidence,
     })
     report["seconds"] = {k: round(v, 4) for k, v in seconds.items()}

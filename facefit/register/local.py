@@ -49,6 +49,17 @@ class ScanSurface:
     # sample spacing: a mesh's median edge (float), a cloud's mean distance from each point to its 4 nearest (n,)
     spacing: np.ndarray | float = 1.0
     outward: bool | None = None  # the mesh's own face orientation points outward
+    _vertex_tree: object = None
+
+    def vertex_tree(self):
+        """A scipy cKDTree over the scan's vertices (made once: the hair's roughness and the noise use it)."""
+        if self.tree is not None:
+            return self.tree
+        if self._vertex_tree is None:
+            from scipy.spatial import cKDTree
+
+            self._vertex_tree = cKDTree(self.mesh.vertices)
+        return self._vertex_tree
 
     @classmethod
     def build(cls, mesh: Mesh, cfg: SurfaceConfig | None = None,

@@ -17,6 +17,7 @@ from .. import makehuman as mh
 from ..config import load_config
 from ..errors import FacefitError
 from ..mesh import procrustes
+from .hair import hair_volume_params
 
 RACES = ("african", "asian", "caucasian")
 
@@ -112,6 +113,7 @@ def sample_subject(index: int, seed: int = 0, cfg: dict | None = None) -> dict:
         "albedo_seed": int(rng.integers(2**31)),
         "scan_seed": int(rng.integers(2**31)),
         "free_form": free_form_bumps(index, seed, cfg),
+        **hair_volume_params(index, seed, cfg),  # {} without hair volume (its own stream)
     }
 
 

@@ -22,6 +22,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, face_normals
 from . import albedo as alb
 from .config import ScannerConfig, StructuredLightConfig, SynthConfig
+from .hair import has_hair_volume, hair_volume_vertices
 
 
 @dataclass
@@ -306,6 +307,9 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: Sc
     pk = part[prim]
     is_eye = (pk == 1) | (pk == 2)
     cap, hair = alb.cap_hair_masks(subj, eyes, params)
+    # hair with volume (synth/hair.py) takes the cap's place: its points are hair, not a cap
+    volume = cap & ~is_eye if has_hair_volume(params) else np.zeros(len(idx), bool)
+    cap = cap & ~volume
     # the fan closing the mouth stands for the lips' contact line (it lies nearly edge-on to the
     # rays, in the mouth): always seen, so the scan shows a closed mouth, not a slit
     valid |= (pk == 3) | (pk == 4)
@@ -330,8 +334,11 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: Sc
         col[m] = alb.eye_colors(subj[m], eye, params, scfg)
     col[valid & cap & ~is_eye] = params["cap_color"]
     col[valid & hair & ~is_eye] = params["hair_color"]
+    col[valid & volume] = params["hair_volume_color"] if volume.any() else 0.0
     light = cfg.light_ambient + cfg.light_diffuse * np.clip(h["cos_inc"], 0, 1)
     col = np.clip(col * light[:, None] + cfg.color_noise * rng.standard_normal(col.shape), 0, 1)
+    if volume.any():  # drawn last: a subject without hair volume keeps its scan draw for draw
+        valid, pts = hair_volume_faults(valid, pts, d, volume, rows, cols, idx, rng, cfg)
     col[~valid] = 0.0
     image = np.zeros((rows * cols, 3), np.uint8)
     image[idx] = (col * 255 + 0.5).astype(np.uint8)
@@ -340,6 +347,19 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: Sc
     grid_pts = np.zeros((rows * cols, 3))
     grid_pts[idx] = pts
     return grid_pts, grid_valid, image.reshape(rows, cols, 3), float(sigma)
+
+
+def hair_volume_faults(valid: np.ndarray, pts: np.ndarray, d: np.ndarray, volume: np.ndarray, rows: int, cols: int,
+                       idx: np.ndarray, rng: np.random.Generator, cfg: ScannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The scanner's faults on hair with volume: hits (k,) of one view with points pts (k, 3), unit ray
+    directions d (k, 3), volume (k,) bool the hits on hair, idx (k,) their grid cells of (rows, cols).
+    A share hair_volume_dropout of them lost in patches, and the strands' roughness: range noise of a
+    per-scan sd drawn from hair_roughness_mm, along the ray. Returns (valid (k,), pts (k, 3))."""
+    field = alb.smooth_noise((rows, cols), cfg.patch_cells, rng).ravel()[idx]
+    valid = valid & ~(volume & (field < cfg.hair_volume_dropout))
+    rough = rng.uniform(*cfg.hair_roughness_mm)
+    pts = pts + np.where(volume, rough * rng.standard_normal(len(pts)), 0.0)[:, None] * d
+    return valid, pts
 
 
 SCANNERS = ("cylindrical", "structured-light")
@@ -376,7 +396,11 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     eyes = alb.eye_centers(base_vertices)
     T0, T1 = scan_pose(eyes, rng, kcfg)
     tris, tri_uv, part, mouth = _scene_topology()
-    sv = apply_transform(T0, scene_vertices(base_vertices, mouth))  # scanner frame
+    subject_scene = scene_vertices(base_vertices, mouth)
+    if has_hair_volume(params):  # the scalp pushed out to the hair's surface (the truth head stays the skull)
+        subject_scene, _ = hair_volume_vertices(subject_scene, tris[(part == 0) | (part == 4)], eyes, params,
+                                                scfg.hair_volume_clumps, scfg.hair_volume_ear_clear_mm)
+    sv = apply_transform(T0, subject_scene)  # scanner frame
     y_top = eyes[:, 1].mean() + cfg.top_above_eyes_mm
     y_bot = eyes[:, 1].mean() - cfg.bottom_below_eyes_mm
     tri_y = sv[:, 1][tris]  # (t, 3) corner heights
