@@ -81,7 +81,8 @@ def find_hair(vertices: np.ndarray, faces: np.ndarray, surface, head, cfg, textu
     dist[look] = c["distance"]
     ok = np.zeros(n, bool)
     ok[look] = ~c["border"]
-    near = ok & (dist <= cfg.reach_mm)
+    # a closest point on a hole's rim is still on the hair (its dropouts and broken strands make many holes)
+    near = dist <= cfg.reach_mm
     points = np.zeros((n, 3))
     points[look] = c["point"]
     report: dict = {"zone": int(zone.sum()), "near": int((near & zone).sum())}
