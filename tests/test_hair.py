@@ -112,14 +112,16 @@ def test_find_hair_rough_on_hair_not_on_cap(hair_scan):
         surface = ScanSurface.build(s.mesh, fc.surface)
         V = apply_transform(s.scan_from_subject, hv)
         found[name] = find_hair(V, head.faces, surface, head, fc.hair, fc.texture)
-        print(name, found[name].report)
     hair = found["hair"].rough
     assert hair[under].mean() > 0.4, hair[under].mean()
     assert hair[~under].mean() < 0.1
     assert found["cap"].rough.sum() < 0.05 * under.sum()
     assert found["cap"].colour[under].mean() > 0.3  # the cap's colour is found, it is kept (colour_prior_weight)
-    w = found["hair"].weights(0.0, 1.0)
+    w = found["hair"].weights(0.0, 1.0, 1.01)  # a share no colour reaches: the rough vertices alone
     assert np.all(w[hair] == 0.0) and np.all(w[~hair] == 1.0)
+    assert np.all(found["cap"].weights(0.0, 1.0, 0.25) == 1.0)  # the cap kept: nothing of it rough
+    w = found["hair"].weights(0.0, 1.0, 0.0)  # hair's colour goes with its roughness
+    assert np.all(w[found["hair"].colour | hair] == 0.0)
 
 
 def test_noise_estimator_on_a_sphere():

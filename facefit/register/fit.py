@@ -439,7 +439,7 @@ def prior_under_hair(prior, head, surface: ScanSurface, S: np.ndarray, fc: FitCo
                           vertex_weight)
         probe = stiff.vertices
     hair = find_hair(probe, head.faces, surface, head, hc, fc.texture, tree=surface.vertex_tree())
-    factor = hair.weights(hc.prior_weight, hc.colour_prior_weight)
+    factor = hair.weights(hc.prior_weight, hc.colour_prior_weight, hc.rough_share)
     if (factor == 1.0).all():  # nothing to keep out: the fit goes on from the stiff rounds (the one-piece fit)
         if k == 0:
             fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, scan_points,
@@ -985,7 +985,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
                                                 anchors=anchors, reference_normals=ref_n, scan_samples=scan_samples)
         hair_rows = None
         if step.hair is not None and fc.hair.unbind:  # the rows the prior kept out are kept out here too
-            hair_rows = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight) < 1.0
+            hair_rows = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight, fc.hair.rough_share) < 1.0
             hair_rows = hair_rows if hair_rows.any() else None
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
                           fc.surface.bind_normal_deg, fc.texture, hair_rows)

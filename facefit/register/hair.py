@@ -36,12 +36,18 @@ class HairRows:
     roughness_face_mm: float | None
     report: dict
 
-    def weights(self, rough_weight: float, colour_weight: float) -> np.ndarray:
-        """(n,) factor on the prior's rows: rough_weight on rough vertices, colour_weight on the smooth ones
-        of a colour not skin's, 1 elsewhere."""
+    def hair(self, rough_share: float) -> np.ndarray:
+        """(n,) bool the vertices taken for hair: the rough ones, and every one of a colour not skin's when at
+        least rough_share of those are rough too (the off-skin colour is then hair; a cap is smooth all over)."""
+        colour_is_hair = self.rough.any() and (self.colour & self.rough).sum() >= rough_share * self.colour.sum()
+        return self.rough | self.colour if colour_is_hair else self.rough.copy()
+
+    def weights(self, rough_weight: float, colour_weight: float, rough_share: float) -> np.ndarray:
+        """(n,) factor on the prior's rows: rough_weight on the hair (hair()), colour_weight on the other
+        vertices of a colour not skin's (a cap, or hair that is smooth at the scan's spacing), 1 elsewhere."""
         w = np.ones(len(self.rough))
-        w[self.colour & ~self.rough] = colour_weight
-        w[self.rough] = rough_weight
+        w[self.colour] = colour_weight
+        w[self.hair(rough_share)] = rough_weight
         return w
 
 

@@ -16,6 +16,7 @@ class HairConfig(Section):
     detect_round: int = spec(range=(0, 20))
     prior_weight: float = spec(range=(0.0, 1.0))
     colour_prior_weight: float = spec(range=(0.0, 1.0))
+    rough_share: float = spec(range=(0.0, 1.0))
     unbind: bool = spec()
     colour: bool = spec()
     reach_mm: float = spec(range=(1.0, 200.0))
