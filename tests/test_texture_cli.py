@@ -59,7 +59,11 @@ def test_cap_is_removed(fitted, textured):
     lookup = ScanLookup.build(scan, scan.texture)
     binding = bind_fit(fit, lookup, scan.texture, cfg)
     tex = fill_texture(fit.vertices, fit.faces, binding, lookup, cfg)
-    assert binding.removed.sum() > 20 and tex.removed.sum() > 500
+    # the cap and hair are removed by the fit ([register.local] hair_from_colour, [register.hair]: unbound there)
+    # or by the texture stage's own test: both count
+    hair = fit.report.get("hair") or {}
+    fit_unbound = (fit.report.get("hair_unbound") or {}).get("unbound", 0) + hair.get("unbound", 0)
+    assert binding.removed.sum() + fit_unbound > 20 and tex.removed.sum() > 500
     fig = texture_figures(fit, tex, scan, truth, load_config()["scanner"], cfg)
     assert fig["cap_residue_pct"] <= 0.5
     # the same texture without cap removal keeps much of the cap: the measure can fail

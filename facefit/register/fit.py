@@ -522,7 +522,7 @@ class EvidenceRefit:
     warp), refit whether the prior re-fit with them as anchors was kept, mean_mm_before / after the
     fit's and the re-fit's mean closest-point distances, pinned whether they pin the warp,
     unpinned_repaired the vertices the fold-over repair re-filled when they did and the fit was redone
-    without them ([register.evidence] max_repaired_vertices)."""
+    without them ([register.evidence] max_repaired_vertices: more than that many beyond the fit without them)."""
 
     detections: tuple
     used: dict
@@ -972,6 +972,7 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
 
     t0 = time.perf_counter()
     W = warp.vertices
+    hair_report = None if step.hair is None else step.hair.report
     if method == "paper":
         c = surface.closest(W)
         uv = c["uv"] if c["uv"] is not None else np.full((len(W), 2), np.nan)
@@ -987,27 +988,34 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
         if step.hair is not None and fc.hair.unbind:  # the rows the prior kept out are kept out here too
             hair_rows = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight, fc.hair.rough_share) < 1.0
             hair_rows = hair_rows if hair_rows.any() else None
+        if step.hair is not None:
+            kept_out = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight, fc.hair.rough_share) < 1.0
+            hair_report = {**step.hair.report, "kept_out_of_prior": int(kept_out.sum()),
+                           "unbound": 0 if hair_rows is None else int(hair_rows.sum())}
         local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
                           fc.surface.bind_normal_deg, fc.texture, hair_rows)
         ev = step.evidence
         if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
             repaired = local.foldover_repaired
-            # the points pinned where the warp cannot take the face without folding it, and the repair
-            # unbound a whole patch: the fit without them (the prior re-fit, when kept, stays)
+            # the repair re-filled a large patch: the fit without the pinned points tells what of it the
+            # pinning did (hair, a cap's edge or a crease of the scan re-fill both fits alike)
             plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
-            local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
-                              fc.surface.bind_normal_deg, fc.texture, hair_rows)
-            warp = plain
-            step = dataclasses.replace(step, features=step.plain_features,
-                                       evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
-                                                                    pinned=False, unpinned_repaired=repaired))
+            plain_local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
+                                    fc.surface.bind_normal_deg, fc.texture, hair_rows)
+            if repaired - plain_local.foldover_repaired > fc.evidence.max_repaired_vertices:
+                # the points pinned where the warp cannot take the face without folding it: the fit without
+                # them (the prior re-fit, when kept, stays)
+                local, warp = plain_local, plain
+                step = dataclasses.replace(step, features=step.plain_features,
+                                           evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
+                                                                        pinned=False, unpinned_repaired=repaired))
         local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 
     quality = fit_quality(local, pose, head, surface, fc.quality, fc.rigid, fc.surface.bind_normal_deg, step, fc.noise)
     scan_from_head = step.prior.similarity if step.prior is not None else S
     return PoseFit(pose, scan_from_head, step.prior, step.profile, step.nonrigid, step.features, warp, local,
-                   quality, seconds, step.evidence, None if step.hair is None else step.hair.report)
+                   quality, seconds, step.evidence, hair_report)
 
 
 def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tuple[PoseFit, PoseRetry]:
