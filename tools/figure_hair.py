@@ -3,6 +3,7 @@
 
     python tools/figure_hair.py --db WORK/db_hair --scan s0000 --out docs/figures/hair_cut.png \\
         [--config-b hair_off.toml --label-b "hair not found"]
+    python tools/figure_hair.py --scan-file ../shared/real-scans/james/james.obj --out james_cut.png ...
 
 Fits the scan with the default configuration ("hair found") and, with --config-b, with that overlay (e.g.
 [register.hair] enabled = false), then draws the midsagittal and a coronal cut (3 mm behind the ears'
@@ -42,15 +43,17 @@ def section_segments(vertices: np.ndarray, faces: np.ndarray, axis: int, value: 
     return np.asarray(out).reshape(-1, 2, 3)
 
 
-def draw_cut(scan_v: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray, tuple]], axis: int, value: float,
-             u: int, v: int, size: int = 640, title: str = "") -> np.ndarray:
-    """(size, size, 3) uint8: the scan points (n, 3) near the plane as grey dots and the meshes' sections
-    [(vertices, faces, BGR colour)] as lines, plotted on coordinates u (right) and v (up)."""
+def draw_cut(scan_v: np.ndarray, scan_f: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray, tuple]], axis: int,
+             value: float, u: int, v: int, size: int = 640, title: str = "") -> np.ndarray:
+    """(size, size, 3) uint8 BGR: the scan's section (vertices (n, 3), faces (m, 3)) as grey dots and the
+    meshes' sections [(vertices, faces, BGR colour)] as lines, plotted on coordinates u (right) and v (up)."""
     import cv2
 
-    near = np.abs(scan_v[:, axis] - value) < 0.8
+    scan_seg = section_segments(scan_v, scan_f, axis, value)
+    t = np.linspace(0.0, 1.0, 4)[None, :, None]
+    near = (scan_seg[:, :1] * (1 - t) + scan_seg[:, 1:] * t).reshape(-1, 3)  # dots along the scan's section
     segs = [section_segments(V, F, axis, value) for V, F, _ in meshes]
-    allp = np.concatenate([scan_v[near][:, [u, v]]] + [s.reshape(-1, 3)[:, [u, v]] for s in segs if len(s)])
+    allp = np.concatenate([near[:, [u, v]]] + [s.reshape(-1, 3)[:, [u, v]] for s in segs if len(s)])
     lo, hi = allp.min(0) - 10, allp.max(0) + 10
     scale = (size - 40) / float((hi - lo).max())
     img = np.full((size, size, 3), 255, np.uint8)
@@ -58,7 +61,7 @@ def draw_cut(scan_v: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray, tupl
     def px(p):
         return np.stack([20 + (p[:, 0] - lo[0]) * scale, size - 20 - (p[:, 1] - lo[1]) * scale], 1).round().astype(int)
 
-    for q in px(scan_v[near][:, [u, v]]):
+    for q in px(near[:, [u, v]]):
         cv2.circle(img, tuple(int(x) for x in q), 1, (150, 150, 150), -1)
     for s, (_, _, col) in zip(segs, meshes):
         for a, b in zip(px(s[:, 0][:, [u, v]]), px(s[:, 1][:, [u, v]])):
@@ -80,7 +83,8 @@ def main(argv=None) -> int:
     from facefit.render import montage, save_png
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--db", type=Path, required=True)
+    ap.add_argument("--db", type=Path, help="a make-db database (with --scan), or:")
+    ap.add_argument("--scan-file", type=Path, help="a real scan (no truth: the cut in the first fit's head frame)")
     ap.add_argument("--scan", default="s0000")
     ap.add_argument("--config-b", type=Path, help="a TOML overlay for the second fit")
     ap.add_argument("--label-a", default="hair found (default)")
@@ -88,26 +92,37 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     head = load_generic_head()
-    scan, _ = read_scan(a.db / "scans" / a.scan / "scan.obj", units="mm")
-    truth = read_mesh(a.db / "truth" / a.scan / "head.ply")
-    T = np.asarray(json.loads((a.db / "truth" / a.scan / "pose.json").read_text())["scan_from_subject"])
-    Ti = np.linalg.inv(T)
+    real = a.scan_file is not None
+    scan, _ = read_scan(a.scan_file if real else a.db / "scans" / a.scan / "scan.obj", units="mm")
     fits = [(fit_scan(scan, cfg=load_config()), a.label_a, (40, 40, 220))]
     if a.config_b:
         fits.append((fit_scan(scan, cfg=load_config(a.config_b)), a.label_b, (220, 90, 30)))
+    if real:  # the first fit's head frame stands in for the subject's
+        Ti = head.head_frame(fits[0][0].vertices)
+        tv = None
+    else:
+        T = np.asarray(json.loads((a.db / "truth" / a.scan / "pose.json").read_text())["scan_from_subject"])
+        Ti = np.linalg.inv(T)
+        tv = apply_transform(Ti, read_mesh(a.db / "truth" / a.scan / "head.ply").vertices)
     sv = apply_transform(Ti, scan.vertices)
-    tv = apply_transform(Ti, truth.vertices)
     lm = head.points("landmarks")
-    mid_x = float(tv[[lm["en_l"], lm["en_r"]], 0].mean())
-    ear_z = float(tv[[lm["t_l"], lm["t_r"]], 2].mean())
-    panels, titles = [], []
-    for res, label, col in fits:
+    ref = tv if tv is not None else apply_transform(Ti, fits[0][0].vertices)
+    mid_x = float(ref[[lm["en_l"], lm["en_r"]], 0].mean())
+    ear_z = float(ref[[lm["t_l"], lm["t_r"]], 2].mean())
+    from facefit.mesh import Mesh
+    from facefit.render import render
+
+    subject_scan = Mesh(sv, scan.faces, uv=scan.uv, texture=scan.texture)
+    views = [render(subject_scan, np.array([1.0, 0.1, 0.2]), size=(640, 640), mode="color"),
+             render(subject_scan, np.array([0.3, 0.2, 1.0]), size=(640, 640), mode="color")]
+    panels = []
+    for k, (res, label, col) in enumerate(fits):
         fv = apply_transform(Ti, res.vertices)
-        meshes = [(tv, head.faces, (60, 160, 60)), (fv, head.faces, col)]
-        panels.append(draw_cut(sv, meshes, 0, mid_x, 2, 1, title=f"midline: {label}"))
-        panels.append(draw_cut(sv, meshes, 2, ear_z, 0, 1, title=f"through the ears: {label}"))
-        titles += ["", ""]
-    save_png(a.out, montage(panels, columns=2))
+        meshes = ([(tv, head.faces, (60, 160, 60))] if tv is not None else []) + [(fv, head.faces, col)]
+        panels.append(views[k % 2])
+        panels.append(draw_cut(sv, scan.faces, meshes, 0, mid_x, 2, 1, title=f"midline: {label}")[..., ::-1])
+        panels.append(draw_cut(sv, scan.faces, meshes, 2, ear_z, 0, 1, title=f"through the ears: {label}")[..., ::-1])
+    save_png(a.out, montage(panels, columns=3))
     print(f"figure_hair: {a.out} (grey scan points, green truth skull, red / blue the fits)", file=sys.stderr)
     return 0
 
