@@ -119,6 +119,9 @@ def find_hair(vertices: np.ndarray, faces: np.ndarray, surface, head, cfg, textu
         except FacefitError as e:  # no skin to compare with: roughness alone
             report["colour_skipped"] = str(e)
     rough = majority_smooth(rough, zone & near, faces, cfg.smooth_passes)
+    if rough.sum() < cfg.min_rough_vertices:  # a cap's rim, an ear's edge, a coarse scan's creases: not hair
+        report["rough_ignored"] = int(rough.sum())
+        rough[:] = False
     colour = majority_smooth(colour, zone & near, faces, cfg.smooth_passes)
     report.update(rough=int(rough.sum()), colour=int(colour.sum()), colour_only=int((colour & ~rough).sum()))
     return HairRows(rough, colour, ref, report)

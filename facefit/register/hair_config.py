@@ -23,6 +23,7 @@ class HairConfig(Section):
     neighbours: int = spec(range=(10, 200))
     rough_ratio: float = spec(range=(1.0, 100.0))
     rough_min_mm: float = spec(range=(0.0, 10.0))
+    min_rough_vertices: int = spec(range=(0, 100000))
     face_reach_mm: float = spec(range=(0.1, 50.0))
     smooth_passes: int = spec(range=(0, 20))
 
