@@ -73,10 +73,10 @@ def test_hair_shell_thickness(hair_scan):
 def test_hair_scan_stands_off_the_skull(hair_scan):
     """The scan of the hair-volume subject lies over the truth skull by about the hair's thickness at the
     crown, the cap scan of the same subject on it; the face is the same in both."""
+    from bench_register import surface_distance
+
     from facefit.generic import load_generic_head
     from facefit.mesh import apply_transform
-
-    from bench_register import surface_distance
 
     p, _, base, s_hair, s_cap = hair_scan
     head = load_generic_head()
@@ -93,7 +93,7 @@ def test_hair_scan_stands_off_the_skull(hair_scan):
 def test_find_hair_rough_on_hair_not_on_cap(hair_scan):
     """On the truth head as the fit, hair_find marks the scalp under hair with volume as rough, and none of
     the cap scan's scalp (a cap is smooth) nor of the face."""
-    from facefit.config import load_config, section
+    from facefit.config import load_config
     from facefit.generic import load_generic_head
     from facefit.mesh import apply_transform
     from facefit.register.config import fit_config

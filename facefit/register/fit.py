@@ -31,6 +31,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -75,6 +76,9 @@ from .rigid import (
 )
 from .shape_prior import PriorFit
 from .warp import rbf_warp
+
+if TYPE_CHECKING:
+    from .hair import HairRows
 
 __all__ = ["FitResult", "fit_scan", "METHODS"]
 

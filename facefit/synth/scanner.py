@@ -22,7 +22,7 @@ from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, face_normals
 from . import albedo as alb
 from .config import ScannerConfig, StructuredLightConfig, SynthConfig
-from .hair import has_hair_volume, hair_volume_vertices
+from .hair import hair_volume_vertices, has_hair_volume
 
 
 @dataclass
