@@ -325,12 +325,15 @@ class FitConfig:
     noise: object = None  # facefit.register.hair_config.NoiseConfig ([register.noise])
 
 
+from .hair_config import HairConfig, NoiseConfig  # noqa: E402  (light: no numpy)
+
 # dotted path -> class, registered in facefit.config.SECTION_CLASSES (so a bad value fails when read)
 SECTIONS = {
     "register": RegisterConfig, "register.surface": SurfaceConfig, "register.rigid": RigidConfig,
     "register.prior": PriorConfig, "register.profile": ProfileConfig, "register.features": FeaturesConfig,
     "register.nonrigid": NonrigidConfig, "register.warp": WarpConfig, "register.local": LocalConfig,
     "register.unfold": UnfoldConfig, "register.quality": QualityConfig, "register.evidence": EvidenceConfig,
+    "register.hair": HairConfig, "register.noise": NoiseConfig,
     "cleanup": CleanupConfig,
     "rbf": RBFConfig,
 }
@@ -474,9 +477,5 @@ def fit_config(cfg: dict) -> FitConfig:
     from ..texture.config import TextureConfig
 
     fields = {path.split(".")[-1]: section(cfg, path, cls) for path, cls in SECTIONS.items()}
-    from .hair_config import HairConfig, NoiseConfig
-
     fields["texture"] = section(cfg, "texture", TextureConfig)
-    fields["hair"] = section(cfg, "register.hair", HairConfig)
-    fields["noise"] = section(cfg, "register.noise", NoiseConfig)
     return FitConfig(**fields)
