@@ -323,7 +323,11 @@ class FitConfig:
     cleanup: CleanupConfig
     rbf: RBFConfig
     texture: object  # facefit.texture.config.TextureConfig: its cap and hair test unbinds hair ([register.local] hair_from_colour)
+    hair: object = None  # facefit.register.hair_config.HairConfig ([register.hair])
+    noise: object = None  # facefit.register.hair_config.NoiseConfig ([register.noise])
 
+
+from .hair_config import HairConfig, NoiseConfig  # noqa: E402  (light: no numpy)
 
 # dotted path -> class, registered in facefit.config.SECTION_CLASSES (so a bad value fails when read)
 SECTIONS = {
@@ -331,6 +335,7 @@ SECTIONS = {
     "register.prior": PriorConfig, "register.profile": ProfileConfig, "register.features": FeaturesConfig,
     "register.nonrigid": NonrigidConfig, "register.warp": WarpConfig, "register.local": LocalConfig,
     "register.unfold": UnfoldConfig, "register.quality": QualityConfig, "register.evidence": EvidenceConfig,
+    "register.hair": HairConfig, "register.noise": NoiseConfig,
     "cleanup": CleanupConfig,
     "rbf": RBFConfig,
 }
