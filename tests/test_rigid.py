@@ -248,3 +248,23 @@ def test_one_rotation_conversion():
         assert np.isclose(np.degrees(np.arccos((np.trace(R) - 1) / 2)), np.degrees(np.linalg.norm(w) % (2 * np.pi))
                           if np.linalg.norm(w) <= np.pi else 360 - np.degrees(np.linalg.norm(w)))
     np.testing.assert_array_equal(rotation_from_vector(np.zeros(3)), np.eye(3))
+
+
+def test_fpfh_search_gives_the_same_pose_after_other_random_draws(head, rc):
+    """Open3D's RANSAC draws from one process-wide generator: without seeding, the second fit of a scan
+    in a process took another pose (an OOD scan moved 6 mm)."""
+    import open3d as o3d
+
+    from facefit.register.rigid import PointSet, _fpfh_hypothesis, sample_surface
+
+    tmpl = sample_surface(Mesh(head.vertices, head.faces), 3000, seed=4)
+    R = rotation([0.3, 1.0, 0.2], 40.0)
+    scan = sample_surface(Mesh(head.vertices @ R.T + [5.0, -3.0, 20.0], head.faces), 4000, seed=5)
+    tmpl, scan = PointSet(tmpl.points, tmpl.normals), PointSet(scan.points, scan.normals)
+    first = _fpfh_hypothesis(tmpl, scan, rc, 1.0)
+    o3d.utility.random.seed(12345)  # another user of the generator in between
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points))
+    pc.segment_plane(1.0, 3, 50)
+    second = _fpfh_hypothesis(tmpl, scan, rc, 1.0)
+    assert first is not None and second is not None
+    np.testing.assert_array_equal(first, second)

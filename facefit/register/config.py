@@ -78,6 +78,7 @@ class RigidConfig(Section):
     fpfh_match_voxels: float = spec(range=POS)
     fpfh_edge_similarity: float = spec(range=FRACTION)
     fpfh_confidence: float = spec(range=FRACTION)
+    fpfh_seed: int = spec(range=(0, None))
     tip_neighbours: int = spec(range=(2, None))
     tip_candidates: int = spec(range=(1, None))
     tip_separation_mm: float = spec(range=POS)

@@ -306,6 +306,7 @@ def _fpfh_hypothesis(template: PointSet, scan: PointSet, cfg: RigidConfig, scale
     dst, fd = prep(scan, 1.0)
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its "too few correspondences" is noise here
+    o3d.utility.random.seed(cfg.fpfh_seed)
     try:
         res = reg.registration_ransac_based_on_feature_matching(
             src, dst, fs, fd, True, cfg.fpfh_match_voxels * voxel, reg.TransformationEstimationPointToPoint(False), 3,
