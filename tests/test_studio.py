@@ -207,7 +207,7 @@ def test_saved_head_loads_with_its_texture(loaded_model, studio_model, tmp_path)
     assert (tmp_path / "plain" / "head.glb").is_file()
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep")
-    with pytest.raises(FacefitError, match="not one this command wrote"):
+    with pytest.raises(FacefitError, match="not a folder this command wrote"):
         plain.save_head(tmp_path / "mine")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
 

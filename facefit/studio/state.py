@@ -251,12 +251,11 @@ class StudioState:
         from ..io import write_mesh
         from ..io.units import UNIT_SCALE_MM
         from ..mesh import Mesh
-        from ..model.common import check_output_folder
         from ..model.heads import landmark_positions
-        from ..pipeline.cache import atomic_dir, atomic_write_json
+        from ..pipeline.cache import atomic_dir, atomic_write_json, check_writable_folder
         from ..texture.export import write_textured_head
 
-        out = check_output_folder(out, "studio save", marker="measurements.json")
+        out = check_writable_folder(out, "studio save", marker="measurements.json", make=False)
         if not self.exact:
             self.apply()  # a slider's preview head is not what is saved
         texture = self.texture or grey
