@@ -59,6 +59,7 @@ SECTION_CLASSES: dict[str, str] = {
     "register.unfold": "facefit.register.config:UnfoldConfig",
     "register.quality": "facefit.register.config:QualityConfig",
     "register.evidence": "facefit.register.config:EvidenceConfig",
+    "register.shape_evidence": "facefit.register.config:ShapeEvidenceConfig",
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
     "model": "facefit.model.config:ModelConfig",

@@ -14,6 +14,7 @@ with a comment saying what it trades; here only types, ranges and choices.
     [register.unfold]    step 5, the last fold-over repair (local.unfold_triangles)
     [register.quality]   the report's confidence and observed landmarks
     [register.evidence]  step 3, feature points from the scan's colour image (evidence.py)
+    [register.shape_evidence]  step 3, feature points from the scan's geometry (shape_evidence.py)
     [cleanup]            facefit.cleanup.clean_scan
     [rbf]                facefit.rbf (THE interpolator)
 """
@@ -303,6 +304,29 @@ class EvidenceConfig(Section):
 
 
 @dataclass(frozen=True)
+class ShapeEvidenceConfig(Section):
+    enabled: bool = spec()
+    landmarks: list = spec(doc="the detections the fit may use (a subset of shape_evidence.SHAPE_NAMES)")
+    prn_pitch_deg: float = spec(range=(-45.0, 45.0))
+    crop_mm: float = spec(range=POS)
+    window_mm: float = spec(range=POS)
+    min_points: int = spec(range=(1, None))
+    apex_mm: float = spec(range=POS)
+    edge_mm: float = spec(range=POS)
+    prominence_full_mm: float = spec(range=POS)
+    ls_below_prn_mm: tuple[float, ...] = spec(range=POS)
+    chord_depth_full_mm: float = spec(range=POS)
+    sn_plateau_mm: float = spec(range=POS)
+    profile_bin_mm: float = spec(range=POS)
+    profile_smooth_mm: float = spec(range=POS)
+    profile_max_gap_mm: float = spec(range=POS)
+    profile_depth_mm: float = spec(range=POS)
+    cloud_halfwidth_mm: float = spec(range=POS)
+    max_offset_mm: float = spec(range=POS)
+    min_confidence: float = spec(range=FRACTION)
+
+
+@dataclass(frozen=True)
 class FitConfig:
     """Every section a fit reads, built once from a configuration dict (`fit_config(cfg)`)."""
 
@@ -318,6 +342,7 @@ class FitConfig:
     unfold: UnfoldConfig
     quality: QualityConfig
     evidence: EvidenceConfig
+    shape_evidence: ShapeEvidenceConfig
     cleanup: CleanupConfig
     rbf: RBFConfig
     texture: object  # facefit.texture.config.TextureConfig: its cap and hair test unbinds hair ([register.local] hair_from_colour)
@@ -329,6 +354,7 @@ SECTIONS = {
     "register.prior": PriorConfig, "register.profile": ProfileConfig, "register.features": FeaturesConfig,
     "register.nonrigid": NonrigidConfig, "register.warp": WarpConfig, "register.local": LocalConfig,
     "register.unfold": UnfoldConfig, "register.quality": QualityConfig, "register.evidence": EvidenceConfig,
+    "register.shape_evidence": ShapeEvidenceConfig,
     "cleanup": CleanupConfig,
     "rbf": RBFConfig,
 }

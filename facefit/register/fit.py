@@ -47,6 +47,7 @@ from .config import (
     QualityConfig,
     RBFConfig,
     RigidConfig,
+    ShapeEvidenceConfig,
     SurfaceConfig,
     UnfoldConfig,
     WarpConfig,
@@ -473,12 +474,20 @@ class EvidenceRefit:
     mean_mm_after: float | None = None
     pinned: bool = False
     unpinned_repaired: int | None = None
+    geometry: tuple = ()  # the geometric detections (shape_evidence.py), apart: the confidence reads the colour ones
+    sources: dict | None = None  # {name: "colour", "geometry" or "colour+geometry"} of used (None: all colour)
+
+    def source(self, name: str) -> str:
+        return (self.sources or {}).get(name, "colour")
 
     def report(self) -> dict:
         from .evidence import detections_report
 
         out = {"detections": detections_report(list(self.detections), self.used), "used": sorted(self.used),
                "refit": self.refit, "pinned": self.pinned}
+        if self.geometry:
+            out["geometry_detections"] = detections_report(list(self.geometry), self.used)
+            out["sources"] = {n: self.source(n) for n in sorted(self.used)}
         if self.unpinned_repaired is not None:
             out["unpinned"] = (f"pinned, the fold-over repair re-filled {self.unpinned_repaired} vertices: "
                                "fitted again without pinning them")
@@ -489,18 +498,28 @@ class EvidenceRefit:
 
 def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, given: GivenPoints | None,
                    cfg: EvidenceConfig, prior_cfg: PriorConfig, bind_normal_deg: float, scan_points,
-                   vertex_weight: np.ndarray) -> tuple[PriorFit, EvidenceRefit]:
+                   vertex_weight: np.ndarray, shape_cfg: ShapeEvidenceConfig | None = None) -> tuple[PriorFit, EvidenceRefit]:
     """The prior fit checked against the feature points the scan's colour image shows: the accepted
     detections (not the given points) re-fit the prior as anchors (with the given points, at their
     weight; alone, at cfg.anchor_weight), and the re-fit is kept when its mean closest-point distance is
     not above the fit's by more than cfg.accept_worse. The detections pin the warp either way: where the
-    span cannot bend to them without leaving the scan, the RBF warp (Eq. 1-3) bends the face locally."""
+    span cannot bend to them without leaving the scan, the RBF warp (Eq. 1-3) bends the face locally.
+    With shape_cfg, the scan's geometric detections (shape_evidence.py) join them (a landmark found by
+    both: their mean weighted by confidence)."""
     from .evidence import evidence_anchors
 
     skip = tuple(given.names) if given is not None else ()
     anchors, points, dets = evidence_anchors(scan, fit.similarity, fit.vertices, head, cfg, skip, scene=surface.scene)
+    gdets, sources = [], None
+    if shape_cfg is not None and shape_cfg.enabled:
+        from .shape_evidence import combine, shape_evidence
+
+        geometric, gdets = shape_evidence(scan, fit.similarity, fit.vertices, head, shape_cfg, skip)
+        points, sources = combine(points, dets, geometric, gdets)
+        lm = head.points("landmarks")
+        anchors = {lm[n]: p for n, p in points.items()}
     if not anchors:
-        return fit, EvidenceRefit(tuple(dets), {})
+        return fit, EvidenceRefit(tuple(dets), {}, geometry=tuple(gdets))
     both = {**anchors, **(given.anchors() if given is not None else {})}
     weight = cfg.anchor_weight if given is None else prior_cfg.anchor_weight
     new = fit_prior(prior, head, surface, fit.similarity, prior_cfg, bind_normal_deg, fit.lambda_scale, both,
@@ -509,7 +528,8 @@ def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit,
     keep = new.mean_mm <= fit.mean_mm * (1.0 + cfg.accept_worse)
     # without pin_warp the points act through a kept re-fit only (the features are then read off it)
     used = points if cfg.pin_warp or keep else {}
-    result = EvidenceRefit(tuple(dets), used, keep, fit.mean_mm, new.mean_mm, pinned=cfg.pin_warp)
+    result = EvidenceRefit(tuple(dets), used, keep, fit.mean_mm, new.mean_mm, pinned=cfg.pin_warp,
+                           geometry=tuple(gdets), sources=sources)
     return (dataclasses.replace(new, report=fit.report) if keep else fit), result
 
 
@@ -835,7 +855,7 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
                     break  # the fit agrees with the profile (or the re-fit was no better)
         # the eye corners and lips the scan's colour image shows, where the prior put them elsewhere
         fit, evidence = evidence_refit(prior, head, scan, surface, fit, given, fc.evidence, fc.prior, bind_deg,
-                                       prior_points, vw)
+                                       prior_points, vw, fc.shape_evidence)
         if given is None:
             features = _automatic(automatic_feature_points(fit.vertices, head, surface, forward, fc.features), head)
         plain = features
@@ -1039,13 +1059,14 @@ CRISP_LANDMARKS = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", 
 
 def feature_sources(given: GivenPoints | None, fit) -> dict:
     """{landmark: where its feature point came from} for the crisp landmarks: "file" (given), "colour"
-    (the scan's image, register/evidence.py), "profile" (the midline profile's re-fit) or "prior" (read
-    off the prior fit; with given points, the points not given)."""
+    (the scan's image, register/evidence.py), "geometry" (the scan's shape, register/shape_evidence.py),
+    "colour+geometry" (both, averaged), "profile" (the midline profile's re-fit) or "prior" (read off the
+    prior fit; with given points, the points not given)."""
     given_names = set(given.names) if given is not None else set()
-    colour = set(fit.evidence.used) if fit.evidence is not None else set()
+    evidence = fit.evidence.used if fit.evidence is not None else {}
     profile = {n for c in fit.profile for n in c.refit}
-    return {n: "file" if n in given_names else "colour" if n in colour else "profile" if n in profile else "prior"
-            for n in CRISP_LANDMARKS}
+    return {n: "file" if n in given_names else fit.evidence.source(n) if n in evidence else "profile" if n in profile
+            else "prior" for n in CRISP_LANDMARKS}
 
 
 def fit_report(method: str, scan: Mesh, cleaned, given: GivenPoints | None, fit: PoseFit, retry: PoseRetry | None,
