@@ -154,3 +154,20 @@ def test_combine_weights_by_confidence():
     assert sources == {"ch_l": "colour+geometry", "ls": "colour", "prn": "geometry"}
     assert np.allclose(points["ch_l"], [2.0, 0.0, 0.0])
     assert np.allclose(points["prn"], g["prn"]) and np.allclose(points["ls"], c["ls"])
+
+
+def test_coarse_crop_is_split():
+    """A coarse mesh (4 mm edges, as james's 4.3 mm) is split by midpoints until its median edge is
+    under max_edge_mm, on the same surface; a fine one is left as it is."""
+    from facefit.register.shape_evidence import densified
+
+    gx, gy = np.meshgrid(np.arange(0.0, 41.0, 4.0), np.arange(0.0, 41.0, 4.0))
+    V = np.stack([gx.ravel(), gy.ravel(), 0.1 * gx.ravel()], 1)
+    i = (np.arange(10)[None, :] + 11 * np.arange(10)[:, None]).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + 12], 1), np.stack([i, i + 12, i + 11], 1)])
+    V2, F2 = densified(V, F, 1.5)
+    e = np.linalg.norm(V2[F2] - V2[np.roll(F2, 1, axis=1)], axis=2)
+    assert np.median(e) < 1.5 and len(F2) == 16 * len(F)
+    assert np.allclose(V2[:, 2], 0.1 * V2[:, 0])  # still the same plane
+    V3, F3 = densified(V2, F2, 1.5)
+    assert len(F3) == len(F2)

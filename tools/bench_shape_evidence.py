@@ -10,7 +10,9 @@ fit's own landmark. A detector is worth using only where its oracle error is wel
     python tools/bench_shape_evidence.py --db WORK/db_ood --config WORK/ood.toml --n 12
 
 Prints per landmark the mean error and bias (head frame: x the subject's left, y up, z forward) of
-the fit, the detector on the scan and the oracle, and the step's time on the scan.
+the fit, the detector on the scan and the oracle, and the step's time on the scan. With --fits, each
+scan is also fitted with the step on, textured and with its texture removed (the fit with it off and
+its texture is the one above): the crisp-10 landmarks' errors of the four fits.
 """
 from __future__ import annotations
 
@@ -29,17 +31,17 @@ if str(REPO) not in sys.path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import trimesh
+    from tqdm import tqdm
+
     from facefit.config import load_config, section
     from facefit.errors import check
     from facefit.generic import load_generic_head
     from facefit.io import read_landmarks, read_scan
-    import trimesh
-
     from facefit.mesh import Mesh, apply_transform
     from facefit.register.config import ShapeEvidenceConfig
     from facefit.register.fit import fit_scan
     from facefit.register.shape_evidence import SHAPE_NAMES, shape_evidence
-    from tqdm import tqdm
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--db", type=Path, required=True, help="a facefit make-db database (scans/, truth/)")
@@ -47,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=12, help="the first N scans")
     p.add_argument("--json", type=Path, help="every per-scan error")
     p.add_argument("--oracle-edge-mm", type=float, default=0.5, help="the true surface's edges are split to this")
+    p.add_argument("--fits", action="store_true", help="also fit with the step on, and both without the texture")
     a = p.parse_args(argv)
     check((a.db / "scans").is_dir() and (a.db / "truth").is_dir(), f"{a.db} is no database (no scans/ or truth/): "
           "make one with facefit make-db")
@@ -58,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     lm = head.points("landmarks")
     errors: dict = {}
     seconds = []
+    crisp = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li")
+    fits: dict = {}
     ids = sorted(q.name for q in (a.db / "scans").iterdir() if q.is_dir())[: a.n]
     for sid in tqdm(ids, desc="bench_shape_evidence", file=sys.stderr):
         scan, _ = read_scan(a.db / "scans" / sid / "scan.obj", units="mm")
@@ -81,6 +86,13 @@ def main(argv: list[str] | None = None) -> int:
                     errors.setdefault((d.name, kind), []).append(((q - tl[d.name]) @ R).tolist())
         for n in SHAPE_NAMES:
             errors.setdefault((n, "fit"), []).append(((res.vertices[lm[n]] - tl[n]) @ R).tolist())
+        if a.fits:
+            bare = Mesh(scan.vertices, scan.faces)  # no uv, no texture: no colour evidence
+            runs = {"off, textured": res, "on, textured": fit_scan(scan, cfg=cfg),
+                    "off, untextured": fit_scan(bare, cfg=off), "on, untextured": fit_scan(bare, cfg=cfg)}
+            for k, r in runs.items():
+                fits.setdefault(k, []).append({n: float(np.linalg.norm(r.landmarks[n] - tl[n])) for n in crisp}
+                                              | {"sources": r.report["feature_points"]["sources"]})
     print(f"# geometric detectors alone: {a.db} (first {len(ids)} scans), overlay {a.config}\n")
     print("| landmark | fit (prior + colour) mean mm | bias (x, y, z) | detector on the scan | bias | oracle (true surface) | bias |")
     print("|---|---|---|---|---|---|---|")
@@ -92,8 +104,15 @@ def main(argv: list[str] | None = None) -> int:
                       "(" + ", ".join(f"{v:+.1f}" for v in e.mean(0)) + ")" if len(e) else "-"]
         print(f"| {n} | " + " | ".join(cells) + " |")
     print(f"\nthe step's time on the scan: median {np.median(seconds):.3f} s, max {np.max(seconds):.3f} s")
+    if fits:
+        print("\n| fit ([register.shape_evidence] enabled, texture) | prn | sn | crisp 10 mean mm | prn / sn from geometry |")
+        print("|---|---|---|---|---|")
+        for k, rows in fits.items():
+            geo = [sum(r["sources"].get(n) in ("geometry", "colour+geometry") for r in rows) for n in ("prn", "sn")]
+            print(f"| {k} | {np.mean([r['prn'] for r in rows]):.2f} | {np.mean([r['sn'] for r in rows]):.2f} | "
+                  f"{np.mean([[r[n] for n in crisp] for r in rows]):.2f} | {geo[0]} / {geo[1]} of {len(rows)} |")
     if a.json:
-        a.json.write_text(json.dumps({f"{n}/{k}": v for (n, k), v in errors.items()}))
+        a.json.write_text(json.dumps({"detectors": {f"{n}/{k}": v for (n, k), v in errors.items()}, "fits": fits}))
     return 0
 
 

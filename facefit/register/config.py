@@ -309,6 +309,7 @@ class ShapeEvidenceConfig(Section):
     landmarks: list = spec(doc="the detections the fit may use (a subset of shape_evidence.SHAPE_NAMES)")
     prn_pitch_deg: float = spec(range=(-45.0, 45.0))
     crop_mm: float = spec(range=POS)
+    max_edge_mm: float = spec(range=POS)
     window_mm: float = spec(range=POS)
     min_points: int = spec(range=(1, None))
     apex_mm: float = spec(range=POS)

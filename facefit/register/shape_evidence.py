@@ -173,6 +173,23 @@ def subnasale(vertices: np.ndarray, faces: np.ndarray | None, prn: np.ndarray, p
     return np.array([float(prn[0]), *yz]), depth, f"{depth:.1f} mm behind the nose tip - upper lip chord"
 
 
+def densified(vertices: np.ndarray, faces: np.ndarray, max_edge_mm: float, max_rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n', 3), faces (m', 3)): the mesh (vertices (n, 3), faces (m, 3)) split by midpoint
+    subdivision until its median edge is under max_edge_mm (at most max_rounds rounds: 64 x the
+    triangles). A coarse scan (james: 4.3 mm edges) has a handful of vertices on the nose tip; on its
+    facets split the apex's quadric has points to fit."""
+    from .decimate import subdivide_midpoint
+
+    if not len(faces):
+        return vertices, faces
+    e = np.linalg.norm(vertices[faces] - vertices[np.roll(faces, 1, axis=1)], axis=2)
+    rounds = int(np.clip(np.ceil(np.log2(max(float(np.median(e)), 1e-9) / max_edge_mm)), 0, max_rounds))
+    if rounds == 0:
+        return vertices, faces
+    V, F, _ = subdivide_midpoint(vertices, faces, None, rounds)
+    return V, F
+
+
 def checked(name: str, point: np.ndarray | None, prior: np.ndarray, strength: float, full: float,
             cfg: ShapeEvidenceConfig, why: str) -> Detection:
     """A geometric Detection of point (3,) against the prior's point (3,): its confidence strength /
@@ -220,12 +237,12 @@ def shape_evidence(scan, similarity: np.ndarray, base: np.ndarray, head, cfg: Sh
     V = apply_transform(Sinv, scan.vertices)
     # only the face's front near the nose is searched: a 150k-vertex scan is cut to a few thousand first
     near = np.linalg.norm(V - prior["prn"], axis=1) < cfg.crop_mm
-    faces = None
+    V, faces = V[near], None
     if not scan.is_point_cloud and len(scan.faces):
         keep = near[scan.faces].all(1)
         remap = np.cumsum(near) - 1
-        faces = remap[scan.faces[keep]]
-    dets = shape_features(V[near], faces, prior, cfg)
+        V, faces = densified(V, remap[scan.faces[keep]], cfg.max_edge_mm)
+    dets = shape_features(V, faces, prior, cfg)
     used = {d.name: apply_transform(similarity, d.point[None])[0] for d in dets
             if d.accepted and d.name in cfg.landmarks and d.name not in skip}
     return used, dets
