@@ -12,11 +12,12 @@ the OOD subjects): [register.shape_evidence] prn_pitch_deg. The subnasale is
 the profile's deepest point behind the chord from the nose tip to the upper lip's front, the rule that
 annotated it on the generic head (tools/annotate_generic.py), applied to the scan's midline profile.
 
-Measured alone (docs/registration_ood.md, "Geometric evidence"), 12 OOD scans, frames and windows from
-the automatic fit: prn 1.18 mm from the truth against the prior's 2.00, sn 0.91 against 1.43. Detectors
-tried and left out (worse than the prior, on the truth surface itself): the inner canthi and mouth
-corners as the deepest points under a local plane (2.6-4 mm against 1.7-3.1), the alae as the most
-lateral points (2.4-3.0 against 1.3-1.7), ls, li, pg, gn as extremes along their generic directions.
+Measured alone (docs/registration_ood.md, "Geometric evidence"; tools/bench_shape_evidence.py), 12 OOD
+scans, frames and windows from the automatic fit: prn 0.70 mm from the truth against the fit's 1.99
+(on the true surface 0.67). Detectors tried and left out (worse than the prior, on the truth surface
+itself): the inner canthi and mouth corners as the deepest points under a local plane (2.6-4 mm
+against 1.7-3.1), the alae as the most lateral points (2.4-3.0 against 1.3-1.7), ls, li, pg, gn as
+extremes along a direction, sn as the profile's sharpest corner (2.5-2.7 mm).
 
 Frames: "head frame" is the generic head's (x the subject's left, y up, z forward) under the fit's
 similarity; the functions take geometry already mapped into it. The keys are those of
