@@ -12,7 +12,11 @@ fit's own landmark. A detector is worth using only where its oracle error is wel
 Prints per landmark the mean error and bias (head frame: x the subject's left, y up, z forward) of
 the fit, the detector on the scan and the oracle, and the step's time on the scan. With --fits, each
 scan is also fitted with the step on, textured and with its texture removed (the fit with it off and
-its texture is the one above): the crisp-10 landmarks' errors of the four fits.
+its texture is the one above): the crisp-10 landmarks' errors of the four fits. With --pitch-sweep
+DEG ..., no fit: the nose tip's definition alone on the true surfaces (the true pose, the highest vertex
+within 8 mm of the truth prn along forward tilted down by each DEG), against the truth vertex:
+
+    python tools/bench_shape_evidence.py --db CAL --n 10 --pitch-sweep 0 8 16 20
 """
 from __future__ import annotations
 
@@ -50,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="every per-scan error")
     p.add_argument("--oracle-edge-mm", type=float, default=0.5, help="the true surface's edges are split to this")
     p.add_argument("--fits", action="store_true", help="also fit with the step on, and both without the texture")
+    p.add_argument("--pitch-sweep", type=float, nargs="+", metavar="DEG",
+                   help="only the nose tip's definition on the true surfaces, for each pitch (no fits)")
     a = p.parse_args(argv)
     check((a.db / "scans").is_dir() and (a.db / "truth").is_dir(), f"{a.db} is no database (no scans/ or truth/): "
           "make one with facefit make-db")
@@ -64,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     crisp = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li")
     fits: dict = {}
     ids = sorted(q.name for q in (a.db / "scans").iterdir() if q.is_dir())[: a.n]
+    if a.pitch_sweep:
+        return pitch_sweep(a.db, ids, a.pitch_sweep)
     for sid in tqdm(ids, desc="bench_shape_evidence", file=sys.stderr):
         scan, _ = read_scan(a.db / "scans" / sid / "scan.obj", units="mm")
         truth, _ = read_scan(a.db / "truth" / sid / "head.ply", units="mm")
@@ -113,6 +121,32 @@ def main(argv: list[str] | None = None) -> int:
                   f"{np.mean([[r[n] for n in crisp] for r in rows]):.2f} | {geo[0]} / {geo[1]} of {len(rows)} |")
     if a.json:
         a.json.write_text(json.dumps({"detectors": {f"{n}/{k}": v for (n, k), v in errors.items()}, "fits": fits}))
+    return 0
+
+
+def pitch_sweep(db: Path, ids: list[str], pitches: list[float]) -> int:
+    """Print, per pitch, the mean distance (and its height part) from the truth prn vertex to the true
+    surface's highest vertex within 8 mm of it along forward tilted down by the pitch (true pose)."""
+    from facefit.generic import load_generic_head
+    from facefit.io import read_scan
+    from facefit.mesh import apply_transform
+    from facefit.register.shape_evidence import tip_direction
+
+    prn = load_generic_head().points("landmarks")["prn"]
+    err = {p: [] for p in pitches}
+    for sid in ids:
+        truth, _ = read_scan(db / "truth" / sid / "head.ply", units="mm")
+        pose = np.asarray(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+        V = apply_transform(np.linalg.inv(pose), truth.vertices)  # the subject's own (MakeHuman) frame
+        W = V[np.linalg.norm(V - V[prn], axis=1) < 8.0]
+        for p in pitches:
+            err[p].append(W[np.argmax(W @ tip_direction(p))] - V[prn])
+    print(f"# the nose tip's definition on the true surfaces: {db} ({len(ids)} subjects)\n")
+    print("| pitch (degrees below forward) | mean mm | mean height error mm |")
+    print("|---|---|---|")
+    for p in pitches:
+        e = np.array(err[p])
+        print(f"| {p:g} | {np.linalg.norm(e, axis=1).mean():.2f} | {e[:, 1].mean():+.2f} |")
     return 0
 
 
