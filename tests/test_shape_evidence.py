@@ -4,6 +4,7 @@ by a fit of an untextured scan."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 
 import numpy as np
@@ -11,8 +12,9 @@ import pytest
 
 # the detectors' stated tolerances on a generated subject's true surface (mm from the truth landmark;
 # each subject, and the mean over small_db's 3): prn the apex along 16 degrees below forward (measured
-# 0.45, 2.22, 0.99 on them), sn the middle of the profile's deepest run behind the tip - lip chord
-# (1.39, 0.46, 0.97)
+# 0.45, 2.22, 0.99 on them), sn the middle of the profile's run within 1 mm of the deepest behind the
+# tip - lip chord (1.39, 0.46, 0.97; the default, the deepest bin, is for scans, whose profile misses the
+# nose's underside: on a true surface its flat maximum puts it up to 3.5 mm off)
 PRN_TOLERANCE_MM, PRN_MEAN_TOLERANCE_MM = 2.5, 1.5
 SN_TOLERANCE_MM, SN_MEAN_TOLERANCE_MM = 2.0, 1.2
 PRIOR_OFFSET_MM = 2.5  # the prior's points are moved this far off the truth
@@ -83,7 +85,7 @@ def test_detectors_on_generated_subjects(small_db, shape_cfg):
         for n in ("prn", "sn", "ls"):
             step = rng.normal(size=3)
             base[lm[n]] = tl[n] + PRIOR_OFFSET_MM * step / np.linalg.norm(step)
-        used, dets = shape_evidence(mesh, pose, base, head, shape_cfg)
+        used, dets = shape_evidence(mesh, pose, base, head, dataclasses.replace(shape_cfg, sn_plateau_mm=1.0))
         got = {d.name: d for d in dets}
         assert set(got) == {"prn", "sn"}, (sid, got)
         for n, tol in (("prn", PRN_TOLERANCE_MM), ("sn", SN_TOLERANCE_MM)):

@@ -318,6 +318,7 @@ class ShapeEvidenceConfig(Section):
     ls_below_prn_mm: tuple[float, ...] = spec(range=POS)
     chord_depth_full_mm: float = spec(range=POS)
     sn_plateau_mm: float = spec(range=POS)
+    hole_margin_mm: float = spec(range=POS)
     profile_bin_mm: float = spec(range=POS)
     profile_smooth_mm: float = spec(range=POS)
     profile_max_gap_mm: float = spec(range=POS)

@@ -171,6 +171,10 @@ def subnasale(vertices: np.ndarray, faces: np.ndarray | None, prn: np.ndarray, p
                                      cfg.sn_plateau_mm)
     if yz is None:
         return None, 0.0, "no profile between the nose tip and the upper lip"
+    holes = y[~valid & (y < y_top) & (y > y[i_ls])]
+    if len(holes) and np.abs(holes - yz[0]).min() <= cfg.hole_margin_mm:
+        # the deepest point on a hole's rim is the hole's (the scanner missed the nose's underside), not sn
+        return None, 0.0, "the deepest point is at a hole in the profile (the nose's underside unscanned)"
     return np.array([float(prn[0]), *yz]), depth, f"{depth:.1f} mm behind the nose tip - upper lip chord"
 
 
