@@ -61,6 +61,7 @@ SECTION_CLASSES: dict[str, str] = {
     "register.evidence": "facefit.register.config:EvidenceConfig",
     "register.hair": "facefit.register.hair_config:HairConfig",
     "register.noise": "facefit.register.hair_config:NoiseConfig",
+    "register.shape_evidence": "facefit.register.config:ShapeEvidenceConfig",
     "cleanup": "facefit.register.config:CleanupConfig",
     "rbf": "facefit.register.config:RBFConfig",
     "model": "facefit.model.config:ModelConfig",
