@@ -62,3 +62,36 @@ def registered_db(small_db, tmp_path_factory) -> Path:
     shutil.copytree(small_db, db)
     assert main(["register", str(db), "--workers", "1"]) == 0
     return db
+
+
+@pytest.fixture
+def start_display(tmp_path):
+    """start(what, screen, tools) -> env with DISPLAY on a fresh Xvfb (it picks a free display number and
+    writes it to a pipe once it accepts clients). The windows are part of what facefit ships and
+    tools/setup.sh installs Xvfb and xdotool, so a missing tool or a failed start fails the test."""
+    import shutil
+    import subprocess
+
+    procs = []
+
+    def start(what: str, screen: str = "1400x1000x24", tools: tuple = ("Xvfb",)) -> dict:
+        missing = [t for t in tools if not shutil.which(t)]
+        if missing:
+            pytest.fail(f"{' and '.join(missing)} not installed: {what} cannot be tested (run tools/setup.sh)")
+        read_end, write_end = os.pipe()
+        proc = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-screen", "0", screen],
+                                pass_fds=(write_end,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs.append(proc)
+        os.close(write_end)
+        with os.fdopen(read_end, "rb") as fh:
+            number = fh.readline().strip()
+        if not number.isdigit():
+            pytest.fail(f"Xvfb did not start: no display for {what}")
+        runtime = tmp_path / f"xdg{len(procs)}"
+        runtime.mkdir(mode=0o700)
+        return dict(os.environ, DISPLAY=f":{number.decode()}", XDG_RUNTIME_DIR=str(runtime))
+
+    yield start
+    for proc in procs:
+        proc.terminate()
+        proc.wait(timeout=10)

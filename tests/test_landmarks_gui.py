@@ -1,7 +1,5 @@
 """`facefit landmarks edit` for real: the Open3D picking window under Xvfb, driven by xdotool
-(shift+click on the scan, then q). Skipped where Xvfb or xdotool is not installed."""
-import os
-import shutil
+(shift+click on the scan, then q). Xvfb and xdotool missing is a failure (tools/setup.sh installs them)."""
 import subprocess
 import sys
 import threading
@@ -9,27 +7,10 @@ import threading
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.skipif(not (shutil.which("Xvfb") and shutil.which("xdotool")),
-                                reason="needs Xvfb and xdotool (tools/setup.sh installs them)")
-
 
 @pytest.fixture
-def display(tmp_path):
-    """A virtual screen: Xvfb picks a free display number and writes it to a pipe once it accepts clients."""
-    read_end, write_end = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-screen", "0", "1400x1000x24"],
-                            pass_fds=(write_end,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(write_end)
-    number = b""
-    with os.fdopen(read_end, "rb") as fh:
-        number = fh.readline().strip()
-    assert number.isdigit(), "Xvfb did not start"
-    runtime = tmp_path / "xdg"
-    runtime.mkdir(mode=0o700)
-    env = dict(os.environ, DISPLAY=f":{number.decode()}", XDG_RUNTIME_DIR=str(runtime))
-    yield env
-    proc.terminate()
-    proc.wait(timeout=10)
+def display(start_display):
+    return start_display("the landmark window", "1400x1000x24", ("Xvfb", "xdotool"))
 
 
 def _xdo(env, *args):

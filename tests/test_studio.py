@@ -7,7 +7,6 @@ textures, so the ear materials are exercised without a texture run."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -243,27 +242,8 @@ def test_screenshot_headless(studio_model, tmp_path, monkeypatch, capfd):
 
 
 @pytest.fixture
-def display(tmp_path):
-    """A virtual X screen (Xvfb picks a free display number). No Xvfb is a failure, not a skip: the
-    window is part of what facefit ships (tools/setup.sh installs xvfb)."""
-    import shutil
-
-    if not shutil.which("Xvfb"):
-        pytest.fail("Xvfb is not installed: the studio window cannot be tested (run tools/setup.sh: apt xvfb)")
-    read_end, write_end = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-screen", "0", "1600x1000x24"],
-                            pass_fds=(write_end,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(write_end)
-    with os.fdopen(read_end, "rb") as fh:
-        number = fh.readline().strip()
-    if not number.isdigit():
-        proc.kill()
-        pytest.fail("Xvfb did not start: no display for the studio window")
-    runtime = tmp_path / "xdg"
-    runtime.mkdir(mode=0o700)
-    yield dict(os.environ, DISPLAY=f":{number.decode()}", XDG_RUNTIME_DIR=str(runtime))
-    proc.terminate()
-    proc.wait(timeout=10)
+def display(start_display):
+    return start_display("the studio window", "1600x1000x24")
 
 
 DRIVER = textwrap.dedent('''

@@ -3,7 +3,6 @@ texture on the fit, the scan, landmarks), a textured head, a scan and a database
 window under Xvfb driven by keys (xdotool)."""
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -122,24 +121,8 @@ def test_bad_input(fitted, tmp_path, view):
 
 
 @pytest.fixture
-def display(tmp_path):
-    """A virtual X screen with xdotool to type into it; missing tools are a failure, not a skip."""
-    if not (shutil.which("Xvfb") and shutil.which("xdotool")):
-        pytest.fail("Xvfb and xdotool are needed to test the viewer window (run tools/setup.sh: apt xvfb xdotool)")
-    read_end, write_end = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-screen", "0", "1400x1000x24"],
-                            pass_fds=(write_end,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(write_end)
-    with os.fdopen(read_end, "rb") as fh:
-        number = fh.readline().strip()
-    if not number.isdigit():
-        proc.kill()
-        pytest.fail("Xvfb did not start: no display for the viewer window")
-    runtime = tmp_path / "xdg"
-    runtime.mkdir(mode=0o700)
-    yield dict(os.environ, DISPLAY=f":{number.decode()}", XDG_RUNTIME_DIR=str(runtime))
-    proc.terminate()
-    proc.wait(timeout=10)
+def display(start_display):
+    return start_display("the viewer window", "1400x1000x24", ("Xvfb", "xdotool"))
 
 
 class _Lines:
