@@ -78,8 +78,10 @@ def estimate_noise(points: np.ndarray, queries: np.ndarray, k: int, spacing_mm: 
     rms = local_quadric_rms(points, q, k, tree=tree)
     rms = rms[np.isfinite(rms)]
     # the median of a chi with k - 6 degrees of freedom is a little below its RMS: undone for Gaussian noise
-    from scipy.stats import chi2
+    # (the chi-square median through scipy.special: scipy.stats costs half a second of import)
+    from scipy.special import gammaincinv
 
     dof = max(int(k) - 6, 1)
-    sigma = float(np.median(rms)) / np.sqrt(chi2.median(dof) / dof) if len(rms) else float("nan")
+    chi2_median = 2.0 * float(gammaincinv(dof / 2.0, 0.5))
+    sigma = float(np.median(rms)) / np.sqrt(chi2_median / dof) if len(rms) else float("nan")
     return NoiseEstimate(sigma, MEDIAN_ABS_PER_SD * sigma, int(len(rms)), int(k), float(spacing_mm))
