@@ -115,12 +115,27 @@ def camera_pose(centre: np.ndarray, frame: np.ndarray, view: str) -> tuple[np.nd
     return front / np.linalg.norm(front), F[1] / np.linalg.norm(F[1])
 
 
+def _private_runtime_dir() -> None:
+    """Give the process a private XDG_RUNTIME_DIR when it has none (a root shell, CI): the window
+    system libraries print "error: XDG_RUNTIME_DIR is invalid" on a render that works."""
+    import atexit
+    import os
+    import shutil
+    import tempfile
+
+    d = os.environ.get("XDG_RUNTIME_DIR")
+    if not d or not os.path.isdir(d):
+        os.environ["XDG_RUNTIME_DIR"] = tmp = tempfile.mkdtemp(prefix="facefit-xdg-")
+        atexit.register(shutil.rmtree, tmp, True)
+
+
 def render_headless(geometries: list, width: int, height: int, centre: np.ndarray, front: np.ndarray,
                     up: np.ndarray, zoom: float, background=(1.0, 1.0, 1.0), point_size: float = 2.0) -> np.ndarray:
     """(height, width, 3) uint8: the legacy o3d geometries rendered offscreen (the legacy Visualizer
     with visible=False: EGL without a display), the camera at `front` of `centre`, `up` its up."""
     from ..errors import FacefitError
 
+    _private_runtime_dir()
     o3d = _o3d()
     # Open3D logs its EGL fallback and GLFW's "no platform" to stdout, where the command's results go
     level = o3d.utility.get_verbosity_level()
