@@ -106,3 +106,35 @@ def test_detection_far_from_the_prior_is_refused(evidence_cfg):
     dets = {d.name: d for d in colour_features(V, F, uv, tex, prior, cfg)[0]}
     for n in ("ch_l", "ch_r", "ls", "li"):
         assert not dets[n].accepted
+
+
+def test_close_mask_does_not_move_the_mask():
+    """OpenCV anchors an even kernel off centre: a closing with it moved the eye fissure one pixel
+    right and down (every eye corner 0.25 mm to the subject's left and low)."""
+    from facefit.register.evidence import close_mask
+
+    mask = np.zeros((30, 30), bool)
+    mask[10:16, 5:25] = True
+    mask[12, 14] = False  # a hole the closing fills
+    for size in (3, 4, 5):
+        out = close_mask(mask, size)
+        rows, cols = np.nonzero(out)
+        assert out[12, 14]
+        assert (rows.min(), rows.max(), cols.min(), cols.max()) == (10, 15, 5, 24), size
+
+
+def test_drawn_eyes_corners_are_not_shifted(evidence_cfg):
+    """Both drawn eyes' corners come out where they are drawn along x and y, within 0.2 mm on average
+    (under a 0.25 mm pixel; the drawing's own texel rounding leaves 0.13): no common shift of both
+    eyes (the even closing kernel's was +0.38 mm in x) and no difference between left and right."""
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    truth = _truth()
+    dets, _ = colour_features(V, F, uv, tex, truth, evidence_cfg)
+    err = {d.name: d.point - truth[d.name] for d in dets if d.accepted and d.name[:2] in ("en", "ex")}
+    assert len(err) == 4, err
+    E = np.array(list(err.values()))
+    assert np.all(np.abs(E[:, :2].mean(0)) < 0.2), err  # a common shift (x, y)
+    assert abs(err["en_l"][0] + err["en_r"][0]) < 0.3, err  # mirrored x errors of the inner corners (0.75 with the shift)
+    assert abs(err["ex_l"][0] + err["ex_r"][0]) < 0.3, err

@@ -209,6 +209,17 @@ def _smooth(score: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray
     return gaussian_filter(np.where(valid, score, 0.0), sigma_px) / np.maximum(w, 1e-9)
 
 
+def close_mask(mask: np.ndarray, size_px: float) -> np.ndarray:
+    """(h, w) bool: mask (h, w) bool morphologically closed by a square of about size_px pixels, made odd
+    (centred). OpenCV anchors an even kernel off its centre and a closing with it moves the mask by
+    one pixel right and down (+x and -y here): with 4 px the eye corners all came out 0.25 mm to the
+    subject's left and low, en_l 0.8 mm lateral against en_r's 0.4."""
+    import cv2
+
+    k = 2 * (max(1, int(round(size_px))) // 2) + 1
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
+
+
 def _reject(names, why: str, source: str = "colour") -> list[Detection]:
     return [Detection(n, None, 0.0, float("nan"), False, source, why) for n in names]
 
@@ -259,11 +270,9 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
         # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure
         red = _smooth((L[..., 1] - med[1]) / mad[1], valid, cfg.smooth_mm / img.pixel_mm)
         mask |= valid & (red > cfg.eye_redness) & (across <= cfg.eye_band_mm)
-    import cv2
 
-    k = max(1, int(round(cfg.eye_close_mm / img.pixel_mm)))
     # the sclera, iris and pupil differ from the lids in different ways: closing joins them into one fissure
-    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool) & valid
+    mask = close_mask(mask, cfg.eye_close_mm / img.pixel_mm) & valid
     centre = img.pixel((en + ex)[None] / 2)[0] - [rs.start, cs.start]
     comp = _component_near(mask, centre, cfg.seed_mm / img.pixel_mm)
     if comp is None:
