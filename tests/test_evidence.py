@@ -138,3 +138,36 @@ def test_drawn_eyes_corners_are_not_shifted(evidence_cfg):
     assert np.all(np.abs(E[:, :2].mean(0)) < 0.2), err  # a common shift (x, y)
     assert abs(err["en_l"][0] + err["en_r"][0]) < 0.3, err  # mirrored x errors of the inner corners (0.75 with the shift)
     assert abs(err["ex_l"][0] + err["ex_r"][0]) < 0.3, err
+
+
+def test_faint_caruncle_wedge_reaches_the_inner_corner(evidence_cfg):
+    """A faint pink wedge (a* 1.9 above the skin) running 3 mm medially from each drawn eye's white to a
+    tip: en comes over a millimetre closer to the tip with the medial redness threshold than with the
+    lateral one (which stops at the white)."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    tex = tex.copy()
+    truth = _truth()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    for side, (cx, cy) in EYE.items():
+        s = np.sign(cx)
+        inner = cx - s * EYE_HALF[0]
+        tip = inner - s * 3.0
+        tri = np.array([[inner + s * 1.0, cy + 1.0], [inner + s * 1.0, cy - 1.0], [tip, cy]])
+        cv2.fillPoly(tex, [np.round(np.c_[(tri[:, 0] - x0) / px, (y1 - tri[:, 1]) / px]).astype(np.int32)], (202, 148, 120))
+        cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(EYE_HALF[0] / px), int(EYE_HALF[1] / px)),
+                    0, 0, 360, WHITE, -1)
+        cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(3.5 / px), int(3.5 / px)), 0, 0, 360, IRIS, -1)
+        truth[f"en_{side}"] = np.array([tip, cy, 0.0])
+    short = {}
+    for medial in (evidence_cfg.eye_redness_medial, evidence_cfg.eye_redness):
+        cfg = dataclasses.replace(evidence_cfg, eye_redness_medial=medial)
+        dets, _ = colour_features(V, F, uv, tex, truth, cfg)
+        short[medial] = {d.name: abs(d.point[0] - truth[d.name][0]) for d in dets if d.name.startswith("en_")}
+    # the blur still leaves the wedge's last 1-1.6 mm (under 0.8 mm wide) faint; the lateral threshold stops 2.9-3.1 short
+    lo, hi = short[evidence_cfg.eye_redness_medial], short[evidence_cfg.eye_redness]
+    for name in ("en_l", "en_r"):
+        assert lo[name] < 2.0 and lo[name] < hi[name] - 1.0, short

@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         from facefit.register.config import EvidenceConfig
 
         ecfg = section(load_config(), "register.evidence", EvidenceConfig)
-        before = dataclasses.replace(ecfg, mouth_holes_join=False, eye_redness=0.0)
+        before = dataclasses.replace(ecfg, mouth_holes_join=False, eye_redness=0.0, eye_redness_medial=0.0)
         tiles, titles = [], []
         for label, db, c in (("before", args.scans[0], before), ("after", args.scans[1], ecfg)):
             ims, err = scan_windows(db, args.scan, c)

@@ -294,6 +294,7 @@ class EvidenceConfig(Section):
     eye_close_mm: float = spec(range=POS)
     eye_width_tolerance: float = spec(range=(0.01, None))
     eye_redness: float = spec(range=(0.0, None))
+    eye_redness_medial: float = spec(range=(0.0, None))
     mouth_margin_mm: float = spec(range=POS)
     lip_darkness: float = spec(range=POS)
     midline_mm: float = spec(range=POS)

@@ -265,11 +265,15 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     across = np.abs((xy - en[:2]) @ np.array([-axis[1], axis[0]]))
     # the fissure lies along the prior's en-ex line: lid creases and brows above it are not searched
     mask = valid & (score > thr) & (across <= cfg.eye_band_mm)
-    if cfg.eye_redness > 0:
+    if cfg.eye_redness > 0 or cfg.eye_redness_medial > 0:
         # the caruncle (pink, between the sclera's end and the inner canthus) and the lids' rims are
-        # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure
+        # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure.
+        # The caruncle's wedge narrows to the canthus, where the blur leaves it faint: medial of the
+        # eye's centre a lower threshold (lateral, a low one takes the lower lid's rim: ex 0.3 mm low)
         red = _smooth((L[..., 1] - med[1]) / mad[1], valid, cfg.smooth_mm / img.pixel_mm)
-        mask |= valid & (red > cfg.eye_redness) & (across <= cfg.eye_band_mm)
+        medial = (xy - (en[:2] + ex[:2]) / 2) @ axis < 0
+        thr_red = np.where(medial, cfg.eye_redness_medial, cfg.eye_redness)
+        mask |= valid & (thr_red > 0) & (red > thr_red) & (across <= cfg.eye_band_mm)
 
     # the sclera, iris and pupil differ from the lids in different ways: closing joins them into one fissure
     mask = close_mask(mask, cfg.eye_close_mm / img.pixel_mm) & valid
