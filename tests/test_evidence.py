@@ -171,3 +171,26 @@ def test_faint_caruncle_wedge_reaches_the_inner_corner(evidence_cfg):
     lo, hi = short[evidence_cfg.eye_redness_medial], short[evidence_cfg.eye_redness]
     for name in ("en_l", "en_r"):
         assert lo[name] < 2.0 and lo[name] < hi[name] - 1.0, short
+
+
+def test_eye_corner_far_off_the_en_ex_line_is_refused(evidence_cfg):
+    """A dark streak (lashes) joined to the left eye's fissure below its outer end and reaching 1.5 mm
+    beyond it: the fissure's lateral extreme lies 3 mm below the prior's en-ex line and is refused,
+    not taken for ex_l; en_l and the right eye are unaffected."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    tex = tex.copy()
+    truth = _truth()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    ex = truth["ex_l"]
+    a = (int((ex[0] - 4.0 - x0) / px), int((y1 - (ex[1] - 3.0)) / px))
+    b = (int((ex[0] + 1.5 - x0) / px), int((y1 - (ex[1] - 3.6)) / px))
+    cv2.rectangle(tex, a, b, IRIS, -1)
+    cv2.line(tex, (int((ex[0] - 4.0 - x0) / px), int((y1 - ex[1] + 1.0) / px)), a, IRIS, 5)
+    dets = {d.name: d for d in colour_features(V, F, uv, tex, truth, evidence_cfg)[0]}
+    assert not dets["ex_l"].accepted and "en-ex line" in dets["ex_l"].why, dets["ex_l"]
+    for name in ("en_l", "en_r", "ex_r"):
+        assert dets[name].accepted and np.linalg.norm(dets[name].point - truth[name]) < 1.0, dets[name]

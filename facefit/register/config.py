@@ -291,6 +291,7 @@ class EvidenceConfig(Section):
     eye_margin_mm: float = spec(range=POS)
     eye_height_mm: float = spec(range=POS)
     eye_band_mm: float = spec(range=POS)
+    eye_corner_band_mm: float = spec(range=POS)
     eye_close_mm: float = spec(range=POS)
     eye_width_tolerance: float = spec(range=(0.01, None))
     eye_redness: float = spec(range=(0.0, None))

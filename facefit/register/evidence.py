@@ -295,6 +295,11 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
         if _on_edge(rr[k], cc[k], comp.shape):
             out += _reject([name], "the fissure runs to the window's edge (the prior's eye is far off)")
             continue
+        if across[rr[k], cc[k]] > cfg.eye_corner_band_mm:
+            # the corners lie on the fissure's long axis: an extreme this far off the prior's en-ex line
+            # is a lid's rim or lashes the closing joined (one ID scan: ex_r on the lower lid, 6 mm off)
+            out += _reject([name], f"the fissure's end lies {across[rr[k], cc[k]]:.1f} mm off the prior's en-ex line")
+            continue
         p = _point_at(img, (int(rr[k] + rs.start), int(cc[k] + cs.start)))
         out.append(_checked(name, p, prior, conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
