@@ -106,3 +106,91 @@ def test_detection_far_from_the_prior_is_refused(evidence_cfg):
     dets = {d.name: d for d in colour_features(V, F, uv, tex, prior, cfg)[0]}
     for n in ("ch_l", "ch_r", "ls", "li"):
         assert not dets[n].accepted
+
+
+def test_close_mask_does_not_move_the_mask():
+    """OpenCV anchors an even kernel off centre: a closing with it moved the eye fissure one pixel
+    right and down (every eye corner 0.25 mm to the subject's left and low)."""
+    from facefit.register.evidence import close_mask
+
+    mask = np.zeros((30, 30), bool)
+    mask[10:16, 5:25] = True
+    mask[12, 14] = False  # a hole the closing fills
+    for size in (3, 4, 5):
+        out = close_mask(mask, size)
+        rows, cols = np.nonzero(out)
+        assert out[12, 14]
+        assert (rows.min(), rows.max(), cols.min(), cols.max()) == (10, 15, 5, 24), size
+
+
+def test_drawn_eyes_corners_are_not_shifted(evidence_cfg):
+    """Both drawn eyes' corners come out where they are drawn along x and y, within 0.2 mm on average
+    (under a 0.25 mm pixel; the drawing's own texel rounding leaves 0.13): no common shift of both
+    eyes (the even closing kernel's was +0.38 mm in x) and no difference between left and right."""
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    truth = _truth()
+    dets, _ = colour_features(V, F, uv, tex, truth, evidence_cfg)
+    err = {d.name: d.point - truth[d.name] for d in dets if d.accepted and d.name[:2] in ("en", "ex")}
+    assert len(err) == 4, err
+    E = np.array(list(err.values()))
+    assert np.all(np.abs(E[:, :2].mean(0)) < 0.2), err  # a common shift (x, y)
+    assert abs(err["en_l"][0] + err["en_r"][0]) < 0.3, err  # mirrored x errors of the inner corners (0.75 with the shift)
+    assert abs(err["ex_l"][0] + err["ex_r"][0]) < 0.3, err
+
+
+def test_faint_caruncle_wedge_reaches_the_inner_corner(evidence_cfg):
+    """A faint pink wedge (a* 1.9 above the skin) running 3 mm medially from each drawn eye's white to a
+    tip: en comes over a millimetre closer to the tip with the medial redness threshold than with the
+    lateral one (which stops at the white)."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    tex = tex.copy()
+    truth = _truth()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    for side, (cx, cy) in EYE.items():
+        s = np.sign(cx)
+        inner = cx - s * EYE_HALF[0]
+        tip = inner - s * 3.0
+        tri = np.array([[inner + s * 1.0, cy + 1.0], [inner + s * 1.0, cy - 1.0], [tip, cy]])
+        cv2.fillPoly(tex, [np.round(np.c_[(tri[:, 0] - x0) / px, (y1 - tri[:, 1]) / px]).astype(np.int32)], (202, 148, 120))
+        cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(EYE_HALF[0] / px), int(EYE_HALF[1] / px)),
+                    0, 0, 360, WHITE, -1)
+        cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(3.5 / px), int(3.5 / px)), 0, 0, 360, IRIS, -1)
+        truth[f"en_{side}"] = np.array([tip, cy, 0.0])
+    short = {}
+    for medial in (evidence_cfg.eye_redness_medial, evidence_cfg.eye_redness):
+        cfg = dataclasses.replace(evidence_cfg, eye_redness_medial=medial)
+        dets, _ = colour_features(V, F, uv, tex, truth, cfg)
+        short[medial] = {d.name: abs(d.point[0] - truth[d.name][0]) for d in dets if d.name.startswith("en_")}
+    # the blur still leaves the wedge's last 1-1.6 mm (under 0.8 mm wide) faint; the lateral threshold stops 2.9-3.1 short
+    lo, hi = short[evidence_cfg.eye_redness_medial], short[evidence_cfg.eye_redness]
+    for name in ("en_l", "en_r"):
+        assert lo[name] < 2.0 and lo[name] < hi[name] - 1.0, short
+
+
+def test_eye_corner_far_off_the_en_ex_line_is_refused(evidence_cfg):
+    """A dark streak (lashes) joined to the left eye's fissure below its outer end and reaching 1.5 mm
+    beyond it: the fissure's lateral extreme lies 3 mm below the prior's en-ex line and is refused,
+    not taken for ex_l; en_l and the right eye are unaffected."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane()
+    tex = tex.copy()
+    truth = _truth()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    ex = truth["ex_l"]
+    a = (int((ex[0] - 4.0 - x0) / px), int((y1 - (ex[1] - 3.0)) / px))
+    b = (int((ex[0] + 1.5 - x0) / px), int((y1 - (ex[1] - 3.6)) / px))
+    cv2.rectangle(tex, a, b, IRIS, -1)
+    cv2.line(tex, (int((ex[0] - 4.0 - x0) / px), int((y1 - ex[1] + 1.0) / px)), a, IRIS, 5)
+    dets = {d.name: d for d in colour_features(V, F, uv, tex, truth, evidence_cfg)[0]}
+    assert not dets["ex_l"].accepted and "en-ex line" in dets["ex_l"].why, dets["ex_l"]
+    for name in ("en_l", "en_r", "ex_r"):
+        assert dets[name].accepted and np.linalg.norm(dets[name].point - truth[name]) < 1.0, dets[name]

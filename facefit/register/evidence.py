@@ -209,6 +209,17 @@ def _smooth(score: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray
     return gaussian_filter(np.where(valid, score, 0.0), sigma_px) / np.maximum(w, 1e-9)
 
 
+def close_mask(mask: np.ndarray, size_px: float) -> np.ndarray:
+    """(h, w) bool: mask (h, w) bool morphologically closed by a square of about size_px pixels, made odd
+    (centred). OpenCV anchors an even kernel off its centre and a closing with it moves the mask by
+    one pixel right and down (+x and -y here): with 4 px the eye corners all came out 0.25 mm to the
+    subject's left and low, en_l 0.8 mm lateral against en_r's 0.4."""
+    import cv2
+
+    k = 2 * (max(1, int(round(size_px))) // 2) + 1
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
+
+
 def _reject(names, why: str, source: str = "colour") -> list[Detection]:
     return [Detection(n, None, 0.0, float("nan"), False, source, why) for n in names]
 
@@ -254,16 +265,18 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     across = np.abs((xy - en[:2]) @ np.array([-axis[1], axis[0]]))
     # the fissure lies along the prior's en-ex line: lid creases and brows above it are not searched
     mask = valid & (score > thr) & (across <= cfg.eye_band_mm)
-    if cfg.eye_redness > 0:
+    if cfg.eye_redness > 0 or cfg.eye_redness_medial > 0:
         # the caruncle (pink, between the sclera's end and the inner canthus) and the lids' rims are
-        # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure
+        # redder than the lids' skin but not as far from it as the sclera: they belong to the fissure.
+        # The caruncle's wedge narrows to the canthus, where the blur leaves it faint: medial of the
+        # eye's centre a lower threshold (lateral, a low one takes the lower lid's rim: ex 0.3 mm low)
         red = _smooth((L[..., 1] - med[1]) / mad[1], valid, cfg.smooth_mm / img.pixel_mm)
-        mask |= valid & (red > cfg.eye_redness) & (across <= cfg.eye_band_mm)
-    import cv2
+        medial = (xy - (en[:2] + ex[:2]) / 2) @ axis < 0
+        thr_red = np.where(medial, cfg.eye_redness_medial, cfg.eye_redness)
+        mask |= valid & (thr_red > 0) & (red > thr_red) & (across <= cfg.eye_band_mm)
 
-    k = max(1, int(round(cfg.eye_close_mm / img.pixel_mm)))
     # the sclera, iris and pupil differ from the lids in different ways: closing joins them into one fissure
-    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool) & valid
+    mask = close_mask(mask, cfg.eye_close_mm / img.pixel_mm) & valid
     centre = img.pixel((en + ex)[None] / 2)[0] - [rs.start, cs.start]
     comp = _component_near(mask, centre, cfg.seed_mm / img.pixel_mm)
     if comp is None:
@@ -281,6 +294,11 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     for name, k, prior in ((names[0], int(np.argmin(t)), en), (names[1], int(np.argmax(t)), ex)):
         if _on_edge(rr[k], cc[k], comp.shape):
             out += _reject([name], "the fissure runs to the window's edge (the prior's eye is far off)")
+            continue
+        if across[rr[k], cc[k]] > cfg.eye_corner_band_mm:
+            # the corners lie on the fissure's long axis: an extreme this far off the prior's en-ex line
+            # is a lid's rim or lashes the closing joined (one ID scan: ex_r on the lower lid, 6 mm off)
+            out += _reject([name], f"the fissure's end lies {across[rr[k], cc[k]]:.1f} mm off the prior's en-ex line")
             continue
         p = _point_at(img, (int(rr[k] + rs.start), int(cc[k] + cs.start)))
         out.append(_checked(name, p, prior, conf, cfg.max_offset_mm, cfg.min_confidence, why))
