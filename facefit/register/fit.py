@@ -806,7 +806,7 @@ def no_face_reason(quality: "Quality", cfg: QualityConfig) -> str | None:
 
 def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surface: ScanSurface, cfg) -> dict | None:
     """The scan's own noise over the face against the fit there ([register.noise] cfg): the scan vertices
-    whose nearest fit vertex (V (n, 3)) is one of face (n,) bool and within 5 mm of it; their noise
+    whose nearest fit vertex (V (n, 3)) is one of face (n,) bool and within cfg.face_reach_mm of it; their noise
     (roughness.estimate_noise: local quadric fits at the scan's spacing) and their median distance to the
     fit's surface (faces (m, 3)). excess_mm: that median less the median distance the noise alone puts a
     point off a surface (the target: within 0.1 mm). None for a point cloud without faces or too few points."""
@@ -822,7 +822,7 @@ def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surfac
     step = max(1, len(P) // (8 * cfg.max_points))  # an even subsample: the median needs no more
     sub = np.arange(0, len(P), step)
     d, j = cKDTree(V).query(P[sub])
-    on = sub[face[j] & (d < 5.0)]
+    on = sub[face[j] & (d < cfg.face_reach_mm)]
     if len(on) < 50:
         return None
     noise = estimate_noise(P, P[on], cfg.neighbours, float(np.median(surface.spacing)), cfg.max_points,

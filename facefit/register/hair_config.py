@@ -35,3 +35,4 @@ class NoiseConfig(Section):
     enabled: bool = spec()
     neighbours: int = spec(range=(10, 200))
     max_points: int = spec(range=(10, 1000000))
+    face_reach_mm: float = spec(range=(0.1, 100.0))
