@@ -63,3 +63,14 @@ class DatabaseLayout:
 
     def is_database(self) -> bool:
         return self.catalog.is_file()
+
+
+def scan_named_in_report(fit_dir: str | os.PathLike, report: dict) -> Path | None:
+    """The scan file a fit's report.json names (report["scan"]["path"]), tried as given, inside the fit
+    folder and beside it (a relative path was relative to where `facefit fit` ran); None when it names
+    none or none of those is a file."""
+    path = (report.get("scan") or {}).get("path")
+    if not path:
+        return None
+    fit_dir = Path(fit_dir)
+    return next((p for p in (Path(path), fit_dir / path, fit_dir.parent / path) if p.is_file()), None)

@@ -103,17 +103,15 @@ def find_scan_of_fit(folder: Path) -> Path | None:
     DB/scans/<id>/ scan when the fit is DB/fits/<id>."""
     import json
 
-    from ..pipeline.layout import DatabaseLayout
+    from ..pipeline.layout import DatabaseLayout, scan_named_in_report
 
     try:
         report = json.loads((folder / "report.json").read_text())
     except (OSError, ValueError):
         report = {}
-    path = (report.get("scan") or {}).get("path")
-    if path:
-        for p in (Path(path), folder / path, folder.parent / path):
-            if p.is_file():
-                return p
+    named = scan_named_in_report(folder, report)
+    if named is not None:
+        return named
     if folder.parent.name == "fits":
         sd = DatabaseLayout(folder.parent.parent).scan_dir(folder.name)
         if sd.is_dir():

@@ -252,20 +252,21 @@ def scan_texture(path: Path) -> np.ndarray | None:
 def _scan_texture_of_fit(folder: Path, report: dict) -> tuple[np.ndarray | None, str | None]:
     """The colour image of the scan a fit was made from (report.json's scan path, as given or beside
     the fit folder), or (None, why not)."""
+    from ..pipeline.layout import scan_named_in_report
+
     path = (report.get("scan") or {}).get("path")
     if not path:
         return None, "the fit's report names no scan"
-    cands = [Path(path), folder / path, folder.parent / path]
-    for p in cands:
-        if p.is_file():
-            try:
-                tex = scan_texture(p)
-            except FacefitError as exc:
-                return None, f"its scan {p} could not be read ({exc})"
-            if tex is None:
-                return None, f"its scan {p} has no texture"
-            return tex, None
-    return None, f"its scan {path} is not found"
+    p = scan_named_in_report(folder, report)
+    if p is None:
+        return None, f"its scan {path} is not found"
+    try:
+        tex = scan_texture(p)
+    except FacefitError as exc:
+        return None, f"its scan {p} could not be read ({exc})"
+    if tex is None:
+        return None, f"its scan {p} has no texture"
+    return tex, None
 
 
 def load_head(folder: str | Path) -> MorphHead:
