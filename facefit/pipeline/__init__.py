@@ -6,7 +6,7 @@ cache:     atomic writes (the one writer), file digests, artifact keys, `.key` c
 catalog:   Catalog(db_dir): scans, per-stage results and claims in DB/catalog.sqlite
 executors: run_batch(fn, items, workers, dask_scheduler) with per-item error capture
 stage:     run_stage(stage, catalog, jobs, fn): skip complete jobs, claim, run, record every one
-layout:    DatabaseLayout(db): the folder names (scans/, truth/, fits/, model/, textures/)
+layout:    DatabaseLayout(db): the folder names (scans/, truth/, fits/, model/, textures/); the scan a fit names
 config:    the [pipeline] and [demo] sections
 """
 from .cache import (
