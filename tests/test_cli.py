@@ -75,6 +75,16 @@ def test_fit_on_missing_file_exits_2(tmp_path, capsys):
     assert not (tmp_path / "fit").exists()
 
 
+@pytest.mark.parametrize("content, message", [(b"", "is empty"), (b"v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "NaN")])
+def test_fit_on_a_bad_scan_exits_2_and_leaves_no_folder(tmp_path, capsys, content, message):
+    scan = tmp_path / "scan.obj"
+    scan.write_bytes(content)
+    rc = main(["fit", str(scan), "--out", str(tmp_path / "fit")])
+    assert rc == 2
+    assert message in _one_line_error(capsys, "fit")
+    assert not (tmp_path / "fit").exists()
+
+
 def test_make_db_with_no_subjects_exits_2(tmp_path, capsys):
     rc = main(["make-db", "--out", str(tmp_path / "db"), "--n", "0"])
     assert rc == 2

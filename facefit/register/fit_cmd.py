@@ -29,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     check(Path(args.scan).is_file(), f"scan {args.scan} not found: give an existing mesh or point-cloud file")
     if args.landmarks:
         check(Path(args.landmarks).is_file(), f"--landmarks {args.landmarks} not found: give an existing file")
-    out = check_writable_folder(args.out, "--out")  # new, or existing (its fit files are replaced)
+    # new, or existing (its fit files are replaced); made by result.save, so a refused scan leaves no folder behind
+    out = check_writable_folder(args.out, "--out", make=False)
     t_imports = time.perf_counter()
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
