@@ -176,6 +176,37 @@ def test_params_round_trip_and_synthesize_reads_them(loaded_model, studio_model,
     assert np.allclose(read_mesh(tmp_path / "syn" / "head.ply").vertices, st.vertices, atol=1e-3)
 
 
+def test_the_command_and_the_window_read_a_params_file_alike(loaded_model, studio_model, tmp_path):
+    """build_state (--params, --set) and StudioState.load_params read a file through one reader
+    (read_params_settings): the same request, the file's "correlated" unless --correlated, a --set
+    winning over the file's value; a plain {name: value} file has no flags."""
+    import argparse
+
+    from facefit.studio.state import read_params_settings
+    from facefit.studio.studio_cmd import build_state
+
+    st = _state(loaded_model)
+    specs = {s.name: s for s in st.sliders}
+    want = {"nose.width": _target(specs["nose.width"], 0.7), "chin.height": _target(specs["chin.height"], 0.3)}
+    st.set_many(want)
+    st.set_correlated(True)
+    p = st.save_params(tmp_path / "settings.json")
+    window = _state(loaded_model)
+    window.load_params(p)
+    args = argparse.Namespace(model=str(studio_model["model"]), start=None, units="auto", texture=None, params=str(p),
+                              set=[], correlated=False, no_refine=False)
+    cmd = build_state(args)
+    assert cmd.correlated and window.correlated
+    assert cmd.requests == pytest.approx(window.requests) and window.requests == pytest.approx(want, abs=1e-5)
+    chin = _target(specs["chin.height"], 0.6)
+    cmd = build_state(argparse.Namespace(**{**vars(args), "set": [f"chin.height={chin}"]}))
+    assert cmd.requests == pytest.approx({**want, "chin.height": chin}, abs=1e-5)
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps(want))
+    got = read_params_settings(plain, loaded_model, st.start_values, skip={"chin.height": 0.0})
+    assert got.correlated is None and got.refine is None and got.requests == pytest.approx({"nose.width": want["nose.width"]})
+
+
 def test_saved_head_loads_with_its_texture(loaded_model, studio_model, tmp_path):
     import trimesh
 

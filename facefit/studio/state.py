@@ -90,6 +90,33 @@ def grey_texture(colour, size: int) -> HeadTexture:
     return HeadTexture(tuple(head_materials(len(load_generic_head().faces), layout.face_uv, img, None)), "grey")
 
 
+@dataclass(frozen=True)
+class ParamsSettings:
+    """What a params file asks of the studio: requests {name: value} (its values that differ from the
+    start's, as synthesize --params), uncontrolled (the names of features the model has no region for,
+    left as they are), correlated and refine (a studio file's flags; None where the file has none)."""
+
+    requests: dict
+    uncontrolled: tuple
+    correlated: bool | None
+    refine: bool | None
+
+
+def read_params_settings(path: str | os.PathLike, model, start_values: np.ndarray,
+                         skip=()) -> ParamsSettings:
+    """The settings of a params file (any file `synthesize --params` reads, or one save_params wrote)
+    for model (shape_model.ShapeModel) and a start whose measurements are start_values (m,); the names
+    in skip (those a --set gives) are left out. FacefitError on a bad file or an unknown name."""
+    from ..model.synthesize_cmd import params_requests, read_params
+
+    params = read_params(str(path))
+    doc = json.loads(Path(path).read_text())
+    requests, uncontrolled = params_requests(model, {n: v for n, v in params.items() if n not in skip}, start_values)
+    flags = {k: doc[k] if isinstance(doc, dict) and isinstance(doc.get(k), bool) else None
+             for k in ("correlated", "refine")}
+    return ParamsSettings(requests, tuple(uncontrolled), flags["correlated"], flags["refine"])
+
+
 class StudioState:
     """What the studio shows and edits.
 
@@ -229,17 +256,13 @@ class StudioState:
     def load_params(self, path: str | os.PathLike) -> dict[str, float]:
         """Read slider settings (a file save_params wrote, or anything `synthesize --params` reads: {name:
         value}, a `measure` output, a measurements.json): its values that differ from the start's become
-        the request (as synthesize --params); a studio file also sets "correlated". Returns the request."""
-        from ..model.synthesize_cmd import params_requests, read_params
-
-        params = read_params(str(path))
-        doc = json.loads(Path(path).read_text())
-        requests, _uncontrolled = params_requests(self.model, params, self.start_values)
-        requests = self.model.check_request(requests)
-        if isinstance(doc, dict) and isinstance(doc.get("correlated"), bool):
-            self.correlated = doc["correlated"]
-        if isinstance(doc, dict) and isinstance(doc.get("refine"), bool):
-            self.refine = doc["refine"]
+        the request (as synthesize --params); a studio file also sets "correlated" and "refine". Returns the request."""
+        got = read_params_settings(path, self.model, self.start_values)
+        requests = self.model.check_request(got.requests)
+        if got.correlated is not None:
+            self.correlated = got.correlated
+        if got.refine is not None:
+            self.refine = got.refine
         self.set_many(requests)
         return requests
 

@@ -37,25 +37,25 @@ def build_state(args):
     """The StudioState of the command's arguments (inputs checked, the initial settings applied)."""
     from ..model.heads import read_head
     from ..model.shape_model import ShapeModel
-    from ..model.synthesize_cmd import params_requests, parse_sets, read_params
-    from .state import StudioState, load_head_texture
+    from ..model.synthesize_cmd import parse_sets, read_params
+    from .state import StudioState, load_head_texture, read_params_settings
 
-    params, sets = read_params(args.params), parse_sets(args.set)
+    read_params(args.params)  # a bad file is refused before the model loads
+    sets = parse_sets(args.set)
     model = ShapeModel.load(args.model)
     start = read_head(args.start, args.units) if args.start else None
     texture = load_head_texture(args.texture) if args.texture else None
     state = StudioState(model, start, texture, correlated=args.correlated, refine=not args.no_refine)
-    if params:
-        import json
-
-        doc = json.loads(Path(args.params).read_text())
-        if isinstance(doc, dict) and isinstance(doc.get("correlated"), bool) and not args.correlated:
-            state.correlated = doc["correlated"]
-        params, uncontrolled = params_requests(model, {n: v for n, v in params.items() if n not in sets},
-                                               state.start_values)
-        if uncontrolled:
-            print(f"studio: --params: {len(uncontrolled)} measurements of features this model has no region for left "
-                  "as they are", file=sys.stderr)
+    params = {}
+    if args.params:
+        # the file's "correlated" holds unless --correlated; its "refine" is the window's alone (--no-refine here)
+        got = read_params_settings(args.params, model, state.start_values, skip=sets)
+        if got.correlated is not None and not args.correlated:
+            state.correlated = got.correlated
+        params = got.requests
+        if got.uncontrolled:
+            print(f"studio: --params: {len(got.uncontrolled)} measurements of features this model has no region for "
+                  "left as they are", file=sys.stderr)
     if params or sets or state.correlated or not state.refine:
         state.set_many({**params, **sets})
     return state
