@@ -28,3 +28,15 @@ def load_arrays(folder: str | os.PathLike, names: tuple[str, ...], mmap: bool = 
     FileNotFoundError when one is missing, ValueError when one is not a .npy file)."""
     folder = Path(folder)
     return {n: np.load(folder / f"{n}.npy", mmap_mode="r" if mmap else None, allow_pickle=False) for n in names}
+
+
+def cached_arrays(folder: str | os.PathLike, names: tuple[str, ...], compute) -> dict[str, np.ndarray]:
+    """{name: array} read from folder (load_arrays, in memory), else compute() ({name: array}) saved
+    there (save_arrays) and returned: a result worth keeping across processes, keyed by its folder's name."""
+    try:
+        return load_arrays(folder, names, mmap=False)
+    except (FileNotFoundError, ValueError):
+        pass
+    arrays = compute()
+    save_arrays(folder, arrays)
+    return arrays

@@ -161,3 +161,46 @@ def test_cached_line_equals_a_fresh_search(synth_cfg):
     np.testing.assert_array_equal(cached.points, fresh.points)
     assert cached.mm_per_uv == fresh.mm_per_uv
     assert vermilion._line_cache_path(mh.load_base_mesh()["vertices"], synth_cfg).is_dir()
+
+
+def test_cached_fissure_equals_a_fresh_search_and_a_changed_key_recomputes(monkeypatch):
+    """The caruncle outline (fissure_polygons) is read from FACEFIT_HOME/cache/fissure_<key> bit for bit
+    as find_fissure_polygons computes it; another lash_root_mm or facefit version is another key, which
+    computes (and stores) the outline anew."""
+    import shutil
+
+    import facefit
+    from facefit import makehuman as mh
+    from facefit.config import load_config, section
+    from facefit.head_config import AnnotationConfig
+    from facefit.synth import fissure
+
+    base = mh.load_base_mesh()["vertices"]
+    lash = float(section(load_config(), "annotation", AnnotationConfig).lash_root_mm)
+    fissure.fissure_polygons.cache_clear()
+    fissure.fissure_polygons(lash)  # computed or read, the file is there afterwards
+    path = fissure._polygons_cache_path(base, lash)
+    assert path.is_dir()
+    calls = []
+    find = fissure.find_fissure_polygons
+    monkeypatch.setattr(fissure, "find_fissure_polygons", lambda *a: calls.append(a) or find(*a))
+    fissure.fissure_polygons.cache_clear()
+    cached = fissure.fissure_polygons(lash)
+    assert calls == []  # read from the cache
+    for (uv, k), (uv0, k0) in zip(cached, find(base, lash)):
+        np.testing.assert_array_equal(uv, uv0)
+        assert k == k0
+    other = lash + 0.5
+    monkeypatch.setattr(facefit, "__version__", facefit.__version__ + "+test")  # a key no run has made
+    new_path = fissure._polygons_cache_path(base, other)
+    assert new_path != path and new_path != fissure._polygons_cache_path(base, lash) and not new_path.exists()
+    try:
+        fissure.fissure_polygons.cache_clear()
+        recomputed = fissure.fissure_polygons(other)
+        assert len(calls) == 1 and calls[0][1] == other and new_path.is_dir()
+        for (uv, k), (uv0, k0) in zip(recomputed, find(base, other)):
+            np.testing.assert_array_equal(uv, uv0)
+            assert k == k0
+    finally:
+        shutil.rmtree(new_path, ignore_errors=True)
+        fissure.fissure_polygons.cache_clear()

@@ -20,15 +20,13 @@ from .. import makehuman as mh
 from .config import SynthConfig
 
 
-@lru_cache(maxsize=2)
-def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
-    """Per eye (subject's left, right): (the fissure polygon's uv (k, 2), the base head's mm per uv
-    unit along it), from the base head's lid margins."""
+def find_fissure_polygons(base: np.ndarray, lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
+    """Per eye (subject's left, right): (the fissure polygon's uv (k, 2), the base head's mm per uv unit
+    along it), from the lid margins of the base head (base (19158, 3) float mm: MakeHuman's base mesh)."""
     from scipy.spatial import ConvexHull, cKDTree
 
     from .albedo import body_triangles
 
-    base = mh.load_base_mesh()["vertices"]
     groups = mh.vertex_groups()
     tris, tri_uv = body_triangles()
     skin = np.unique(tris)
@@ -59,6 +57,32 @@ def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...
         duv = np.linalg.norm(np.diff(uv[ring], axis=0, append=uv[ring[:1]]), axis=1).sum()
         out.append((uv[ring], float(d3 / max(duv, 1e-12))))
     return tuple(out)
+
+
+def _polygons_cache_path(base: np.ndarray, lash_root_mm: float):
+    """FACEFIT_HOME/cache/fissure_<key>: keyed as the lip outline is (vermilion.base_head_cache_path)."""
+    import json
+
+    from .vermilion import base_head_cache_path
+
+    return base_head_cache_path("fissure", base, json.dumps({"lash_root_mm": float(lash_root_mm)}, sort_keys=True))
+
+
+@lru_cache(maxsize=2)
+def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
+    """find_fissure_polygons on MakeHuman's base head, once per process and cached on disk (the search
+    costs 0.34 s, which every make-db worker and test process would pay)."""
+    from ..array_cache import cached_arrays
+
+    base = mh.load_base_mesh()["vertices"]
+    names = ("uv_l", "mm_per_uv_l", "uv_r", "mm_per_uv_r")
+
+    def find() -> dict[str, np.ndarray]:
+        (uv_l, k_l), (uv_r, k_r) = find_fissure_polygons(base, lash_root_mm)
+        return dict(zip(names, (uv_l, np.array(k_l), uv_r, np.array(k_r))))
+
+    a = cached_arrays(_polygons_cache_path(base, lash_root_mm), names, find)
+    return tuple((a[f"uv_{s}"], float(a[f"mm_per_uv_{s}"].reshape(-1)[0])) for s in ("l", "r"))
 
 
 @lru_cache(maxsize=1)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -201,9 +202,9 @@ def find_vermilion_line(vertices: np.ndarray, cfg: SynthConfig) -> VermilionLine
     return VermilionLine(puv, pts, float(d3.sum() / max(duv.sum(), 1e-12)))
 
 
-def _line_cache_path(base_vertices: np.ndarray, cfg: SynthConfig):
-    """FACEFIT_HOME/cache/vermilion_<key>: keyed by the settings, the base head and facefit's version."""
-    import dataclasses
+def base_head_cache_path(prefix: str, base_vertices: np.ndarray, settings: str) -> Path:
+    """FACEFIT_HOME/cache/<prefix>_<key>: a result found once on the base head, keyed by its settings
+    (a JSON text), the base head (base_vertices (n, 3) float) and facefit's version."""
     import hashlib
     import json
 
@@ -212,26 +213,32 @@ def _line_cache_path(base_vertices: np.ndarray, cfg: SynthConfig):
     from ..assets import facefit_home
 
     head_key = hashlib.sha256(np.ascontiguousarray(base_vertices, np.float64).tobytes()).hexdigest()
-    settings = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
     key = hashlib.sha256(json.dumps([settings, head_key, facefit.__version__]).encode()).hexdigest()[:16]
-    return facefit_home() / "cache" / f"vermilion_{key}"
+    return facefit_home() / "cache" / f"{prefix}_{key}"
+
+
+def _line_cache_path(base_vertices: np.ndarray, cfg: SynthConfig) -> Path:
+    """FACEFIT_HOME/cache/vermilion_<key>: keyed by the [synth] settings, the base head and facefit's version."""
+    import dataclasses
+    import json
+
+    return base_head_cache_path("vermilion", base_vertices, json.dumps(dataclasses.asdict(cfg), sort_keys=True,
+                                                                      default=str))
 
 
 @lru_cache(maxsize=4)
 def _base_head_line(cfg: SynthConfig) -> VermilionLine:
     # finding the line costs about 1 s; every make-db worker and test process would pay it
-    from ..array_cache import load_arrays, save_arrays
+    from ..array_cache import cached_arrays
 
     base = mh.load_base_mesh()["vertices"]
-    path = _line_cache_path(base, cfg)
-    try:
-        a = load_arrays(path, ("uv", "points", "mm_per_uv"), mmap=False)
-        return VermilionLine(a["uv"], a["points"], float(a["mm_per_uv"].reshape(-1)[0]))
-    except (FileNotFoundError, ValueError):
-        pass
-    line = find_vermilion_line(base, cfg)
-    save_arrays(path, {"uv": line.uv, "points": line.points, "mm_per_uv": np.array(line.mm_per_uv)})
-    return line
+
+    def find() -> dict[str, np.ndarray]:
+        line = find_vermilion_line(base, cfg)
+        return {"uv": line.uv, "points": line.points, "mm_per_uv": np.array(line.mm_per_uv)}
+
+    a = cached_arrays(_line_cache_path(base, cfg), ("uv", "points", "mm_per_uv"), find)
+    return VermilionLine(a["uv"], a["points"], float(a["mm_per_uv"].reshape(-1)[0]))
 
 
 def base_head_vermilion_line(cfg: SynthConfig) -> VermilionLine:
