@@ -184,6 +184,7 @@ def test_the_command_and_the_window_read_a_params_file_alike(loaded_model, studi
 
     from facefit.studio.state import read_params_settings
     from facefit.studio.studio_cmd import build_state
+    from facefit.texture.head import texture_config
 
     st = _state(loaded_model)
     specs = {s.name: s for s in st.sliders}
@@ -195,11 +196,11 @@ def test_the_command_and_the_window_read_a_params_file_alike(loaded_model, studi
     window.load_params(p)
     args = argparse.Namespace(model=str(studio_model["model"]), start=None, units="auto", texture=None, params=str(p),
                               set=[], correlated=False, no_refine=False)
-    cmd = build_state(args)
+    cmd = build_state(args, texture_config())
     assert cmd.correlated and window.correlated
     assert cmd.requests == pytest.approx(window.requests) and window.requests == pytest.approx(want, abs=1e-5)
     chin = _target(specs["chin.height"], 0.6)
-    cmd = build_state(argparse.Namespace(**{**vars(args), "set": [f"chin.height={chin}"]}))
+    cmd = build_state(argparse.Namespace(**{**vars(args), "set": [f"chin.height={chin}"]}), texture_config())
     assert cmd.requests == pytest.approx({**want, "chin.height": chin}, abs=1e-5)
     plain = tmp_path / "plain.json"
     plain.write_text(json.dumps(want))
@@ -214,8 +215,9 @@ def test_saved_head_loads_with_its_texture(loaded_model, studio_model, tmp_path)
     from facefit.model.heads import read_head
     from facefit.studio.state import grey_texture, load_head_texture
     from facefit.texture.export import read_textured_obj
+    from facefit.texture.head import texture_config
 
-    tex = load_head_texture(str(studio_model["texture"]))
+    tex = load_head_texture(str(studio_model["texture"]), texture_config())
     assert sorted(m.name for m in tex.materials) == ["ear_l", "ear_r", "skin"]
     st = _state(loaded_model, texture=tex)
     spec = next(s for s in st.sliders if s.name == "nose.width")
@@ -233,7 +235,7 @@ def test_saved_head_loads_with_its_texture(loaded_model, studio_model, tmp_path)
     assert doc["requested"] == pytest.approx(st.requests) and len(doc["achieved"]) == len(loaded_model.names)
     # an untextured state saves with the plain texture; a folder the studio did not write is refused
     plain = _state(loaded_model)
-    plain.save_head(tmp_path / "plain", grey=grey_texture((0.5, 0.5, 0.5), 4))
+    plain.save_head(tmp_path / "plain", grey=grey_texture((0.5, 0.5, 0.5), 4, texture_config()))
     assert (tmp_path / "plain" / "head.glb").is_file()
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep")
@@ -284,11 +286,12 @@ DRIVER = textwrap.dedent('''
     from facefit.model.shape_model import ShapeModel
     from facefit.studio.gui import open_window
     from facefit.studio.state import StudioState, load_head_texture
-    from facefit.studio.studio_cmd import studio_config
+    from facefit.studio.studio_cmd import studio_configs
 
     model_dir, texture_dir, shot = sys.argv[1:4]
-    state = StudioState(ShapeModel.load(model_dir), None, load_head_texture(texture_dir))
-    win = open_window(state, studio_config())
+    scfg, tc = studio_configs()
+    state = StudioState(ShapeModel.load(model_dir), None, load_head_texture(texture_dir, tc))
+    win = open_window(state, scfg, tc)
     app, out = win.app, {}
 
     def finish():

@@ -135,6 +135,7 @@ def test_caruncle_colour_ends_at_the_annotated_eye_corners(synth_cfg, subjects):
     """The fissure's pink (the caruncle, the lids' rims: synth/fissure.py) ends at the annotated en and
     ex: its border within TOLERANCE_MM of them and its reach along x ending there, on every subject."""
     from facefit.generic import load_generic_head
+    from facefit.synth.albedo import lash_root
     from facefit.synth.fissure import caruncle_weight
     from facefit.synth.vermilion import colour_border_offsets
 
@@ -142,7 +143,7 @@ def test_caruncle_colour_ends_at_the_annotated_eye_corners(synth_cfg, subjects):
     lm = head.points("landmarks")
     corners = {k: int(head.base_index[lm[k]]) for k in ("en_l", "en_r", "ex_l", "ex_r")}
     for name, V in subjects:
-        off = colour_border_offsets(V, lambda uv: caruncle_weight(uv, synth_cfg), corners)
+        off = colour_border_offsets(V, lambda uv: caruncle_weight(uv, synth_cfg, lash_root()), corners)
         for k in corners:
             assert off[k] <= TOLERANCE_MM, (name, k, off)
         # ex: the pink's lateral end (en is its medial end, checked by the border distance above)

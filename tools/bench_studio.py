@@ -119,12 +119,13 @@ def child(args) -> int:
     from facefit.model.shape_model import ShapeModel
     from facefit.studio.gui import open_window
     from facefit.studio.state import StudioState, load_head_texture
-    from facefit.studio.studio_cmd import studio_config
+    from facefit.studio.studio_cmd import studio_configs
 
     model = ShapeModel.load(args.model)
+    scfg, tc = studio_configs()
     state = StudioState(model, read_head(args.start) if args.start else None,
-                        load_head_texture(args.texture) if args.texture else None, refine=not args.no_refine)
-    win = open_window(state, studio_config())
+                        load_head_texture(args.texture, tc) if args.texture else None, refine=not args.no_refine)
+    win = open_window(state, scfg, tc)
     app, rng, result = win.app, np.random.default_rng(args.seed), {}
 
     def measure():

@@ -20,14 +20,14 @@ class StudioWindow:
     """The window over a StudioState (state), configured by a StudioConfig (cfg). `update_seconds` holds,
     per head update, the time from the handler's start to the new geometry being in the scene."""
 
-    def __init__(self, state, cfg, title: str = "facefit studio"):
+    def __init__(self, state, cfg, tc, title: str = "facefit studio"):
         import open3d.visualization.gui as gui
         import open3d.visualization.rendering as rendering
 
         from ..generic import load_generic_head
 
         self.gui, self.rendering = gui, rendering
-        self.state, self.cfg = state, cfg
+        self.state, self.cfg, self.tc = state, cfg, tc
         self.faces = load_generic_head().faces
         self.app = gui.Application.instance
         self.window = self.app.create_window(title, cfg.window_width, cfg.window_height)
@@ -297,7 +297,8 @@ class StudioWindow:
         from .state import grey_texture
 
         try:
-            out = self.state.save_head(path, grey=grey_texture(self.cfg.head_colour, self.cfg.grey_texture_size))
+            out = self.state.save_head(path, grey=grey_texture(self.cfg.head_colour, self.cfg.grey_texture_size,
+                                                                self.tc))
         except FacefitError as exc:
             self._note(str(exc))
             return
@@ -372,15 +373,16 @@ def check_display() -> None:
                            "xvfb-run, or give --screenshot PNG for a picture without a window")
 
 
-def open_window(state, cfg):
-    """Initialise Open3D's gui and open the studio window (FacefitError when the gui cannot start)."""
+def open_window(state, cfg, tc):
+    """Initialise Open3D's gui and open the studio window (cfg: StudioConfig; tc: TextureConfig, the grey
+    texture an untextured head is saved with; FacefitError when the gui cannot start)."""
     import open3d.visualization.gui as gui
 
     check_display()
     app = gui.Application.instance
     try:
         app.initialize()
-        return StudioWindow(state, cfg)
+        return StudioWindow(state, cfg, tc)
     except RuntimeError as exc:
         raise FacefitError(f"Open3D's window could not start ({exc}): install libvulkan1 and mesa-vulkan-drivers "
                            "(tools/setup.sh) and run on a display or under xvfb-run") from None

@@ -44,15 +44,15 @@ def unit_label(unit: str) -> str:
     return {"deg": "°", "mm": "mm", "ratio": "ratio"}.get(unit, unit)
 
 
-def load_head_texture(source: str) -> HeadTexture:
+def load_head_texture(source: str, tc) -> HeadTexture:
     """The materials of --texture SOURCE: a `facefit texture`/`process` output folder (its head.obj's
     materials, so the ears keep their own textures), mean:DB, a folder of textured heads (their mean) or a
-    folder holding a head_texture.png (synthesize_cmd.texture_source; the cylinder covers the ears too)."""
+    folder holding a head_texture.png (synthesize_cmd.texture_source; the cylinder covers the ears too).
+    tc: the [texture] section (texture.config.TextureConfig: the cylinder's layout)."""
     from ..generic import load_generic_head
     from ..model.synthesize_cmd import texture_source
     from ..texture.export import SKIN, TEXTURE_FILE, Material, head_materials, read_textured_obj
     from ..texture.fill import texture_layout
-    from ..texture.head import texture_config
 
     head = load_generic_head()
     p = Path(source)
@@ -73,20 +73,20 @@ def load_head_texture(source: str) -> HeadTexture:
                 return HeadTexture(tuple(mats), str(p))
         # another face order or a material without its image: the cylindrical texture alone
     image = texture_source(source)
-    layout = texture_layout(texture_config())
+    layout = texture_layout(tc)
     return HeadTexture(tuple(head_materials(len(head.faces), layout.face_uv, image, None)), source)
 
 
-def grey_texture(colour, size: int) -> HeadTexture:
-    """A plain texture in `colour` (RGB in [0, 1]) on the cylindrical uv: an untextured head's OBJ/GLB."""
+def grey_texture(colour, size: int, tc) -> HeadTexture:
+    """A plain texture in `colour` (RGB in [0, 1]) on the cylindrical uv (tc: TextureConfig, its layout):
+    an untextured head's OBJ/GLB."""
     from ..generic import load_generic_head
     from ..texture.export import head_materials
     from ..texture.fill import texture_layout
-    from ..texture.head import texture_config
 
     img = np.empty((size, size, 3), np.uint8)
     img[:] = np.round(np.asarray(colour, np.float64)[:3] * 255).astype(np.uint8)
-    layout = texture_layout(texture_config())
+    layout = texture_layout(tc)
     return HeadTexture(tuple(head_materials(len(load_generic_head().faces), layout.face_uv, img, None)), "grey")
 
 

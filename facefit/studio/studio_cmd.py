@@ -33,8 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--screenshot", metavar="PNG", help="render the head headlessly into PNG and exit (no window)")
 
 
-def build_state(args):
-    """The StudioState of the command's arguments (inputs checked, the initial settings applied)."""
+def build_state(args, tc):
+    """The StudioState of the command's arguments (inputs checked, the initial settings applied); tc:
+    the [texture] section (TextureConfig) a --texture is laid out by."""
     from ..model.heads import read_head
     from ..model.shape_model import ShapeModel
     from ..model.synthesize_cmd import parse_sets, read_params
@@ -44,7 +45,7 @@ def build_state(args):
     sets = parse_sets(args.set)
     model = ShapeModel.load(args.model)
     start = read_head(args.start, args.units) if args.start else None
-    texture = load_head_texture(args.texture) if args.texture else None
+    texture = load_head_texture(args.texture, tc) if args.texture else None
     state = StudioState(model, start, texture, correlated=args.correlated, refine=not args.no_refine)
     params = {}
     if args.params:
@@ -62,10 +63,18 @@ def build_state(args):
 
 
 def studio_config():
+    """The [studio] section (StudioConfig)."""
+    return studio_configs()[0]
+
+
+def studio_configs():
+    """(the [studio] section, the [texture] section): StudioConfig, TextureConfig of one load_config()."""
     from ..config import load_config, section
+    from ..texture.head import texture_config
     from .config import StudioConfig
 
-    return section(load_config(), "studio", StudioConfig)
+    cfg = load_config()
+    return section(cfg, "studio", StudioConfig), texture_config(cfg)
 
 
 def render_state(state, cfg):
@@ -87,7 +96,7 @@ def render_state(state, cfg):
 def run(args) -> int:
     from .state import check_file_target
 
-    cfg = studio_config()
+    cfg, tc = studio_configs()
     if args.screenshot:
         shot = Path(args.screenshot)
         if shot.suffix.lower() != ".png":
@@ -97,7 +106,7 @@ def run(args) -> int:
         from .gui import check_display
 
         check_display()
-    state = build_state(args)
+    state = build_state(args, tc)
     if args.screenshot:
         from ..render import save_png
 
@@ -107,7 +116,7 @@ def run(args) -> int:
         return 0
     from .gui import open_window
 
-    win = open_window(state, cfg)
+    win = open_window(state, cfg, tc)
     print(f"studio: {len(state.sliders)} sliders over {', '.join(state.regions)}; start {state.start_label}",
           file=sys.stderr)
     win.app.run()

@@ -180,17 +180,30 @@ def brow_mask(points: np.ndarray, eyes: np.ndarray, cfg: SynthConfig, phase: flo
     return out
 
 
+def lash_root(lash_root_mm: float | None = None) -> float:
+    """The caruncle's lid-margin distance: lash_root_mm as given, else [annotation] lash_root_mm (a
+    caller without its configuration at hand)."""
+    if lash_root_mm is not None:
+        return float(lash_root_mm)
+    from ..head_config import AnnotationConfig
+
+    return float(section(load_config(), "annotation", AnnotationConfig).lash_root_mm)
+
+
 def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict, cfg: SynthConfig | None = None,
-              brow_height_mm: float | None = None, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+              brow_height_mm: float | None = None, masks: tuple[np.ndarray, np.ndarray] | None = None,
+              lash_root_mm: float | None = None) -> np.ndarray:
     """(n, 3) RGB albedo in [0, 1] of skin points: subject-frame positions (n, 3) mm with MakeHuman uv (n, 2).
 
     eyes (2, 3): the eyeball centres. The same function paints the UV-space albedo and colours scan hits,
     so the scan image and the truth albedo agree. masks: the lips' weight (vermilion.lip_weight) and
-    the eyelids mask (sample_mask) at uv, (n,) each, when the caller has them already.
+    the eyelids mask (sample_mask) at uv, (n,) each, when the caller has them already. lash_root_mm: the
+    lid margins' rule of the caruncle (fissure.py; default [annotation] lash_root_mm).
     """
     from .vermilion import lip_weight
 
     cfg = cfg if cfg is not None else section(load_config(), "synth", SynthConfig)
+    lash_root_mm = lash_root(lash_root_mm)
     rng = np.random.default_rng(int(params["albedo_seed"]))
     skin = skin_color(float(params["skin_tone"]), cfg)
     var = 1.0 + cfg.skin_variation * np.clip(smooth_field(points, rng), -1.5, 1.5)
@@ -202,7 +215,7 @@ def albedo_at(points: np.ndarray, uv: np.ndarray, eyes: np.ndarray, params: dict
     img *= (1 - lids) + lids * np.asarray(cfg.eyelid_tint)
     from .fissure import caruncle_weight
 
-    car = caruncle_weight(uv, cfg)[:, None]  # the skin inside the lid margins: caruncle and lid rims
+    car = caruncle_weight(uv, cfg, lash_root_mm)[:, None]  # the skin inside the lid margins: caruncle and lid rims
     img *= (1 - car) + car * np.asarray(cfg.caruncle_tint)
     bcfg = cfg
     if brow_height_mm is not None:
@@ -228,12 +241,13 @@ def brow_height(head_vertices: np.ndarray, eyes: np.ndarray) -> float | None:
 
 
 def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = None, cfg: SynthConfig | None = None,
-                 brow_height_mm: float | None = None) -> np.ndarray:
+                 brow_height_mm: float | None = None, lash_root_mm: float | None = None) -> np.ndarray:
     """The subject's (size, size, 3) uint8 RGB albedo in MakeHuman UV space (row 0 is v = 1).
 
-    base_vertices (19158, 3) mm: the subject (subject_base_vertices).
+    base_vertices (19158, 3) mm: the subject (subject_base_vertices); lash_root_mm: as albedo_at.
     """
     cfg = cfg if cfg is not None else section(load_config(), "synth", SynthConfig)
+    lash_root_mm = lash_root(lash_root_mm)
     size = int(size or cfg.albedo_size)
     if size < 16:
         raise FacefitError(f"albedo size {size} is too small: give at least 16 texels")
@@ -246,7 +260,7 @@ def paint_albedo(base_vertices: np.ndarray, params: dict, size: int | None = Non
     # only the head and neck are painted in detail (the scanner sees nothing else); the body is plain skin
     head = np.flatnonzero(pos[:, 1] > eyes[:, 1].mean() - cfg.albedo_below_eyes_mm)
     masks = (lip_weight(uv[head], cfg), lids[head])
-    img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, masks)
+    img[texels[head]] = albedo_at(pos[head], uv[head], eyes, params, cfg, brow_height_mm, masks, lash_root_mm)
     return (img.reshape(size, size, 3) * 255 + 0.5).astype(np.uint8)
 
 

@@ -85,21 +85,11 @@ def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...
     return tuple((a[f"uv_{s}"], float(a[f"mm_per_uv_{s}"].reshape(-1)[0])) for s in ("l", "r"))
 
 
-@lru_cache(maxsize=1)
-def _lash_root_mm() -> float:
-    from ..config import load_config, section
-    from ..head_config import AnnotationConfig
-
-    return float(section(load_config(), "annotation", AnnotationConfig).lash_root_mm)
-
-
-def caruncle_weight(uv: np.ndarray, cfg: SynthConfig, lash_root_mm: float | None = None) -> np.ndarray:
+def caruncle_weight(uv: np.ndarray, cfg: SynthConfig, lash_root_mm: float) -> np.ndarray:
     """(n,) how much caruncle colour a skin point with MakeHuman uv (n, 2) gets, in [0, 1]: a ramp over
     cfg.caruncle_edge_mm across the fissure polygon (0.5 on it; 0 everywhere when the edge is 0).
-    lash_root_mm: the lid-margin rule's distance (default: [annotation] lash_root_mm)."""
+    lash_root_mm: the lid-margin rule's distance ([annotation] lash_root_mm)."""
     from .vermilion import signed_distance_uv
-
-    lash_root_mm = _lash_root_mm() if lash_root_mm is None else lash_root_mm
 
     uv = np.asarray(uv, np.float64)
     out = np.zeros(len(uv))

@@ -72,6 +72,7 @@ def make_one(job: StageJob) -> dict:
     to the catalog. job.payload: {db, params, resolution, scanner}. Runs in a worker process; the
     stage runner writes the keys. Returns the catalog metrics {"timings": {step: s}, "meta", "worker"}."""
     from ..generic import load_generic_head
+    from ..head_config import AnnotationConfig
     from ..io import write_mesh
     from ..io.images import encode_png
     from ..mesh import Mesh, apply_transform
@@ -98,14 +99,15 @@ def make_one(job: StageJob) -> dict:
     eyes = alb.eye_centers(base)
     brow_h = alb.brow_height(head_v, eyes)
     synth = section(cfg, "synth", SynthConfig)
+    lash_root_mm = section(cfg, "annotation", AnnotationConfig).lash_root_mm  # the caruncle's lid margins
     size = synth.albedo_size if task["resolution"] == "full" else synth.albedo_size_low
-    albedo = alb.paint_albedo(base, params, size, synth, brow_h)
+    albedo = alb.paint_albedo(base, params, size, synth, brow_h, lash_root_mm)
     timings["albedo"] = time.perf_counter() - t
 
     t = time.perf_counter()
     scan, scan_times = scan_subject(base, params, task["resolution"], section(cfg, "scanner", ScannerConfig), synth,
                                     brow_h, task["scanner"],
-                                    section(cfg, "scanner.structured_light", StructuredLightConfig))
+                                    section(cfg, "scanner.structured_light", StructuredLightConfig), lash_root_mm)
     timings["scan"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -296,7 +296,8 @@ def _seen_from(scene, pts: np.ndarray, n: np.ndarray, to_sensor: np.ndarray, min
 
 def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: ScannerConfig, subj: np.ndarray,
                 part: np.ndarray, tri_uv: np.ndarray, eyes: np.ndarray, params: dict, scfg: SynthConfig,
-                brow_height_mm: float | None, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                brow_height_mm: float | None, seen: np.ndarray, lash_root_mm: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The faults common to both scanners (grazing dropouts, hair and cap dropouts, range noise) and the
     colour image of one view. h: _view_samples' hits; seen: which hits the scanner's sensor sees (its
     own fault, _seen_from); subj: the hits in the subject frame. Returns (grid points (rows*cols, 3),
@@ -327,7 +328,7 @@ def _view_image(h: dict, rows: int, cols: int, rng: np.random.Generator, cfg: Sc
     buv = h["buv"]
     bary = np.stack([1 - buv[:, 0] - buv[:, 1], buv[:, 0], buv[:, 1]], 1)
     mh_uv = np.einsum("ij,ijk->ik", bary[skin], tri_uv[prim[skin]])
-    col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm)
+    col[skin] = alb.albedo_at(subj[skin], mh_uv, eyes, params, scfg, brow_height_mm, lash_root_mm=lash_root_mm)
     col[skin & (pk == 3)] *= cfg.lip_line_shade  # where the lips meet: a shadowed line
     for k, eye in ((1, eyes[0]), (2, eyes[1])):
         m = valid & (pk == k)
@@ -368,12 +369,14 @@ SCANNERS = ("cylindrical", "structured-light")
 def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "full",
                  cfg: ScannerConfig | None = None, synth_cfg: SynthConfig | None = None,
                  brow_height_mm: float | None = None, kind: str | None = None,
-                 structured_light: StructuredLightConfig | None = None) -> tuple[Scan, dict]:
+                 structured_light: StructuredLightConfig | None = None,
+                 lash_root_mm: float | None = None) -> tuple[Scan, dict]:
     """Scan one subject. base_vertices (19158, 3) mm from subject_base_vertices.
 
     kind: "cylindrical" (a Cyberware-like 360-degree laser scan) or "structured-light" (one or more
     pinhole cameras with an offset projector, [scanner.structured_light]); default [scanner] kind.
     brow_height_mm: the annotated brows' height above the eyes (albedo.brow_height), else the config's.
+    lash_root_mm: the caruncle's lid-margin rule (albedo.albedo_at; default [annotation] lash_root_mm).
     Deterministic per params["scan_seed"]. Returns (Scan, timings {stage: seconds}).
     """
     import time
@@ -383,6 +386,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
     cfg = _scfg(cfg)
     scfg = synth_cfg if synth_cfg is not None else section(load_config(), "synth", SynthConfig)
     sl = structured_light or section(load_config(), "scanner.structured_light", StructuredLightConfig)
+    lash_root_mm = alb.lash_root(lash_root_mm)
     kind = kind or cfg.kind
     if kind not in SCANNERS:
         raise FacefitError(f"scanner '{kind}' is unknown: use one of {', '.join(SCANNERS)}")
@@ -434,7 +438,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
         t2 = time.perf_counter()
         times["faults"] += t2 - t1
         pts, ok, image, sigma = _view_image(h, rows, cols, rng, cfg, apply_transform(subject_from_scanner, h["pts"]),
-                                            part, tri_uv, eyes, params, scfg, brow_height_mm, seen)
+                                            part, tri_uv, eyes, params, scfg, brow_height_mm, seen, lash_root_mm)
         times["colors"] += time.perf_counter() - t2
         # a depth jump is an edge much longer than the local sample spacing (rows: dy; columns: dtheta * rho)
         rho = np.linalg.norm((pts[:, [0, 2]] - center), axis=1)
@@ -458,7 +462,7 @@ def scan_subject(base_vertices: np.ndarray, params: dict, resolution: str = "ful
             times["faults"] += t3 - t2
             subj = apply_transform(subject_from_scanner, h["pts"])
             pts, ok, image, sigma = _view_image(h, rows, cols, rng, kcfg, subj, part, tri_uv, eyes, params, scfg,
-                                                brow_height_mm, seen)
+                                                brow_height_mm, seen, lash_root_mm)
             times["colors"] += time.perf_counter() - t3
             # a depth jump: an edge much longer than a pixel's footprint at that range
             rng_mm = np.zeros(rows * cols)
