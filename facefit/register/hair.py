@@ -5,8 +5,9 @@ the skull grows the skull to the hair's shape. `find_hair` looks at the scan poi
 vertices in the scalp zone (the texture stage's: above the brows, the temples, over and behind the ears,
 the neck below the chin) and marks a vertex as hair when
 
-* colour (textured scans): the texture stage's own cap and hair test (texture.binding.bind_to_image: off
-  the forehead's skin statistics) fails at that point;
+* colour (textured scans): the texture stage's own cap and hair test (local.hair_vertices, as
+  [register.local] hair_from_colour: texture.binding.bind_to_image, off the forehead's skin statistics)
+  fails at that point;
 * roughness: the scan's local quadric RMS there (register/roughness.py, at the scan's own spacing) is
   rough_ratio times the face's median and at least rough_min_mm (strands: a millimetre of range noise,
   skin a tenth).
@@ -72,7 +73,8 @@ def find_hair(vertices: np.ndarray, faces: np.ndarray, surface, head, cfg, textu
     from scipy.spatial import cKDTree
 
     from ..errors import FacefitError
-    from ..texture.binding import bind_to_image, forehead_vertices, scalp_zone
+    from ..texture.binding import forehead_vertices, scalp_zone
+    from .local import hair_vertices
     from .rigid import inner_face_vertices
 
     n = len(vertices)
@@ -113,9 +115,9 @@ def find_hair(vertices: np.ndarray, faces: np.ndarray, surface, head, cfg, textu
         uv[look] = c["uv"]
         usable = near & ((zone | fore) | (dist <= cfg.face_reach_mm))
         try:
-            b = bind_to_image(vertices, faces, uv, usable, scan.texture, texture_cfg, head=head)
-            colour = b.removed & zone
-            report["colour_sample"] = b.report["forehead"]["sample"]
+            removed, test = hair_vertices(vertices, faces, uv, usable, scan.texture, texture_cfg, head)
+            colour = removed & zone
+            report["colour_sample"] = test["forehead_sample"]
         except FacefitError as e:  # no skin to compare with: roughness alone
             report["colour_skipped"] = str(e)
     rough = majority_smooth(rough, zone & near, faces, cfg.smooth_passes)

@@ -225,7 +225,8 @@ def hair_vertices(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, bound
     texture_cfg its [texture] section): colours off the forehead's skin statistics, only over the
     scalp (above the brows, the temples, over the ears) and the neck below the chin (a collar); brows,
     stubble and lips in front stay. Hair stands off the skull: a fit that binds to it grows the
-    skull to the hair's shape, and one that does not keeps the prior's skull there."""
+    skull to the hair's shape, and one that does not keeps the prior's skull there. The one colour
+    hair test: [register.local] hair_from_colour (local_fit) and hair.find_hair's colour part call it."""
     from ..texture.binding import bind_to_image
 
     b = bind_to_image(vertices, faces, uv, bound, image, texture_cfg, head=head)
