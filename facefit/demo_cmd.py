@@ -344,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
 
     def mean_texture():
         from .render import save_png
-        from .texture.mean import mean_texture_of
+        from .texture.mean import eye_file, mean_head_images
 
         textured = state.get("textured") or {}
         if not textured:
@@ -353,9 +353,11 @@ def run(args: argparse.Namespace) -> int:
         folder = out / "mean_texture"
 
         def make(f):
-            image = mean_texture_of([db.texture_dir(sid) for sid in textured])
+            images = mean_head_images([db.texture_dir(sid) for sid in textured])
             with atomic_dir(f) as tmp:
-                save_png(tmp / "head_texture.png", image)
+                save_png(tmp / "head_texture.png", images.skin)
+                for side, image in images.eyes.items():
+                    save_png(tmp / eye_file(side), image)
 
         status = _cached_folder(folder, key, make)
         state["mean_key"] = key
@@ -363,8 +365,8 @@ def run(args: argparse.Namespace) -> int:
         return ("cached" if status == "cached" else "ok"), f"mean of {len(textured)} textures"
 
     def synthesize():
-        from .io.images import read_image_rgb
         from .model.synthesize_cmd import synthesize_folder
+        from .texture.mean import mean_head_images
 
         model = need_model()
         if "mean_key" not in state:
@@ -374,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
         avg = out / "synthesized" / "average"
         key = artifact_key("demo-synthesize", ["average", state["model_key"], state["mean_key"]], {})
         made.append(_cached_folder(avg, key, lambda f: synthesize_folder(
-            model, f, {}, texture=read_image_rgb(out / "mean_texture" / "head_texture.png"))))
+            model, f, {}, texture=mean_head_images([out / "mean_texture"]))))
         state["synthesized"] = [("average head, mean texture", avg)]
         # one person edited: a measurement scaled by [demo] edit_factor, within the database range
         start = next((sid for sid in model.example_ids if sid in state["textured"]), None)
@@ -391,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
                                                    json.dumps(request, sort_keys=True)], {})
             made.append(_cached_folder(edit, key, lambda f: synthesize_folder(
                 model, f, request, start_path=db.fit_dir(start),
-                texture=read_image_rgb(db.texture_dir(start) / "head_texture.png"))))
+                texture=mean_head_images([db.texture_dir(start)]))))
             achieved = json.loads((edit / "measurements.json").read_text())["achieved"][cfg.edit_measurement]
             notes.append(f"{start} {cfg.edit_measurement} {value:.1f} -> {achieved:.1f} (asked {target:.1f})")
             state["synthesized"] += [(f"{start} as fitted", db.texture_dir(start)),

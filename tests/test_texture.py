@@ -226,6 +226,46 @@ def test_texture_for_a_synthesised_head_and_the_mean(head, tmp_path):
         texture_for_head(V[:10], m)
 
 
+def test_a_synthesised_head_takes_the_eye_textures_of_its_source(head, cfg, tmp_path):
+    """Synthesised heads and the mean texture keep the eyes' own textures (texture/eyes.py): the mean
+    of the heads' eye_<side>.png over those that have one, laid on the generic head's eye charts of any
+    head in the generic topology (the skin's cylinder elsewhere); `synthesize --texture` reads them; a
+    chart of another size is refused, and eye_chart off leaves the eyes to the cylinder."""
+    from facefit.errors import FacefitError
+    from facefit.render import save_png
+    from facefit.model.synthesize_cmd import texture_source
+    from facefit.texture.export import read_textured_obj
+    from facefit.texture.eyes import eye_charts
+    from facefit.texture.head import texture_for_head
+
+    charts = {c.side: c for c in eye_charts(float(cfg.eye_chart_px_per_mm))}
+    size = {s: (c.size[1], c.size[0], 3) for s, c in charts.items()}
+    heads = tmp_path / "heads"
+    for name, level, sides in (("a", 100, ("l", "r")), ("b", 200, ("l",))):  # b's right eye was not seen
+        f = heads / name
+        f.mkdir(parents=True)
+        save_png(f / "head_texture.png", np.full((50, 80, 3), level, np.uint8))
+        for s in sides:
+            save_png(f / f"eye_{s}.png", np.full(size[s], level + (10 if s == "r" else 0), np.uint8))
+    images = texture_source(str(heads))
+    assert sorted(images.eyes) == ["l", "r"] and images.skin[0, 0, 0] == 150
+    assert (images.eyes["l"] == 150).all() and (images.eyes["r"] == 110).all()
+    V = head.vertices * 1.05
+    mats = {m.name: m for m in texture_for_head(V, images, out_dir=tmp_path / "out", tc=cfg)}
+    assert sorted(mats) == ["eye_l", "eye_r", "skin"]
+    for s, c in charts.items():
+        assert np.array_equal(mats[f"eye_{s}"].faces, c.faces) and np.allclose(mats[f"eye_{s}"].face_uv, c.face_uv)
+    taken = np.concatenate([c.faces for c in charts.values()])
+    assert np.array_equal(np.sort(np.concatenate([mats["skin"].faces, taken])), np.arange(len(head.faces)))
+    t = read_textured_obj(tmp_path / "out" / "head.obj")
+    assert (t.images["eye_l"] == 150).all() and (t.images["eye_r"] == 110).all()
+    one = texture_source(str(heads / "a"))  # one person's folder: its own images as they are
+    assert (one.eyes["r"] == 110).all() and (one.skin == 100).all()
+    assert [m.name for m in texture_for_head(V, one, tc=replace(cfg, eye_chart=False))] == ["skin"]
+    with pytest.raises(FacefitError, match="eye_chart_px_per_mm"):
+        texture_for_head(V, replace(one, eyes={"l": np.zeros((5, 5, 3), np.uint8)}), tc=cfg)
+
+
 def test_cap_removal_without_a_bound_forehead(head, cfg):
     """A scan cut off above the brows: the skin statistics come from the cheeks, and a dark 'hair'
     colour on the scalp is still removed while the face's skin stays."""

@@ -5,10 +5,11 @@ DIR/measurements.json ({"units", "requested": the asked {name: value}, "achieved
 "targets": every measurement's target}).
 With --start the head is that person edited, in the start's own frame and units; else the average
 head, in the model's (generic head's) frame, mm. With --texture SOURCE the head also gets
-head.obj/head.mtl/head_texture.png/head.glb/head_colours.ply as `facefit texture` writes them: the
-start person's cylindrical texture (a texture/process output folder) or a database's mean texture
-(`mean:DB`, a folder of textured heads such as DB/textures, or a folder holding a mean
-head_texture.png); every head shares the generic head's cylindrical uv, so either applies as it is.
+head.obj/head.mtl/head_texture.png/eye_l.png/eye_r.png/head.glb/head_colours.ply as `facefit texture`
+writes them: the start person's cylindrical and eye textures (a texture/process output folder) or a
+database's mean ones (`mean:DB`, a folder of textured heads such as DB/textures, or a folder holding a
+mean head_texture.png and eye textures); every head shares the generic head's cylindrical uv and eye
+charts, so either applies as it is.
 """
 from __future__ import annotations
 
@@ -39,8 +40,8 @@ def add_arguments(parser) -> None:
                         "minimum, 1 its maximum)")
     parser.add_argument("--no-refine", action="store_true", help="the paper's RBF alone (no refinement)")
     parser.add_argument("--texture", metavar="SOURCE", help="texture the head: a `facefit texture`/`process` output "
-                        "folder (its head_texture.png), mean:DB (the mean texture of DB/textures/*), or a folder whose "
-                        "subfolders are textured heads (their mean)")
+                        "folder (its head_texture.png and eye textures), mean:DB (the mean textures of DB/textures/*), or "
+                        "a folder whose subfolders are textured heads (their mean)")
     parser.add_argument("--correlated", action="store_true", help="unset measurements follow the set ones as the "
                         "database's covariance predicts (else they keep the start's values)")
 
@@ -108,30 +109,29 @@ def params_requests(model, params: dict[str, float], start_values: np.ndarray) -
 
 
 def texture_source(source: str):
-    """The (h, w, 3) uint8 cylindrical texture of --texture SOURCE (checked before any work):
-    mean:DB (the database's mean texture), a folder with head_texture.png (used as it is), or a
-    folder whose subfolders hold head_texture.png (their mean)."""
+    """The images (texture.mean.HeadImages: the cylindrical texture and the eye textures) of --texture
+    SOURCE (checked before any work): mean:DB (the database's mean ones), a folder with head_texture.png
+    (its images as they are: head_texture.png, eye_l.png, eye_r.png), or a folder whose subfolders hold
+    head_texture.png (their mean)."""
     from ..texture.export import TEXTURE_FILE
-    from ..texture.mean import database_mean_texture, mean_texture_of
+    from ..texture.mean import database_mean_images, mean_head_images
 
     if source.startswith("mean:"):
         db = Path(source[len("mean:"):])
         if not db.is_dir():
             raise FacefitError(f"--texture {source}: {db} is not a folder: give mean:DB with a textured database")
-        return database_mean_texture(db)
+        return database_mean_images(db)
     p = Path(source)
     if not p.is_dir():
         raise FacefitError(f"--texture {source} is not a folder: give a `facefit texture`/`process` output folder or "
                            "mean:DB")
     if (p / TEXTURE_FILE).is_file():
-        from ..io.images import read_image_rgb
-
-        return read_image_rgb(p / TEXTURE_FILE)
+        return mean_head_images([p])
     heads = sorted(q for q in p.iterdir() if q.is_dir() and (q / TEXTURE_FILE).is_file())
     if not heads:
         raise FacefitError(f"--texture {source} holds no {TEXTURE_FILE} (nor subfolders with one): give a `facefit "
                            "texture`/`process` output folder, a folder of them, or mean:DB")
-    return mean_texture_of(heads)
+    return mean_head_images(heads)
 
 
 def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieved: dict, texture=None,
@@ -139,7 +139,8 @@ def write_synthesis(out: Path, vertices_mm, units: str, requested: dict, achieve
     """The output folder's files, written together (atomic_dir): head.ply, landmarks.json (as `fit` writes
     it: {"landmarks": {name: [x, y, z]}, "units"}), measurements.json ({"units", "requested": the asked
     {name: value}, "achieved": every measurement, "targets": every measurement's target}); with texture
-    ((h, w, 3) uint8 cylindrical image) also the textured head's files (texture.head.texture_for_head)."""
+    (texture.mean.HeadImages, or an (h, w, 3) uint8 cylindrical image alone) also the textured head's
+    files (texture.head.texture_for_head)."""
     from ..generic import load_generic_head
     from ..io import write_mesh
     from ..io.units import UNIT_SCALE_MM
@@ -167,7 +168,7 @@ def synthesize_folder(model, out: Path, requests: dict[str, float], start_path=N
     """Synthesise a head from checked requests {name: value} with the model (shape_model.ShapeModel),
     from the person at start_path (a fit or synthesize folder, or a mesh in `units`; or start, a
     heads.Head already read; None: the average head), and write the folder out (write_synthesis;
-    texture (h, w, 3) uint8 or None). Returns the model's Synthesis."""
+    texture: texture.mean.HeadImages, an (h, w, 3) uint8 image or None). Returns the model's Synthesis."""
     from .heads import read_head
 
     if start is None and start_path:

@@ -46,13 +46,14 @@ def unit_label(unit: str) -> str:
 
 def load_head_texture(source: str, tc) -> HeadTexture:
     """The materials of --texture SOURCE: a `facefit texture`/`process` output folder (its head.obj's
-    materials, so the ears keep their own textures), mean:DB, a folder of textured heads (their mean) or a
-    folder holding a head_texture.png (synthesize_cmd.texture_source; the cylinder covers the ears too).
-    tc: the [texture] section (texture.config.TextureConfig: the cylinder's layout)."""
+    materials, so the ears and eyes keep their own textures), mean:DB, a folder of textured heads (their
+    mean) or a folder holding a head_texture.png (synthesize_cmd.texture_source: the cylindrical texture
+    and the eye textures; the cylinder covers the ears too).
+    tc: the [texture] section (texture.config.TextureConfig: the cylinder's layout, the eye charts)."""
     from ..generic import load_generic_head
     from ..model.synthesize_cmd import texture_source
-    from ..texture.export import SKIN, TEXTURE_FILE, Material, head_materials, read_textured_obj
-    from ..texture.fill import texture_layout
+    from ..texture.export import SKIN, TEXTURE_FILE, Material, read_textured_obj
+    from ..texture.head import head_images_materials
 
     head = load_generic_head()
     p = Path(source)
@@ -71,10 +72,8 @@ def load_head_texture(source: str, tc) -> HeadTexture:
                 covered[m.faces] = True
             if mats and covered.all():
                 return HeadTexture(tuple(mats), str(p))
-        # another face order or a material without its image: the cylindrical texture alone
-    image = texture_source(source)
-    layout = texture_layout(tc)
-    return HeadTexture(tuple(head_materials(len(head.faces), layout.face_uv, image, None)), source)
+        # another face order or a material without its image: the cylindrical and eye textures
+    return HeadTexture(tuple(head_images_materials(texture_source(source), len(head.faces), tc)), source)
 
 
 def grey_texture(colour, size: int, tc) -> HeadTexture:

@@ -104,3 +104,23 @@ def eye_textures(fit_vertices: np.ndarray, faces: np.ndarray, lookup, cfg, forwa
         out.append(EyeTexture(chart.side, chart.faces, chart.face_uv, img,
                               {"seen": round(share, 4), "size": [w, h]}))
     return out
+
+
+def eye_textures_of_images(images: dict, px_per_mm: float) -> list[EyeTexture]:
+    """The eye textures of eye images {side "l" / "r": (h, w, 3) uint8} on the generic head's eye charts
+    (eye_charts(px_per_mm)): a person's eye_l.png / eye_r.png, or their mean (texture.mean), for any head
+    in the generic topology (a synthesised one). FacefitError when an image is not its chart's size."""
+    from ..errors import FacefitError
+
+    out = []
+    for chart in eye_charts(float(px_per_mm)):
+        if chart.side not in images:
+            continue
+        img = np.asarray(images[chart.side])
+        w, h = chart.size
+        if img.dtype != np.uint8 or img.shape != (h, w, 3):
+            raise FacefitError(f"the eye_{chart.side} texture is {img.dtype} {img.shape}, its chart at "
+                               f"eye_chart_px_per_mm = {px_per_mm:g} is ({h}, {w}, 3) uint8: texture the heads with "
+                               "this [texture] eye_chart_px_per_mm, or set the one they were made with")
+        out.append(EyeTexture(chart.side, chart.faces, chart.face_uv, img))
+    return out

@@ -1,5 +1,6 @@
 """The texture stage as one call: checks, binding, filling and the ears of a fitted head
-(`texture_fit`), its files (`save_textured_head`), and the texture of a synthesised head (`texture_for_head`).
+(`texture_fit`), its files (`save_textured_head`), and the texture of a synthesised head (`texture_for_head`:
+the skin and eye images of a person or a database's mean, `head_images_materials`).
 """
 from __future__ import annotations
 
@@ -253,27 +254,41 @@ def save_textured_head(out_dir, fit, result: TexturedHead, units: str = "mm") ->
     return written
 
 
-def texture_for_head(vertices: np.ndarray, image: np.ndarray, out_dir=None, units: str = "mm",
-                     faces: np.ndarray | None = None) -> list:
-    """A synthesised head's texture (`facefit synthesize ... --texture`): any head in the generic
-    topology (vertices (n, 3) mm) takes a cylindrical texture image (h, w, 3) uint8 as it is (the
-    start person's head_texture.png, or a database's mean texture, mean.py), since every head shares
-    the generic head's cylindrical uv. Returns the materials (export.Material); with out_dir, also
-    writes head.obj/.mtl/head_texture.png, head.glb and head_colours.ply there."""
-    from ..generic import load_generic_head
-    from .export import head_materials, write_textured_head
+def head_images_materials(images, n_faces: int, tc) -> list:
+    """The materials (export.Material) of a head in the generic topology (n_faces faces) textured with
+    images (mean.HeadImages, or an (h, w, 3) uint8 cylindrical image alone): the skin on the cylinder's
+    uv, the eyes on their charts (eyes.eye_textures_of_images; none with tc.eye_chart off). tc: TextureConfig."""
+    from .export import head_materials
+    from .eyes import eye_textures_of_images
     from .fill import texture_layout
+    from .mean import HeadImages
+
+    images = images if isinstance(images, HeadImages) else HeadImages(images)
+    img = np.asarray(images.skin)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise FacefitError(f"the texture must be an (h, w, 3) uint8 RGB image, got {img.dtype} {img.shape}")
+    eyes = eye_textures_of_images(images.eyes, tc.eye_chart_px_per_mm) if tc.eye_chart else []
+    return head_materials(n_faces, texture_layout(tc).face_uv, img, eyes)
+
+
+def texture_for_head(vertices: np.ndarray, images, out_dir=None, units: str = "mm",
+                     faces: np.ndarray | None = None, tc=None) -> list:
+    """A synthesised head's texture (`facefit synthesize ... --texture`): any head in the generic
+    topology (vertices (n, 3) mm) takes the images of a textured head (mean.HeadImages: the start
+    person's head_texture.png and eye textures, or a database's mean ones, mean.py; or a cylindrical
+    (h, w, 3) uint8 image alone) as they are, since every head shares the generic head's cylindrical uv
+    and eye charts. tc: TextureConfig (default: the configuration's). Returns the materials
+    (export.Material); with out_dir, also writes head.obj/.mtl/head_texture.png (eye_l.png, eye_r.png),
+    head.glb and head_colours.ply there."""
+    from ..generic import load_generic_head
+    from .export import write_textured_head
 
     head = load_generic_head()
     faces = head.faces if faces is None else np.asarray(faces, np.int64)
     V = np.asarray(vertices, np.float64)
     if V.shape != head.vertices.shape:
         raise FacefitError(f"a head in the generic topology has {head.n_vertices} vertices, got {V.shape}")
-    img = np.asarray(image)
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        raise FacefitError(f"the texture must be an (h, w, 3) uint8 RGB image, got {img.dtype} {img.shape}")
-    layout = texture_layout(texture_config())
-    mats = head_materials(len(faces), layout.face_uv, img, None)
+    mats = head_images_materials(images, len(faces), tc if tc is not None else texture_config())
     if out_dir is not None:
         write_textured_head(out_dir, V, faces, mats, units)
     return mats
