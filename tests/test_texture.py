@@ -443,3 +443,17 @@ def test_the_eyes_textures_show_the_scan_straight_in_front_of_the_sockets(head, 
         want_rg = np.column_stack([(xy[:, 0] + 60.0) / 120.0, (xy[:, 1] + 40.0) / 100.0])
         got = e.image.reshape(-1, 3)[on, :2] / 255.0
         assert np.abs(got - want_rg).max() < 3.0 / 255
+
+
+def test_psnr_over_a_mask():
+    """texture.figures.psnr_over (the eye figures' measure): only the masked pixels count."""
+    from facefit.texture.figures import psnr_over
+
+    ref = np.full((4, 5, 3), 100, np.uint8)
+    img = ref.copy()
+    img[:2] += 10  # the masked rows differ by 10 levels in each channel
+    img[2:] = 0  # the rest is far off, but outside the mask
+    mask = np.zeros((4, 5), bool)
+    mask[:2] = True
+    psnr, dist = psnr_over(img, ref, mask)
+    assert psnr == pytest.approx(-20.0 * np.log10(10 / 255)) and dist == pytest.approx(10 * np.sqrt(3))

@@ -35,12 +35,12 @@ def main(argv=None) -> int:
     from facefit.config import load_config
     from facefit.generic import load_generic_head
     from facefit.io import read_scan
-    from facefit.mesh import Mesh
     from facefit.register.fit import FitResult
     from facefit.render import montage, render, save_png
+    from facefit.texture.figures import face_pixels, materials_layout, psnr_over
     from facefit.texture.fill import socket_faces
     from facefit.texture.head import texture_fit
-    from facefit.texture.morph import Layout, render_textured
+    from facefit.texture.morph import render_textured
 
     head = load_generic_head()
     fit = FitResult.load(args.fit)
@@ -51,31 +51,21 @@ def main(argv=None) -> int:
         c = copy.deepcopy(cfg)
         c["texture"]["eye_chart"] = on
         r = texture_fit(fit, scan, scan.texture, c, corner_uv=info.get("corner_uv"))
-        mats = r.materials
-        fuv = np.zeros((len(fit.faces), 3, 2))
-        fm = np.zeros(len(fit.faces), np.int64)
-        for k, m in enumerate(mats):
-            fuv[m.faces], fm[m.faces] = m.face_uv, k
-        lay = Layout(fuv, fm, tuple(m.name for m in mats), tuple((m.image.shape[1], m.image.shape[0]) for m in mats))
-        variants[name] = (lay, [m.image for m in mats])
+        variants[name] = materials_layout(r.materials)
     T = head.head_frame(fit.vertices)
     R = T[:3, :3]
     lm = head.points("landmarks")
-    sock = np.zeros((len(fit.faces), 3))
-    sock[socket_faces(head)] = 1.0
     tiles, titles = [], []
     for side in ("r", "l"):
         c = 0.5 * (fit.vertices[lm[f"en_{side}"]] + fit.vertices[lm[f"ex_{side}"]])
         view = dict(view=R[2], up=R[1], center=c, extent=EXTENT_MM, size=(SIZE, SIZE))
         ref = render(scan, mode="color", smooth=True, **view)
-        mask = render(Mesh(fit.vertices, fit.faces), face_colors=sock, **view).mean(2) > 100
+        mask = face_pixels(fit.vertices, fit.faces, socket_faces(head), **view)
         tiles.append(ref)
         titles.append(f"scan, eye {side}")
         for name, (lay, imgs) in variants.items():
             img = render_textured(fit.vertices, fit.faces, lay, imgs, R[2], SIZE, c, EXTENT_MM, up=R[1])
-            d = (img[mask].astype(np.float64) - ref[mask]) / 255.0
-            psnr = -10.0 * np.log10(max(float((d ** 2).mean()), 1e-12))
-            dist = float(np.linalg.norm(d * 255.0, axis=1).mean())
+            psnr, dist = psnr_over(img, ref, mask)
             print(f"eye {side}, {name}: PSNR {psnr:.2f} dB, mean colour distance {dist:.1f} over {int(mask.sum())} "
                   "opening pixels")
             tiles.append(img)

@@ -30,18 +30,6 @@ SIZE = 360
 EXTENT_MM = 90.0
 
 
-def layout_of(mats):
-    """(texture.morph.Layout, images) of export.Material's."""
-    from facefit.texture.morph import Layout
-
-    n = sum(len(m.faces) for m in mats)
-    fuv, fm = np.zeros((n, 3, 2)), np.zeros(n, np.int64)
-    for k, m in enumerate(mats):
-        fuv[m.faces], fm[m.faces] = m.face_uv, k
-    return Layout(fuv, fm, tuple(m.name for m in mats), tuple((m.image.shape[1], m.image.shape[0]) for m in mats)), \
-        [m.image for m in mats]
-
-
 def eye_view(head, vertices):
     """The front view of the head frame between the eye corners: dict(view, up, center)."""
     R = head.head_frame(vertices)[:3, :3]
@@ -51,29 +39,12 @@ def eye_view(head, vertices):
 
 
 def render_head(vertices, faces, mats, v):
+    """(SIZE, SIZE, 3) uint8: the head with its materials from the view v (eye_view)."""
+    from facefit.texture.figures import materials_layout
     from facefit.texture.morph import render_textured
 
-    lay, imgs = layout_of(mats)
+    lay, imgs = materials_layout(mats)
     return render_textured(vertices, faces, lay, imgs, v["view"], SIZE, v["center"], EXTENT_MM, up=v["up"])
-
-
-def opening_mask(head, vertices, v):
-    """(SIZE, SIZE) bool: the pixels where the head shows its eye sockets (texture.fill.socket_faces)."""
-    from facefit.mesh import Mesh
-    from facefit.render import render
-    from facefit.texture.fill import socket_faces
-
-    sock = np.zeros((len(head.faces), 3))
-    sock[socket_faces(head)] = 1.0
-    return render(Mesh(vertices, head.faces), face_colors=sock, view=v["view"], up=v["up"], center=v["center"],
-                  extent=EXTENT_MM, size=(SIZE, SIZE)).mean(2) > 100
-
-
-def compare(img, ref, mask) -> str:
-    d = (img[mask].astype(np.float64) - ref[mask]) / 255.0
-    psnr = -10.0 * np.log10(max(float((d ** 2).mean()), 1e-12))
-    dist = float(np.linalg.norm(d * 255.0, axis=1).mean())
-    return f"PSNR {psnr:.2f} dB, mean colour distance {dist:.1f} over {int(mask.sum())} opening pixels"
 
 
 def main(argv=None) -> int:
@@ -91,6 +62,8 @@ def main(argv=None) -> int:
     from facefit.pipeline.layout import DatabaseLayout
     from facefit.register.fit import FitResult
     from facefit.render import montage, render, save_png
+    from facefit.texture.figures import face_pixels, psnr_over
+    from facefit.texture.fill import socket_faces
     from facefit.texture.head import head_images_materials, texture_config
     from facefit.texture.mean import HeadImages, database_mean_images, mean_head_images
 
@@ -98,6 +71,14 @@ def main(argv=None) -> int:
     tc = texture_config()
     model = ShapeModel.load(args.model)
     n_faces = len(head.faces)
+    socket = socket_faces(head)
+
+    def compare(img, ref, mask) -> str:
+        psnr, dist = psnr_over(img, ref, mask)
+        return f"PSNR {psnr:.2f} dB, mean colour distance {dist:.1f} over {int(mask.sum())} opening pixels"
+
+    def openings(vertices, v):
+        return face_pixels(vertices, head.faces, socket, extent=EXTENT_MM, size=(SIZE, SIZE), **v)
 
     def variants(images: HeadImages) -> dict:
         return {"cylinder only": head_images_materials(HeadImages(images.skin), n_faces, tc),
@@ -115,8 +96,8 @@ def main(argv=None) -> int:
         V = start.own_displaced(syn.vertices - syn.start)  # the scan's frame, as synthesize writes it
         v = eye_view(head, V)
         if not asked:
-            ref, mask = render(scan, mode="color", smooth=True, extent=EXTENT_MM, size=(SIZE, SIZE), **v), \
-                opening_mask(head, V, v)
+            ref = render(scan, mode="color", smooth=True, extent=EXTENT_MM, size=(SIZE, SIZE), **v)
+            mask = openings(V, v)
             for name, mats in person.items():
                 print(f"{Path(args.fit).name} unedited, {name}, against the scan: "
                       f"{compare(render_head(V, head.faces, mats, v), ref, mask)}")
@@ -136,7 +117,7 @@ def main(argv=None) -> int:
     ref = (np.mean(renders, 0) + 0.5).astype(np.uint8)
     V = model.synthesize({}, None).vertices
     v = eye_view(head, V)
-    mask = opening_mask(head, V, v)
+    mask = openings(V, v)
     tiles.append(ref)
     titles.append(f"mean of {len(renders)} renders")
     for name, mats in variants(database_mean_images(args.db)).items():

@@ -52,3 +52,35 @@ def render_views(vertices: np.ndarray, faces: np.ndarray, materials: list, views
     V = vertices if frame is None else apply_transform(frame, vertices)
     mesh = atlas_mesh(V, faces, materials)
     return [render(mesh, view=v, size=size, mode="color", up=up, smooth=smooth) for v in views]
+
+
+def face_pixels(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray, **view) -> np.ndarray:
+    """(h, w) bool: the pixels of an orthographic render (facefit.render.render's view keywords: view, up,
+    center, extent, size) where the mesh (vertices (n, 3), faces (m, 3)) shows one of the faces `which`
+    (m,) bool, nearer faces hiding farther ones (the eye openings: texture.fill.socket_faces)."""
+    from ..render import render
+
+    colours = np.zeros((len(faces), 3))
+    colours[np.asarray(which, bool)] = 1.0
+    return render(Mesh(vertices, faces), face_colors=colours, **view).mean(2) > 100
+
+
+def psnr_over(image: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(PSNR in dB of colours 0..1, mean colour distance 0..255) of image against reference, both (h, w, 3)
+    uint8, over the pixels mask (h, w) bool."""
+    d = (image[mask].astype(np.float64) - reference[mask]) / 255.0
+    psnr = -10.0 * np.log10(max(float((d ** 2).mean()), 1e-12))
+    return psnr, float(np.linalg.norm(d * 255.0, axis=1).mean())
+
+
+def materials_layout(materials: list):
+    """(texture.morph.Layout, images) of a head's materials (export.Material, together covering every
+    face once): what morph.render_textured draws."""
+    from .morph import Layout
+
+    n = sum(len(m.faces) for m in materials)
+    fuv, fm = np.zeros((n, 3, 2)), np.zeros(n, np.int64)
+    for k, m in enumerate(materials):
+        fuv[m.faces], fm[m.faces] = m.face_uv, k
+    return (Layout(fuv, fm, tuple(m.name for m in materials), tuple((m.image.shape[1], m.image.shape[0])
+                                                                    for m in materials)), [m.image for m in materials])
