@@ -135,6 +135,7 @@ def test_caruncle_colour_ends_at_the_annotated_eye_corners(synth_cfg, subjects):
     """The fissure's pink (the caruncle, the lids' rims: synth/fissure.py) ends at the annotated en and
     ex: its border within TOLERANCE_MM of them and its reach along x ending there, on every subject."""
     from facefit.generic import load_generic_head
+    from facefit.synth.albedo import lash_root
     from facefit.synth.fissure import caruncle_weight
     from facefit.synth.vermilion import colour_border_offsets
 
@@ -142,7 +143,7 @@ def test_caruncle_colour_ends_at_the_annotated_eye_corners(synth_cfg, subjects):
     lm = head.points("landmarks")
     corners = {k: int(head.base_index[lm[k]]) for k in ("en_l", "en_r", "ex_l", "ex_r")}
     for name, V in subjects:
-        off = colour_border_offsets(V, lambda uv: caruncle_weight(uv, synth_cfg), corners)
+        off = colour_border_offsets(V, lambda uv: caruncle_weight(uv, synth_cfg, lash_root()), corners)
         for k in corners:
             assert off[k] <= TOLERANCE_MM, (name, k, off)
         # ex: the pink's lateral end (en is its medial end, checked by the border distance above)
@@ -161,3 +162,46 @@ def test_cached_line_equals_a_fresh_search(synth_cfg):
     np.testing.assert_array_equal(cached.points, fresh.points)
     assert cached.mm_per_uv == fresh.mm_per_uv
     assert vermilion._line_cache_path(mh.load_base_mesh()["vertices"], synth_cfg).is_dir()
+
+
+def test_cached_fissure_equals_a_fresh_search_and_a_changed_key_recomputes(monkeypatch):
+    """The caruncle outline (fissure_polygons) is read from FACEFIT_HOME/cache/fissure_<key> bit for bit
+    as find_fissure_polygons computes it; another lash_root_mm or facefit version is another key, which
+    computes (and stores) the outline anew."""
+    import shutil
+
+    import facefit
+    from facefit import makehuman as mh
+    from facefit.config import load_config, section
+    from facefit.head_config import AnnotationConfig
+    from facefit.synth import fissure
+
+    base = mh.load_base_mesh()["vertices"]
+    lash = float(section(load_config(), "annotation", AnnotationConfig).lash_root_mm)
+    fissure.fissure_polygons.cache_clear()
+    fissure.fissure_polygons(lash)  # computed or read, the file is there afterwards
+    path = fissure._polygons_cache_path(base, lash)
+    assert path.is_dir()
+    calls = []
+    find = fissure.find_fissure_polygons
+    monkeypatch.setattr(fissure, "find_fissure_polygons", lambda *a: calls.append(a) or find(*a))
+    fissure.fissure_polygons.cache_clear()
+    cached = fissure.fissure_polygons(lash)
+    assert calls == []  # read from the cache
+    for (uv, k), (uv0, k0) in zip(cached, find(base, lash)):
+        np.testing.assert_array_equal(uv, uv0)
+        assert k == k0
+    other = lash + 0.5
+    monkeypatch.setattr(facefit, "__version__", facefit.__version__ + "+test")  # a key no run has made
+    new_path = fissure._polygons_cache_path(base, other)
+    assert new_path != path and new_path != fissure._polygons_cache_path(base, lash) and not new_path.exists()
+    try:
+        fissure.fissure_polygons.cache_clear()
+        recomputed = fissure.fissure_polygons(other)
+        assert len(calls) == 1 and calls[0][1] == other and new_path.is_dir()
+        for (uv, k), (uv0, k0) in zip(recomputed, find(base, other)):
+            np.testing.assert_array_equal(uv, uv0)
+            assert k == k0
+    finally:
+        shutil.rmtree(new_path, ignore_errors=True)
+        fissure.fissure_polygons.cache_clear()

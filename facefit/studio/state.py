@@ -44,15 +44,16 @@ def unit_label(unit: str) -> str:
     return {"deg": "°", "mm": "mm", "ratio": "ratio"}.get(unit, unit)
 
 
-def load_head_texture(source: str) -> HeadTexture:
+def load_head_texture(source: str, tc) -> HeadTexture:
     """The materials of --texture SOURCE: a `facefit texture`/`process` output folder (its head.obj's
-    materials, so the ears keep their own textures), mean:DB, a folder of textured heads (their mean) or a
-    folder holding a head_texture.png (synthesize_cmd.texture_source; the cylinder covers the ears too)."""
+    materials, so the ears and eyes keep their own textures), mean:DB, a folder of textured heads (their
+    mean) or a folder holding a head_texture.png (synthesize_cmd.texture_source: the cylindrical texture
+    and the eye textures; the cylinder covers the ears too).
+    tc: the [texture] section (texture.config.TextureConfig: the cylinder's layout, the eye charts)."""
     from ..generic import load_generic_head
     from ..model.synthesize_cmd import texture_source
-    from ..texture.export import SKIN, TEXTURE_FILE, Material, head_materials, read_textured_obj
-    from ..texture.fill import texture_layout
-    from ..texture.head import texture_config
+    from ..texture.export import SKIN, TEXTURE_FILE, Material, read_textured_obj
+    from ..texture.head import head_images_materials
 
     head = load_generic_head()
     p = Path(source)
@@ -71,23 +72,48 @@ def load_head_texture(source: str) -> HeadTexture:
                 covered[m.faces] = True
             if mats and covered.all():
                 return HeadTexture(tuple(mats), str(p))
-        # another face order or a material without its image: the cylindrical texture alone
-    image = texture_source(source)
-    layout = texture_layout(texture_config())
-    return HeadTexture(tuple(head_materials(len(head.faces), layout.face_uv, image, None)), source)
+        # another face order or a material without its image: the cylindrical and eye textures
+    return HeadTexture(tuple(head_images_materials(texture_source(source), len(head.faces), tc)), source)
 
 
-def grey_texture(colour, size: int) -> HeadTexture:
-    """A plain texture in `colour` (RGB in [0, 1]) on the cylindrical uv: an untextured head's OBJ/GLB."""
+def grey_texture(colour, size: int, tc) -> HeadTexture:
+    """A plain texture in `colour` (RGB in [0, 1]) on the cylindrical uv (tc: TextureConfig, its layout):
+    an untextured head's OBJ/GLB."""
     from ..generic import load_generic_head
     from ..texture.export import head_materials
     from ..texture.fill import texture_layout
-    from ..texture.head import texture_config
 
     img = np.empty((size, size, 3), np.uint8)
     img[:] = np.round(np.asarray(colour, np.float64)[:3] * 255).astype(np.uint8)
-    layout = texture_layout(texture_config())
+    layout = texture_layout(tc)
     return HeadTexture(tuple(head_materials(len(load_generic_head().faces), layout.face_uv, img, None)), "grey")
+
+
+@dataclass(frozen=True)
+class ParamsSettings:
+    """What a params file asks of the studio: requests {name: value} (its values that differ from the
+    start's, as synthesize --params), uncontrolled (the names of features the model has no region for,
+    left as they are), correlated and refine (a studio file's flags; None where the file has none)."""
+
+    requests: dict
+    uncontrolled: tuple
+    correlated: bool | None
+    refine: bool | None
+
+
+def read_params_settings(path: str | os.PathLike, model, start_values: np.ndarray,
+                         skip=()) -> ParamsSettings:
+    """The settings of a params file (any file `synthesize --params` reads, or one save_params wrote)
+    for model (shape_model.ShapeModel) and a start whose measurements are start_values (m,); the names
+    in skip (those a --set gives) are left out. FacefitError on a bad file or an unknown name."""
+    from ..model.synthesize_cmd import params_requests, read_params
+
+    params = read_params(str(path))
+    doc = json.loads(Path(path).read_text())
+    requests, uncontrolled = params_requests(model, {n: v for n, v in params.items() if n not in skip}, start_values)
+    flags = {k: doc[k] if isinstance(doc, dict) and isinstance(doc.get(k), bool) else None
+             for k in ("correlated", "refine")}
+    return ParamsSettings(requests, tuple(uncontrolled), flags["correlated"], flags["refine"])
 
 
 class StudioState:
@@ -229,17 +255,13 @@ class StudioState:
     def load_params(self, path: str | os.PathLike) -> dict[str, float]:
         """Read slider settings (a file save_params wrote, or anything `synthesize --params` reads: {name:
         value}, a `measure` output, a measurements.json): its values that differ from the start's become
-        the request (as synthesize --params); a studio file also sets "correlated". Returns the request."""
-        from ..model.synthesize_cmd import params_requests, read_params
-
-        params = read_params(str(path))
-        doc = json.loads(Path(path).read_text())
-        requests, _uncontrolled = params_requests(self.model, params, self.start_values)
-        requests = self.model.check_request(requests)
-        if isinstance(doc, dict) and isinstance(doc.get("correlated"), bool):
-            self.correlated = doc["correlated"]
-        if isinstance(doc, dict) and isinstance(doc.get("refine"), bool):
-            self.refine = doc["refine"]
+        the request (as synthesize --params); a studio file also sets "correlated" and "refine". Returns the request."""
+        got = read_params_settings(path, self.model, self.start_values)
+        requests = self.model.check_request(got.requests)
+        if got.correlated is not None:
+            self.correlated = got.correlated
+        if got.refine is not None:
+            self.refine = got.refine
         self.set_many(requests)
         return requests
 

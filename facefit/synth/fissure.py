@@ -20,15 +20,13 @@ from .. import makehuman as mh
 from .config import SynthConfig
 
 
-@lru_cache(maxsize=2)
-def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
-    """Per eye (subject's left, right): (the fissure polygon's uv (k, 2), the base head's mm per uv
-    unit along it), from the base head's lid margins."""
+def find_fissure_polygons(base: np.ndarray, lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
+    """Per eye (subject's left, right): (the fissure polygon's uv (k, 2), the base head's mm per uv unit
+    along it), from the lid margins of the base head (base (19158, 3) float mm: MakeHuman's base mesh)."""
     from scipy.spatial import ConvexHull, cKDTree
 
     from .albedo import body_triangles
 
-    base = mh.load_base_mesh()["vertices"]
     groups = mh.vertex_groups()
     tris, tri_uv = body_triangles()
     skin = np.unique(tris)
@@ -61,21 +59,37 @@ def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...
     return tuple(out)
 
 
-@lru_cache(maxsize=1)
-def _lash_root_mm() -> float:
-    from ..config import load_config, section
-    from ..head_config import AnnotationConfig
+def _polygons_cache_path(base: np.ndarray, lash_root_mm: float):
+    """FACEFIT_HOME/cache/fissure_<key>: keyed as the lip outline is (vermilion.base_head_cache_path)."""
+    import json
 
-    return float(section(load_config(), "annotation", AnnotationConfig).lash_root_mm)
+    from .vermilion import base_head_cache_path
+
+    return base_head_cache_path("fissure", base, json.dumps({"lash_root_mm": float(lash_root_mm)}, sort_keys=True))
 
 
-def caruncle_weight(uv: np.ndarray, cfg: SynthConfig, lash_root_mm: float | None = None) -> np.ndarray:
+@lru_cache(maxsize=2)
+def fissure_polygons(lash_root_mm: float) -> tuple[tuple[np.ndarray, float], ...]:
+    """find_fissure_polygons on MakeHuman's base head, once per process and cached on disk (the search
+    costs 0.34 s, which every make-db worker and test process would pay)."""
+    from ..array_cache import cached_arrays
+
+    base = mh.load_base_mesh()["vertices"]
+    names = ("uv_l", "mm_per_uv_l", "uv_r", "mm_per_uv_r")
+
+    def find() -> dict[str, np.ndarray]:
+        (uv_l, k_l), (uv_r, k_r) = find_fissure_polygons(base, lash_root_mm)
+        return dict(zip(names, (uv_l, np.array(k_l), uv_r, np.array(k_r))))
+
+    a = cached_arrays(_polygons_cache_path(base, lash_root_mm), names, find)
+    return tuple((a[f"uv_{s}"], float(a[f"mm_per_uv_{s}"].reshape(-1)[0])) for s in ("l", "r"))
+
+
+def caruncle_weight(uv: np.ndarray, cfg: SynthConfig, lash_root_mm: float) -> np.ndarray:
     """(n,) how much caruncle colour a skin point with MakeHuman uv (n, 2) gets, in [0, 1]: a ramp over
     cfg.caruncle_edge_mm across the fissure polygon (0.5 on it; 0 everywhere when the edge is 0).
-    lash_root_mm: the lid-margin rule's distance (default: [annotation] lash_root_mm)."""
+    lash_root_mm: the lid-margin rule's distance ([annotation] lash_root_mm)."""
     from .vermilion import signed_distance_uv
-
-    lash_root_mm = _lash_root_mm() if lash_root_mm is None else lash_root_mm
 
     uv = np.asarray(uv, np.float64)
     out = np.zeros(len(uv))
