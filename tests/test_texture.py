@@ -232,8 +232,8 @@ def test_a_synthesised_head_takes_the_eye_textures_of_its_source(head, cfg, tmp_
     head in the generic topology (the skin's cylinder elsewhere); `synthesize --texture` reads them; a
     chart of another size is refused, and eye_chart off leaves the eyes to the cylinder."""
     from facefit.errors import FacefitError
-    from facefit.render import save_png
     from facefit.model.synthesize_cmd import texture_source
+    from facefit.render import save_png
     from facefit.texture.export import read_textured_obj
     from facefit.texture.eyes import eye_charts
     from facefit.texture.head import texture_for_head
