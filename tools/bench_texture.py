@@ -19,8 +19,11 @@ For each scan of DB (its fit read from FITS/<id>/ or DB/fits/<id>/, else made an
   uses, so the mean is over the second and later scans when there are several), and "a lone
   command": `facefit texture FIT --scan SCAN --out TMP` run as its own process per scan, its
   texture.json's texture and ear seconds and its wall time (--no-lone skips it).
-Variants: "facefit" (the configuration as shipped) and "paper" (no skin detail, no gradient-domain
-blend: the paper's Eq. 14-15 alone). Prints a table; --out also writes it as markdown.
+Variants: "facefit" (the configuration as shipped), "paper" (no skin detail, no gradient-domain
+blend: the paper's Eq. 14-15 alone), "no-delight" (no shading removal), or "key:value+key:value"
+(the shipped [texture] with those keys changed, e.g. delight_tone:lit+delight_normals:scan).
+"best gain": the PSNR after one scalar gain that best matches the albedo (an image cannot tell the
+light's strength from the albedo's: this scores the shading's pattern apart from its level). Prints a table; --out also writes it as markdown.
 """
 from __future__ import annotations
 
@@ -108,7 +111,16 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg_all = load_config()
     base_cfg = texture_config(cfg_all)
-    variants = {"facefit": base_cfg, "paper": replace(base_cfg, detail=False, blend=False)}
+    variants = {"facefit": base_cfg, "paper": replace(base_cfg, detail=False, blend=False),
+                "no-delight": replace(base_cfg, delight=False)}
+    for name in args.variants.split(","):
+        if name not in variants:  # "key:value+key:value": the shipped configuration with those [texture] keys changed
+            try:
+                kv = dict(part.split(":", 1) for part in name.split("+"))
+                variants[name] = replace(base_cfg, **{k: type(getattr(base_cfg, k))(v) if not isinstance(getattr(base_cfg, k), bool)
+                                                      else v.lower() == "true" for k, v in kv.items()})
+            except (ValueError, AttributeError, TypeError) as e:
+                p.error(f"variant {name!r}: give facefit, paper, no-delight or key:value+key:value of [texture] ({e})")
     texture_layout(base_cfg)  # cached once, as a command's first run does
     fits = args.fits or (args.db / "fits")
     ids = sorted(d.name for d in (args.db / "scans").iterdir() if d.is_dir())[: args.limit]
@@ -132,26 +144,30 @@ def main(argv: list[str] | None = None) -> int:
                         time_ears=name == args.variants.split(",")[0])
             r.update(id=sid, variant=name)
             rows.append(r)
-            print(f"{sid} {name:8s} PSNR seen {r['psnr_seen']:.2f} dB (scan's own {r['psnr_scan']:.2f}), cap residue "
+            print(f"{sid} {name:8s} PSNR seen {r['psnr_seen']:.2f} dB (best gain {r['psnr_seen_gain']:.2f}; scan's own "
+                  f"{r['psnr_scan']:.2f}, best gain {r['psnr_scan_gain']:.2f}), cap residue "
                   f"{r['cap_residue_pct']:.3f} %, border step {r['border_step']:.2f} vs own {r['border_own']:.2f} "
                   f"(skin {r['border_step_skin']:.2f} vs {r['border_own_skin']:.2f}), "
                   f"u seam {r['seam_step']:.2f} vs own {r['seam_own']:.2f}, filled {r['filled_pct']:.0f} %, "
                   f"binding {r['seconds_binding']:.3f} s, fill {r['seconds_fill']:.3f} s (CPU {r['cpu_seconds']:.3f} s)", flush=True)
-    lines = ["| scan | variant | PSNR seen (dB) | scan's own (dB) | cap residue (%) | border step / own | skin border step / own | u seam step / own | filled (%) | binding (s) | fill (s) | CPU (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| scan | variant | PSNR seen (dB) | scan's own (dB) | PSNR seen, best gain | scan's own, best gain | cap residue (%) | border step / own | skin border step / own | u seam step / own | filled (%) | binding (s) | fill (s) | CPU (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['id']} | {r['variant']} | {r['psnr_seen']:.2f} | {r['psnr_scan']:.2f} | {r['cap_residue_pct']:.3f} | "
+        lines.append(f"| {r['id']} | {r['variant']} | {r['psnr_seen']:.2f} | {r['psnr_scan']:.2f} | {r['psnr_seen_gain']:.2f} | "
+                     f"{r['psnr_scan_gain']:.2f} | {r['cap_residue_pct']:.3f} | "
                      f"{r['border_step']:.2f} / {r['border_own']:.2f} | {r['border_step_skin']:.2f} / {r['border_own_skin']:.2f} | "
                      f"{r['seam_step']:.2f} / {r['seam_own']:.2f} | {r['filled_pct']:.0f} | {r['seconds_binding']:.3f} | {r['seconds_fill']:.3f} | "
                      f"{r['cpu_seconds']:.3f} |")
     for name in args.variants.split(","):
         rs = [r for r in rows if r["variant"] == name]
         if rs:
-            m = {k: float(np.mean([r[k] for r in rs])) for k in ("psnr_seen", "psnr_scan", "cap_residue_pct", "border_step",
+            m = {k: float(np.mean([r[k] for r in rs])) for k in ("psnr_seen", "psnr_scan", "psnr_seen_gain", "psnr_scan_gain",
+                                                                  "cap_residue_pct", "border_step",
                                                                   "border_own", "border_step_skin", "border_own_skin",
                                                                   "seam_step", "seam_own", "filled_pct",
                                                                   "seconds_binding", "seconds_fill", "cpu_seconds")}
-            lines.append(f"| mean | {name} | {m['psnr_seen']:.2f} | {m['psnr_scan']:.2f} | {m['cap_residue_pct']:.3f} | "
+            lines.append(f"| mean | {name} | {m['psnr_seen']:.2f} | {m['psnr_scan']:.2f} | {m['psnr_seen_gain']:.2f} | "
+                         f"{m['psnr_scan_gain']:.2f} | {m['cap_residue_pct']:.3f} | "
                          f"{m['border_step']:.2f} / {m['border_own']:.2f} | {m['border_step_skin']:.2f} / {m['border_own_skin']:.2f} | "
                          f"{m['seam_step']:.2f} / {m['seam_own']:.2f} | "
                          f"{m['filled_pct']:.0f} | {m['seconds_binding']:.3f} | {m['seconds_fill']:.3f} | {m['cpu_seconds']:.3f} |")

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -100,6 +100,18 @@ def socket_faces(head, depth_mm: float = 3.0, half_height_mm: float = 9.0) -> np
         out |= ((C[:, 0] > lo) & (C[:, 0] < hi) & (np.abs(C[:, 1] - y) < half_height_mm)
                 & (zmax < min(en[2], ex[2]) - depth_mm) & (C[:, 2] > 0.0))
     return out
+
+
+def _eyes_mouth(head, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces with a corner in the generic head's eyes or mouth region (the lids, lashes,
+    lips: not skin of the face's slowly varying albedo; the nose is, and its shading matters)."""
+    on = np.zeros(head.n_vertices, bool)
+    for name in ("eyes", "mouth"):
+        try:
+            on[head.region(name)] = True
+        except FacefitError:
+            pass
+    return on[faces].any(1)
 
 
 def ear_faces(head) -> np.ndarray:
@@ -189,19 +201,24 @@ class ScanLookup:
         return cls(scan, scene, image, corner_uv)
 
     def uv_at(self, points: np.ndarray, normals: np.ndarray | None = None,
-              reach: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+              reach: float = np.inf, normals_out: list | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(uv (k, 2), distance (k,) mm) of the scan's point for each of points (k, 3) on the fitted
         surface: where the line along the surface's normals (k, 3) meets the scan within reach mm
         (one Embree ray each, the fast path), else the scan's closest point. The uv are the scan's
         own triangle's, interpolated barycentrically (a triangle across a cylindrical image's u
-        wrap is unwrapped first)."""
+        wrap is unwrapped first). normals_out: a list that gets the scan's own unit normals (k, 3)
+        there (its vertex normals interpolated; None for a point cloud)."""
         import open3d as o3d
 
         P = np.asarray(points, np.float64)
         if len(P) == 0:
+            if normals_out is not None:
+                normals_out.append(np.zeros((0, 3)))
             return np.zeros((0, 2)), np.zeros(0)
         if self.mesh.is_point_cloud:
             d, j = self.scene.query(P)
+            if normals_out is not None:
+                normals_out.append(None)
             return self.mesh.uv[j], d
         prim = np.zeros(len(P), np.int64)
         buv = np.zeros((len(P), 2))
@@ -231,7 +248,21 @@ class ScanLookup:
         uv += bary[:, 1:2] * tri_uv[:, 1]
         uv += bary[:, 2:3] * tri_uv[:, 2]
         uv[:, 0] = np.mod(uv[:, 0], 1.0)
+        if normals_out is not None:
+            n = interpolate(bary, self.vertex_normals, self.mesh.faces[prim])
+            normals_out.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12))
         return uv, dist
+
+    @cached_property
+    def vertex_normals(self) -> np.ndarray:
+        """(n, 3) the scan's area-weighted vertex normals (bincount: a third of np.add.at's time)."""
+        from ..mesh import face_normals
+
+        fn = face_normals(self.mesh.vertices, self.mesh.faces, unit=False)
+        f = self.mesh.faces.ravel()
+        n = len(self.mesh.vertices)
+        vn = np.stack([np.bincount(f, np.repeat(fn[:, k], 3), minlength=n) for k in range(3)], 1)
+        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
 
 # --------------------------------------------------------------------------------------------
@@ -550,10 +581,20 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
         uv, dist = np.zeros((len(ask), 2)), np.full(len(ask), np.inf)
         reach = np.where(sock[ask], max(cfg.eye_lookup_mm, cfg.lookup_max_mm), cfg.lookup_max_mm)
-        for part in (~sock[ask], sock[ask]):
+        scan_n = [] if (cfg.delight and cfg.delight_normals == "scan") else None
+        for eyes_part in (False, True):
+            part = sock[ask] == eyes_part
             if part.any():
-                uv[part], dist[part] = lookup.uv_at(P[ask[part]], N[part], float(reach[part][0]))
+                uv[part], dist[part] = lookup.uv_at(P[ask[part]], N[part], float(reach[part][0]),
+                                                    normals_out=None if eyes_part else scan_n)
         near = dist <= reach
+        # the normals the shading is a function of, at the texels that read the scan
+        tex_n = np.zeros((K, 3))
+        tex_n[ask] = N
+        if scan_n and scan_n[0] is not None:
+            sn = tex_n[ask]
+            sn[~sock[ask]] = scan_n[0]
+            tex_n[ask] = sn
         ask, uv = ask[near], uv[near]
         pix[ask] = sample_image(lookup.image, uv)
         has_pix[ask] = True
@@ -587,23 +628,51 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
             has_pix &= ~rim
         times["cap_hair"] = time.perf_counter() - t0
 
-    # vertex colours: bound from the image, the rest by the rounds of Eq. 14, then smoothed
-    t0 = time.perf_counter()
-    weights = edge_weights(head.vertices, faces)
     # the fill's seeds: bound vertices of skin colour (a dark hair's shadow at the hairline, a brow,
-    # are bound, but the skull they would tint is skin)
+    # are bound, but the skull they would tint is skin); tested on the scan's colours, as the texels
     known = binding.bound & binding.skin.is_skin(binding.colours)
     if known.sum() < 3:
         known = binding.bound.copy()
+
+    # shading removal: the lighting fitted on the seen skin texels' colours and normals, divided out
+    # of the seen texels and of the bound vertices' colours (the fill's seeds), so both are albedo
+    light_rep = {"done": False}
+    vertex_cols = binding.colours
+    t0 = time.perf_counter()
+    if lookup is not None and cfg.delight and has_pix.any():
+        from ..mesh import vertex_normals as _vn
+        from .delight import fit_shading
+
+        R = head.head_frame(vertices)[:3, :3]  # rows: the head frame's axes in the scan's frame
+        fit_t = has_pix & skin_t & ~layout.socket[cov_idx] & ~_eyes_mouth(head, faces)[tf]
+        light_rep = {"done": False, "reason": "fewer than 100 seen skin texels"}
+        if fit_t.sum() >= 100:
+            shade = fit_shading(pix[fit_t], tex_n[fit_t] @ R.T, cfg.delight_order, cfg.delight_channels,
+                                cfg.delight_tone, cfg.delight_iterations, cfg.delight_ridge, cfg.delight_floor,
+                                cfg.delight_max_samples)
+            do = has_pix & ~layout.socket[cov_idx]  # the sockets show eyeballs, not this surface
+            s_t = shade.at(tex_n[do] @ R.T)
+            pix[do] = np.clip(pix[do] / s_t, 0.0, 1.0)
+            vertex_cols = binding.colours.copy()
+            vb = binding.scan_bound
+            vertex_cols[vb] = shade.remove(binding.colours[vb], _vn(vertices, faces)[vb] @ R.T)
+            light_rep = {"done": True, "normals": cfg.delight_normals, "fitted_texels": int(fit_t.sum()),
+                         **shade.report,
+                         "seen_shading_p1_p99": np.percentile(s_t.mean(1), (1, 99)).round(4).tolist()}
+    times["delight"] = time.perf_counter() - t0
+
+    # vertex colours: bound from the image, the rest by the rounds of Eq. 14, then smoothed
+    t0 = time.perf_counter()
+    weights = edge_weights(head.vertices, faces)
     if not known.any():
         raise FacefitError("no vertex of the fit is bound to the scan's colours: the texture has nothing to start "
                            "from; check the fit (report.json: bound) and the scan's texture")
-    C, have, round_of = propagate_colours(binding.colours, known, weights)
+    C, have, round_of = propagate_colours(vertex_cols, known, weights)
     rounds = int(round_of.max())
     # far from what the scan saw, the colour tends to the subject's own skin tone (the median of the
     # skin-coloured bound vertices): the rounds alone carry a shadowed hairline's or nape's colour
     # over the whole skull
-    tone = np.median(binding.colours[known], axis=0)
+    tone = np.median(vertex_cols[known], axis=0)
     w = np.clip(np.where(have, round_of, rounds) / max(cfg.tone_rounds, 1e-9), 0.0, 1.0)[:, None]
     C = np.where(known[:, None], C, (1.0 - w) * C + w * tone)
     C = smooth_unknown(C, known, weights, cfg.smooth_unseen_iterations)
@@ -664,7 +733,7 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         "width": W, "height": H, "covered_texels": int(cov.sum()), "seen_texels": int(seen.sum()),
         "removed_texels": int(removed.sum()), "filled_texels": int(unseen.sum()),
         "faces_by_case": {str(k): int((face_case == k).sum()) for k in (1, 2, 3)},
-        "propagation_rounds": rounds, "detail": rep.get("patch"), "binding": binding.report,
+        "propagation_rounds": rounds, "detail": rep.get("patch"), "lighting": light_rep, "binding": binding.report,
         "seconds": {k: round(v, 4) for k, v in times.items()},
     }
     return CylindricalTexture(image, layout.face_uv, seen, removed.reshape(H, W), covered, face_case, C, binding, report)

@@ -56,6 +56,13 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return 10.0 * np.log10(1.0 / max(mse, 1e-12))
 
 
+def psnr_best_gain(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR of colours a (k, 3) against b (k, 3) after the one scalar gain on a that fits b best (least squares)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    g = float((a * b).sum() / max(float((a * a).sum()), 1e-12))
+    return psnr(g * a, b)
+
+
 def ray_distance(c: np.ndarray, ref: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """(k,) distance of colours c (k, 3) to the segment l * ref (k, 3) or (3,), l in [lo, hi] (the light range)."""
     ref = np.broadcast_to(ref, c.shape)
@@ -118,7 +125,8 @@ def texture_figures(fit, tex, scan, truth_dir: Path, scanner_cfg: dict, tcfg) ->
     cap, hair = cap_hair(P)
     skin_truth = ~cap & ~hair & has_uv & (d <= 2.0)
     sel = seen & skin_truth
-    out = {"psnr_seen": psnr(colours[sel], a[sel]), "seen_texels": int(sel.sum())}
+    out = {"psnr_seen": psnr(colours[sel], a[sel]), "psnr_seen_gain": psnr_best_gain(colours[sel], a[sel]),
+           "seen_texels": int(sel.sum())}
     # the scan's own colours at its skin vertices against the same albedo
     sv = scan.vertices
     pick = np.arange(0, len(sv), max(1, len(sv) // 200000))
@@ -127,6 +135,7 @@ def texture_figures(fit, tex, scan, truth_dir: Path, scanner_cfg: dict, tcfg) ->
     s_cap, s_hair = cap_hair(sv[pick])
     s_sel = ~s_cap & ~s_hair & s_uv & (s_d <= 2.0) & (s_col.sum(1) > 0)
     out["psnr_scan"] = psnr(s_col[s_sel], s_a[s_sel])
+    out["psnr_scan_gain"] = psnr_best_gain(s_col[s_sel], s_a[s_sel])
     # cap / hair residue over all covered texels
     e_skin = ray_distance(colours, a, lo, hi)
     e_cap = ray_distance(colours, np.asarray(params["cap_color"]), lo, hi)
