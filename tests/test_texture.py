@@ -136,7 +136,9 @@ def test_texture_of_the_generic_head_reproduces_its_image(head, cfg):
     pattern = np.stack([0.75 + 0.08 * np.sin(2 * np.pi * U), 0.6 + 0.08 * V, 0.5 + 0.05 * np.cos(4 * np.pi * U)], -1)
     img = (pattern * 255 + 0.5).astype(np.uint8)
     scan = Mesh(head.vertices, head.faces, uv=np.column_stack([u, v]))
-    tc = replace(cfg, width=W, height=H, sigma_floor=1.0, seen_erosion_texels=0)
+    # no shading removal: the pattern varies with longitude, as a light from one side would (the
+    # lookup is what this tests; tests/test_delight.py tests the removal)
+    tc = replace(cfg, width=W, height=H, sigma_floor=1.0, seen_erosion_texels=0, delight=False)
     bound = np.ones(head.n_vertices, bool)
     b = bind_to_image(head.vertices, head.faces, scan.uv, bound, img, tc, head=head)
     assert not b.removed.any()

@@ -50,6 +50,7 @@ class TextureConfig(Section):
     blend_feather_texels: float = spec(range=(0.0, 64.0))
     delight: bool = spec(doc="shading removal: the scan's lighting, fitted on the skin's colours and normals, divided out of the seen texels")
     delight_normals: str = spec(choices=("fit", "scan"), doc="the normals the shading is a function of: the fitted head's (smooth) or the scan's (its detail, and its noise)")
+    delight_view: str = spec(choices=("auto", "none"), doc="auto: a cylindrical range scan's lamp (it turns with the scanner) is modelled too")
     delight_order: int = spec(range=(0, 2), doc="spherical-harmonic order of the shading (1: one soft light, 2: any distant lighting's irradiance)")
     delight_channels: str = spec(choices=("luminance", "rgb"), doc="one shading for the three channels, or one a channel (a coloured light)")
     delight_tone: str = spec(choices=("mean", "lit"), doc="what keeps its brightness: the skin's mean, or skin facing the light")

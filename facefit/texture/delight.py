@@ -37,6 +37,80 @@ def sh_basis(normals: np.ndarray, order: int) -> np.ndarray:
     return np.stack(cols, 1)
 
 
+def shading_basis(normals: np.ndarray, order: int, view_cos: np.ndarray | None = None) -> np.ndarray:
+    """(k, b) the shading's basis at unit normals (k, 3): sh_basis(order), and where a lamp moves with
+    the scanner, the cosine between normal and scanner ray view_cos (k,) clamped at 0 and its square
+    (a lamp's falloff with incidence, Lambertian or not)."""
+    B = sh_basis(normals, order)
+    if view_cos is None:
+        return B
+    t = np.clip(np.asarray(view_cos, np.float64), 0.0, 1.0)
+    return np.concatenate([B, t[:, None], (t * t)[:, None]], 1)
+
+
+def cylindrical_scanner_axis(vertices: np.ndarray, uv: np.ndarray | None,
+                             min_alignment: float = 0.95, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray] | None:
+    """The axis (point (3,), unit direction (3,)) of the cylindrical range scanner that made a scan
+    (vertices (n, 3), uv (n, 2)), or None when the uv are not a cylindrical range image: a regular
+    pixel grid (texture.head.uv_grid_size) whose u runs once round the points (each column's points lie
+    in the half-plane of its angle 2 pi u about an axis, to min_alignment: the mean cosine between
+    each point's direction from the axis and its column's). v is the height along the axis. At most
+    max_points vertices (an even stride) are looked at."""
+    from .head import uv_grid_size
+
+    if uv is None or len(vertices) < 100:
+        return None
+    uv = np.asarray(uv, np.float64)
+    ok = np.isfinite(uv).all(1)
+    P, uv = np.asarray(vertices, np.float64)[ok], uv[ok]
+    if len(P) > max_points:  # an even stride: the grid and the axis show in a sample
+        pick = np.linspace(0, len(P) - 1, max_points).astype(np.int64)
+        P, uv = P[pick], uv[pick]
+    if len(P) < 100 or uv_grid_size(uv) is None or np.ptp(uv[:, 0]) < 0.9:
+        return None
+    # the axis direction: the positions' regression on the row coordinate v
+    vc = uv[:, 1] - uv[:, 1].mean()
+    a = (P - P.mean(0)).T @ vc
+    if np.linalg.norm(a) < 1e-9:
+        return None
+    a /= np.linalg.norm(a)
+    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    q = np.stack([P @ e1, P @ e2], 1)
+    theta = 2.0 * np.pi * uv[:, 0]
+    c = q.mean(0)
+    for _ in range(3):
+        alpha = np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
+        best = None
+        for sign in (1.0, -1.0):
+            z = np.exp(1j * (alpha - sign * theta)).mean()
+            if best is None or abs(z) > abs(best[1]):
+                best = (sign, z)
+        sign, z = best
+        ang = sign * theta + np.angle(z)
+        d = np.stack([np.cos(ang), np.sin(ang)], 1)
+        # the axis meets every column's plane: cross(d, q - c) = 0, linear in c
+        A = np.stack([-d[:, 1], d[:, 0]], 1)  # cross(d, c) = d0 c1 - d1 c0
+        rhs = d[:, 0] * q[:, 1] - d[:, 1] * q[:, 0]
+        c = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    r = q - c
+    align = float(((r * d).sum(1) / np.maximum(np.linalg.norm(r, axis=1), 1e-9)).mean())
+    if align < min_alignment:
+        return None
+    return c[0] * e1 + c[1] * e2, a
+
+
+def radial_view_cos(points: np.ndarray, normals: np.ndarray, axis: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(k,) cosine between unit normals (k, 3) at points (k, 3) and the ray of a cylindrical scanner
+    (axis: point, direction) back to them: the direction from the axis, perpendicular to it."""
+    c, a = axis
+    r = np.asarray(points, np.float64) - c
+    r -= (r @ a)[:, None] * a
+    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-9)
+    return (np.asarray(normals, np.float64) * r).sum(1)
+
+
 @dataclass(frozen=True)
 class Shading:
     """A fitted shading: coefficients (b, c) of sh_basis(order) per channel (c = 1: one shading for
@@ -49,15 +123,16 @@ class Shading:
     floor: float
     report: dict = field(default_factory=dict)
 
-    def at(self, normals: np.ndarray) -> np.ndarray:
-        """(k, 3) the relative shading at unit normals (k, 3), floored."""
-        s = sh_basis(normals, self.order) @ self.coefficients / self.scale
+    def at(self, normals: np.ndarray, view_cos: np.ndarray | None = None) -> np.ndarray:
+        """(k, 3) the relative shading at unit normals (k, 3) (and scanner-ray cosines (k,) when it
+        was fitted with them), floored."""
+        s = shading_basis(normals, self.order, view_cos) @ self.coefficients / self.scale
         s = np.maximum(s, self.floor)
         return np.broadcast_to(s, (len(s), 3)) if s.shape[1] == 1 else s
 
-    def remove(self, colours: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    def remove(self, colours: np.ndarray, normals: np.ndarray, view_cos: np.ndarray | None = None) -> np.ndarray:
         """(k, 3) colours (k, 3) with the shading at normals (k, 3) divided out, clipped to [0, 1]."""
-        return np.clip(np.asarray(colours, np.float64) / self.at(normals), 0.0, 1.0)
+        return np.clip(np.asarray(colours, np.float64) / self.at(normals, view_cos), 0.0, 1.0)
 
 
 def _tukey(r: np.ndarray) -> np.ndarray:
@@ -78,18 +153,20 @@ def _solve(B: np.ndarray, t: np.ndarray, w: np.ndarray, ridge: float) -> np.ndar
 
 def fit_shading(colours: np.ndarray, normals: np.ndarray, order: int = 2, channels: str = "luminance",
                 tone: str = "mean", iterations: int = 6, ridge: float = 1e-3, floor: float = 0.3,
-                max_samples: int = 40000) -> Shading:
+                max_samples: int = 40000, view_cos: np.ndarray | None = None) -> Shading:
     """The shading of skin colours (k, 3) in [0, 1] at unit normals (k, 3) (see the module's text).
     channels "luminance" (one shading) or "rgb" (one a channel); tone "mean" or "lit" (what keeps
     its brightness); iterations of reweighting; ridge: the pull of the non-constant coefficients
     to 0 (a fit from few or clustered normals stays near flat); floor: the least relative shading
-    divided by; at most max_samples colours (an even stride) are used."""
+    divided by; at most max_samples colours (an even stride) are used. view_cos (k,): the cosine
+    between each normal and the scanner's ray, when a lamp moves with the scanner (shading_basis)."""
     C = np.asarray(colours, np.float64)
     N = np.asarray(normals, np.float64)
     if len(C) > max_samples:
         pick = np.linspace(0, len(C) - 1, max_samples).astype(np.int64)
         C, N = C[pick], N[pick]
-    B = sh_basis(N, order)
+        view_cos = None if view_cos is None else np.asarray(view_cos)[pick]
+    B = shading_basis(N, order, view_cos)
     lum = C.mean(1)
     w = (lum > 0.02).astype(np.float64)  # black (unscanned) pixels carry no shading
     a = _solve(B, lum[:, None], w, ridge)
@@ -117,6 +194,9 @@ def fit_shading(colours: np.ndarray, normals: np.ndarray, order: int = 2, channe
     log_after = log_before - np.log(s[inlier])
     report = {
         "order": order, "channels": channels, "tone": tone, "samples": int(len(C)),
+        "scanner_lamp": view_cos is not None,
+        # the lamp's part: the shading it adds to skin facing it squarely, against the kept tone's
+        **({"scanner_lamp_gain": round(float((a[-2] + a[-1]).mean() / scale.mean()), 4)} if view_cos is not None else {}),
         "inlier_share": round(float(inlier.mean()), 4),
         "shading_p5_p95": [round(float(lo), 4), round(float(hi), 4)],
         "light_direction": (lvec / max(float(np.linalg.norm(lvec)), 1e-12)).round(4).tolist(),

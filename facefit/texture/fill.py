@@ -644,21 +644,32 @@ def fill_texture(vertices: np.ndarray, faces: np.ndarray, binding: Binding, look
         from .delight import fit_shading
 
         R = head.head_frame(vertices)[:3, :3]  # rows: the head frame's axes in the scan's frame
-        fit_t = has_pix & skin_t & ~layout.socket[cov_idx] & ~_eyes_mouth(head, faces)[tf]
+        do = np.flatnonzero(has_pix & ~layout.socket[cov_idx])  # the sockets show eyeballs, not this surface
+        fit_t = (skin_t & ~_eyes_mouth(head, faces)[tf])[do]  # of do: the skin that fits the light
         light_rep = {"done": False, "reason": "fewer than 100 seen skin texels"}
         if fit_t.sum() >= 100:
-            shade = fit_shading(pix[fit_t], tex_n[fit_t] @ R.T, cfg.delight_order, cfg.delight_channels,
+            from .delight import cylindrical_scanner_axis, radial_view_cos
+
+            n_do = tex_n[do]
+            # a cylindrical range scan's lamp turns with the scanner: its light runs along each
+            # column's ray, so the shading depends on the normal against that ray, not on it alone
+            axis = (cylindrical_scanner_axis(lookup.mesh.vertices, lookup.mesh.uv)
+                    if cfg.delight_view == "auto" and lookup.corner_uv is None else None)
+            view_t = None if axis is None else radial_view_cos(P[do], n_do, axis)
+            n_do = n_do @ R.T
+            shade = fit_shading(pix[do[fit_t]], n_do[fit_t], cfg.delight_order, cfg.delight_channels,
                                 cfg.delight_tone, cfg.delight_iterations, cfg.delight_ridge, cfg.delight_floor,
-                                cfg.delight_max_samples)
-            do = has_pix & ~layout.socket[cov_idx]  # the sockets show eyeballs, not this surface
-            s_t = shade.at(tex_n[do] @ R.T)
+                                cfg.delight_max_samples, None if view_t is None else view_t[fit_t])
+            s_t = shade.at(n_do, view_t)
             pix[do] = np.clip(pix[do] / s_t, 0.0, 1.0)
             vertex_cols = binding.colours.copy()
             vb = binding.scan_bound
-            vertex_cols[vb] = shade.remove(binding.colours[vb], _vn(vertices, faces)[vb] @ R.T)
+            vn = _vn(vertices, faces)[vb]
+            vertex_cols[vb] = shade.remove(binding.colours[vb], vn @ R.T,
+                                           None if axis is None else radial_view_cos(vertices[vb], vn, axis))
+            lum = s_t[::max(1, len(s_t) // 20000), 0] if shade.coefficients.shape[1] == 1 else s_t[::max(1, len(s_t) // 20000)].mean(1)
             light_rep = {"done": True, "normals": cfg.delight_normals, "fitted_texels": int(fit_t.sum()),
-                         **shade.report,
-                         "seen_shading_p1_p99": np.percentile(s_t.mean(1), (1, 99)).round(4).tolist()}
+                         **shade.report, "seen_shading_p1_p99": np.percentile(lum, (1, 99)).round(4).tolist()}
     times["delight"] = time.perf_counter() - t0
 
     # vertex colours: bound from the image, the rest by the rounds of Eq. 14, then smoothed
