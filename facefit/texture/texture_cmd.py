@@ -115,6 +115,13 @@ def run(args) -> int:
     print(f"texture {args.fit}: {t.get('seen_texels', 0)} texels from the scan, {t.get('filled_texels', 0)} filled, "
           f"{t.get('removed_texels', 0)} cap/hair removed; ears: {', '.join(ears.get('sides', [])) or 'none'} "
           f"in {rep['seconds']['texture']:.2f} s -> {args.out}", file=sys.stderr)
+    light = t.get("lighting") or {}
+    if light.get("done"):
+        lo, hi = light["seen_shading_p1_p99"]
+        print(f"  lighting removed: shading {lo:.2f}-{hi:.2f} over the seen texels (1-99 %), "
+              f"skin log-brightness spread {light['log_brightness_sd_before']:.3f} -> {light['log_brightness_sd_after']:.3f}"
+              + (f", the scanner's lamp {light['scanner_lamp_gain']:.2f}" if light.get("scanner_lamp") else ""),
+              file=sys.stderr)
     if not ears.get("done", True):
         print(f"  note: no ear textures ({ears.get('reason')})", file=sys.stderr)
     return 0
