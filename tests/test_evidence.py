@@ -194,3 +194,29 @@ def test_eye_corner_far_off_the_en_ex_line_is_refused(evidence_cfg):
     assert not dets["ex_l"].accepted and "en-ex line" in dets["ex_l"].why, dets["ex_l"]
     for name in ("en_l", "en_r", "ex_r"):
         assert dets[name].accepted and np.linalg.norm(dets[name].point - truth[name]) < 1.0, dets[name]
+
+
+def test_mouth_corner_at_the_middle_of_a_blunt_end(evidence_cfg):
+    """Lips whose colour ends in a 2.4 mm tall vertical edge at each corner (as the simulated scans'
+    coarse texels end the vermilion): ch is that edge's middle, on the edge, within 0.25 mm; the mask's
+    extreme pixel numpy finds first (corner_end_mm = 0) is the edge's top, over 0.7 mm high."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane(draw=False)
+    tex = tex.copy()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    cx, cy = MOUTH
+    poly = np.array([[-24, 1.2], [-8, 7], [8, 7], [24, 1.2], [24, -1.2], [8, -7], [-8, -7], [-24, -1.2]]) + [cx, cy]
+    cv2.fillPoly(tex, [np.round(np.c_[(poly[:, 0] - x0) / px, (y1 - poly[:, 1]) / px]).astype(np.int32)], LIPS)
+    truth = _truth()
+    err = {}
+    for end in (evidence_cfg.corner_end_mm, 0.0):
+        dets, _ = colour_features(V, F, uv, tex, truth, dataclasses.replace(evidence_cfg, corner_end_mm=end))
+        err[end] = {d.name: d.point - truth[d.name] for d in dets if d.name in ("ch_l", "ch_r") and d.accepted}
+    assert evidence_cfg.corner_end_mm > 0 and len(err[0.0]) == len(err[evidence_cfg.corner_end_mm]) == 2, err
+    for name, e in err[evidence_cfg.corner_end_mm].items():
+        assert np.linalg.norm(e[:2]) < 0.25, (name, e)
+    for name, e in err[0.0].items():
+        assert e[1] > 0.7, (name, e)

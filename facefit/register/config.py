@@ -301,6 +301,7 @@ class EvidenceConfig(Section):
     midline_mm: float = spec(range=POS)
     mouth_width_tolerance: float = spec(range=(0.01, None))
     mouth_holes_join: bool = spec()
+    corner_end_mm: float = spec(range=(0.0, None))
     anchor_weight: float = spec(range=POS)
     refit_first_round: int = spec(range=(0, None))
     accept_worse: float = spec(range=POS)

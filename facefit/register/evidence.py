@@ -220,6 +220,18 @@ def close_mask(mask: np.ndarray, size_px: float) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
 
 
+def mask_end(t: np.ndarray, s: np.ndarray, pixel_mm: float, depth_mm: float) -> tuple[float, float]:
+    """(t, s) mm of the end of a pixel mask along an axis: the mask's edge beyond its extreme pixels
+    (their centres lie half a pixel inside it) at the middle of the pixels within depth_mm of the
+    extreme. t (k,) float: the mask pixels' centres along the axis (the end at the largest t), s (k,)
+    across. A mask's end is a short edge (the lips' colour ends bluntly at the commissure over 1-3 mm
+    of rows): its first pixel in scan order (numpy's argmax) is that edge's top, 0.3-0.5 mm above the
+    corner the edge's middle is."""
+    t, s = np.asarray(t, np.float64), np.asarray(s, np.float64)
+    end = t >= t.max() - max(depth_mm, 1e-9)
+    return float(t.max() + pixel_mm / 2), float((s[end].min() + s[end].max()) / 2)
+
+
 def _reject(names, why: str, source: str = "colour") -> list[Detection]:
     return [Detection(n, None, 0.0, float("nan"), False, source, why) for n in names]
 
@@ -262,7 +274,9 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     rows, cols = np.indices(valid.shape)
     xy = img.xy(rows.ravel() + rs.start, cols.ravel() + cs.start).reshape(valid.shape + (2,))
     axis = (ex[:2] - en[:2]) / max(np.linalg.norm(ex[:2] - en[:2]), 1e-9)
-    across = np.abs((xy - en[:2]) @ np.array([-axis[1], axis[0]]))
+    normal = np.array([-axis[1], axis[0]])
+    across_signed = (xy - en[:2]) @ normal
+    across = np.abs(across_signed)
     # the fissure lies along the prior's en-ex line: lid creases and brows above it are not searched
     mask = valid & (score > thr) & (across <= cfg.eye_band_mm)
     if cfg.eye_redness > 0 or cfg.eye_redness_medial > 0:
@@ -300,7 +314,13 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
             # is a lid's rim or lashes the closing joined (one ID scan: ex_r on the lower lid, 6 mm off)
             out += _reject([name], f"the fissure's end lies {across[rr[k], cc[k]]:.1f} mm off the prior's en-ex line")
             continue
-        p = _point_at(img, (int(rr[k] + rs.start), int(cc[k] + cs.start)))
+        rc = (int(rr[k] + rs.start), int(cc[k] + cs.start))
+        if cfg.corner_end_mm > 0:  # the middle of the fissure's end, on its edge
+            sign = -1.0 if name == names[0] else 1.0
+            te, se = mask_end(sign * t, across_signed[rr, cc], img.pixel_mm, cfg.corner_end_mm)
+            q = en[:2] + sign * te * axis + se * normal
+            rc = tuple(int(v) for v in np.round(img.pixel(q[None])[0]))
+        p = _point_at(img, rc)
         out.append(_checked(name, p, prior, conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
 
@@ -381,6 +401,10 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
             out += _reject([name], "the lips run to the window's edge (the prior's mouth is far off)")
             continue
         rc = (r + rs.start, c + cs.start)
+        if name in ("ch_l", "ch_r") and cfg.corner_end_mm > 0:  # the middle of the mouth's lateral end, on its edge
+            sign = 1.0 if name == "ch_l" else -1.0
+            te, se = mask_end(sign * xy[:, 0], xy[:, 1], img.pixel_mm, cfg.corner_end_mm)
+            rc = tuple(int(v) for v in np.round(img.pixel(np.array([[sign * te, se]]))[0]))
         # a corner at a hole's end: the surface at the hole's rim next to it
         p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
         out.append(_checked(name, p, prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why))
