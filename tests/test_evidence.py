@@ -198,7 +198,7 @@ def test_eye_corner_far_off_the_en_ex_line_is_refused(evidence_cfg):
 
 def test_mouth_corner_at_the_middle_of_a_blunt_end(evidence_cfg):
     """Lips whose colour ends in a 2.4 mm tall vertical edge at each corner (as the simulated scans'
-    coarse texels end the vermilion): ch is that edge's middle, on the edge, within 0.25 mm; the mask's
+    coarse texels end the vermilion): ch is that edge's middle, on the edge, within 0.3 mm; the mask's
     extreme pixel numpy finds first (corner_end_mm = 0) is the edge's top, over 0.7 mm high."""
     import cv2
 
@@ -217,6 +217,35 @@ def test_mouth_corner_at_the_middle_of_a_blunt_end(evidence_cfg):
         err[end] = {d.name: d.point - truth[d.name] for d in dets if d.name in ("ch_l", "ch_r") and d.accepted}
     assert evidence_cfg.corner_end_mm > 0 and len(err[0.0]) == len(err[evidence_cfg.corner_end_mm]) == 2, err
     for name, e in err[evidence_cfg.corner_end_mm].items():
-        assert np.linalg.norm(e[:2]) < 0.25, (name, e)
+        assert np.linalg.norm(e[:2]) < 0.3, (name, e)  # a pixel (0.25 mm) and the drawing's texel
     for name, e in err[0.0].items():
         assert e[1] > 0.7, (name, e)
+
+
+def test_outer_eye_corner_at_the_middle_of_a_blunt_end(evidence_cfg):
+    """A fissure whose lateral end is a 2 mm tall vertical edge (white against the lids' skin): ex is the
+    edge's middle within 0.3 mm on both eyes; the extreme pixel numpy finds first (corner_end_mm = 0)
+    is the edge's top, over 0.5 mm high."""
+    import cv2
+
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, tex = _plane(draw=False)
+    tex = tex.copy()
+    px, x0, y1 = 0.2, -60.0, 20.0
+    truth = _truth()
+    for side, (cx, cy) in EYE.items():
+        poly = np.array([[-12, 0], [-4, 4], [4, 4], [12, 1], [12, -1], [4, -4], [-4, -4]], np.float64)
+        poly[:, 0] *= np.sign(cx)
+        poly += [cx, cy]
+        cv2.fillPoly(tex, [np.round(np.c_[(poly[:, 0] - x0) / px, (y1 - poly[:, 1]) / px]).astype(np.int32)], WHITE)
+        cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(3.5 / px), int(3.5 / px)), 0, 0, 360, IRIS, -1)
+    err = {}
+    for end in (evidence_cfg.corner_end_mm, 0.0):
+        dets, _ = colour_features(V, F, uv, tex, truth, dataclasses.replace(evidence_cfg, corner_end_mm=end))
+        err[end] = {d.name: d.point - truth[d.name] for d in dets if d.name.startswith("ex") and d.accepted}
+    assert len(err[0.0]) == len(err[evidence_cfg.corner_end_mm]) == 2, err
+    for name, e in err[evidence_cfg.corner_end_mm].items():
+        assert np.linalg.norm(e[:2]) < 0.3, (name, e)  # a pixel (0.25 mm) and the drawing's texel
+    for name, e in err[0.0].items():
+        assert e[1] > 0.5, (name, e)

@@ -184,6 +184,21 @@ def _point_at(img: FrontalImage, rc: tuple[int, int], radius: int = 2) -> np.nda
     return p.copy() if np.isfinite(p).all() else P.mean(0)
 
 
+def _point_at_xy(img: FrontalImage, xy: np.ndarray, rc: tuple[int, int], radius: int = 2) -> np.ndarray | None:
+    """The head-frame point at xy (2,) (a sub-pixel position; rc its pixel): x, y themselves and the depth
+    of the surface the pixel shows (a pixel's centre is up to half a pixel, 0.125 mm, from xy: rounding
+    to it moved one side's corners outward and the other's inward). Without surface at rc: the mean
+    of the valid points within radius pixels, as _point_at."""
+    h, w = img.valid.shape
+    r, c = rc
+    if not (0 <= r < h and 0 <= c < w):
+        return None
+    p = img.points[r, c]
+    if not np.isfinite(p).all():
+        return _point_at(img, rc, radius)
+    return np.array([xy[0], xy[1], p[2]])
+
+
 def _window(img: FrontalImage, lo_xy: np.ndarray, hi_xy: np.ndarray) -> tuple[slice, slice]:
     """Row and column slices of the pixels between head-frame corners lo_xy (x, y min) and hi_xy."""
     (r0, c0), (r1, c1) = img.pixel(np.array([[lo_xy[0], hi_xy[1]], [hi_xy[0], lo_xy[1]]]))
@@ -320,7 +335,9 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
             te, se = mask_end(sign * t, across_signed[rr, cc], img.pixel_mm, cfg.corner_end_mm)
             q = en[:2] + sign * te * axis + se * normal
             rc = tuple(int(v) for v in np.round(img.pixel(q[None])[0]))
-        p = _point_at(img, rc)
+            p = _point_at_xy(img, q, rc)
+        else:
+            p = _point_at(img, rc)
         out.append(_checked(name, p, prior, conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
 
@@ -404,9 +421,14 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
         if name in ("ch_l", "ch_r") and cfg.corner_end_mm > 0:  # the middle of the mouth's lateral end, on its edge
             sign = 1.0 if name == "ch_l" else -1.0
             te, se = mask_end(sign * xy[:, 0], xy[:, 1], img.pixel_mm, cfg.corner_end_mm)
-            rc = tuple(int(v) for v in np.round(img.pixel(np.array([[sign * te, se]]))[0]))
-        # a corner at a hole's end: the surface at the hole's rim next to it
-        p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
+            q = np.array([sign * te, se])
+            rc = tuple(int(v) for v in np.round(img.pixel(q[None])[0]))
+            r, c = rc[0] - rs.start, rc[1] - cs.start
+            inside = 0 <= r < holes.shape[0] and 0 <= c < holes.shape[1]
+            p = _point_at_xy(img, q, rc, radius=4 if inside and holes[r, c] else 2)
+        else:
+            # a corner at a hole's end: the surface at the hole's rim next to it
+            p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
         out.append(_checked(name, p, prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
 
