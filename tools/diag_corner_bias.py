@@ -13,7 +13,13 @@ en_r, ls, li), the signed error (mm, the subject's head frame: x the subject's l
 * warp:    the warped vertex; final: the local fit's vertex;
 * oracle:  the detection with the truth as the prior, from the truth pose (the detector's own error).
 
-    python tools/diag_corner_bias.py --db WORK/db_ood --limit 12 [--figure out.png]
+    python tools/diag_corner_bias.py --db WORK/db_ood --config WORK/ood.toml --limit 24 [--figure out.png]
+    python tools/diag_corner_bias.py --db WORK/db_ood --corners s0000,s0001,s0005 --corners-out docs/figures/corner_ends.png
+
+(WORK: a tools/bench_ood.py work folder; the OOD set needs its ood.toml, whose prior is half a's.)
+--corners draws, per scan, the mouth's and the outer eye corners' 8 x 6 mm from the front (truth pose,
+the truth as the prior): the detector's mask (green), the truth (magenta), the corner with
+corner_end_mm = 0 (the extreme pixel, yellow) and with the configured one (cyan).
 """
 from __future__ import annotations
 
@@ -67,7 +73,11 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--figure", type=Path, default=None)
     p.add_argument("--no-fit", action="store_true", help="the oracle only")
+    p.add_argument("--corners", help="comma-separated scan ids: draw their corners (no fits)")
+    p.add_argument("--corners-out", type=Path, default=Path("corner_ends.png"))
     args = p.parse_args(argv)
+    if args.corners:
+        return corners_figure(args.db, args.corners.split(","), args.corners_out, args.config)
     cfg = load_config(args.config) if args.config else load_config()
     ecfg = section(cfg, "register.evidence", EvidenceConfig)
     head = load_generic_head()
@@ -189,6 +199,78 @@ def mouth_tile(cap, tl, res, Sinv, lm, head, scan, ecfg, sid):
             r, cc = img.pixel(P[None])[0] * 2
             cv2.circle(im, (int(round(cc)), int(round(r))), 3, col, 1)
     return im, sid
+
+
+def corners_figure(db: Path, ids: list[str], out: Path, config: Path | None) -> int:
+    """The corners' crops (see the module's docstring) written to out."""
+    import dataclasses
+
+    import cv2
+
+    import facefit.register.evidence as ev
+    from facefit.config import load_config, section
+    from facefit.io import read_landmarks, read_scan
+    from facefit.mesh import apply_transform
+    from facefit.register.config import EvidenceConfig
+    from facefit.render import montage, save_png
+
+    cfg = section(load_config(config) if config else load_config(), "register.evidence", EvidenceConfig)
+    comps = []
+    orig = ev._component_near
+
+    def spy(mask, seed, max_px):  # the masks the detector keeps (both eyes', then the mouth's)
+        c = orig(mask, seed, max_px)
+        comps.append(c)
+        return c
+
+    tiles, titles, scale, half = [], [], 12, 16
+    for sid in ids:
+        scan, _ = read_scan(db / "scans" / sid / "scan.obj", units="mm")
+        tl, _ = read_landmarks(db / "truth" / sid / "landmarks.json")
+        pose = np.asarray(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+        Hinv = np.linalg.inv(pose)
+        V = apply_transform(Hinv, scan.vertices)
+        T = {n: apply_transform(Hinv, np.asarray(tl[n])[None])[0] for n in NAMES}
+        runs = {}
+        for end in (0.0, cfg.corner_end_mm):
+            comps.clear()
+            ev._component_near = spy
+            try:
+                dets, _ = ev.colour_features(V, scan.faces, scan.uv, scan.texture, T, dataclasses.replace(cfg, corner_end_mm=end))
+            finally:
+                ev._component_near = orig
+            runs[end] = ({d.name: d.point for d in dets}, list(comps))
+        for n, which in (("ch_l", 2), ("ch_r", 2), ("ex_l", 0), ("ex_r", 1)):
+            names = ("ch_l", "ch_r", "ls", "li") if n.startswith("ch") else (f"en_{n[-1]}", n)
+            Q = np.array([T[m] for m in names])
+            margin = np.array([cfg.mouth_margin_mm] * 2) if n.startswith("ch") else np.array([cfg.eye_margin_mm, cfg.eye_height_mm])
+            hw = (Q.max(0) - Q.min(0))[:2] / 2 + margin + 2 * cfg.pixel_mm
+            img = ev.frontal_image(V, scan.faces, scan.uv, scan.texture, (Q.min(0) + Q.max(0)) / 2, float(hw[0]), float(hw[1]),
+                                   float(cfg.pixel_mm), min_z=float(Q[:, 2].min()) - cfg.depth_mm)
+            lo = Q.min(0)[:2] - margin
+            hi = Q.max(0)[:2] + margin
+            rs, cs = ev._window(img, lo, hi)
+            mask = np.zeros(img.valid.shape, bool)
+            comp = runs[cfg.corner_end_mm][1][which]
+            if comp is not None:
+                mask[rs, cs] = comp
+            r0, c0 = np.round(img.pixel(T[n][None])[0]).astype(int)
+            crop = np.ascontiguousarray((img.rgb[r0 - half:r0 + half, c0 - half:c0 + half] * 255).astype(np.uint8))
+            im = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+            mm = cv2.resize(mask[r0 - half:r0 + half, c0 - half:c0 + half].astype(np.uint8), None, fx=scale, fy=scale,
+                            interpolation=cv2.INTER_NEAREST)
+            contours, _ = cv2.findContours(mm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(im, contours, -1, (0, 255, 0), 1)
+            for P, col in ((T[n], (255, 0, 255)), (runs[0.0][0][n], (255, 255, 0)), (runs[cfg.corner_end_mm][0][n], (0, 255, 255))):
+                if P is None:
+                    continue
+                r, c = (img.pixel(P[None])[0] - [r0 - half, c0 - half] + 0.5) * scale
+                cv2.circle(im, (int(round(c)), int(round(r))), 7, col, 2)
+            tiles.append(im)
+            titles.append(f"{sid} {n}")
+    save_png(out, montage(tiles, columns=4, titles=titles))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":

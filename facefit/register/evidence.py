@@ -270,8 +270,8 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     """The inner and outer corners of one eye's fissure (en_<side>, ex_<side>) from the colour image:
     the pixels of the window around the prior's en and ex (3,) head frame whose colour lies far from
     the window's median (the lids' skin: sclera, iris and lashes lie far), split by Otsu; the fissure
-    is the component through the prior's eye centre, its corners the component's extreme pixels
-    along the en-ex axis. cfg: evidence_* keys."""
+    is the component through the prior's eye centre, its corners the middles of the component's ends
+    along the en-ex axis (mask_end, [register.evidence] corner_end_mm; 0: the extreme pixels). cfg: evidence_* keys."""
     names = (f"en_{side}", f"ex_{side}")
     mx, my = float(cfg.eye_margin_mm), float(cfg.eye_height_mm)
     lo = np.minimum(en[:2], ex[:2]) - [mx, my]
@@ -346,7 +346,8 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
     """The mouth corners (ch_l, ch_r) and the lips' midpoints on the vermilion border (ls, li) from the
     colour image: the window around the prior's ch_l, ch_r, ls, li ({name: (3,)} head frame) split by
     Otsu on redness (Lab a*) plus darkness; the lips are the component through the prior's mouth
-    centre, the corners its extreme pixels across, ls and li its top and bottom at the midline."""
+    centre, the corners the middles of its lateral ends (mask_end; corner_end_mm 0: the extreme pixels),
+    ls and li its top and bottom at the midline."""
     names = ("ch_l", "ch_r", "ls", "li")
     P = np.array([prior[n][:2] for n in names])
     m = float(cfg.mouth_margin_mm)
