@@ -184,6 +184,21 @@ def _point_at(img: FrontalImage, rc: tuple[int, int], radius: int = 2) -> np.nda
     return p.copy() if np.isfinite(p).all() else P.mean(0)
 
 
+def _point_at_xy(img: FrontalImage, xy: np.ndarray, rc: tuple[int, int], radius: int = 2) -> np.ndarray | None:
+    """The head-frame point at xy (2,) (a sub-pixel position; rc its pixel): x, y themselves and the depth
+    of the surface the pixel shows (a pixel's centre is up to half a pixel, 0.125 mm, from xy: rounding
+    to it moved one side's corners outward and the other's inward). Without surface at rc: the mean
+    of the valid points within radius pixels, as _point_at."""
+    h, w = img.valid.shape
+    r, c = rc
+    if not (0 <= r < h and 0 <= c < w):
+        return None
+    p = img.points[r, c]
+    if not np.isfinite(p).all():
+        return _point_at(img, rc, radius)
+    return np.array([xy[0], xy[1], p[2]])
+
+
 def _window(img: FrontalImage, lo_xy: np.ndarray, hi_xy: np.ndarray) -> tuple[slice, slice]:
     """Row and column slices of the pixels between head-frame corners lo_xy (x, y min) and hi_xy."""
     (r0, c0), (r1, c1) = img.pixel(np.array([[lo_xy[0], hi_xy[1]], [hi_xy[0], lo_xy[1]]]))
@@ -220,6 +235,18 @@ def close_mask(mask: np.ndarray, size_px: float) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
 
 
+def mask_end(t: np.ndarray, s: np.ndarray, pixel_mm: float, depth_mm: float) -> tuple[float, float]:
+    """(t, s) mm of the end of a pixel mask along an axis: the mask's edge beyond its extreme pixels
+    (their centres lie half a pixel inside it) at the middle of the pixels within depth_mm of the
+    extreme. t (k,) float: the mask pixels' centres along the axis (the end at the largest t), s (k,)
+    across. A mask's end is a short edge (the lips' colour ends bluntly at the commissure over 1-3 mm
+    of rows): its first pixel in scan order (numpy's argmax) is that edge's top, 0.3-0.5 mm above the
+    corner the edge's middle is."""
+    t, s = np.asarray(t, np.float64), np.asarray(s, np.float64)
+    end = t >= t.max() - max(depth_mm, 1e-9)
+    return float(t.max() + pixel_mm / 2), float((s[end].min() + s[end].max()) / 2)
+
+
 def _reject(names, why: str, source: str = "colour") -> list[Detection]:
     return [Detection(n, None, 0.0, float("nan"), False, source, why) for n in names]
 
@@ -243,8 +270,8 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     """The inner and outer corners of one eye's fissure (en_<side>, ex_<side>) from the colour image:
     the pixels of the window around the prior's en and ex (3,) head frame whose colour lies far from
     the window's median (the lids' skin: sclera, iris and lashes lie far), split by Otsu; the fissure
-    is the component through the prior's eye centre, its corners the component's extreme pixels
-    along the en-ex axis. cfg: evidence_* keys."""
+    is the component through the prior's eye centre, its corners the middles of the component's ends
+    along the en-ex axis (mask_end, [register.evidence] corner_end_mm; 0: the extreme pixels). cfg: evidence_* keys."""
     names = (f"en_{side}", f"ex_{side}")
     mx, my = float(cfg.eye_margin_mm), float(cfg.eye_height_mm)
     lo = np.minimum(en[:2], ex[:2]) - [mx, my]
@@ -262,7 +289,9 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     rows, cols = np.indices(valid.shape)
     xy = img.xy(rows.ravel() + rs.start, cols.ravel() + cs.start).reshape(valid.shape + (2,))
     axis = (ex[:2] - en[:2]) / max(np.linalg.norm(ex[:2] - en[:2]), 1e-9)
-    across = np.abs((xy - en[:2]) @ np.array([-axis[1], axis[0]]))
+    normal = np.array([-axis[1], axis[0]])
+    across_signed = (xy - en[:2]) @ normal
+    across = np.abs(across_signed)
     # the fissure lies along the prior's en-ex line: lid creases and brows above it are not searched
     mask = valid & (score > thr) & (across <= cfg.eye_band_mm)
     if cfg.eye_redness > 0 or cfg.eye_redness_medial > 0:
@@ -300,7 +329,15 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
             # is a lid's rim or lashes the closing joined (one ID scan: ex_r on the lower lid, 6 mm off)
             out += _reject([name], f"the fissure's end lies {across[rr[k], cc[k]]:.1f} mm off the prior's en-ex line")
             continue
-        p = _point_at(img, (int(rr[k] + rs.start), int(cc[k] + cs.start)))
+        rc = (int(rr[k] + rs.start), int(cc[k] + cs.start))
+        if cfg.corner_end_mm > 0:  # the middle of the fissure's end, on its edge
+            sign = -1.0 if name == names[0] else 1.0
+            te, se = mask_end(sign * t, across_signed[rr, cc], img.pixel_mm, cfg.corner_end_mm)
+            q = en[:2] + sign * te * axis + se * normal
+            rc = tuple(int(v) for v in np.round(img.pixel(q[None])[0]))
+            p = _point_at_xy(img, q, rc)
+        else:
+            p = _point_at(img, rc)
         out.append(_checked(name, p, prior, conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
 
@@ -309,7 +346,8 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
     """The mouth corners (ch_l, ch_r) and the lips' midpoints on the vermilion border (ls, li) from the
     colour image: the window around the prior's ch_l, ch_r, ls, li ({name: (3,)} head frame) split by
     Otsu on redness (Lab a*) plus darkness; the lips are the component through the prior's mouth
-    centre, the corners its extreme pixels across, ls and li its top and bottom at the midline."""
+    centre, the corners the middles of its lateral ends (mask_end; corner_end_mm 0: the extreme pixels),
+    ls and li its top and bottom at the midline."""
     names = ("ch_l", "ch_r", "ls", "li")
     P = np.array([prior[n][:2] for n in names])
     m = float(cfg.mouth_margin_mm)
@@ -381,8 +419,17 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
             out += _reject([name], "the lips run to the window's edge (the prior's mouth is far off)")
             continue
         rc = (r + rs.start, c + cs.start)
-        # a corner at a hole's end: the surface at the hole's rim next to it
-        p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
+        if name in ("ch_l", "ch_r") and cfg.corner_end_mm > 0:  # the middle of the mouth's lateral end, on its edge
+            sign = 1.0 if name == "ch_l" else -1.0
+            te, se = mask_end(sign * xy[:, 0], xy[:, 1], img.pixel_mm, cfg.corner_end_mm)
+            q = np.array([sign * te, se])
+            rc = tuple(int(v) for v in np.round(img.pixel(q[None])[0]))
+            r, c = rc[0] - rs.start, rc[1] - cs.start
+            inside = 0 <= r < holes.shape[0] and 0 <= c < holes.shape[1]
+            p = _point_at_xy(img, q, rc, radius=4 if inside and holes[r, c] else 2)
+        else:
+            # a corner at a hole's end: the surface at the hole's rim next to it
+            p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
         out.append(_checked(name, p, prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why))
     return out
 
