@@ -48,9 +48,9 @@ def ray_hit(scene, origin_xy: np.ndarray, z0: float, S: np.ndarray) -> np.ndarra
     o = np.column_stack([origin_xy, np.full(k, z0)])
     d = np.tile([0.0, 0.0, -1.0], (k, 1))
     s = float(np.cbrt(np.linalg.det(S[:3, :3])))
-    O = o @ S[:3, :3].T + S[:3, 3]
+    origins = o @ S[:3, :3].T + S[:3, 3]
     D = d @ (S[:3, :3] / s).T
-    t = scene.cast_rays(o3d.core.Tensor(np.column_stack([O, D]).astype(np.float32)))["t_hit"].numpy() / s
+    t = scene.cast_rays(o3d.core.Tensor(np.column_stack([origins, D]).astype(np.float32)))["t_hit"].numpy() / s
     out = o + t[:, None] * d
     out[~np.isfinite(t)] = np.nan
     return out
@@ -123,7 +123,6 @@ def main(argv=None) -> int:
             ev.evidence_anchors, fitmod.fit_from_pose = orig_anchors, orig_from_pose
         S = cap["S"]
         Sinv = np.linalg.inv(S)
-        Rfit = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))
         pf = cap["posefit"]
         used = pf.evidence.used if pf.evidence is not None else {}
         dmap = {d.name: d for d in cap["dets"]}
@@ -153,7 +152,7 @@ def main(argv=None) -> int:
         print(f"{sid}: " + ", ".join(f"{n} final {np.linalg.norm(rows[n]['final'][-1]):.2f}" for n in NAMES[:4]),
               file=sys.stderr, flush=True)
 
-    print(f"| landmark | stage | n | mean signed (x, y, z) mm | mean length |")
+    print("| landmark | stage | n | mean signed (x, y, z) mm | mean length |")
     print("|---|---|---|---|---|")
     for n in NAMES:
         for s in STAGES:
