@@ -1,6 +1,7 @@
 """Feature points from the scan's geometry (register/shape_evidence.py): the nose tip and the subnasale
-found on generated subjects' true surfaces against their truth landmarks, and reported as "geometry"
-by a fit of an untextured scan."""
+found on generated subjects' true surfaces against their truth landmarks (the nose tip against Farkas'
+pronasale on the true surface, not the database's truth vertex), and reported as "geometry" by a fit of
+an untextured scan."""
 from __future__ import annotations
 
 import copy
@@ -11,11 +12,13 @@ import numpy as np
 import pytest
 
 # the detectors' stated tolerances on a generated subject's true surface (mm from the truth landmark;
-# each subject, and the mean over small_db's 3): prn the apex along 16 degrees below forward (measured
-# 0.45, 2.22, 0.99 on them), sn the middle of the profile's run within 1 mm of the deepest behind the
-# tip - lip chord (1.39, 0.46, 0.97; the default, the deepest bin, is for scans, whose profile misses the
-# nose's underside: on a true surface its flat maximum puts it up to 3.5 mm off)
-PRN_TOLERANCE_MM, PRN_MEAN_TOLERANCE_MM = 2.5, 1.5
+# each subject, and the mean over small_db's 3): prn the apex along the Frankfurt forward against
+# Farkas' pronasale (measured 0.30, 0.31, 0.40 on them; their truth vertices lie 1.74, 0.49, 0.31 mm
+# from it; the detector before, the apex 16 degrees below forward: 1.98, 2.50, 1.11), sn the middle of
+# the profile's run within 1 mm of the deepest behind the tip - lip chord (1.06, 0.58, 0.85; the
+# default, the deepest bin, is for scans, whose profile misses the nose's underside: on a true surface
+# its flat maximum puts it up to 3.5 mm off)
+PRN_TOLERANCE_MM, PRN_MEAN_TOLERANCE_MM = 1.0, 0.7
 SN_TOLERANCE_MM, SN_MEAN_TOLERANCE_MM = 2.0, 1.2
 PRIOR_OFFSET_MM = 2.5  # the prior's points are moved this far off the truth
 
@@ -37,7 +40,20 @@ def _dense_truth(db, sid: str, edge_mm: float = 0.7, radius_mm: float = 40.0):
     remap[used] = np.arange(len(used))
     v, f = trimesh.remesh.subdivide_to_size(truth.vertices[used], remap[F], edge_mm)
     pose = np.array(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+    tl["prn"] = _farkas_prn(truth.vertices, truth.faces, np.asarray(tl["prn"]), pose)
     return Mesh(np.asarray(v, np.float64), np.asarray(f, np.int64)), {k: np.asarray(p) for k, p in tl.items()}, pose
+
+
+def _farkas_prn(vertices: np.ndarray, faces: np.ndarray, prn_vertex: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(3,) scan frame: Farkas' pronasale of a subject's true surface (vertices (n, 3) scan frame) in
+    its own Frankfurt frame, near its truth vertex prn_vertex (3,) (tools/bench_ood.py's truth)."""
+    from facefit.generic import load_generic_head
+    from facefit.mesh import apply_transform
+    from facefit.register.shape_evidence import farkas_pronasale
+
+    to_head = load_generic_head().head_frame(apply_transform(np.linalg.inv(pose), vertices)) @ np.linalg.inv(pose)
+    p = farkas_pronasale(apply_transform(to_head, vertices), faces, apply_transform(to_head, prn_vertex[None])[0])
+    return apply_transform(np.linalg.inv(to_head), p[None])[0]
 
 
 @pytest.fixture(scope="module")
@@ -139,8 +155,8 @@ def test_report_says_geometry(untextured_fits):
     assert on.report["evidence"]["sources"] == {"prn": "geometry", "sn": "geometry"}
     src_off = off.report["feature_points"]["sources"]
     assert "geometry" not in src_off.values(), src_off
-    # the fitted tip follows its detection onto the truth
-    assert np.linalg.norm(on.landmarks["prn"] - tl["prn"]) < PRN_MEAN_TOLERANCE_MM
+    # the fitted tip follows its detection onto the truth (Farkas' pronasale)
+    assert np.linalg.norm(on.landmarks["prn"] - tl["prn"]) < 1.5
 
 
 def test_combine_weights_by_confidence():
@@ -173,3 +189,87 @@ def test_coarse_crop_is_split():
     assert np.allclose(V2[:, 2], 0.1 * V2[:, 0])  # still the same plane
     V3, F3 = densified(V2, F2, 1.5)
     assert len(F3) == len(F2)
+
+
+def _cap(centre: np.ndarray, r: float, spacing: float = 0.4) -> np.ndarray:
+    """(k, 3) samples of the front half (z > centre's) of a sphere of radius r: a round nose tip."""
+    n = int(4 * np.pi * r * r / spacing ** 2)
+    i = np.arange(n) + 0.5
+    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5 ** 0.5) * i  # a Fibonacci sphere
+    u = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    return centre + r * u[u[:, 2] > 0]
+
+
+def test_window_moves_onto_a_tip_beyond_it(shape_cfg):
+    """A prior 5.7 mm below the pronasale (the window is 6 mm, its rim 1 mm): the highest point lies at
+    the rim, the window moves onto it and the apex is found; without the moves it is refused."""
+    from facefit.register.shape_evidence import nose_tip, tip_direction
+
+    centre, r = np.array([0.0, 0.0, 0.0]), 10.0
+    P = _cap(centre, r)
+    d = tip_direction(0.0)
+    apex = centre + r * d
+    prior = P[np.argmin(np.linalg.norm(P - (centre + r * tip_direction(33.0)), axis=1))]
+    assert 5.5 < np.linalg.norm(prior - apex) < shape_cfg.window_mm
+    found, prominence, why = nose_tip(P, prior, d, shape_cfg)
+    assert found is not None and np.linalg.norm(found - apex) < 0.3, (found, why)
+    assert prominence > 0.5 and "window moves" in why
+    still, _, why = nose_tip(P, prior, d, dataclasses.replace(shape_cfg, climb_steps=0))
+    assert still is None and "rim" in why
+
+
+def test_tip_direction_in_the_frankfurt_frame(shape_cfg):
+    """The nose tip is the apex along the Frankfurt frame's forward axis, whatever the head frame's own
+    pitch: a frame pitched 12 degrees finds the cap's point along its forward, not the head frame's."""
+    from facefit.register.shape_evidence import shape_features
+
+    centre, r = np.array([0.0, 0.0, 0.0]), 10.0
+    P = _cap(centre, r)
+    t = np.radians(12.0)
+    fh = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), np.sin(t)], [0.0, -np.sin(t), np.cos(t)]])  # rows: x, y, z
+    cfg = dataclasses.replace(shape_cfg, prn_pitch_deg=0.0, landmarks=["prn"])
+    prior = {"prn": centre + [0.0, 0.0, r], "sn": centre + [0.0, -12.0, 2.0], "ls": centre + [0.0, -20.0, 4.0]}
+    for frame, forward in ((None, np.array([0.0, 0.0, 1.0])), (fh, fh[2])):
+        det = shape_features(P, None, prior, cfg, frame)[0]
+        assert det.point is not None and np.linalg.norm(det.point - (centre + r * forward)) < 0.3, (frame, det)
+
+
+def test_farkas_pronasale_is_the_front_most_point():
+    """farkas_pronasale: the front-most point (along z) of a tilted ellipsoidal nose tip near a point
+    on its lower slope, not that point."""
+    import trimesh
+
+    from facefit.register.shape_evidence import farkas_pronasale
+
+    s = trimesh.creation.icosphere(subdivisions=5, radius=1.0)
+    V = np.asarray(s.vertices) * [6.0, 8.0, 5.0]
+    t = np.radians(30.0)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), -np.sin(t)], [0.0, np.sin(t), np.cos(t)]])
+    V = V @ R.T
+    slope = V[np.argmax(V @ np.array([0.0, -np.sin(np.radians(35.0)), np.cos(np.radians(35.0))]))]
+    p = farkas_pronasale(V, np.asarray(s.faces), slope)
+    w, A2 = R.T @ [0.0, 0.0, 1.0], np.array([36.0, 64.0, 25.0])
+    front = R @ (A2 * w / np.sqrt(w @ (A2 * w)))  # the ellipsoid's exact front-most point
+    assert np.linalg.norm(p - front) < 0.3 < np.linalg.norm(slope - front) - 1.0, (p, front, slope)
+
+
+def test_subnasale_above_a_receding_lip(shape_cfg):
+    """A short nose over a lip that slopes back without a bulge (james's profile): the lip's front-most
+    point below the tip is the top of its window, on the nose's underside, and the chord to it has
+    nothing behind it; the chord to where the line from the tip touches the lip finds the corner."""
+    from facefit.register.shape_evidence import subnasale
+
+    corners = np.array([[25.0, -5.0], [0.0, 20.0], [-12.0, 5.0], [-45.0, -7.0]])  # (y, z): bridge, tip, sn, lip
+    t = np.linspace(0.0, 1.0, 60)
+    yz = np.concatenate([a + t[:, None] * (b - a) for a, b in zip(corners[:-1], corners[1:])])
+    xs = np.linspace(-8.0, 8.0, 17)
+    V = np.array([[x, y, z] for x in xs for y, z in yz])
+    n = len(yz)
+    i = (np.arange(n - 1)[None, :] + n * np.arange(len(xs) - 1)[:, None]).ravel()
+    F = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    prn, sn = np.array([0.0, 0.0, 20.0]), np.array([0.0, -12.0, 5.0])
+    prior = {"sn": sn, "ls": np.array([0.0, -27.0, -0.5])}
+    found, depth, why = subnasale(V, F, prn, prior, dataclasses.replace(shape_cfg, sn_chord="tangent"))
+    assert found is not None and np.linalg.norm(found - sn) < 0.5 and depth > 2.0, (found, depth, why)
+    _, shallow, _ = subnasale(V, F, prn, prior, dataclasses.replace(shape_cfg, sn_chord="front"))
+    assert shallow < 0.5 < depth

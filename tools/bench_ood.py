@@ -92,6 +92,32 @@ def noisy_given(truth: dict, names, noise_rms_mm: float, rng: np.random.Generato
     return dict(zip(names, snap_to_surface(P, scan.vertices, scan.faces)))
 
 
+def anatomical_pronasale(truth_vertices: np.ndarray, faces: np.ndarray, prn_index: int, scan_from_subject: np.ndarray,
+                         head) -> np.ndarray:
+    """(3,) scan frame: Farkas' pronasale on a simulated subject's true surface (vertices (n, 3) scan
+    frame, the generic's faces (m, 3)), in the subject's OWN Frankfurt frame (its tragions and
+    orbitales), near its truth prn vertex prn_index (shape_evidence.farkas_pronasale)."""
+    from facefit.mesh import apply_transform
+    from facefit.register.shape_evidence import farkas_pronasale
+
+    to_head = head.head_frame(apply_transform(np.linalg.inv(scan_from_subject), truth_vertices)) @ np.linalg.inv(scan_from_subject)
+    V = apply_transform(to_head, truth_vertices)
+    return apply_transform(np.linalg.inv(to_head), farkas_pronasale(V, faces, V[prn_index])[None])[0]
+
+
+def frame_pitch_error(scan_from_head: np.ndarray, true_landmarks: dict, head) -> float:
+    """Degrees the fit's head frame (the generic's Frankfurt frame under the fit's similarity (4, 4))
+    is pitched down against the subject's own (from its true tragions and orbitales {name: (3,)}, scan
+    frame): how far an apex taken along the fit's forward axis is tilted."""
+    from facefit.generic import head_frame_from_landmarks
+
+    S = np.asarray(scan_from_head, np.float64)
+    fit_axes = head.head_frame()[:3, :3] @ (S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))).T  # rows x, y, z in the scan frame
+    true_axes = head_frame_from_landmarks({k: true_landmarks[k] for k in ("t_l", "t_r", "or_l", "or_r")})[:3, :3]
+    z = true_axes @ fit_axes[2]  # the fit's forward in the true head frame
+    return float(np.degrees(np.arctan2(-z[1], z[2])))
+
+
 def visible_face_bound(res, head=None) -> tuple[float, int]:
     """(share of the visible face bound, visible face vertices) of a FitResult: report.json's
     visible_face_bound_fraction, computed by facefit.register.fit.visible_face_vertices (the inner face
@@ -139,6 +165,10 @@ def bench_scan(task: dict) -> dict:
     pose = np.asarray(json.loads((tdir / "pose.json").read_text())["scan_from_subject"])
     truth_folded = fold_over_faces(truth_head.vertices, head.vertices, head.faces)
     regions = triangle_regions(head)
+    # the nose tip's truth is Farkas' pronasale on the true surface, given and measured; the truth
+    # vertex (2.6-3.4 mm lower on the subjects) is measured alongside
+    prn_vertex = tl["prn"].copy()
+    tl["prn"] = anatomical_pronasale(truth_head.vertices, head.faces, lm["prn"], pose, head)
     rng = np.random.default_rng([int(task["seed"]), int(task["index"])])
     given = noisy_given(tl, GIVEN_NAMES, float(task["noise_mm"]), rng, scan)
     out = {"scan_id": task["scan_id"], "truth_fold_overs": int(truth_folded.sum()), "runs": {},
@@ -167,6 +197,9 @@ def bench_scan(task: dict) -> dict:
             "visible_face_bound": visible_face_bound(res, head)[0],
             "confidence": res.report["confidence"]["value"], "level": res.report["confidence"]["level"],
             "sources": (res.report.get("feature_points") or {}).get("sources", {}),
+            "prn_vertex": {"error": float(np.linalg.norm(P[names.index("prn")] - prn_vertex)),
+                           "signed": head_frame_errors(P[names.index("prn")][None], prn_vertex[None], pose)[0].tolist()},
+            "frame_pitch_deg": frame_pitch_error(res.scan_from_head, tl, head),
         }
         print(f"bench_ood: {task['set']} {task['scan_id']} {mode}: crisp {np.mean([out['runs'][mode]['errors'][n] for n in CRISP]):.2f} mm, "
               f"{seconds:.1f} s", file=sys.stderr, flush=True)
@@ -243,6 +276,11 @@ def aggregate(results: list[dict], names: list[str]) -> dict:
             "levels": {lv: [float(np.mean([r["errors"][n] for n in CRISP])) for r in runs if r.get("level") == lv]
                        for lv in ("high", "medium", "low")},
             "colour_points": float(np.mean([sum(v == "colour" for v in r.get("sources", {}).values()) for r in runs])),
+            "prn_vertex": {"mean": float(np.mean([r["prn_vertex"]["error"] for r in runs])),
+                           "bias": np.mean([r["prn_vertex"]["signed"] for r in runs], 0).tolist(),
+                           "crisp": float(np.mean([[r["prn_vertex"]["error"] if n == "prn" else r["errors"][n] for n in CRISP]
+                                                   for r in runs]))},
+            "frame_pitch_deg": [float(np.mean([r["frame_pitch_deg"] for r in runs])), float(np.std([r["frame_pitch_deg"] for r in runs]))],
         }
     return agg
 
@@ -291,6 +329,18 @@ def markdown(aggs: dict, james: dict | None, names: list[str], command: str, met
         for m, a in aggs[s].items():
             cells = [f"{len(v)}, {np.mean(v):.2f} ({np.max(v):.2f})" if v else "0" for v in a["levels"].values()]
             L.append(f"| {s} {m} | " + " | ".join(cells) + " |")
+    L += ["", "### The nose tip against both definitions, and the fit's pitch", "",
+          "prn's truth above (given and measured) is Farkas' pronasale, the apex along the forward axis of the subject's "
+          "own Frankfurt frame on the true surface (`shape_evidence.farkas_pronasale`); the database's truth vertex (the "
+          "generic's front-most vertex carried by the targets, 2.6-3.4 mm lower on the subjects) beside it. The fit's pitch: "
+          "its head frame's forward axis against the subject's own, degrees down (mean, sd).", "",
+          "| set, mode | prn vs Farkas' pronasale: mean, bias | prn vs the truth vertex: mean, bias | crisp 10 with the truth vertex | fit pitch error, degrees |",
+          "|---|---|---|---|---|"]
+    for s in aggs:
+        for m, a in aggs[s].items():
+            pv = a["prn_vertex"]
+            L.append(f"| {s} {m} | {a['mean']['prn']:.2f}, {_b(a['bias']['prn'])} | {pv['mean']:.2f}, {_b(pv['bias'])} | "
+                     f"{pv['crisp']:.2f} | {a['frame_pitch_deg'][0]:+.1f}, {a['frame_pitch_deg'][1]:.1f} |")
     L.append("")
     for m in MODES:
         if not all(m in aggs.get(s, {}) for s in SETS):

@@ -70,19 +70,46 @@ def nose_tip(vertices: np.ndarray, prior: np.ndarray, direction: np.ndarray,
              cfg: ShapeEvidenceConfig) -> tuple[np.ndarray | None, float, str]:
     """(point (3,) or None, prominence mm, why): the scan's apex along direction (3,) among its
     vertices (n, 3) within window_mm of the prior's nose tip (3,) (all head frame), and how far it
-    stands out beyond the window's median along direction (a nose: 1-2.5 mm). None when the highest
-    point lies within edge_mm of the window's rim: then the window holds no tip (a slope, a plane, or
-    the prior far off)."""
-    r = np.linalg.norm(vertices - prior, axis=1)
-    W, rW = vertices[r < cfg.window_mm], r[r < cfg.window_mm]
-    if len(W) < cfg.min_points:
-        return None, 0.0, f"only {len(W)} scan points near the prior's nose tip"
-    h = W @ direction
-    if rW[int(np.argmax(h))] > cfg.window_mm - cfg.edge_mm:
+    stands out beyond the window's median along direction (a nose: 1-2.5 mm). When the highest point
+    lies within edge_mm of the window's rim the window is moved onto it, up to climb_steps times (the
+    prior's tip lies 3-5 mm below the pronasale on some faces); None when it still lies at the rim: the
+    windows hold no tip (a slope, a plane, or the prior far off)."""
+    centre = np.asarray(prior, np.float64)
+    for step in range(cfg.climb_steps + 1):
+        r = np.linalg.norm(vertices - centre, axis=1)
+        W, rW = vertices[r < cfg.window_mm], r[r < cfg.window_mm]
+        if len(W) < cfg.min_points:
+            return None, 0.0, f"only {len(W)} scan points near the prior's nose tip"
+        h = W @ direction
+        top = int(np.argmax(h))
+        if rW[top] <= cfg.window_mm - cfg.edge_mm:
+            break
+        centre = W[top]
+    else:
         return None, 0.0, "the highest point is at the window's rim: no tip near the prior's"
     p = apex_along(W, direction, cfg.apex_mm)
     prominence = float(p @ direction - np.median(h))
-    return p, prominence, f"apex {prominence:.1f} mm beyond the window's median, {cfg.prn_pitch_deg:g} degrees below forward"
+    return p, prominence, (f"apex {prominence:.1f} mm beyond the window's median, {cfg.prn_pitch_deg:g} degrees below "
+                           f"forward" + (f" ({step} window moves)" if step else ""))
+
+
+def farkas_pronasale(vertices: np.ndarray, faces: np.ndarray, near: np.ndarray, window_mm: float = 8.0,
+                     apex_mm: float = 1.5, edge_mm: float = 0.5) -> np.ndarray:
+    """(3,) Farkas' pronasale on a surface (vertices (n, 3) in the head's own Frankfurt frame: x left,
+    y up, z forward; faces (m, 3)): "the most protruded point of the nasal tip, in lateral view of the
+    rest position of the head", the apex along z within window_mm of near (3,) (apex_along on the
+    surface split to edge_mm edges). What the benchmarks measure the nose tip against: a simulated
+    subject's truth vertex (the generic's front-most vertex carried by the targets) lies 2.6-3.4 mm
+    below it, on the tip's lower slope (docs/registration_ood.md, "The nose tip's definition")."""
+    import trimesh
+
+    V = np.asarray(vertices, np.float64)
+    c = np.asarray(near, np.float64)
+    keep_v = np.linalg.norm(V - c, axis=1) < 2.0 * window_mm
+    keep_f = keep_v[faces].all(1)
+    tv, _ = trimesh.remesh.subdivide_to_size(V[keep_v], (np.cumsum(keep_v) - 1)[faces[keep_f]], edge_mm)
+    tv = np.asarray(tv)
+    return apex_along(tv[np.linalg.norm(tv - c, axis=1) < window_mm], np.array([0.0, 0.0, 1.0]), apex_mm)
 
 
 def front_profile(vertices: np.ndarray, faces: np.ndarray | None, x_mm: float, y_range: tuple[float, float],
@@ -153,12 +180,26 @@ def front_most(y: np.ndarray, z: np.ndarray, valid: np.ndarray, lo: float, hi: f
     return int(np.argmax(np.where(win, z, -np.inf))) if win.any() else None
 
 
+def tangent_bin(y: np.ndarray, z: np.ndarray, valid: np.ndarray, origin: np.ndarray, lo: float, hi: float,
+                upward: bool) -> int | None:
+    """The valid profile bin (y (b,), z (b,), valid (b,)) between heights lo and hi that a line from
+    origin (2,) = (y, z) touches from the front: the one seen furthest forward from origin, looking up
+    (upward) or down. With origin the upper lip's front, the nose's underside where the line from the lip
+    is tangent to it (None: no bin there)."""
+    win = valid & (y >= lo) & (y <= hi) & ((y > origin[0]) if upward else (y < origin[0]))
+    if not win.any():
+        return None
+    angle = np.arctan2(z - origin[1], np.abs(y - origin[0]))
+    return int(np.argmax(np.where(win, angle, -np.inf)))
+
+
 def subnasale(vertices: np.ndarray, faces: np.ndarray | None, prn: np.ndarray, prior: dict,
               cfg: ShapeEvidenceConfig) -> tuple[np.ndarray | None, float, str]:
     """(point (3,) or None, chord depth mm, why): the subnasale on the scan's profile through the nose
     tip prn (3,) (its x: the nose tip lies on the face's midline), the deepest point behind the chord
-    from prn to the upper lip's front (the front-most profile point ls_below_prn_mm below prn), as
-    tools/annotate_generic.py annotated it. prior {name: (3,)}: the prior fit's sn and ls (head frame)."""
+    from prn to the upper lip, ls_below_prn_mm below prn: its front-most profile point (sn_chord
+    "front", as tools/annotate_generic.py annotated the generic head) or where the line from prn touches
+    it ("tangent"). prior {name: (3,)}: the prior fit's sn and ls (head frame)."""
     lo, hi = cfg.ls_below_prn_mm
     y_top = float(prn[1])
     y_bottom = min(float(prior["ls"][1]), y_top - hi) - cfg.window_mm
@@ -167,8 +208,16 @@ def subnasale(vertices: np.ndarray, faces: np.ndarray | None, prn: np.ndarray, p
     i_ls = front_most(y, z, valid, y_top - hi, y_top - lo)
     if i_ls is None:
         return None, 0.0, "no upper lip on the profile below the nose tip"
-    yz, depth = deepest_behind_chord(y, z, valid, np.array([y_top, prn[2]]), np.array([y[i_ls], z[i_ls]]),
-                                     cfg.sn_plateau_mm)
+    top = np.array([y_top, prn[2]])
+    if cfg.sn_chord == "tangent":
+        # the chord's lower end where the line from the tip touches the upper lip: a receding or
+        # sloping lip has no front-most point below a short nose but the window's top, on the nose's
+        # underside (james: 0.2 mm deep, refused); searched no lower than window_mm under the prior's ls
+        # (below it the lower lip may stand further forward)
+        i_touch = tangent_bin(y, z, valid, top, max(y_top - hi, float(prior["ls"][1]) - cfg.window_mm), y_top - lo,
+                              upward=False)
+        i_ls = i_ls if i_touch is None else i_touch
+    yz, depth = deepest_behind_chord(y, z, valid, top, np.array([y[i_ls], z[i_ls]]), cfg.sn_plateau_mm)
     if yz is None:
         return None, 0.0, "no profile between the nose tip and the upper lip"
     holes = y[~valid & (y < y_top) & (y > y[i_ls])]
@@ -212,11 +261,14 @@ def checked(name: str, point: np.ndarray | None, prior: np.ndarray, strength: fl
 
 
 def shape_features(vertices: np.ndarray, faces: np.ndarray | None, prior: dict,
-                   cfg: ShapeEvidenceConfig) -> list[Detection]:
+                   cfg: ShapeEvidenceConfig, frankfurt: np.ndarray | None = None) -> list[Detection]:
     """Every geometric detection (prn, sn) on a scan (vertices (n, 3) head frame, faces (m, 3) or None)
-    against the prior fit's points {name: (3,) head frame} (prn, sn, ls)."""
+    against the prior fit's points {name: (3,) head frame} (prn, sn, ls). frankfurt (3, 3): rows the
+    Frankfurt frame's axes in the head frame (the generic's is pitched 1 degree against its mesh), in
+    which the nose tip's direction is taken; None: the head frame's own."""
     out = []
-    prn, prominence, why = nose_tip(vertices, prior["prn"], tip_direction(cfg.prn_pitch_deg), cfg)
+    d = tip_direction(cfg.prn_pitch_deg)
+    prn, prominence, why = nose_tip(vertices, prior["prn"], d if frankfurt is None else np.asarray(frankfurt).T @ d, cfg)
     out.append(checked("prn", prn, prior["prn"], prominence, cfg.prominence_full_mm, cfg, why))
     if prn is None or not out[0].accepted:
         out.append(Detection("sn", None, 0.0, float("nan"), False, "geometry", "needs the nose tip"))
@@ -247,7 +299,7 @@ def shape_evidence(scan, similarity: np.ndarray, base: np.ndarray, head, cfg: Sh
         keep = near[scan.faces].all(1)
         remap = np.cumsum(near) - 1
         V, faces = densified(V, remap[scan.faces[keep]], cfg.max_edge_mm)
-    dets = shape_features(V, faces, prior, cfg)
+    dets = shape_features(V, faces, prior, cfg, head.head_frame()[:3, :3])
     used = {d.name: apply_transform(similarity, d.point[None])[0] for d in dets
             if d.accepted and d.name in cfg.landmarks and d.name not in skip}
     return used, dets
