@@ -15,7 +15,7 @@ import pytest
 # each subject, and the mean over small_db's 3): prn the apex along the Frankfurt forward against
 # Farkas' pronasale (measured 0.30, 0.31, 0.40 on them; their truth vertices lie 1.74, 0.49, 0.31 mm
 # from it; the detector before, the apex 16 degrees below forward: 1.98, 2.50, 1.11), sn the middle of
-# the profile's run within 1 mm of the deepest behind the tip - lip chord (1.06, 0.58, 0.85; the
+# the profile's run within 1 mm of the deepest behind the tangent tip - lip chord (1.06, 0.58, 0.85; the
 # default, the deepest bin, is for scans, whose profile misses the nose's underside: on a true surface
 # its flat maximum puts it up to 3.5 mm off)
 PRN_TOLERANCE_MM, PRN_MEAN_TOLERANCE_MM = 1.0, 0.7
@@ -101,7 +101,8 @@ def test_detectors_on_generated_subjects(small_db, shape_cfg):
         for n in ("prn", "sn", "ls"):
             step = rng.normal(size=3)
             base[lm[n]] = tl[n] + PRIOR_OFFSET_MM * step / np.linalg.norm(step)
-        used, dets = shape_evidence(mesh, pose, base, head, dataclasses.replace(shape_cfg, sn_plateau_mm=1.0))
+        # sn by the tangent chord: from the pronasale the lip's front-most point misses s0000's by 3.7 mm
+        used, dets = shape_evidence(mesh, pose, base, head, dataclasses.replace(shape_cfg, sn_plateau_mm=1.0, sn_chord="tangent"))
         got = {d.name: d for d in dets}
         assert set(got) == {"prn", "sn"}, (sid, got)
         for n, tol in (("prn", PRN_TOLERANCE_MM), ("sn", SN_TOLERANCE_MM)):

@@ -118,6 +118,24 @@ def frame_pitch_error(scan_from_head: np.ndarray, true_landmarks: dict, head) ->
     return float(np.degrees(np.arctan2(-z[1], z[2])))
 
 
+def midline_apex(scan, scan_from_head: np.ndarray, near: np.ndarray, pitch_deg: float, head,
+                 window_mm: float = 15.0, halfwidth_mm: float = 1.0) -> np.ndarray:
+    """(3,) scan frame: the apex of the scan's surface (a Mesh, split to 0.5 mm) along the fit's
+    Frankfurt forward tilted down by pitch_deg, among its points within halfwidth_mm of the sagittal
+    plane through near (3,) and within window_mm of it (scan_from_head (4, 4): the fit's similarity).
+    The project's gn (the chin's most anterior-inferior point) is the apex at 45 degrees."""
+    from facefit.mesh import apply_transform
+    from facefit.register.shape_evidence import densified, tip_direction
+
+    to_fh = head.head_frame() @ np.linalg.inv(scan_from_head)
+    V = apply_transform(to_fh, scan.vertices)
+    c = apply_transform(to_fh, np.asarray(near, np.float64)[None])[0]
+    keep = np.linalg.norm(V - c, axis=1) < 2.0 * window_mm
+    tv, _ = densified(V[keep], (np.cumsum(keep) - 1)[scan.faces[keep[scan.faces].all(1)]], 0.5, 4)
+    W = tv[(np.abs(tv[:, 0] - c[0]) < halfwidth_mm) & (np.linalg.norm(tv - c, axis=1) < window_mm)]
+    return apply_transform(np.linalg.inv(to_fh), W[np.argmax(W @ tip_direction(pitch_deg))][None])[0]
+
+
 def visible_face_bound(res, head=None) -> tuple[float, int]:
     """(share of the visible face bound, visible face vertices) of a FitResult: report.json's
     visible_face_bound_fraction, computed by facefit.register.fit.visible_face_vertices (the inner face
@@ -239,6 +257,11 @@ def bench_james(folder: Path, modes, config: str | None = None) -> dict:
             "visible_face_bound": visible_face_bound(res, head)[0],
             "scan_to_fit_median_mm": float(np.median(s2f)), "confidence": res.report["confidence"]["value"],
             "warnings": res.report["confidence"]["reasons"],
+            # like with like: the fit's gn against the project's definition on the scan itself (the
+            # markup's chin point is the jaw contour's lowest, about where the chin turns 60 degrees down)
+            "gn_vs_scan_45_mm": float(np.linalg.norm(res.landmarks["gn"] - midline_apex(scan, res.scan_from_head, res.landmarks["gn"], 45.0, head))),
+            "markup_gn_vs_scan_mm": {f"{a}": float(np.linalg.norm(mark["gn"] - midline_apex(scan, res.scan_from_head, mark["gn"], a, head)))
+                                     for a in (45, 60, 90)},
         }
         print(f"bench_ood: james {mode}: crisp {np.mean([out['runs'][mode]['errors'][n] for n in CRISP]):.2f} mm, "
               f"bound {out['runs'][mode]['face_bound_fraction']:.2f}", file=sys.stderr, flush=True)
@@ -367,9 +390,13 @@ def markdown(aggs: dict, james: dict | None, names: list[str], command: str, met
         for label, key in (("crisp 10 mean, mm", None), ("inner face bound", "face_bound_fraction"),
                            ("visible inner face bound", "visible_face_bound"),
                            ("scan-to-fit median (scan within 90 mm of the nose tip), mm", "scan_to_fit_median_mm"),
+                           ("gn against the scan's own 45-degree chin apex (the project's gn), mm", "gn_vs_scan_45_mm"),
                            ("confidence", "confidence"), ("seconds", "seconds")):
             vals = [np.mean([r["errors"][n] for n in CRISP]) if key is None else r[key] for r in james["runs"].values()]
             L.append(f"| {label} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+        r0 = next(iter(james["runs"].values()))
+        L += ["", "The markup's chin point (menpo 8) from the scan's midline apex along forward tilted down by 45 "
+              "(the project's gn), 60 and 90 degrees, mm: " + ", ".join(f"{a}: {v:.2f}" for a, v in r0["markup_gn_vs_scan_mm"].items())]
         L.append("")
     return "\n".join(L) + "\n"
 

@@ -6,16 +6,21 @@ from __future__ import annotations
 import numpy as np
 
 # james.ljson (menpo's order of the iBUG 68 markup) -> Farkas names, where the definitions agree:
-# the markup's corners and lip midpoints are those of the Farkas points; the nose tip and the nose
-# base's median point are 2D-alignment points close to prn and sn; the chin's lowest contour point is
-# a 2D silhouette point near gn (approximate). The eye groups' sides are decided from the geometry.
+# the markup's corners and lip midpoints are those of the Farkas points; the nose tip is Farkas'
+# pronasale (on james where the surface faces forward in the Frankfurt horizontal: 0.75 mm from the
+# scan's apex along forward); the nose base's median point is a 2D-alignment point close to sn. The
+# chin's lowest contour point is NOT the project's gn (docs/registration_ood.md, "The nose tip's and
+# the chin's definitions"): kept to show the gap, measured like with like by tools/bench_ood.py. The
+# eye groups' sides are decided from the geometry.
 MARKUP_MATCH = {
-    "prn": ("nose tip (menpo 37, iBUG 30)", [37]),
+    "prn": ("nose tip (menpo 37, iBUG 30): Farkas' pronasale, the front-most point in the Frankfurt horizontal", [37]),
     "sn": ("nose base, median point (menpo 40, iBUG 33)", [40]),
     "ls": ("upper lip, outer contour, median (menpo 51, iBUG 51)", [51]),
     "li": ("lower lip, outer contour, median (menpo 57, iBUG 57)", [57]),
     "sto": ("mean of the inner lip midpoints (menpo 62 and 66)", [62, 66]),
-    "gn": ("chin contour's lowest point (menpo 8, iBUG 8; a 2D contour point: approximate)", [8]),
+    "gn": ("chin contour's lowest point (menpo 8, iBUG 8): not the project's gn. A 2D outline point on the chin's lower "
+           "border seen from the front (Farkas' gn is that border's lowest point); the project's gn is the chin's most "
+           "anterior-inferior point, the apex 45 degrees below forward: on james 10 mm apart on the scan itself", [8]),
 }
 MOUTH_CORNERS = (48, 54)   # outer mouth corners (iBUG 48, 54): cheilion
 EYE_GROUPS = (range(17, 23), range(23, 29))  # menpo's leye, reye: 6 points each, corners at 0 and 3
