@@ -5,7 +5,8 @@ For the first --n scans of a simulated database: the automatic fit with the geom
 gives the frame (its similarity) and the prior's points (its landmarks); the detectors then run on the
 scan and on the TRUE surface (truth/<id>/head.ply, the "oracle": what the detector's definition gives
 where the scan has no noise and no sampling), and each is compared with the truth landmark, as is the
-fit's own landmark. A detector is worth using only where its oracle error is well under the fit's.
+fit's own landmark (prn's truth: Farkas' pronasale on the true surface, as tools/bench_ood.py's). A
+detector is worth using only where its oracle error is well under the fit's.
 
     python tools/bench_shape_evidence.py --db WORK/db_ood --config WORK/ood.toml --n 12
 
@@ -47,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     from facefit.register.fit import fit_scan
     from facefit.register.shape_evidence import SHAPE_NAMES, shape_evidence
 
+    sys.path.insert(0, str(REPO / "tools"))
+    from bench_ood import anatomical_pronasale
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--db", type=Path, required=True, help="a facefit make-db database (scans/, truth/)")
     p.add_argument("--config", type=Path, help="a TOML overlay for the fits (e.g. bench_ood.py's WORK/ood.toml)")
@@ -75,11 +79,15 @@ def main(argv: list[str] | None = None) -> int:
     for sid in tqdm(ids, desc="bench_shape_evidence", file=sys.stderr):
         scan, _ = read_scan(a.db / "scans" / sid / "scan.obj", units="mm")
         truth, _ = read_scan(a.db / "truth" / sid / "head.ply", units="mm")
+        truth_vertices = truth.vertices
         # the true surface split to 0.5 mm edges: a window needs samples (an extreme along a direction
         # of a flat-faceted surface stays at a vertex, so the split changes no answer)
         tv, tf = trimesh.remesh.subdivide_to_size(truth.vertices, truth.faces, a.oracle_edge_mm)
         truth = Mesh(np.asarray(tv), np.asarray(tf, np.int64))
         tl, _ = read_landmarks(a.db / "truth" / sid / "landmarks.json")
+        # the nose tip's truth: Farkas' pronasale on the true surface (the truth vertex lies 2.6-3.4 mm lower)
+        pose = np.asarray(json.loads((a.db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
+        tl["prn"] = anatomical_pronasale(truth_vertices, head.faces, lm["prn"], pose, head)
         res = fit_scan(scan, cfg=off)
         S = np.asarray(res.scan_from_head)
         R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))  # scan -> head-frame rotation for the biases

@@ -2,19 +2,21 @@
 subnasale found on the scan's surface, each with a confidence and checked against the prior fit's point.
 
 The colour evidence (evidence.py) needs a texture; structured-light scans often have none, and the nose
-shows no colour edge at all. The shape prior puts the nose tip where a MakeHuman nose has it: out of its
-span 2.3 mm off (0.8 mm high, 0.5 mm back on the OOD benchmark), while the tip is the scan's own
-extreme along one direction. Which direction: the generic head's annotated tip vertex is the front-most
-one along any pitch from 0 to 24 degrees below the head frame's forward axis, but on MakeHuman subjects
-the same vertex is the apex along 16 degrees (10 in-distribution subjects outside every benchmark,
-seed 31, subjects 100-109: all exact; along 0 degrees, the generic's own rule, 1.6 mm off, 2.4 mm on
-the OOD subjects): [register.shape_evidence] prn_pitch_deg. The subnasale is
-the profile's deepest point behind the chord from the nose tip to the upper lip's front, the rule that
-annotated it on the generic head (tools/annotate_generic.py), applied to the scan's midline profile.
+shows no colour edge at all. The shape prior puts the nose tip where a MakeHuman nose has it, while the
+tip is the scan's own extreme along one direction. The nose tip is Farkas' pronasale, "the most
+protruded point of the nasal tip, in lateral view of the rest position of the head": the apex along
+the Frankfurt frame's forward axis ([register.shape_evidence] prn_pitch_deg = 0), as the generic head's
+annotation (its front-most vertex) and james's markup (its surface faces forward there) have it. A
+simulated subject's truth vertex is the generic's vertex carried by the targets: on the tip's lower
+slope, 2.6-3.4 mm below the pronasale (the detector before took the apex 16 degrees down to reach
+it). The subnasale is the profile's deepest point behind the chord from the nose tip to the upper
+lip's front, the rule that annotated it on the generic head (tools/annotate_generic.py), applied to the
+scan's midline profile.
 
-Measured alone (docs/registration_ood.md, "Geometric evidence"; tools/bench_shape_evidence.py), 12 OOD
-scans, frames and windows from the automatic fit: prn 0.70 mm from the truth against the fit's 1.99
-(on the true surface 0.67). Detectors tried and left out (worse than the prior, on the truth surface
+Measured (docs/registration_ood.md, "The nose tip's and the chin's definitions"): in the automatic fits
+of 12 OOD scans prn 0.39 mm from the pronasale (the 16-degree apex 3.04 mm); james 0.92 mm from its
+markup (2.11). Measured alone before, against the truth vertex ("Geometric evidence";
+tools/bench_shape_evidence.py): the 16-degree apex 0.70 mm against the fit's 1.99. Detectors tried and left out (worse than the prior, on the truth surface
 itself): the inner canthi and mouth corners as the deepest points under a local plane (2.6-4 mm
 against 1.7-3.1), the alae as the most lateral points (2.4-3.0 against 1.3-1.7), ls, li, pg, gn as
 extremes along a direction, sn as the profile's sharpest corner (2.5-2.7 mm).
