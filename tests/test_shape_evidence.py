@@ -274,3 +274,29 @@ def test_subnasale_above_a_receding_lip(shape_cfg):
     assert found is not None and np.linalg.norm(found - sn) < 0.5 and depth > 2.0, (found, depth, why)
     _, shallow, _ = subnasale(V, F, prn, prior, dataclasses.replace(shape_cfg, sn_chord="front"))
     assert shallow < 0.5 < depth
+
+
+def test_tip_along_the_fitted_heads_own_frankfurt_frame(shape_cfg):
+    """The nose tip's direction is the prior fit's own Frankfurt forward (its tragions and orbitales),
+    not the similarity's: a prior fit pitched 10 degrees about its nose tip finds the cap's point along
+    its own forward; one whose frame turns beyond frankfurt_max_deg falls back to the generic's."""
+    from facefit.generic import load_generic_head
+    from facefit.mesh import Mesh
+    from facefit.register.shape_evidence import fitted_frankfurt, shape_evidence
+
+    head = load_generic_head()
+    lm = head.points("landmarks")
+    tip = head.vertices[lm["prn"]]
+    t = np.radians(10.0)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), np.sin(t)], [0.0, -np.sin(t), np.cos(t)]])
+    base = (head.vertices - tip) @ R.T + tip
+    own = fitted_frankfurt(base, head, shape_cfg.frankfurt_max_deg)
+    r = 10.0
+    centre = tip - r * own[2]
+    cloud = Mesh(_cap(centre, r), np.zeros((0, 3), np.int64))
+    cfg = dataclasses.replace(shape_cfg, landmarks=["prn"])
+    used, _ = shape_evidence(cloud, np.eye(4), base, head, cfg)
+    assert np.linalg.norm(used["prn"] - (centre + r * own[2])) < 0.3, used
+    generic = head.head_frame()[:3, :3]
+    assert np.linalg.norm((centre + r * own[2]) - (centre + r * generic[2])) > 1.5  # the two frames' tips part
+    assert np.allclose(fitted_frankfurt(base, head, 5.0), generic)

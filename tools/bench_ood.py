@@ -136,6 +136,17 @@ def midline_apex(scan, scan_from_head: np.ndarray, near: np.ndarray, pitch_deg: 
     return apply_transform(np.linalg.inv(to_fh), W[np.argmax(W @ tip_direction(pitch_deg))][None])[0]
 
 
+def fitted_frame_pitch_error(fit_vertices: np.ndarray, true_landmarks: dict, head) -> float:
+    """Degrees the fitted head's own Frankfurt frame (its tragions and orbitales, fit_vertices (n, 3)
+    scan frame; the frame the nose tip's detector takes) is pitched down against the subject's."""
+    from facefit.generic import head_frame_from_landmarks
+
+    lm = head.points("landmarks")
+    fit_z = head_frame_from_landmarks({k: fit_vertices[lm[k]] for k in ("t_l", "t_r", "or_l", "or_r")})[2, :3]
+    z = head_frame_from_landmarks({k: true_landmarks[k] for k in ("t_l", "t_r", "or_l", "or_r")})[:3, :3] @ fit_z
+    return float(np.degrees(np.arctan2(-z[1], z[2])))
+
+
 def visible_face_bound(res, head=None) -> tuple[float, int]:
     """(share of the visible face bound, visible face vertices) of a FitResult: report.json's
     visible_face_bound_fraction, computed by facefit.register.fit.visible_face_vertices (the inner face
@@ -218,6 +229,7 @@ def bench_scan(task: dict) -> dict:
             "prn_vertex": {"error": float(np.linalg.norm(P[names.index("prn")] - prn_vertex)),
                            "signed": head_frame_errors(P[names.index("prn")][None], prn_vertex[None], pose)[0].tolist()},
             "frame_pitch_deg": frame_pitch_error(res.scan_from_head, tl, head),
+            "fitted_frame_pitch_deg": fitted_frame_pitch_error(V, tl, head),
         }
         print(f"bench_ood: {task['set']} {task['scan_id']} {mode}: crisp {np.mean([out['runs'][mode]['errors'][n] for n in CRISP]):.2f} mm, "
               f"{seconds:.1f} s", file=sys.stderr, flush=True)
@@ -304,6 +316,8 @@ def aggregate(results: list[dict], names: list[str]) -> dict:
                            "crisp": float(np.mean([[r["prn_vertex"]["error"] if n == "prn" else r["errors"][n] for n in CRISP]
                                                    for r in runs]))},
             "frame_pitch_deg": [float(np.mean([r["frame_pitch_deg"] for r in runs])), float(np.std([r["frame_pitch_deg"] for r in runs]))],
+            "fitted_frame_pitch_deg": [float(np.mean([r["fitted_frame_pitch_deg"] for r in runs])),
+                                       float(np.std([r["fitted_frame_pitch_deg"] for r in runs]))],
         }
     return agg
 
@@ -356,14 +370,16 @@ def markdown(aggs: dict, james: dict | None, names: list[str], command: str, met
           "prn's truth above (given and measured) is Farkas' pronasale, the apex along the forward axis of the subject's "
           "own Frankfurt frame on the true surface (`shape_evidence.farkas_pronasale`); the database's truth vertex (the "
           "generic's front-most vertex carried by the targets, 2.6-3.4 mm lower on the subjects) beside it. The fit's pitch: "
-          "its head frame's forward axis against the subject's own, degrees down (mean, sd).", "",
-          "| set, mode | prn vs Farkas' pronasale: mean, bias | prn vs the truth vertex: mean, bias | crisp 10 with the truth vertex | fit pitch error, degrees |",
-          "|---|---|---|---|---|"]
+          "the forward axis of its similarity's frame and of the fitted head's own Frankfurt frame (its tragions and "
+          "orbitales) against the subject's own, degrees down (mean, sd).", "",
+          "| set, mode | prn vs Farkas' pronasale: mean, bias | prn vs the truth vertex: mean, bias | crisp 10 with the truth vertex | pitch error, similarity | pitch error, fitted Frankfurt |",
+          "|---|---|---|---|---|---|"]
     for s in aggs:
         for m, a in aggs[s].items():
             pv = a["prn_vertex"]
             L.append(f"| {s} {m} | {a['mean']['prn']:.2f}, {_b(a['bias']['prn'])} | {pv['mean']:.2f}, {_b(pv['bias'])} | "
-                     f"{pv['crisp']:.2f} | {a['frame_pitch_deg'][0]:+.1f}, {a['frame_pitch_deg'][1]:.1f} |")
+                     f"{pv['crisp']:.2f} | {a['frame_pitch_deg'][0]:+.1f}, {a['frame_pitch_deg'][1]:.1f} | "
+                     f"{a['fitted_frame_pitch_deg'][0]:+.1f}, {a['fitted_frame_pitch_deg'][1]:.1f} |")
     L.append("")
     for m in MODES:
         if not all(m in aggs.get(s, {}) for s in SETS):

@@ -313,6 +313,7 @@ class ShapeEvidenceConfig(Section):
     enabled: bool = spec()
     landmarks: list = spec(doc="the detections the fit may use (a subset of shape_evidence.SHAPE_NAMES)")
     prn_pitch_deg: float = spec(range=(-45.0, 45.0))
+    frankfurt_max_deg: float = spec(range=(0.0, 90.0))
     crop_mm: float = spec(range=POS)
     max_edge_mm: float = spec(range=POS)
     window_mm: float = spec(range=POS)

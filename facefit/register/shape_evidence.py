@@ -16,10 +16,11 @@ scan's midline profile.
 Measured (docs/registration_ood.md, "The nose tip's and the chin's definitions"): in the automatic fits
 of 12 OOD scans prn 0.39 mm from the pronasale (the 16-degree apex 3.04 mm); james 0.92 mm from its
 markup (2.11). Measured alone before, against the truth vertex ("Geometric evidence";
-tools/bench_shape_evidence.py): the 16-degree apex 0.70 mm against the fit's 1.99. Detectors tried and left out (worse than the prior, on the truth surface
-itself): the inner canthi and mouth corners as the deepest points under a local plane (2.6-4 mm
-against 1.7-3.1), the alae as the most lateral points (2.4-3.0 against 1.3-1.7), ls, li, pg, gn as
-extremes along a direction, sn as the profile's sharpest corner (2.5-2.7 mm).
+tools/bench_shape_evidence.py): the 16-degree apex 0.70 mm against the fit's 1.99. Detectors tried and
+left out (worse than the prior, on the truth surface itself): the inner canthi and mouth corners as
+the deepest points under a local plane (2.6-4 mm against 1.7-3.1), the alae as the most lateral points
+(2.4-3.0 against 1.3-1.7), ls, li, pg, gn as extremes along a direction, sn as the profile's sharpest
+corner (2.5-2.7 mm).
 
 Frames: "head frame" is the generic head's (x the subject's left, y up, z forward) under the fit's
 similarity; the functions take geometry already mapped into it. The keys are those of
@@ -280,6 +281,22 @@ def shape_features(vertices: np.ndarray, faces: np.ndarray | None, prior: dict,
     return out
 
 
+def fitted_frankfurt(vertices: np.ndarray, head, max_deg: float) -> np.ndarray:
+    """(3, 3) rows x, y, z: the Frankfurt frame of a fitted head (vertices (n, 3) in the generic's frame
+    under the fit's similarity) from its own tragions and orbitales, or the generic's (its mesh axes
+    pitched 1 degree) when the two part by more than max_deg (ears gone astray). The prior's shape turns
+    the face against its similarity: the similarity's frame is pitched 1.2 (sd 3.3, at most 9) degrees
+    against the subjects' own (24 ID scans), 2.2 (sd 1.5) OOD; the fitted tragions' and orbitales'
+    -0.1 (sd 0.5, at most 1.3), 0.9 (sd 1.8)."""
+    from ..generic import head_frame_from_landmarks
+
+    generic = head.head_frame()[:3, :3]
+    lm = head.points("landmarks")
+    own = head_frame_from_landmarks({k: vertices[lm[k]] for k in ("t_l", "t_r", "or_l", "or_r")})[:3, :3]
+    turn = np.degrees(np.arccos(np.clip((np.trace(own @ generic.T) - 1.0) / 2.0, -1.0, 1.0)))
+    return own if turn <= max_deg else generic
+
+
 def shape_evidence(scan, similarity: np.ndarray, base: np.ndarray, head, cfg: ShapeEvidenceConfig,
                    skip: tuple[str, ...] = ()) -> tuple[dict, list[Detection]]:
     """The geometric detections of a scan (a Mesh, scan frame) against a prior fit base (n, 3) (scan
@@ -301,7 +318,7 @@ def shape_evidence(scan, similarity: np.ndarray, base: np.ndarray, head, cfg: Sh
         keep = near[scan.faces].all(1)
         remap = np.cumsum(near) - 1
         V, faces = densified(V, remap[scan.faces[keep]], cfg.max_edge_mm)
-    dets = shape_features(V, faces, prior, cfg, head.head_frame()[:3, :3])
+    dets = shape_features(V, faces, prior, cfg, fitted_frankfurt(apply_transform(Sinv, base), head, cfg.frankfurt_max_deg))
     used = {d.name: apply_transform(similarity, d.point[None])[0] for d in dets
             if d.accepted and d.name in cfg.landmarks and d.name not in skip}
     return used, dets
