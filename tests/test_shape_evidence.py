@@ -300,3 +300,17 @@ def test_tip_along_the_fitted_heads_own_frankfurt_frame(shape_cfg):
     generic = head.head_frame()[:3, :3]
     assert np.linalg.norm((centre + r * own[2]) - (centre + r * generic[2])) > 1.5  # the two frames' tips part
     assert np.allclose(fitted_frankfurt(base, head, 5.0), generic)
+
+
+def test_tip_farther_than_the_subnasales_limit_is_kept(shape_cfg):
+    """A nose tip 7 mm from the prior's (the prior puts it where MakeHuman noses keep their tip vertex,
+    6.2-6.4 mm from the pronasale on OOD faces) is accepted under prn_max_offset_mm, over max_offset_mm."""
+    from facefit.register.shape_evidence import shape_features, tip_direction
+
+    centre, r = np.array([0.0, 0.0, 0.0]), 10.0
+    P = _cap(centre, r)
+    prior_tip = P[np.argmin(np.linalg.norm(P - (centre + r * tip_direction(41.0)), axis=1))]
+    assert shape_cfg.max_offset_mm < np.linalg.norm(prior_tip - (centre + [0.0, 0.0, r])) < shape_cfg.prn_max_offset_mm
+    prior = {"prn": prior_tip, "sn": centre + [0.0, -12.0, 2.0], "ls": centre + [0.0, -20.0, 4.0]}
+    det = shape_features(P, None, prior, shape_cfg)[0]
+    assert det.accepted and np.linalg.norm(det.point - (centre + [0.0, 0.0, r])) < 0.3, det

@@ -333,6 +333,7 @@ class ShapeEvidenceConfig(Section):
     profile_depth_mm: float = spec(range=POS)
     cloud_halfwidth_mm: float = spec(range=POS)
     max_offset_mm: float = spec(range=POS)
+    prn_max_offset_mm: float = spec(range=POS)
     min_confidence: float = spec(range=FRACTION)
 
 

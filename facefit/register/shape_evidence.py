@@ -248,16 +248,16 @@ def densified(vertices: np.ndarray, faces: np.ndarray, max_edge_mm: float, max_r
 
 
 def checked(name: str, point: np.ndarray | None, prior: np.ndarray, strength: float, full: float,
-            cfg: ShapeEvidenceConfig, why: str) -> Detection:
+            max_offset_mm: float, cfg: ShapeEvidenceConfig, why: str) -> Detection:
     """A geometric Detection of point (3,) against the prior's point (3,): its confidence strength /
     full (clipped to 1), falling linearly with the offset from the prior (to half at max_offset_mm);
     accepted when found, within max_offset_mm and at least min_confidence."""
     if point is None:
         return Detection(name, None, 0.0, float("nan"), False, "geometry", why)
     off = float(np.linalg.norm(point - prior))
-    conf = float(np.clip(strength / full, 0.0, 1.0) * np.clip(1.0 - 0.5 * off / cfg.max_offset_mm, 0.0, 1.0))
-    if off > cfg.max_offset_mm:
-        return Detection(name, point, conf, off, False, "geometry", f"{off:.1f} mm from the prior's point (over {cfg.max_offset_mm})")
+    conf = float(np.clip(strength / full, 0.0, 1.0) * np.clip(1.0 - 0.5 * off / max_offset_mm, 0.0, 1.0))
+    if off > max_offset_mm:
+        return Detection(name, point, conf, off, False, "geometry", f"{off:.1f} mm from the prior's point (over {max_offset_mm})")
     if conf < cfg.min_confidence:
         return Detection(name, point, conf, off, False, "geometry", f"weak evidence ({why}, confidence {conf:.2f})")
     return Detection(name, point, conf, off, True, "geometry", why)
@@ -272,12 +272,12 @@ def shape_features(vertices: np.ndarray, faces: np.ndarray | None, prior: dict,
     out = []
     d = tip_direction(cfg.prn_pitch_deg)
     prn, prominence, why = nose_tip(vertices, prior["prn"], d if frankfurt is None else np.asarray(frankfurt).T @ d, cfg)
-    out.append(checked("prn", prn, prior["prn"], prominence, cfg.prominence_full_mm, cfg, why))
+    out.append(checked("prn", prn, prior["prn"], prominence, cfg.prominence_full_mm, cfg.prn_max_offset_mm, cfg, why))
     if prn is None or not out[0].accepted:
         out.append(Detection("sn", None, 0.0, float("nan"), False, "geometry", "needs the nose tip"))
         return out
     sn, depth, why = subnasale(vertices, faces, prn, prior, cfg)
-    out.append(checked("sn", sn, prior["sn"], depth, cfg.chord_depth_full_mm, cfg, why))
+    out.append(checked("sn", sn, prior["sn"], depth, cfg.chord_depth_full_mm, cfg.max_offset_mm, cfg, why))
     return out
 
 
