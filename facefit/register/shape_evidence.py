@@ -5,8 +5,9 @@ The colour evidence (evidence.py) needs a texture; structured-light scans often 
 shows no colour edge at all. The shape prior puts the nose tip where a MakeHuman nose has it, while the
 tip is the scan's own extreme along one direction. The nose tip is Farkas' pronasale, "the most
 protruded point of the nasal tip, in lateral view of the rest position of the head": the apex along
-the Frankfurt frame's forward axis ([register.shape_evidence] prn_pitch_deg = 0), as the generic head's
-annotation (its front-most vertex) and james's markup (its surface faces forward there) have it. A
+the forward axis of the prior fit's own Frankfurt frame (its tragions and orbitales; prn_pitch_deg =
+0), as the generic head's annotation (its front-most vertex) and james's markup (its surface faces
+forward there) have it. A
 simulated subject's truth vertex is the generic's vertex carried by the targets: on the tip's lower
 slope, 2.6-3.4 mm below the pronasale (the detector before took the apex 16 degrees down to reach
 it). The subnasale is the profile's deepest point behind the chord from the nose tip to the upper
@@ -14,8 +15,8 @@ lip's front, the rule that annotated it on the generic head (tools/annotate_gene
 scan's midline profile.
 
 Measured (docs/registration_ood.md, "The nose tip's and the chin's definitions"): in the automatic fits
-of 12 OOD scans prn 0.39 mm from the pronasale (the 16-degree apex 3.04 mm); james 0.92 mm from its
-markup (2.11). Measured alone before, against the truth vertex ("Geometric evidence";
+of 24 ID and 24 OOD scans prn 0.22 and 0.41 mm from the pronasale (the 16-degree apex 2.58, 3.16 mm);
+james 1.52 mm from its markup (2.11). Measured alone before, against the truth vertex ("Geometric evidence";
 tools/bench_shape_evidence.py): the 16-degree apex 0.70 mm against the fit's 1.99. Detectors tried and
 left out (worse than the prior, on the truth surface itself): the inner canthi and mouth corners as
 the deepest points under a local plane (2.6-4 mm against 1.7-3.1), the alae as the most lateral points
