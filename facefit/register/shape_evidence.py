@@ -7,12 +7,11 @@ tip is the scan's own extreme along one direction. The nose tip is Farkas' prona
 protruded point of the nasal tip, in lateral view of the rest position of the head": the apex along
 the forward axis of the prior fit's own Frankfurt frame (its tragions and orbitales; prn_pitch_deg =
 0), as the generic head's annotation (its front-most vertex) and james's markup (its surface faces
-forward there) have it. A
-simulated subject's truth vertex is the generic's vertex carried by the targets: on the tip's lower
-slope, 2.6-3.4 mm below the pronasale (the detector before took the apex 16 degrees down to reach
-it). The subnasale is the profile's deepest point behind the chord from the nose tip to the upper
-lip's front, the rule that annotated it on the generic head (tools/annotate_generic.py), applied to the
-scan's midline profile.
+forward there) have it. A simulated subject's truth vertex is the generic's vertex carried by the
+targets: on the tip's lower slope, 2.6-3.4 mm below the pronasale (the detector before took the apex
+16 degrees down to reach it). The subnasale is the profile's deepest point behind the chord from the
+nose tip to the upper lip's front, the rule that annotated it on the generic head
+(tools/annotate_generic.py), applied to the scan's midline profile.
 
 Measured (docs/registration_ood.md, "The nose tip's and the chin's definitions"): in the automatic fits
 of 24 ID and 24 OOD scans prn 0.22 and 0.41 mm from the pronasale (the 16-degree apex 2.58, 3.16 mm);
