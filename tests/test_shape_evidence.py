@@ -40,20 +40,34 @@ def _dense_truth(db, sid: str, edge_mm: float = 0.7, radius_mm: float = 40.0):
     remap[used] = np.arange(len(used))
     v, f = trimesh.remesh.subdivide_to_size(truth.vertices[used], remap[F], edge_mm)
     pose = np.array(json.loads((db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
-    tl["prn"] = _farkas_prn(truth.vertices, truth.faces, np.asarray(tl["prn"]), pose)
+    # tl["prn"] is Farkas' pronasale on the true surface (make-db's truth), not the generic's vertex
     return Mesh(np.asarray(v, np.float64), np.asarray(f, np.int64)), {k: np.asarray(p) for k, p in tl.items()}, pose
 
 
-def _farkas_prn(vertices: np.ndarray, faces: np.ndarray, prn_vertex: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(3,) scan frame: Farkas' pronasale of a subject's true surface (vertices (n, 3) scan frame) in
-    its own Frankfurt frame, near its truth vertex prn_vertex (3,) (tools/bench_ood.py's truth)."""
-    from facefit.generic import load_generic_head
-    from facefit.mesh import apply_transform
-    from facefit.register.shape_evidence import farkas_pronasale
+def test_the_truth_nose_tip_is_the_pronasale(small_db):
+    """make-db writes Farkas' pronasale as the truth prn: in the subject's own Frankfurt frame it lies
+    within 1 mm of the true surface's front-most point near the tip (split to 0.5 mm; the pronasale is
+    a quadric's apex, not a sample), nearer than the generic's prn vertex, which the targets carry down
+    the tip."""
+    import trimesh
 
-    to_head = load_generic_head().head_frame(apply_transform(np.linalg.inv(pose), vertices)) @ np.linalg.inv(pose)
-    p = farkas_pronasale(apply_transform(to_head, vertices), faces, apply_transform(to_head, prn_vertex[None])[0])
-    return apply_transform(np.linalg.inv(to_head), p[None])[0]
+    from facefit.generic import load_generic_head
+    from facefit.io import read_landmarks, read_scan
+    from facefit.mesh import apply_transform
+
+    head = load_generic_head()
+    sid = sorted(p.name for p in (small_db / "truth").iterdir())[0]
+    truth, _ = read_scan(small_db / "truth" / sid / "head.ply", units="mm")
+    tl, _ = read_landmarks(small_db / "truth" / sid / "landmarks.json")
+    to_head = head.head_frame(truth.vertices)
+    V = apply_transform(to_head, truth.vertices)
+    prn = apply_transform(to_head, np.asarray(tl["prn"])[None])[0]
+    tv, _ = trimesh.remesh.subdivide_to_size(V, truth.faces, 0.5)
+    near = np.asarray(tv)[np.linalg.norm(np.asarray(tv) - prn, axis=1) < 8.0]
+    front = near[np.argmax(near[:, 2])]
+    vertex = V[head.points("landmarks")["prn"]]
+    assert np.linalg.norm(prn - front) < 1.0
+    assert np.linalg.norm(vertex - front) > np.linalg.norm(prn - front) + 0.3  # the truth is not the vertex
 
 
 @pytest.fixture(scope="module")

@@ -92,19 +92,6 @@ def noisy_given(truth: dict, names, noise_rms_mm: float, rng: np.random.Generato
     return dict(zip(names, snap_to_surface(P, scan.vertices, scan.faces)))
 
 
-def anatomical_pronasale(truth_vertices: np.ndarray, faces: np.ndarray, prn_index: int, scan_from_subject: np.ndarray,
-                         head) -> np.ndarray:
-    """(3,) scan frame: Farkas' pronasale on a simulated subject's true surface (vertices (n, 3) scan
-    frame, the generic's faces (m, 3)), in the subject's OWN Frankfurt frame (its tragions and
-    orbitales), near its truth prn vertex prn_index (shape_evidence.farkas_pronasale)."""
-    from facefit.mesh import apply_transform
-    from facefit.register.shape_evidence import farkas_pronasale
-
-    to_head = head.head_frame(apply_transform(np.linalg.inv(scan_from_subject), truth_vertices)) @ np.linalg.inv(scan_from_subject)
-    V = apply_transform(to_head, truth_vertices)
-    return apply_transform(np.linalg.inv(to_head), farkas_pronasale(V, faces, V[prn_index])[None])[0]
-
-
 def frame_pitch_error(scan_from_head: np.ndarray, true_landmarks: dict, head) -> float:
     """Degrees the fit's head frame (the generic's Frankfurt frame under the fit's similarity (4, 4))
     is pitched down against the subject's own (from its true tragions and orbitales {name: (3,)}, scan
@@ -179,6 +166,7 @@ def bench_scan(task: dict) -> dict:
     from facefit.generic import load_generic_head
     from facefit.io import read_landmarks, read_scan
     from facefit.register.fit import fit_scan
+    from facefit.synth.make_db import anatomical_pronasale
 
     cfg = load_config(task["config"]) if task["config"] else load_config()
     head = load_generic_head()
@@ -196,8 +184,8 @@ def bench_scan(task: dict) -> dict:
     regions = triangle_regions(head)
     # the nose tip's truth is Farkas' pronasale on the true surface, given and measured; the truth
     # vertex (2.6-3.4 mm lower on the subjects) is measured alongside
-    prn_vertex = tl["prn"].copy()
-    tl["prn"] = anatomical_pronasale(truth_head.vertices, head.faces, lm["prn"], pose, head)
+    prn_vertex = truth_head.vertices[lm["prn"]].copy()  # the truth landmarks hold the pronasale (make-db)
+    tl["prn"] = anatomical_pronasale(truth_head.vertices, head.faces, lm["prn"], head)  # also for older databases
     rng = np.random.default_rng([int(task["seed"]), int(task["index"])])
     given = noisy_given(tl, GIVEN_NAMES, float(task["noise_mm"]), rng, scan)
     out = {"scan_id": task["scan_id"], "truth_fold_overs": int(truth_folded.sum()), "runs": {},

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     from facefit.register.shape_evidence import SHAPE_NAMES, shape_evidence
 
     sys.path.insert(0, str(REPO / "tools"))
-    from bench_ood import anatomical_pronasale
+    from facefit.synth.make_db import anatomical_pronasale
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--db", type=Path, required=True, help="a facefit make-db database (scans/, truth/)")
@@ -86,8 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         truth = Mesh(np.asarray(tv), np.asarray(tf, np.int64))
         tl, _ = read_landmarks(a.db / "truth" / sid / "landmarks.json")
         # the nose tip's truth: Farkas' pronasale on the true surface (the truth vertex lies 2.6-3.4 mm lower)
-        pose = np.asarray(json.loads((a.db / "truth" / sid / "pose.json").read_text())["scan_from_subject"])
-        tl["prn"] = anatomical_pronasale(truth_vertices, head.faces, lm["prn"], pose, head)
+        tl["prn"] = anatomical_pronasale(truth_vertices, head.faces, lm["prn"], head)
         res = fit_scan(scan, cfg=off)
         S = np.asarray(res.scan_from_head)
         R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))  # scan -> head-frame rotation for the biases

@@ -27,6 +27,8 @@ from ..errors import FacefitError, check
 from ..pipeline.stage import StageJob
 
 STAGE = "make-db"
+# what the truth's landmarks are, in the scan key: a database made under other rules is made again
+TRUTH_RULES = "annotated vertices; prn = Farkas' pronasale on the subject's surface"
 SCAN_FILE = "scan.obj"
 RESOLUTIONS = ("full", "low")
 
@@ -43,12 +45,27 @@ def scan_key(params: dict, resolution: str, cfg: dict, scanner: str) -> str:
     config, code version."""
     from ..pipeline.cache import artifact_key
 
-    sections = {k: cfg[k] for k in ("synth", "scanner", "generic", "assets")}
-    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution, scanner], sections)
+    sections = {k: cfg[k] for k in ("synth", "scanner", "generic", "assets", "annotation")}
+    return artifact_key(STAGE, [json.dumps(params, sort_keys=True), resolution, scanner, TRUTH_RULES], sections)
+
+
+def anatomical_pronasale(subject_vertices: np.ndarray, faces: np.ndarray, prn_index: int, head) -> np.ndarray:
+    """(3,) Farkas' pronasale of a subject's head (vertices (n, 3) in the generic topology, any frame;
+    faces (m, 3)), in the same frame: the front-most point of the nasal tip in the subject's OWN
+    Frankfurt frame (its tragions and orbitales) near its prn vertex. The generic's prn vertex, carried
+    by MakeHuman's targets, slides 2.6-3.4 mm down the tip's lower slope (docs/annotations.md), so the
+    truth follows the landmark's definition, not the vertex."""
+    from ..mesh import apply_transform
+    from ..register.shape_evidence import farkas_pronasale
+
+    to_head = head.head_frame(subject_vertices)
+    V = apply_transform(to_head, subject_vertices)
+    return apply_transform(np.linalg.inv(to_head), farkas_pronasale(V, faces, V[prn_index])[None])[0]
 
 
 def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[str, list[str]]]:
-    """Every annotated point of the generic head at the subject's head vertices (n, 3).
+    """Every annotated point of the generic head at the subject's head vertices (n, 3), except prn:
+    Farkas' pronasale on the subject's surface (anatomical_pronasale).
 
     Returns ({name: [x, y, z]}, {kind: [names]}); kinds without an annotation file are left out.
     """
@@ -64,6 +81,9 @@ def truth_landmarks(head_vertices: np.ndarray) -> tuple[dict[str, list], dict[st
         groups[kind] = list(idx)
         for name, i in idx.items():
             points[name] = [round(float(c), 4) for c in head_vertices[i]]
+    if "prn" in points:
+        prn = anatomical_pronasale(head_vertices, head.faces, head.points("landmarks")["prn"], head)
+        points["prn"] = [round(float(c), 4) for c in prn]
     return points, groups
 
 
