@@ -78,8 +78,33 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run `facefit ARGV`; returns the exit status."""
-    argv = sys.argv[1:] if argv is None else list(argv)
+    """Run `facefit ARGV`; returns the exit status. Without argv (the process's entry: the `facefit`
+    script, `python -m facefit.cli`) a command that returns ends the process at once (leave_now)."""
+    if argv is None:
+        leave_now(_main(sys.argv[1:]))
+    return _main(list(argv))
+
+
+def leave_now(status: int) -> None:
+    """End the process with status after the atexit handlers and a flush of stdout and stderr, without
+    the interpreter's teardown (freeing every module and array, Open3D's and its threads' shutdown:
+    0.1-0.25 s after a fit, `python tools/bench_fit_wall.py`). Every output file is closed by then
+    (atomic writes); while another non-daemon Python thread runs, the normal exit waits for it."""
+    import atexit
+    import threading
+
+    if any(t.is_alive() and not t.daemon and t is not threading.main_thread() for t in threading.enumerate()):
+        sys.exit(status)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing left to say
+            pass
+    os._exit(status)
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):

@@ -159,3 +159,79 @@ def head():
     from facefit.generic import load_generic_head
 
     return load_generic_head()
+
+
+def test_face_and_vertex_normals_give_np_cross_and_add_at_bits():
+    """The per-coordinate cross product and the bincount sums are the plain computation's bits."""
+    from facefit.mesh import face_normals, vertex_normals
+
+    mesh = _mesh(2)
+    rng = np.random.default_rng(4)
+    ragged = (rng.normal(size=(60, 3)) * 50.0, rng.integers(0, 60, (90, 3)))  # unused and repeated vertices
+    for V, F in ((mesh.vertices, mesh.faces), ragged, (mesh.vertices.astype(np.float32), mesh.faces)):
+        tri = V[F]
+        plain = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        got = face_normals(V, F, unit=False)
+        assert got.dtype == plain.dtype
+        np.testing.assert_array_equal(got, plain)
+        np.testing.assert_array_equal(face_normals(V, F), plain / np.maximum(
+            np.linalg.norm(plain, axis=1, keepdims=True), 1e-300))
+        vn = np.zeros_like(V)
+        for k in range(3):
+            np.add.at(vn, F[:, k], plain)
+        vn = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        got = vertex_normals(V, F)
+        assert got.dtype == vn.dtype
+        np.testing.assert_array_equal(got, vn)
+
+
+def test_background_read_returns_read_scans_arrays_and_errors(tmp_path):
+    """The scan read in a forked child is read_scan's, array for array; its errors are raised here with
+    their message; without a fork the scan is read in this process."""
+    from facefit.errors import FacefitError
+    from facefit.io import read_scan, write_mesh
+    from facefit.io.background import BackgroundScan, read_scan_in_background
+
+    mesh = _mesh(3)
+    mesh.uv = np.random.default_rng(5).random((mesh.n_vertices, 2))
+    path = tmp_path / "scan.obj"
+    write_mesh(path, mesh, units="mm")
+    want, want_info = read_scan(path, texture=False)
+    reading = read_scan_in_background(path, texture=False)
+    got, info = reading.result()
+    assert reading.in_child and reading.seconds > 0
+    for name in ("vertices", "faces", "uv"):
+        a, b = getattr(want, name), getattr(got, name)
+        assert a.dtype == b.dtype and a.flags.writeable == b.flags.writeable
+        np.testing.assert_array_equal(a, b)
+    assert info == want_info
+    bad = tmp_path / "bad.obj"
+    bad.write_text("not a mesh\n")
+    with pytest.raises(FacefitError) as plain:
+        read_scan(bad)
+    with pytest.raises(FacefitError) as child:
+        read_scan_in_background(bad).result()
+    assert str(child.value) == str(plain.value)
+    here = BackgroundScan(path, {"texture": False}, None, None)  # no fork: read on result()
+    np.testing.assert_array_equal(here.result()[0].vertices, want.vertices)
+    assert not here.in_child
+
+
+def test_fit_command_exits_at_once_with_its_status(tmp_path):
+    """`python -m facefit.cli` leaves through leave_now: output flushed, status kept (0, and 2 for bad input)."""
+    env = {**__import__("os").environ, "PYTHONPATH": str(REPO)}
+    ok = subprocess.run([sys.executable, "-m", "facefit.cli", "--version"], capture_output=True, text=True, env=env)
+    assert ok.returncode == 0 and ok.stdout.startswith("facefit ")
+    bad = subprocess.run([sys.executable, "-m", "facefit.cli", "fit", str(tmp_path / "none.obj"), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "not found" in bad.stderr
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print('atexit ran'))\n"
+            "from facefit.cli import main\n"
+            f"sys.argv = ['facefit', 'status', {str(tmp_path / 'no_db')!r}]\n"
+            "main()\n"
+            "print('not reached')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    # the command returned (an error, status 2): main() ended the process, after the atexit handlers
+    assert out.returncode == 2 and "atexit ran" in out.stdout and "not reached" not in out.stdout, out.stderr
+    assert "facefit status: error" in out.stderr

@@ -30,21 +30,25 @@ def run(args: argparse.Namespace) -> int:
     if args.landmarks:
         check(Path(args.landmarks).is_file(), f"--landmarks {args.landmarks} not found: give an existing file")
     out = check_writable_folder(args.out, "--out")  # new, or existing (its fit files are replaced)
+    from ..config import load_config, section
+    from ..io.background import read_scan_in_background
+
+    cfg = load_config()
     t_imports = time.perf_counter()
+    # the colour image is decoded only for the colour evidence (feature points); the fit writes uv, never
+    # the image. The scan is read by a child process while this one imports Open3D and SciPy (forked
+    # before them: Open3D starts threads)
+    reading = read_scan_in_background(args.scan, units=args.units, texture=section(cfg, "register.evidence").enabled)
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
 
-    from ..config import load_config, section
-    from ..io import read_scan
     from ..pipeline.cache import atomic_write_json
     from .fit import fit_scan
 
     t0 = time.perf_counter()
     t_imports = t0 - t_imports
-    cfg = load_config()
-    # the colour image is decoded only for the colour evidence (feature points); the fit writes uv, never the image
-    scan, info = read_scan(args.scan, units=args.units, texture=section(cfg, "register.evidence").enabled)
-    t_read = time.perf_counter() - t0
+    scan, info = reading.result()
+    t_read = time.perf_counter() - t0  # the wait for the reading left after the imports
     landmarks = None
     if args.landmarks:
         from ..io.landmarks import landmarks_to_mm, read_landmarks
@@ -56,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
     result.report["scan"] = {"path": str(args.scan), "units": info["units"], "format": info.get("format"),
                              "units_detected": info.get("units_detected")}
     result.report["seconds"]["read"] = round(t_read, 4)
+    if reading.in_child:  # read beside the imports: "read" is the wait left after them
+        result.report["seconds"]["read_in_background"] = round(reading.seconds, 4)
     t1 = time.perf_counter()
     result.report["seconds"]["write"] = 0.0
     result.save(out, units=info["units"])
