@@ -200,8 +200,34 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return sorted(loops, key=len, reverse=True)
 
 
+# the sparse operators of small meshes (the generic head: a fit asks for its Laplacian 10 times and its
+# adjacency 4 times, 3.5 and 1.5 ms each), by the faces' content; a copy is handed out each time
+_TOPOLOGY: dict = {}
+_TOPOLOGY_MAX_FACES = 50_000  # larger meshes (scans) are computed each time: they are not asked again
+_TOPOLOGY_ENTRIES = 8
+
+
+def _topology_memo(kind: str, n_vertices: int, faces: np.ndarray, make):
+    """make()'s sparse matrix for (kind, n_vertices, faces), from _TOPOLOGY when the same faces were seen."""
+    if len(faces) > _TOPOLOGY_MAX_FACES:
+        return make()
+    import hashlib
+
+    f = np.ascontiguousarray(faces)
+    key = (kind, int(n_vertices), f.dtype.str, f.shape, hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+    if key not in _TOPOLOGY:
+        if len(_TOPOLOGY) >= _TOPOLOGY_ENTRIES:
+            _TOPOLOGY.clear()
+        _TOPOLOGY[key] = make()
+    return _TOPOLOGY[key].copy()
+
+
 def vertex_adjacency(n_vertices: int, faces: np.ndarray):
     """Symmetric (n, n) scipy.sparse CSR adjacency (1 where an edge joins two vertices)."""
+    return _topology_memo("adjacency", n_vertices, faces, lambda: _vertex_adjacency(n_vertices, faces))
+
+
+def _vertex_adjacency(n_vertices: int, faces: np.ndarray):
     import scipy.sparse as sp
 
     e = edges_unique(faces)
@@ -213,9 +239,13 @@ def vertex_adjacency(n_vertices: int, faces: np.ndarray):
 
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """(n, n) sparse L = I - D^-1 A (umbrella operator)."""
+    return _topology_memo("laplacian", n_vertices, faces, lambda: _uniform_laplacian(n_vertices, faces))
+
+
+def _uniform_laplacian(n_vertices: int, faces: np.ndarray):
     import scipy.sparse as sp
 
-    A = vertex_adjacency(n_vertices, faces)
+    A = _vertex_adjacency(n_vertices, faces)
     deg = np.asarray(A.sum(axis=1)).ravel()
     Dinv = sp.diags(1.0 / np.maximum(deg, 1))
     return sp.identity(n_vertices, format="csr") - Dinv @ A

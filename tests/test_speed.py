@@ -235,3 +235,25 @@ def test_fit_command_exits_at_once_with_its_status(tmp_path):
     # the command returned (an error, status 2): main() ended the process, after the atexit handlers
     assert out.returncode == 2 and "atexit ran" in out.stdout and "not reached" not in out.stdout, out.stderr
     assert "facefit status: error" in out.stderr
+
+
+def test_topology_memo_hands_out_copies_and_follows_the_faces():
+    """The generic head's Laplacian and adjacency are computed once per faces' content: equal to the
+    plain computation, a copy each time (a caller's edit does not reach the next), another mesh's own."""
+    from facefit import mesh as M
+
+    m = _mesh(6)
+    M._TOPOLOGY.clear()
+    L = M.uniform_laplacian(m.n_vertices, m.faces)
+    plain = M._uniform_laplacian(m.n_vertices, m.faces)
+    assert (L != plain).nnz == 0 and len(M._TOPOLOGY) == 1
+    L.data[:] = 7.0  # a caller's edit of its copy
+    again = M.uniform_laplacian(m.n_vertices, m.faces.copy())  # the same content in another array: a hit
+    assert (again != plain).nnz == 0 and len(M._TOPOLOGY) == 1
+    A = M.vertex_adjacency(m.n_vertices, m.faces)
+    assert (A != M._vertex_adjacency(m.n_vertices, m.faces)).nnz == 0 and len(M._TOPOLOGY) == 2
+    flipped = m.faces[:, [0, 2, 1]].copy()
+    flipped[0] = [0, 1, 2]  # other faces: another entry, their own operator
+    assert (M.uniform_laplacian(m.n_vertices, flipped) != M._uniform_laplacian(m.n_vertices, flipped)).nnz == 0
+    assert len(M._TOPOLOGY) == 3
+    assert (M.uniform_laplacian(m.n_vertices + 1, m.faces).shape == (m.n_vertices + 1,) * 2)  # the size is in the key

@@ -9,25 +9,30 @@ stage:     run_stage(stage, catalog, jobs, fn): skip complete jobs, claim, run, 
 layout:    DatabaseLayout(db): the folder names (scans/, truth/, fits/, model/, textures/); the scan a fit names
 config:    the [pipeline] and [demo] sections
 """
-from .cache import (
-    artifact_key,
-    atomic_dir,
-    atomic_path,
-    atomic_write_bytes,
-    atomic_write_json,
-    atomic_write_text,
-    check_writable_folder,
-    file_digest,
-    is_complete,
-    mark_complete,
-)
-from .catalog import Catalog
-from .executors import run_batch
-from .layout import DatabaseLayout
-from .stage import StageJob, StageRecord, StageSummary, run_stage
+import importlib
 
-__all__ = [
-    "artifact_key", "atomic_dir", "atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
-    "check_writable_folder", "file_digest", "is_complete", "mark_complete", "Catalog", "run_batch",
-    "DatabaseLayout", "StageJob", "StageRecord", "StageSummary", "run_stage",
-]
+# the names each submodule gives, imported on first use: `facefit fit` needs only the atomic writers of
+# cache, not the catalog (sqlite3), the executors (concurrent.futures, logging) or the stage runner
+_SOURCES = {
+    "cache": ("artifact_key", "atomic_dir", "atomic_path", "atomic_write_bytes", "atomic_write_json",
+              "atomic_write_text", "check_writable_folder", "file_digest", "is_complete", "mark_complete"),
+    "catalog": ("Catalog",),
+    "executors": ("run_batch",),
+    "layout": ("DatabaseLayout",),
+    "stage": ("StageJob", "StageRecord", "StageSummary", "run_stage"),
+}
+_SOURCE_OF = {name: module for module, names in _SOURCES.items() for name in names}
+
+__all__ = [name for names in _SOURCES.values() for name in names]
+
+
+def __getattr__(name: str):
+    if name in _SOURCE_OF:
+        value = getattr(importlib.import_module(f"{__name__}.{_SOURCE_OF[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
