@@ -263,6 +263,22 @@ def large_piece_faces(mesh: Mesh, min_piece_area_fraction: float) -> np.ndarray 
     return None if large.all() else large
 
 
+def clean_for_fit(scan: Mesh, cleanup: bool, cfg: CleanupConfig) -> CleanedScan:
+    """The fit's step 1 before its scan surface (register.fit.prepare_scan): the scan cleaned (cleanup
+    True; else only its large pieces found), checked to be head-sized in mm (io.units). Light (numpy
+    and scipy.sparse): `facefit fit` runs it in the process that reads the scan (io.background)."""
+    from .io.units import check_extent_matches
+    from .mesh import check_finite
+
+    if cleanup:
+        cleaned = clean(scan, cfg)
+        check_finite(cleaned.mesh.vertices, "cleaned scan")
+    else:
+        cleaned = CleanedScan(scan, large_piece_faces(scan, cfg.min_piece_area_fraction), {})
+    check_extent_matches(cleaned.mesh.vertices, "mm")
+    return cleaned
+
+
 def clean_scan(mesh: Mesh, cfg: CleanupConfig | dict | None = None) -> tuple[Mesh, dict]:
     """Clean a scan (mm). Returns (mesh, report) where report counts what each step removed.
 

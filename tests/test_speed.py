@@ -257,3 +257,37 @@ def test_topology_memo_hands_out_copies_and_follows_the_faces():
     assert (M.uniform_laplacian(m.n_vertices, flipped) != M._uniform_laplacian(m.n_vertices, flipped)).nnz == 0
     assert len(M._TOPOLOGY) == 3
     assert (M.uniform_laplacian(m.n_vertices + 1, m.faces).shape == (m.n_vertices + 1,) * 2)  # the size is in the key
+
+
+def test_cleanup_made_while_reading_gives_the_same_fit(small_db, tmp_path):
+    """The fit command's child reads and cleans the scan (io.background's next step): fit_scan with that
+    cleanup equals fit_scan cleaning it itself, bit for bit; a failing next step leaves `then` None."""
+    from facefit.cleanup import clean_for_fit
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.io.background import read_scan_in_background
+    from facefit.register.config import fit_config
+    from facefit.register.fit import fit_scan
+
+    cfg = load_config()
+    fc = fit_config(cfg)
+    path = small_db / "scans" / "s0000" / "scan.obj"
+    reading = read_scan_in_background(path, then=lambda m, i: clean_for_fit(m, fc.register.cleanup, fc.cleanup),
+                                      texture=True)
+    scan, _ = reading.result()
+    assert reading.in_child and reading.then is not None and reading.then_seconds > 0
+    here = clean_for_fit(scan, fc.register.cleanup, fc.cleanup)
+    np.testing.assert_array_equal(reading.then.mesh.vertices, here.mesh.vertices)
+    assert reading.then.report == here.report
+    a = fit_scan(scan, cfg=cfg, cleaned=reading.then)
+    b = fit_scan(read_scan(path)[0], cfg=cfg)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.uv, b.uv)
+    assert a.report["cleanup"] == b.report["cleanup"]
+
+    def broken(mesh, info):
+        raise ValueError("no")
+
+    failing = read_scan_in_background(path, then=broken, texture=False)
+    failing.result()
+    assert failing.then is None

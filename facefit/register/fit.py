@@ -871,21 +871,17 @@ def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cf
                    visible_bound, int(visible.sum()), scan_noise_report(V, head.faces, visible & bound, surface, noise_cfg))
 
 
-def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None):
+def prepare_scan(scan: Mesh, fc: FitConfig, seconds: dict | None = None, cleaned=None):
     """Step 1: the scan cleaned ([register] cleanup; else only its large pieces found), checked to be
-    head-sized in mm (io.units: the one head-size check), and its ScanSurface (the winding decided on
-    the large pieces). Returns (cleanup.CleanedScan, ScanSurface); seconds, when given, gets the
-    steps' times ("cleanup", "surface")."""
-    from ..cleanup import CleanedScan, clean, large_piece_faces
-    from ..io.units import check_extent_matches
+    head-sized in mm (io.units: the one head-size check): cleanup.clean_for_fit, or cleaned when it
+    was made already (a CleanedScan of clean_for_fit(scan, ...) with fc's settings); and its
+    ScanSurface (the winding decided on the large pieces). Returns (cleanup.CleanedScan,
+    ScanSurface); seconds, when given, gets the steps' times ("cleanup", "surface")."""
+    from ..cleanup import clean_for_fit
 
     t0 = time.perf_counter()
-    if fc.register.cleanup:
-        cleaned = clean(scan, fc.cleanup)
-        check_finite(cleaned.mesh.vertices, "cleaned scan")
-    else:
-        cleaned = CleanedScan(scan, large_piece_faces(scan, fc.cleanup.min_piece_area_fraction), {})
-    check_extent_matches(cleaned.mesh.vertices, "mm")
+    if cleaned is None:
+        cleaned = clean_for_fit(scan, fc.register.cleanup, fc.cleanup)
     t1 = time.perf_counter()
     surface = ScanSurface.build(cleaned.mesh, fc.surface, winding_faces=cleaned.large_faces)
     if seconds is not None:
@@ -1070,18 +1066,18 @@ def retry_poses(first: PoseFit | FacefitError, pose: RigidPose, fit_one) -> tupl
 
 
 def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
-             head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
+             head=None, initial_similarity: np.ndarray | None = None, cleaned=None) -> FitResult:
     """The fit of _fit_scan (arguments and result there), with BLAS on one thread: OpenBLAS splits a
     product's sums differently with more threads (2 threads moved vertices by up to 2.6e-6 mm), and the
     same input must give the same fit bit for bit, whatever OPENBLAS_NUM_THREADS is."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        return _fit_scan(scan, landmarks, cfg, method, head, initial_similarity)
+        return _fit_scan(scan, landmarks, cfg, method, head, initial_similarity, cleaned)
 
 
 def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None, method: str = "facefit",
-              head=None, initial_similarity: np.ndarray | None = None) -> FitResult:
+              head=None, initial_similarity: np.ndarray | None = None, cleaned=None) -> FitResult:
     """Fit the generic head to scan (a Mesh in mm, any pose). landmarks: {name: (3,)} any subset of the
     model's landmarks / feature points in the scan's frame (mm), or None for a fully automatic fit.
     cfg: a configuration dict (load_config()'s; None: the default one).
@@ -1089,6 +1085,10 @@ def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None
     initial_similarity: an optional 4x4 similarity scan_from_head (generic head frame -> scan frame, mm)
     that replaces the rigid normalisation (step 2). A debugging / benchmark hook (start from the true
     pose to measure the later steps alone), also useful for scans that are already aligned.
+
+    cleaned: step 1's cleanup.clean_for_fit(scan, ...) of cfg's settings when it was made already
+    (`facefit fit` makes it in the process that reads the scan); None: made here. Not used for a scan
+    of more than [scan_resolution] max_vertices, whose decimated copy is cleaned.
 
     An automatic fit from the pose search that binds under retry_face_bound of the inner face (or
     fails) is redone from the search's runner-up poses (retry_poses; report "pose_retry")."""
@@ -1117,7 +1117,7 @@ def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None
         check_scale(S0, fc.rigid, "initial_similarity scales the generic head by", "give it in mm, head -> scan")
 
     # 1. cleanup and the scan surface ----------------------------------------------------
-    cleaned, surface = prepare_scan(scan, fc, seconds)
+    cleaned, surface = prepare_scan(scan, fc, seconds, cleaned)
     mesh = cleaned.mesh
 
     # 2. rigid normalisation ----------------------------------------------------------

@@ -36,9 +36,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config()
     t_imports = time.perf_counter()
     # the colour image is decoded only for the colour evidence (feature points); the fit writes uv, never
-    # the image. The scan is read by a child process while this one imports Open3D and SciPy (forked
-    # before them: Open3D starts threads)
-    reading = read_scan_in_background(args.scan, units=args.units, texture=section(cfg, "register.evidence").enabled)
+    # the image. The scan is read and cleaned by a child process while this one imports Open3D and SciPy
+    # (forked before them: Open3D starts threads)
+    reading = read_scan_in_background(args.scan, then=_cleanup_for_fit(cfg), units=args.units,
+                                      texture=section(cfg, "register.evidence").enabled)
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
 
@@ -56,12 +57,14 @@ def run(args: argparse.Namespace) -> int:
         raw, lm_units = read_landmarks(args.landmarks)
         # a file that does not say its units is in the scan's frame and units
         landmarks = landmarks_to_mm(raw, lm_units or info["units"])
-    result = fit_scan(scan, landmarks, cfg, method=args.method)
+    result = fit_scan(scan, landmarks, cfg, method=args.method, cleaned=reading.then)
     result.report["scan"] = {"path": str(args.scan), "units": info["units"], "format": info.get("format"),
                              "units_detected": info.get("units_detected")}
     result.report["seconds"]["read"] = round(t_read, 4)
-    if reading.in_child:  # read beside the imports: "read" is the wait left after them
+    if reading.in_child:  # read (and cleaned) beside the imports: "read" is the wait left after them
         result.report["seconds"]["read_in_background"] = round(reading.seconds, 4)
+        if reading.then is not None:
+            result.report["seconds"]["cleanup"] = round(reading.then_seconds, 4)
     t1 = time.perf_counter()
     result.report["seconds"]["write"] = 0.0
     result.save(out, units=info["units"])
@@ -78,6 +81,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: {reason}", file=sys.stderr)
     _print_input_warnings(result.report)
     return 0
+
+
+def _cleanup_for_fit(cfg: dict):
+    """The fit's cleanup (cleanup.clean_for_fit) as the reading process's next step: f(mesh, info) ->
+    CleanedScan, or None for a scan whose decimated copy the fit cleans ([scan_resolution])."""
+    from .config import fit_config
+    from .decimate import needs_decimation
+
+    fc = fit_config(cfg)
+
+    def clean(mesh, info):
+        from ..cleanup import clean_for_fit
+
+        return None if needs_decimation(mesh, cfg) else clean_for_fit(mesh, fc.register.cleanup, fc.cleanup)
+
+    return clean
 
 
 def _print_input_warnings(report: dict) -> None:
