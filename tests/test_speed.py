@@ -291,3 +291,29 @@ def test_cleanup_made_while_reading_gives_the_same_fit(small_db, tmp_path):
     failing = read_scan_in_background(path, then=broken, texture=False)
     failing.result()
     assert failing.then is None
+
+
+def test_background_read_through_the_shared_file(tmp_path, monkeypatch):
+    """Large arrays come back through an unlinked file in shared memory, mapped copy-on-write: the same
+    arrays, writable, and no file left behind."""
+    import os
+
+    from facefit.io import background, read_scan, write_mesh
+
+    if background._shared_file() is None:
+        pytest.skip("no shared-memory folder (/dev/shm) here")
+    monkeypatch.setattr(background, "_SHARED_MIN_BYTES", 0)  # every result through the file
+    mesh = _mesh(7)
+    path = tmp_path / "scan.obj"
+    write_mesh(path, mesh, units="mm")
+    want, _ = read_scan(path, texture=False)
+    assert want.vertices.flags.writeable
+    before = {f for f in os.listdir("/dev/shm") if f.startswith("facefit-scan-")}
+    reading = background.read_scan_in_background(path, texture=False)
+    got, _ = reading.result()
+    assert reading.in_child
+    np.testing.assert_array_equal(got.vertices, want.vertices)
+    np.testing.assert_array_equal(got.faces, want.faces)
+    assert got.vertices.flags.writeable and type(got.vertices) is np.ndarray  # as read_scan's (pickle keeps the flag)
+    got.vertices[0] += 1.0  # copy-on-write: the write stays in this process's copy
+    assert {f for f in os.listdir("/dev/shm") if f.startswith("facefit-scan-")} == before

@@ -6,9 +6,13 @@ reading and 0.2 s of cleanup; the GIL keeps a thread from overlapping them, a se
 waits and returns what `read_scan(path, ...)` returns, or raises what it raised (FacefitError with the
 same message); `.then` holds f(mesh, info), the next step made in the child too (the fit's cleanup),
 or None when f raised (the caller then makes that step itself and meets the error where it would have).
-The arrays come back through a pipe as pickle protocol 5 out-of-band buffers (one copy in the child,
-one in the parent). Where there is no fork (not POSIX), when the fork fails or the child dies, the
-scan is read (and f run) in this process: the result is the same arrays either way.
+
+The result comes back as pickle protocol 5 with its arrays out of band: through the pipe when they
+are small; when they are large (a scan of millions of vertices: 200 MB and more), written by the
+child into a file in shared memory (/dev/shm; unlinked by the parent before the fork, so nothing is
+left behind whatever happens) that the parent maps copy-on-write: one copy instead of two and no
+pipe round trips. Where there is no fork (not POSIX), when the fork fails or the child dies, the scan
+is read (and f run) in this process: the result is the same arrays either way.
 """
 from __future__ import annotations
 
@@ -17,8 +21,11 @@ import pickle
 import struct
 import sys
 
-_HEADER = struct.Struct("<QQ")  # pickle length, number of out-of-band buffers
-_LENGTH = struct.Struct("<Q")
+_HEADER = struct.Struct("<QQQ")  # pickle length, number of out-of-band buffers, 1: they are in the shared file
+_LENGTH = struct.Struct("<QQ")  # a buffer's offset in the shared file (0 in the pipe) and length
+_SHARED_MIN_BYTES = 16 << 20  # out-of-band buffers of at least this much in all go through the shared file
+_SHARED_DIRS = ("/dev/shm",)  # tmpfs: the file's pages are memory, never written to a disk
+_ALIGN = 64
 
 
 def _write_all(fd: int, data) -> None:
@@ -60,8 +67,8 @@ def _read_then(path, kwargs: dict, then) -> tuple:
     return "ok", result, t1 - t0, extra, time.perf_counter() - t1
 
 
-def _child(fd: int, path, kwargs: dict, then) -> None:
-    """Read the scan (and run then) and send _read_then's tuple down fd."""
+def _child(fd: int, shared_fd: int | None, path, kwargs: dict, then) -> None:
+    """Read the scan (and run then) and send _read_then's tuple down fd, its large arrays in shared_fd."""
     message = _read_then(path, kwargs, then)
     # an unpicklable next step goes without it (the parent makes it); an unpicklable error as its text
     for attempt in (message, message[:3] + (None, 0.0)):
@@ -74,40 +81,71 @@ def _child(fd: int, path, kwargs: dict, then) -> None:
     else:
         payload, buffers = pickle.dumps(("error", RuntimeError(repr(failure)), 0.0, None, 0.0), protocol=5), []
     raw = [b.raw() for b in buffers]
-    _write_all(fd, _HEADER.pack(len(payload), len(raw)))
-    _write_all(fd, payload)
+    shared = shared_fd is not None and sum(r.nbytes for r in raw) >= _SHARED_MIN_BYTES
+    places, offset = [], 0
     for r in raw:
-        _write_all(fd, _LENGTH.pack(r.nbytes))
-        _write_all(fd, r)
+        places.append((offset if shared else 0, r.nbytes))
+        if shared:
+            _pwrite_all(shared_fd, r, offset)
+            offset += -(-r.nbytes // _ALIGN) * _ALIGN
+    _write_all(fd, _HEADER.pack(len(payload), len(raw), int(shared)))
+    _write_all(fd, payload)
+    for (off, n), r in zip(places, raw):
+        _write_all(fd, _LENGTH.pack(off, n))
+        if not shared:
+            _write_all(fd, r)
+
+
+def _pwrite_all(fd: int, data, offset: int) -> None:
+    view = memoryview(data).cast("B")
+    while len(view):
+        done = os.pwrite(fd, view, offset)
+        view, offset = view[done:], offset + done
 
 
 class BackgroundScan:
-    """A scan being read by a child process (pid, the read end of its pipe), or read here on result()
-    when the fork was not made (pid None). After result(): seconds how long the reading took and
-    then_seconds the next step (in the child, or here), then that step's result (None: it failed, or
-    there was none), in_child whether the child made them."""
+    """A scan being read by a child process (pid, the read end of its pipe, the shared file's
+    descriptor), or read here on result() when the fork was not made (pid None). After result():
+    seconds how long the reading took and then_seconds the next step (in the child, or here), then
+    that step's result (None: it failed, or there was none), in_child whether the child made them."""
 
-    def __init__(self, path, kwargs: dict, pid: int | None, fd: int | None, then=None):
+    def __init__(self, path, kwargs: dict, pid: int | None, fd: int | None, then=None, shared_fd: int | None = None):
         self.path, self.kwargs, self.pid, self.fd, self._then = path, kwargs, pid, fd, then
+        self.shared_fd = shared_fd
         self.seconds: float | None = None
         self.then = None
         self.then_seconds = 0.0
         self.in_child = False
 
     def _receive(self):
+        import mmap
+
         head = _read_exactly(self.fd, _HEADER.size)
         if head is None:
             return None
-        n_payload, n_buffers = _HEADER.unpack(head)
+        n_payload, n_buffers, shared = _HEADER.unpack(head)
         payload = _read_exactly(self.fd, n_payload)
-        buffers = []
+        places, buffers = [], []
         for _ in range(n_buffers):
-            size = _read_exactly(self.fd, _LENGTH.size)
-            buf = None if size is None else _read_exactly(self.fd, _LENGTH.unpack(size)[0])
-            if buf is None:
+            place = _read_exactly(self.fd, _LENGTH.size)
+            if place is None:
                 return None
-            buffers.append(buf)
-        return None if payload is None else pickle.loads(payload, buffers=buffers)
+            off, n = _LENGTH.unpack(place)
+            places.append((off, n))
+            if not shared:
+                buf = _read_exactly(self.fd, n)
+                if buf is None:
+                    return None
+                buffers.append(buf)
+        if payload is None:
+            return None
+        if shared:
+            size = max((off + n for off, n in places), default=0)
+            # copy-on-write: the arrays are writable, and a write copies only its page
+            whole = memoryview(mmap.mmap(self.shared_fd, size, flags=mmap.MAP_PRIVATE,
+                                         prot=mmap.PROT_READ | mmap.PROT_WRITE)) if size else memoryview(bytearray())
+            buffers = [whole[off:off + n] for off, n in places]
+        return pickle.loads(payload, buffers=buffers)
 
     def result(self):
         """(mesh, info) as read_scan returns them; raises what read_scan raised."""
@@ -119,6 +157,9 @@ class BackgroundScan:
             os.close(self.fd)
             os.waitpid(self.pid, 0)
             self.pid = None
+            if self.shared_fd is not None:  # a mapping made of it stays valid
+                os.close(self.shared_fd)
+                self.shared_fd = None
         if message is None:  # the child died (killed, out of memory): read it here
             return self.result()
         self.in_child = True
@@ -131,6 +172,21 @@ class BackgroundScan:
         return value
 
 
+def _shared_file() -> int | None:
+    """A descriptor of a new, already unlinked file in shared memory (None: there is none)."""
+    import tempfile
+
+    for folder in _SHARED_DIRS:
+        if os.path.isdir(folder) and os.access(folder, os.W_OK):
+            try:
+                fd, name = tempfile.mkstemp(prefix="facefit-scan-", dir=folder)
+            except OSError:
+                continue
+            os.unlink(name)
+            return fd
+    return None
+
+
 def read_scan_in_background(path, then=None, **kwargs) -> BackgroundScan:
     """Start reading the scan at path (read_scan's keyword arguments) in a forked child, and then
     then(mesh, info) there when given (its result must pickle); call .result() for (mesh, info), then
@@ -138,18 +194,19 @@ def read_scan_in_background(path, then=None, **kwargs) -> BackgroundScan:
     process holds only the forking thread."""
     if not hasattr(os, "fork"):
         return BackgroundScan(path, kwargs, None, None, then)
+    shared_fd = _shared_file()
     r, w = os.pipe()
     try:
         pid = os.fork()
     except OSError:
-        os.close(r)
-        os.close(w)
+        for fd in (r, w) if shared_fd is None else (r, w, shared_fd):
+            os.close(fd)
         return BackgroundScan(path, kwargs, None, None, then)
     if pid == 0:  # the child: read, send, leave without running the parent's exit handlers
         status = 0
         try:
             os.close(r)
-            _child(w, path, kwargs, then)
+            _child(w, shared_fd, path, kwargs, then)
         except BaseException:  # noqa: BLE001 (a broken pipe: the parent reads the scan itself)
             status = 1
         finally:
@@ -159,4 +216,4 @@ def read_scan_in_background(path, then=None, **kwargs) -> BackgroundScan:
             finally:
                 os._exit(status)
     os.close(w)
-    return BackgroundScan(path, kwargs, pid, r, then)
+    return BackgroundScan(path, kwargs, pid, r, then, shared_fd)
