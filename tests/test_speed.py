@@ -317,3 +317,18 @@ def test_background_read_through_the_shared_file(tmp_path, monkeypatch):
     assert got.vertices.flags.writeable and type(got.vertices) is np.ndarray  # as read_scan's (pickle keeps the flag)
     got.vertices[0] += 1.0  # copy-on-write: the write stays in this process's copy
     assert {f for f in os.listdir("/dev/shm") if f.startswith("facefit-scan-")} == before
+
+
+def test_load_fit_resources_loads_what_the_fit_uses():
+    """The fit command's warm-up while its child reads: the generic head and the shape prior in their
+    per-process caches, the steps' modules imported (OpenCV only with the colour evidence on)."""
+    from facefit.config import load_config
+    from facefit.generic import load_generic_head
+    from facefit.register import shape_prior
+    from facefit.register.fit import load_fit_resources
+
+    cfg = load_config()
+    load_fit_resources(cfg)
+    assert load_generic_head.cache_info().currsize == 1 and len(shape_prior._LOADED) == 1
+    for name in ("facefit.register.evidence", "facefit.register.profile", "facefit.register.hair", "cv2"):
+        assert name in sys.modules

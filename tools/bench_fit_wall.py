@@ -266,9 +266,11 @@ def main(argv=None) -> int:
         L.append(f"| {label} | {mode} | {r['wall']['current'] / s['wall']['current']:.2f} "
                  f"({r['cpu']['current'] / s['cpu']['current']:.2f}) | {r['wall']['reference'] / s['wall']['reference']:.2f} "
                  f"({r['cpu']['reference'] / s['cpu']['reference']:.2f}) | {cells} |")
-    L += ["", "Steps of each version (report.json seconds of its last run; wall, so the load weighs on them):", ""]
-    keys = ["imports", "read", "decimate", "cleanup", "surface", "rigid", "shape_prior_load", "feature_points",
-            "local_deformation", "full_resolution", "write"]
+    L += ["", "Steps of each version (report.json seconds of its last run; wall, so the load weighs on them; "
+          "read_in_background: the child process's reading beside the imports, read then the wait left after them, "
+          "and cleanup the child's when it made it):", ""]
+    keys = ["imports", "read", "read_in_background", "decimate", "cleanup", "surface", "rigid", "shape_prior_load",
+            "feature_points", "local_deformation", "full_resolution", "write"]
     L += ["| scan | mode | version | " + " | ".join(keys) + " |", "|---|---|---|" + "---|" * len(keys)]
     for (label, mode), r in rows.items():
         for v in versions:

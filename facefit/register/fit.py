@@ -1164,6 +1164,32 @@ def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None
                      report)
 
 
+def load_fit_resources(cfg: dict) -> None:
+    """Load what the fit's steps load on first use: the generic head and the shape prior (their
+    per-process caches), and the modules imported inside the steps (the hair test, the profile, the
+    colour and shape evidence with OpenCV, scipy.ndimage), as the configuration cfg will use them.
+    `facefit fit` calls it while its child process reads and cleans the scan, so that this time is
+    spent while this process would otherwise wait (0.1-0.2 s of CPU on an idle machine); the fit
+    itself then finds them loaded."""
+    import importlib
+
+    from ..generic import load_generic_head
+
+    fc = fit_config(cfg)
+    head = load_generic_head()
+    modules = ["scipy.ndimage", "threadpoolctl", "facefit.register.decimate"]
+    if fc.prior.enabled:
+        from .shape_prior import load_shape_prior
+
+        load_shape_prior(head, fc.prior)
+        modules += ["facefit.register.profile"] if fc.profile.enabled else []
+        modules += ["facefit.register.evidence"] + (["cv2"] if fc.evidence.enabled else [])
+        modules += ["facefit.register.shape_evidence"] if fc.shape_evidence.enabled else []
+        modules += ["facefit.register.hair", "facefit.texture.binding"] if fc.hair is not None and fc.hair.enabled else []
+    for name in modules:
+        importlib.import_module(name)
+
+
 CRISP_LANDMARKS = ("en_l", "en_r", "ex_l", "ex_r", "prn", "sn", "ch_l", "ch_r", "ls", "li", "sto", "pg")
 
 

@@ -44,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
     import scipy.sparse.linalg  # noqa: F401
 
     from ..pipeline.cache import atomic_write_json
-    from .fit import fit_scan
+    from .fit import fit_scan, load_fit_resources
 
+    if args.method == "facefit":
+        load_fit_resources(cfg)  # the generic head, the shape prior, the steps' modules: while the child works
     t0 = time.perf_counter()
     t_imports = t0 - t_imports
     scan, info = reading.result()
