@@ -136,8 +136,6 @@ class PriorConfig(Section):
     coverage_full: float = spec(range=FRACTION)
     coverage_partial: float = spec(range=FRACTION)
     inner: int = spec(range=(1, None))
-    stiff_inner: int = spec(range=(1, None))
-    stiff_lambda: float = spec(range=POS)
     point_weight: float = spec(range=POS)
     vertices: int = spec(range=COUNT)
     refine: bool = spec()

@@ -243,8 +243,7 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                     lambda_scale: float = 1.0) -> PriorFit:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
-    Rounds (cfg.lambdas x lambda_scale, cfg.max_mm; cfg.inner updates each, cfg.stiff_inner in those of
-    lambdas >= cfg.stiff_lambda): closest points of the current model (bound: not on
+    Rounds (cfg.lambdas x lambda_scale, cfg.max_mm): closest points of the current model (bound: not on
     a border, near, normals agreeing within bind_normal_deg), then the coefficients c minimising
         sum_i w_i (n_i . (S x_i(c) - p_i))^2 + point_weight |S x_i(c) - p_i|^2
         + anchor_weight sum_a |S x_a(c) - t_a|^2 + lambda |c|^2
@@ -291,10 +290,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     rounds = []
     mean_mm = float("inf")
     # a coarse partial scan's stiffer schedule is lambda_scale x the configured one
-    schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights,
-                        [cfg.stiff_inner if float(v) >= cfg.stiff_lambda else cfg.inner for v in cfg.lambdas]))
-    for lam, dmax, sym_w, updates in schedule[first_round:]:
-        for _ in range(updates):
+    schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights))
+    for lam, dmax, sym_w in schedule[first_round:]:
+        for _ in range(cfg.inner):
             X = shape(c)
             V = apply_transform(S, X)
             vn = vertex_normals(V, faces)
