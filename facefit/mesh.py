@@ -111,8 +111,16 @@ def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> np.ndarray:
     """(m, 3) normals (unit, or with length twice the triangle area)."""
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    # the cross product per coordinate on contiguous columns: np.cross's products and differences, so
+    # the same bits, in half the time (20 against 45 ms for 310k triangles)
+    x, y, z = (np.ascontiguousarray(vertices[:, k]) for k in range(3))
+    f0, f1, f2 = (np.ascontiguousarray(faces[:, k]) for k in range(3))
+    ax, ay, az = x[f1] - x[f0], y[f1] - y[f0], z[f1] - z[f0]
+    bx, by, bz = x[f2] - x[f0], y[f2] - y[f0], z[f2] - z[f0]
+    n = np.empty((len(faces), 3), ax.dtype)
+    n[:, 0] = ay * bz - az * by
+    n[:, 1] = az * bx - ax * bz
+    n[:, 2] = ax * by - ay * bx
     if unit:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     return n
@@ -121,9 +129,17 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals."""
     fn = face_normals(vertices, faces, unit=False)
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
+    if fn.dtype == np.float64:
+        # one bincount per coordinate over the corners taken column by column: the sums in the order
+        # of np.add.at per column (the same bits), without its per-element dispatch
+        corners = np.ascontiguousarray(faces.T).ravel()
+        vn = np.empty((len(vertices), 3))
+        for k in range(3):
+            vn[:, k] = np.bincount(corners, np.tile(fn[:, k], 3), len(vertices))
+    else:  # bincount sums in float64: other types keep their own arithmetic
+        vn = np.zeros_like(vertices)
+        for k in range(3):
+            np.add.at(vn, faces[:, k], fn)
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
 
@@ -184,8 +200,34 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return sorted(loops, key=len, reverse=True)
 
 
+# the sparse operators of small meshes (the generic head: a fit asks for its Laplacian 10 times and its
+# adjacency 4 times, 3.5 and 1.5 ms each), by the faces' content; a copy is handed out each time
+_TOPOLOGY: dict = {}
+_TOPOLOGY_MAX_FACES = 50_000  # larger meshes (scans) are computed each time: they are not asked again
+_TOPOLOGY_ENTRIES = 8
+
+
+def _topology_memo(kind: str, n_vertices: int, faces: np.ndarray, make):
+    """make()'s sparse matrix for (kind, n_vertices, faces), from _TOPOLOGY when the same faces were seen."""
+    if len(faces) > _TOPOLOGY_MAX_FACES:
+        return make()
+    import hashlib
+
+    f = np.ascontiguousarray(faces)
+    key = (kind, int(n_vertices), f.dtype.str, f.shape, hashlib.blake2b(f.tobytes(), digest_size=16).digest())
+    if key not in _TOPOLOGY:
+        if len(_TOPOLOGY) >= _TOPOLOGY_ENTRIES:
+            _TOPOLOGY.clear()
+        _TOPOLOGY[key] = make()
+    return _TOPOLOGY[key].copy()
+
+
 def vertex_adjacency(n_vertices: int, faces: np.ndarray):
     """Symmetric (n, n) scipy.sparse CSR adjacency (1 where an edge joins two vertices)."""
+    return _topology_memo("adjacency", n_vertices, faces, lambda: _vertex_adjacency(n_vertices, faces))
+
+
+def _vertex_adjacency(n_vertices: int, faces: np.ndarray):
     import scipy.sparse as sp
 
     e = edges_unique(faces)
@@ -197,9 +239,13 @@ def vertex_adjacency(n_vertices: int, faces: np.ndarray):
 
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """(n, n) sparse L = I - D^-1 A (umbrella operator)."""
+    return _topology_memo("laplacian", n_vertices, faces, lambda: _uniform_laplacian(n_vertices, faces))
+
+
+def _uniform_laplacian(n_vertices: int, faces: np.ndarray):
     import scipy.sparse as sp
 
-    A = vertex_adjacency(n_vertices, faces)
+    A = _vertex_adjacency(n_vertices, faces)
     deg = np.asarray(A.sum(axis=1)).ravel()
     Dinv = sp.diags(1.0 / np.maximum(deg, 1))
     return sp.identity(n_vertices, format="csr") - Dinv @ A

@@ -159,3 +159,176 @@ def head():
     from facefit.generic import load_generic_head
 
     return load_generic_head()
+
+
+def test_face_and_vertex_normals_give_np_cross_and_add_at_bits():
+    """The per-coordinate cross product and the bincount sums are the plain computation's bits."""
+    from facefit.mesh import face_normals, vertex_normals
+
+    mesh = _mesh(2)
+    rng = np.random.default_rng(4)
+    ragged = (rng.normal(size=(60, 3)) * 50.0, rng.integers(0, 60, (90, 3)))  # unused and repeated vertices
+    for V, F in ((mesh.vertices, mesh.faces), ragged, (mesh.vertices.astype(np.float32), mesh.faces)):
+        tri = V[F]
+        plain = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        got = face_normals(V, F, unit=False)
+        assert got.dtype == plain.dtype
+        np.testing.assert_array_equal(got, plain)
+        np.testing.assert_array_equal(face_normals(V, F), plain / np.maximum(
+            np.linalg.norm(plain, axis=1, keepdims=True), 1e-300))
+        vn = np.zeros_like(V)
+        for k in range(3):
+            np.add.at(vn, F[:, k], plain)
+        vn = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        got = vertex_normals(V, F)
+        assert got.dtype == vn.dtype
+        np.testing.assert_array_equal(got, vn)
+
+
+def test_background_read_returns_read_scans_arrays_and_errors(tmp_path):
+    """The scan read in a forked child is read_scan's, array for array; its errors are raised here with
+    their message; without a fork the scan is read in this process."""
+    from facefit.errors import FacefitError
+    from facefit.io import read_scan, write_mesh
+    from facefit.io.background import BackgroundScan, read_scan_in_background
+
+    mesh = _mesh(3)
+    mesh.uv = np.random.default_rng(5).random((mesh.n_vertices, 2))
+    path = tmp_path / "scan.obj"
+    write_mesh(path, mesh, units="mm")
+    want, want_info = read_scan(path, texture=False)
+    reading = read_scan_in_background(path, texture=False)
+    got, info = reading.result()
+    assert reading.in_child and reading.seconds > 0
+    for name in ("vertices", "faces", "uv"):
+        a, b = getattr(want, name), getattr(got, name)
+        assert a.dtype == b.dtype and a.flags.writeable == b.flags.writeable
+        np.testing.assert_array_equal(a, b)
+    assert info == want_info
+    bad = tmp_path / "bad.obj"
+    bad.write_text("not a mesh\n")
+    with pytest.raises(FacefitError) as plain:
+        read_scan(bad)
+    with pytest.raises(FacefitError) as child:
+        read_scan_in_background(bad).result()
+    assert str(child.value) == str(plain.value)
+    here = BackgroundScan(path, {"texture": False}, None, None)  # no fork: read on result()
+    np.testing.assert_array_equal(here.result()[0].vertices, want.vertices)
+    assert not here.in_child
+
+
+def test_fit_command_exits_at_once_with_its_status(tmp_path):
+    """`python -m facefit.cli` leaves through leave_now: output flushed, status kept (0, and 2 for bad input)."""
+    env = {**__import__("os").environ, "PYTHONPATH": str(REPO)}
+    ok = subprocess.run([sys.executable, "-m", "facefit.cli", "--version"], capture_output=True, text=True, env=env)
+    assert ok.returncode == 0 and ok.stdout.startswith("facefit ")
+    bad = subprocess.run([sys.executable, "-m", "facefit.cli", "fit", str(tmp_path / "none.obj"), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "not found" in bad.stderr
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print('atexit ran'))\n"
+            "from facefit.cli import main\n"
+            f"sys.argv = ['facefit', 'status', {str(tmp_path / 'no_db')!r}]\n"
+            "main()\n"
+            "print('not reached')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    # the command returned (an error, status 2): main() ended the process, after the atexit handlers
+    assert out.returncode == 2 and "atexit ran" in out.stdout and "not reached" not in out.stdout, out.stderr
+    assert "facefit status: error" in out.stderr
+
+
+def test_topology_memo_hands_out_copies_and_follows_the_faces():
+    """The generic head's Laplacian and adjacency are computed once per faces' content: equal to the
+    plain computation, a copy each time (a caller's edit does not reach the next), another mesh's own."""
+    from facefit import mesh as M
+
+    m = _mesh(6)
+    M._TOPOLOGY.clear()
+    L = M.uniform_laplacian(m.n_vertices, m.faces)
+    plain = M._uniform_laplacian(m.n_vertices, m.faces)
+    assert (L != plain).nnz == 0 and len(M._TOPOLOGY) == 1
+    L.data[:] = 7.0  # a caller's edit of its copy
+    again = M.uniform_laplacian(m.n_vertices, m.faces.copy())  # the same content in another array: a hit
+    assert (again != plain).nnz == 0 and len(M._TOPOLOGY) == 1
+    A = M.vertex_adjacency(m.n_vertices, m.faces)
+    assert (A != M._vertex_adjacency(m.n_vertices, m.faces)).nnz == 0 and len(M._TOPOLOGY) == 2
+    flipped = m.faces[:, [0, 2, 1]].copy()
+    flipped[0] = [0, 1, 2]  # other faces: another entry, their own operator
+    assert (M.uniform_laplacian(m.n_vertices, flipped) != M._uniform_laplacian(m.n_vertices, flipped)).nnz == 0
+    assert len(M._TOPOLOGY) == 3
+    assert (M.uniform_laplacian(m.n_vertices + 1, m.faces).shape == (m.n_vertices + 1,) * 2)  # the size is in the key
+
+
+def test_cleanup_made_while_reading_gives_the_same_fit(small_db, tmp_path):
+    """The fit command's child reads and cleans the scan (io.background's next step): fit_scan with that
+    cleanup equals fit_scan cleaning it itself, bit for bit; a failing next step leaves `then` None."""
+    from facefit.cleanup import clean_for_fit
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.io.background import read_scan_in_background
+    from facefit.register.config import fit_config
+    from facefit.register.fit import fit_scan
+
+    cfg = load_config()
+    fc = fit_config(cfg)
+    path = small_db / "scans" / "s0000" / "scan.obj"
+    reading = read_scan_in_background(path, then=lambda m, i: clean_for_fit(m, fc.register.cleanup, fc.cleanup),
+                                      texture=True)
+    scan, _ = reading.result()
+    assert reading.in_child and reading.then is not None and reading.then_seconds > 0
+    here = clean_for_fit(scan, fc.register.cleanup, fc.cleanup)
+    np.testing.assert_array_equal(reading.then.mesh.vertices, here.mesh.vertices)
+    assert reading.then.report == here.report
+    a = fit_scan(scan, cfg=cfg, cleaned=reading.then)
+    b = fit_scan(read_scan(path)[0], cfg=cfg)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.uv, b.uv)
+    assert a.report["cleanup"] == b.report["cleanup"]
+
+    def broken(mesh, info):
+        raise ValueError("no")
+
+    failing = read_scan_in_background(path, then=broken, texture=False)
+    failing.result()
+    assert failing.then is None
+
+
+def test_background_read_through_the_shared_file(tmp_path, monkeypatch):
+    """Large arrays come back through an unlinked file in shared memory, mapped copy-on-write: the same
+    arrays, writable, and no file left behind."""
+    import os
+
+    from facefit.io import background, read_scan, write_mesh
+
+    if background._shared_file() is None:
+        pytest.skip("no shared-memory folder (/dev/shm) here")
+    monkeypatch.setattr(background, "_SHARED_MIN_BYTES", 0)  # every result through the file
+    mesh = _mesh(7)
+    path = tmp_path / "scan.obj"
+    write_mesh(path, mesh, units="mm")
+    want, _ = read_scan(path, texture=False)
+    assert want.vertices.flags.writeable
+    before = {f for f in os.listdir("/dev/shm") if f.startswith("facefit-scan-")}
+    reading = background.read_scan_in_background(path, texture=False)
+    got, _ = reading.result()
+    assert reading.in_child
+    np.testing.assert_array_equal(got.vertices, want.vertices)
+    np.testing.assert_array_equal(got.faces, want.faces)
+    assert got.vertices.flags.writeable and type(got.vertices) is np.ndarray  # as read_scan's (pickle keeps the flag)
+    got.vertices[0] += 1.0  # copy-on-write: the write stays in this process's copy
+    assert {f for f in os.listdir("/dev/shm") if f.startswith("facefit-scan-")} == before
+
+
+def test_load_fit_resources_loads_what_the_fit_uses():
+    """The fit command's warm-up while its child reads: the generic head and the shape prior in their
+    per-process caches, the steps' modules imported (OpenCV only with the colour evidence on)."""
+    from facefit.config import load_config
+    from facefit.generic import load_generic_head
+    from facefit.register import shape_prior
+    from facefit.register.fit import load_fit_resources
+
+    cfg = load_config()
+    load_fit_resources(cfg)
+    assert load_generic_head.cache_info().currsize == 1 and len(shape_prior._LOADED) == 1
+    for name in ("facefit.register.evidence", "facefit.register.profile", "facefit.register.hair", "cv2"):
+        assert name in sys.modules
