@@ -81,6 +81,8 @@ class RigidConfig(Section):
     fpfh_confidence: float = spec(range=FRACTION)
     fpfh_seed: int = spec(range=(0, None))
     tip_neighbours: int = spec(range=(2, None))
+    prominence_agree_deg: float = spec(range=ANGLE)
+    projected_sampling: bool = spec()
     tip_candidates: int = spec(range=(1, None))
     tip_separation_mm: float = spec(range=POS)
     tip_radius_mm: float = spec(range=POS)

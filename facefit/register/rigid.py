@@ -61,11 +61,14 @@ def decompose_similarity(T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
 
 
 def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = None,
-                   face_normal: np.ndarray | None = None) -> PointSet:
+                   face_normal: np.ndarray | None = None, area_normal: np.ndarray | None = None) -> PointSet:
     """About n points (area-uniform on a mesh, a random subset of a cloud) with outward unit normals.
     outward: whether the mesh's faces already point outward (None: find out, mesh.winding_points_outward);
     face_normal (m, 3): outward unit normals to give the samples instead of their triangles' own
-    (ScanSurface.face_normal, smoothed over normal_scale_mm)."""
+    (ScanSurface.face_normal, smoothed over normal_scale_mm); area_normal (m, 3) (with face_normal):
+    unit normals averaged over a few mm, and each triangle drawn by its area projected on its one
+    (projected_areas): the crumpled triangles of rough hair (1 mm of range noise on 1 mm spacing) add
+    40 % to a head's area and would take the face's share of the samples."""
     rng = np.random.default_rng(seed)
     if mesh.is_point_cloud:
         import open3d as o3d
@@ -77,7 +80,7 @@ def sample_surface(mesh: Mesh, n: int, seed: int = 0, outward: bool | None = Non
     if face_normal is not None:
         # the fit samples one scan surface several times (the pose from given points, the prior, each
         # retried pose): the areas of its triangles are computed once
-        area = _scan_face_areas(mesh, face_normal)
+        area = _scan_face_areas(mesh, face_normal, area_normal)
         f = _area_weighted_faces(rng, area, n)
         tri_f = mesh.vertices[mesh.faces[f]]
         return PointSet(_barycentric_points(rng, n, tri_f), face_normal[f])
@@ -109,16 +112,31 @@ def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
 
 
+def projected_areas(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(m,) float areas of the triangles faces (m, 3) int of vertices (n, 3) float projected on the unit
+    normals (m, 3) float: half the absolute dot product of the edges' cross product with them (a
+    triangle tilted by theta against its normal counts cos(theta) of its area)."""
+    vt = np.ascontiguousarray(np.asarray(vertices, np.float64).T)
+    a = [vt[k][faces[:, 0]] for k in range(3)]
+    e1 = [vt[k][faces[:, 1]] - a[k] for k in range(3)]
+    e2 = [vt[k][faces[:, 2]] - a[k] for k in range(3)]
+    c = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
+    return 0.5 * np.abs(c[0] * normals[:, 0] + c[1] * normals[:, 1] + c[2] * normals[:, 2])
+
+
 _AREAS: dict = {}  # the last scan's triangle areas, keyed by the very arrays they were computed from
 
 
-def _scan_face_areas(mesh: Mesh, face_normal: np.ndarray) -> np.ndarray:
-    """triangle_areas of mesh, cached for as long as the same vertex, face and face-normal arrays
-    (a ScanSurface's: made once per scan and not changed) are passed."""
-    keys = (mesh.vertices, mesh.faces, face_normal)
-    if not (len(_AREAS.get("keys", ())) == 3 and all(a is b for a, b in zip(_AREAS["keys"], keys))):
+def _scan_face_areas(mesh: Mesh, face_normal: np.ndarray, area_normal: np.ndarray | None = None) -> np.ndarray:
+    """triangle_areas of mesh (projected_areas on area_normal (m, 3) when given), cached for as long as
+    the same vertex, face, face-normal and area-normal arrays (a ScanSurface's: made once per scan and
+    not changed) are passed."""
+    keys = (mesh.vertices, mesh.faces, face_normal, area_normal)
+    if not (len(_AREAS.get("keys", ())) == 4 and all(a is b for a, b in zip(_AREAS["keys"], keys))):
         _AREAS.clear()
-        _AREAS.update(keys=keys, area=triangle_areas(mesh.vertices, mesh.faces))
+        area = (triangle_areas(mesh.vertices, mesh.faces) if area_normal is None
+                else projected_areas(mesh.vertices, mesh.faces, area_normal))
+        _AREAS.update(keys=keys, area=area)
     return _AREAS["area"]
 
 
@@ -481,17 +499,29 @@ def batch_pose_score(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.
     return (np.isfinite(d) & agree).mean(1)
 
 
+def neighbourhood_normals(normals: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(n, 3) unit mean of each point's neighbours' normals (normals (n, 3), neighbours (n, k) int)."""
+    ns = normals[neighbours].mean(1)
+    return ns / np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
+
+
 def nose_tip_hypotheses(scan: PointSet, neighbours: np.ndarray, tip: np.ndarray, tip_normal: np.ndarray,
-                        n_candidates: int, n_rolls: int, min_separation: float) -> tuple[np.ndarray, np.ndarray]:
+                        n_candidates: int, n_rolls: int, min_separation: float,
+                        agree_deg: float = 180.0) -> tuple[np.ndarray, np.ndarray]:
     """Poses (Rs (h, 3, 3), ts (h, 3)) putting the template's nose tip tip (3,) with normal tip_normal
     (3,) onto each of the scan's n_candidates most prominent points (at least min_separation apart),
-    its normal along the candidate's neighbourhood normal and along its own, at n_rolls rolls about it."""
+    its normal along the candidate's neighbourhood normal and along its own, at n_rolls rolls about it.
+    Only points whose own normal agrees with their neighbourhood's within agree_deg are candidates: on
+    rough hair a sample's normal is noise, and its dot with the offset from the neighbours' centroid
+    makes spurious peaks of 10 mm where a nose stands out 5-10 mm."""
+    nbr_n = neighbourhood_normals(scan.normals, neighbours)
     prom = point_prominence(scan.points, scan.normals, neighbours)
+    if agree_deg < 180.0:
+        prom = np.where((scan.normals * nbr_n).sum(1) >= np.cos(np.radians(agree_deg)), prom, -np.inf)
     cand = pick_peaks(scan.points, prom, n_candidates, min_separation)
     # the neighbourhood's normal is steadier than one sample's, but one-sided where the scan ends
     # beside the nose (a profile scan): there the point's own normal is nearer the truth, so both
-    ns = scan.normals[neighbours[cand]].mean(1)
-    ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
+    ns = nbr_n[cand]
     ns = np.concatenate([ns, scan.normals[cand]])
     at = np.concatenate([scan.points[cand]] * 2)
     A = np.stack([rotation_between(tip_normal, n) for n in ns])  # (2c, 3, 3)
@@ -605,7 +635,7 @@ def tip_pose_candidates(scan_ps: PointSet, scan_coarse: PointSet, neighbours: np
     ICP: a short rigid pass on all of them with a few template points, then, on the best
     batch_keep, a longer pass with uniform scale. Returns (Rs, ts, scales, hypotheses tried)."""
     Rs, ts = nose_tip_hypotheses(scan_ps, neighbours, T.tip, T.tip_normal, n_candidates, n_rolls,
-                                 float(cfg.tip_separation_mm))
+                                 float(cfg.tip_separation_mm), float(cfg.prominence_agree_deg))
     n_hyp = len(Rs)
     first = T.first
     far = float(cfg.batch_max_mm)
@@ -752,14 +782,16 @@ class RigidPose:
 
 
 def rigid_align(scan: Mesh, head, cfg: RigidConfig, outward: bool | None = None,
-                face_normal: np.ndarray | None = None) -> RigidPose:
+                face_normal: np.ndarray | None = None, area_normal: np.ndarray | None = None) -> RigidPose:
     """The RigidPose of a scan found by the search (source "search"): its search account holds
     scan_on_head, hypotheses (tried), fallback (the principal-axes / FPFH hypotheses ran), wide (the
     cascade's second stage ran), one_sided (the winner's better half outscored its whole face), winner
     (which stage found it: tip, wide, fallback) and seconds (per stage).
 
     scan: a Mesh or point cloud in mm, any pose (head-sized: io.units.check_extent_matches);
-    head: the GenericHead; cfg: the [register.rigid] section. FacefitError when nothing scores like a face."""
+    head: the GenericHead; cfg: the [register.rigid] section; face_normal, area_normal (m, 3): the
+    samples' normals and those their triangles' areas are projected on (sample_surface). FacefitError
+    when nothing scores like a face."""
     clock = [time.perf_counter()]
     seconds: dict[str, float] = {}
 
@@ -768,7 +800,7 @@ def rigid_align(scan: Mesh, head, cfg: RigidConfig, outward: bool | None = None,
         seconds[name] = seconds.get(name, 0.0) + now - clock[0]
         clock[0] = now
 
-    scan_ps = sample_surface(scan, cfg.scan_points, outward=outward, face_normal=face_normal)
+    scan_ps = sample_surface(scan, cfg.scan_points, outward=outward, face_normal=face_normal, area_normal=area_normal)
     T = rigid_templates(head, cfg)
     step_s = max(1, len(scan_ps.points) // cfg.coarse_scan_points)
     scan_coarse = PointSet(scan_ps.points[::step_s], scan_ps.normals[::step_s])
