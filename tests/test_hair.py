@@ -168,3 +168,27 @@ def test_noise_estimator_on_simulated_scans(facefit_home, kind):
     est = estimate_noise(noisy.vertices, noisy.vertices[on], 24, sampled_median_edge(noisy.vertices, noisy.faces), 2000)
     assert 0.15 < truth < 0.3
     assert abs(est.sigma_mm - truth) < 0.2 * truth, (truth, est.sigma_mm)
+
+
+def test_noise_estimate_says_when_it_is_only_an_upper_bound():
+    """A faceted surface (a sphere of 5 mm flat triangles, re-sampled at 1 mm, no noise) gives a residual
+    that grows with the neighbourhood: reported as an upper bound, with no sigma_mm; the same surface with
+    0.2 mm of noise along its normals is a measurement within 15 %."""
+    import open3d as o3d
+
+    from facefit.mesh import vertex_normals
+    from facefit.register.decimate import subdivide_midpoint
+    from facefit.register.roughness import estimate_noise
+
+    s = o3d.geometry.TriangleMesh.create_sphere(radius=90.0, resolution=70)
+    V, F = np.asarray(s.vertices), np.asarray(s.triangles)
+    V, F, _ = subdivide_midpoint(V, F, None, 2)  # the same flat facets, 4x finer sampling
+    face = V[:, 2] > 40.0
+    e = estimate_noise(V, V[face], 24, 1.0, 2000, check_k=12, bound_ratio=1.15)
+    assert e.upper_bound and e.scale_ratio > 1.3
+    rep = e.report()
+    assert rep["upper_bound"] and "sigma_mm" not in rep and rep["sigma_at_most_mm"] >= 0.0 and "note" in rep
+    Vn = V + 0.2 * np.random.default_rng(0).standard_normal((len(V), 1)) * vertex_normals(V, F)
+    e = estimate_noise(Vn, Vn[face], 24, 1.0, 2000, check_k=12, bound_ratio=1.15)
+    assert not e.upper_bound and abs(e.sigma_mm - 0.2) < 0.03, e
+    assert e.report()["sigma_mm"] == round(e.sigma_mm, 4)

@@ -28,7 +28,8 @@ Measured per fit: report.json's face_bound_fraction (the inner face) and visible
 fitted nose tip, the crisp landmarks' mean error against the markup (james) or the truth (simulated),
 the vertices unbound as hair or clothing, report.json's scan_noise (the scan's own noise estimated from
 its points over the visible face, sigma and the median distance it alone puts a point off a surface,
-and the scan-to-fit median there; the target: that median within 0.1 mm of the noise's). Given points: james's 8 markup points (bench_ood's mapping);
+and the scan-to-fit median there; the target: that median within 0.1 mm of the noise's; "<=" where the
+estimate is only an upper bound on the noise, roughness.NoiseEstimate.upper_bound). Given points: james's 8 markup points (bench_ood's mapping);
 a simulated scan's truth with 1 mm RMS of noise, snapped to the scan (bench_ood.noisy_given).
 """
 from __future__ import annotations
@@ -145,8 +146,12 @@ def measure(scan, reference: dict, given: dict | None, cfg, head, scalp=None) ->
     s2f = surface_distance(scan.vertices[near], res.vertices, head.faces)
     r = res.report
     noise = r.get("scan_noise") or {}
-    extra = {"noise_sigma_mm": noise.get("sigma_mm"), "noise_median_mm": noise.get("median_abs_mm"),
-             "face_scan_to_fit_median_mm": noise.get("scan_to_fit_median_mm"), "noise_excess_mm": noise.get("excess_mm"),
+    # an upper bound on the noise (a coarse or faceted scan) is printed as one: "<=" and the excess ">="
+    bound = bool(noise.get("upper_bound"))
+    extra = {"noise_sigma_mm": noise.get("sigma_at_most_mm" if bound else "sigma_mm"),
+             "noise_median_mm": noise.get("median_abs_at_most_mm" if bound else "median_abs_mm"),
+             "noise_upper_bound": bound, "face_scan_to_fit_median_mm": noise.get("scan_to_fit_median_mm"),
+             "noise_excess_mm": noise.get("excess_at_least_mm" if bound else "excess_mm"),
              "hair_rough": (r.get("hair") or {}).get("rough"), "hair_colour": (r.get("hair") or {}).get("colour")}
     if scalp is not None:
         extra.update(skull_error(res.vertices, scalp[0], scalp[1], head.faces))
@@ -212,13 +217,14 @@ def main(argv=None) -> int:
         if "error" in r:
             print(f"| {r['scan']} | {r['variant']} | {r['mode']} | failed: {r['error']} |||||||||||| ")
             continue
+        le, ge = ("<= ", ">= ") if r["noise_upper_bound"] else ("", "")
         skull = (f"{r['skull_median_mm']:.2f} / {r['skull_p90_mm']:.2f} / {r['skull_signed_mm']:+.2f}"
                  if "skull_median_mm" in r else "-")
         print(f"| {r['scan']} | {r['variant']} | {r['mode']} | {r['edge_mm']:.2f} | {r['face_bound']:.3f} | "
               f"{r['visible_bound']:.3f} | {r['scan_to_fit_median_mm']:.2f} | {r['crisp_mm']:.2f} | {r['hair_unbound']} | "
-              f"{f(r['hair_rough'], 'd')} / {f(r['hair_colour'], 'd')} | {f(r['noise_sigma_mm'], '.3f')} | "
-              f"{f(r['noise_median_mm'], '.3f')} | {f(r['face_scan_to_fit_median_mm'], '.3f')} | "
-              f"{f(r['noise_excess_mm'], '+.3f')} | {skull} |")
+              f"{f(r['hair_rough'], 'd')} / {f(r['hair_colour'], 'd')} | {le}{f(r['noise_sigma_mm'], '.3f')} | "
+              f"{le}{f(r['noise_median_mm'], '.3f')} | {f(r['face_scan_to_fit_median_mm'], '.3f')} | "
+              f"{ge}{f(r['noise_excess_mm'], '+.3f')} | {skull} |")
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
     return 0

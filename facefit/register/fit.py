@@ -812,11 +812,13 @@ def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surfac
     whose nearest fit vertex (V (n, 3)) is one of face (n,) bool and within cfg.face_reach_mm of it; their noise
     (roughness.estimate_noise: local quadric fits at the scan's spacing) and their median distance to the
     fit's surface (faces (m, 3)). excess_mm: that median less the median distance the noise alone puts a
-    point off a surface (the target: within 0.1 mm). None for a point cloud without faces or too few points."""
+    point off a surface (the target: within 0.1 mm); when the estimate is only an upper bound on the noise
+    (a coarse or faceted scan: NoiseEstimate.upper_bound) sigma_at_most_mm and excess_at_least_mm instead.
+    None for a point cloud without faces or too few points."""
     import open3d as o3d
     from scipy.spatial import cKDTree
 
-    from .roughness import estimate_noise
+    from .roughness import MEDIAN_ABS_PER_SD, estimate_noise
 
     scan = surface.mesh
     if cfg is None or not cfg.enabled or not face.any():
@@ -829,12 +831,14 @@ def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surfac
     if len(on) < 50:
         return None
     noise = estimate_noise(P, P[on], cfg.neighbours, float(np.median(surface.spacing)), cfg.max_points,
-                           tree=surface.vertex_tree())
+                           tree=surface.vertex_tree(), check_k=cfg.check_neighbours, bound_ratio=cfg.upper_bound_ratio)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(np.ascontiguousarray(V, np.float32), np.ascontiguousarray(faces, np.uint32))
     s2f = float(np.median(scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(P[on], np.float32))).numpy()))
-    return {**noise.report(), "scan_to_fit_median_mm": round(s2f, 4),
-            "excess_mm": round(s2f - noise.median_abs_mm, 4), "scan_points": int(len(on))}
+    # an upper bound on the noise makes the excess a lower bound: named so, not as a measured excess
+    excess = ({"excess_at_least_mm": round(s2f - MEDIAN_ABS_PER_SD * noise.bound_mm, 4)} if noise.upper_bound
+              else {"excess_mm": round(s2f - noise.median_abs_mm, 4)})
+    return {**noise.report(), "scan_to_fit_median_mm": round(s2f, 4), **excess, "scan_points": int(len(on))}
 
 
 def fit_quality(local: LocalFit, pose: RigidPose, head, surface: ScanSurface, cfg: QualityConfig,

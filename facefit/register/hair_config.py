@@ -36,3 +36,5 @@ class NoiseConfig(Section):
     neighbours: int = spec(range=(10, 200))
     max_points: int = spec(range=(10, 1000000))
     face_reach_mm: float = spec(range=(0.1, 100.0))
+    check_neighbours: int = spec(range=(0, 199))
+    upper_bound_ratio: float = spec(range=(1.0, 100.0))

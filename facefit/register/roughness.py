@@ -9,7 +9,9 @@ compared with: `scan_noise_mm`), and hair found from roughness (register/hair.py
 
 On a coarse faceted or decimated mesh the neighbourhood spans several facets (james: 4.3 mm) and the
 residual then holds the surface's own departure from a quadric at that scale: an upper bound on the
-noise, not the noise.
+noise, not the noise. That is told by fitting twice, with fewer neighbours as well: noise gives the same
+sigma at either size, the surface's shape a residual that grows with the neighbourhood (NoiseEstimate.
+upper_bound).
 """
 from __future__ import annotations
 
@@ -53,35 +55,78 @@ def local_quadric_rms(points: np.ndarray, queries: np.ndarray, k: int, tree=None
 @dataclass(frozen=True)
 class NoiseEstimate:
     """A scan's noise along its normal from its own points: sigma_mm the median over the sampled points of
-    the local quadric RMS (local_quadric_rms), median_abs_mm the median distance such noise puts a point
-    off the surface (MEDIAN_ABS_PER_SD x sigma: what a scan-to-fit median is compared with), points the
-    sample size, neighbours k, spacing_mm the scan's median edge."""
+    the local quadric RMS (local_quadric_rms) with `neighbours` points each, median_abs_mm the median
+    distance such noise puts a point off the surface (MEDIAN_ABS_PER_SD x sigma: what a scan-to-fit median
+    is compared with), points the sample size, spacing_mm the scan's median edge. check_sigma_mm: the same
+    with check_neighbours (fewer) points; scale_ratio = sigma_mm / check_sigma_mm. Noise does not depend
+    on the neighbourhood's size (ratio about 1); the surface's own departure from a quadric, or its facets,
+    grows with it (1.4-1.8 from 12 to 24 points): upper_bound is True when the ratio exceeds the limit,
+    and the figures are then bounds on the noise, not a measurement of it."""
 
     sigma_mm: float
     median_abs_mm: float
     points: int
     neighbours: int
     spacing_mm: float
+    check_sigma_mm: float = float("nan")
+    check_neighbours: int = 0
+    upper_bound: bool = False
+
+    @property
+    def scale_ratio(self) -> float:
+        return self.sigma_mm / self.check_sigma_mm if self.check_sigma_mm > 0 else float("nan")
+
+    @property
+    def bound_mm(self) -> float:
+        """The tighter upper bound on sigma: the smaller of the two neighbourhoods' estimates."""
+        return float(np.nanmin([self.sigma_mm, self.check_sigma_mm]))
 
     def report(self) -> dict:
-        return {"sigma_mm": round(self.sigma_mm, 4), "median_abs_mm": round(self.median_abs_mm, 4),
-                "points": self.points, "neighbours": self.neighbours, "spacing_mm": round(self.spacing_mm, 3)}
+        """report.json's figures: sigma_mm and median_abs_mm for a measurement; for an upper bound
+        sigma_at_most_mm and median_abs_at_most_mm (the tighter bound) and a note, never a figure
+        that reads as a measurement."""
+        out = {"points": self.points, "neighbours": self.neighbours, "spacing_mm": round(self.spacing_mm, 3),
+               "upper_bound": bool(self.upper_bound)}
+        if self.check_neighbours:
+            out.update(check_neighbours=self.check_neighbours, scale_ratio=round(self.scale_ratio, 3))
+        if not self.upper_bound:
+            return {"sigma_mm": round(self.sigma_mm, 4), "median_abs_mm": round(self.median_abs_mm, 4), **out}
+        b = self.bound_mm
+        note = (f"the residual grows {self.scale_ratio:.2f}x from {self.check_neighbours} to {self.neighbours} "
+                f"neighbours (noise would not): at this spacing ({self.spacing_mm:.2f} mm) it holds the surface's "
+                "own shape or facets, so the noise is at most this")
+        return {"sigma_at_most_mm": round(b, 4), "median_abs_at_most_mm": round(MEDIAN_ABS_PER_SD * b, 4),
+                **out, "note": note}
 
 
-def estimate_noise(points: np.ndarray, queries: np.ndarray, k: int, spacing_mm: float, max_queries: int,
-                   tree=None) -> NoiseEstimate:
-    """The noise of a scan with points (n, 3) over the region of the scan points queries (q, 3) (the face):
-    at most max_queries of them (an even subsample, deterministic), each with its k nearest neighbours."""
-    q = np.asarray(queries, np.float64).reshape(-1, 3)
-    if len(q) > max_queries:
-        q = q[np.linspace(0, len(q) - 1, max_queries).astype(np.int64)]
-    rms = local_quadric_rms(points, q, k, tree=tree)
+def _sigma_from_rms(rms: np.ndarray, k: int) -> float:
+    """sigma (mm) from the per-point quadric RMS values rms (q,) with k neighbours each: their median
+    with the chi's median undone for k - 6 degrees of freedom (Gaussian noise), nan when empty."""
     rms = rms[np.isfinite(rms)]
-    # the median of a chi with k - 6 degrees of freedom is a little below its RMS: undone for Gaussian noise
+    if not len(rms):
+        return float("nan")
     # (the chi-square median through scipy.special: scipy.stats costs half a second of import)
     from scipy.special import gammaincinv
 
     dof = max(int(k) - 6, 1)
     chi2_median = 2.0 * float(gammaincinv(dof / 2.0, 0.5))
-    sigma = float(np.median(rms)) / np.sqrt(chi2_median / dof) if len(rms) else float("nan")
-    return NoiseEstimate(sigma, MEDIAN_ABS_PER_SD * sigma, int(len(rms)), int(k), float(spacing_mm))
+    return float(np.median(rms) / np.sqrt(chi2_median / dof))
+
+
+def estimate_noise(points: np.ndarray, queries: np.ndarray, k: int, spacing_mm: float, max_queries: int,
+                   tree=None, check_k: int = 0, bound_ratio: float = float("inf")) -> NoiseEstimate:
+    """The noise of a scan with points (n, 3) over the region of the scan points queries (q, 3) (the face):
+    at most max_queries of them (an even subsample, deterministic), each with its k nearest neighbours;
+    with check_k (>= 10, < k) also with check_k neighbours, and the estimate an upper bound when it
+    grows by more than bound_ratio from check_k to k neighbours (NoiseEstimate)."""
+    q = np.asarray(queries, np.float64).reshape(-1, 3)
+    if len(q) > max_queries:
+        q = q[np.linspace(0, len(q) - 1, max_queries).astype(np.int64)]
+    rms = local_quadric_rms(points, q, k, tree=tree)
+    sigma = _sigma_from_rms(rms, k)
+    n = int(np.isfinite(rms).sum())
+    if not (10 <= check_k < k):
+        return NoiseEstimate(sigma, MEDIAN_ABS_PER_SD * sigma, n, int(k), float(spacing_mm))
+    check = _sigma_from_rms(local_quadric_rms(points, q, check_k, tree=tree), check_k)
+    bound = bool(check > 0 and sigma / check > bound_ratio)
+    return NoiseEstimate(sigma, MEDIAN_ABS_PER_SD * sigma, n, int(k), float(spacing_mm), check, int(check_k), bound)
