@@ -21,7 +21,9 @@ Variants (facefit.register.decimate's own subdivision and quadric decimation):
   (every point lies on a facet of the scan; a scan finer than 1.3 mm is first decimated to 3.9 mm facets);
 * `decimated 1.3 mm`: a subdivided copy (james: to 1.1 mm edges) decimated by quadric error to about
   1.3 mm edges (uv from the nearest input vertex);
-* `unwelded`: every triangle with its own three vertices (a flat-shaded export; the cleanup welds them).
+* `unwelded`: every triangle with its own three vertices (a flat-shaded export; the cleanup welds them);
+* `decimated 4 mm`: quadric-decimated to about 4 mm edges (a coarse scan like james's, where roughness
+  cannot be measured).
 
 Measured per fit: report.json's face_bound_fraction (the inner face) and visible_face_bound_fraction
 (facefit.register.fit.visible_face_vertices), the scan-to-fit median over the scan within 90 mm of the
@@ -87,7 +89,8 @@ def unwelded(scan):
                 uv=None if scan.uv is None else scan.uv[idx], texture=scan.texture)
 
 
-VARIANTS = {"scanned": lambda s: s, "faceted": faceted, "decimated 1.3 mm": decimated, "unwelded": unwelded}
+VARIANTS = {"scanned": lambda s: s, "faceted": faceted, "decimated 1.3 mm": decimated, "unwelded": unwelded,
+            "decimated 4 mm": lambda s: decimated(s, 4.0)}
 
 
 def scalp_truth(db: Path, sid: str, head, cfg) -> tuple[np.ndarray, np.ndarray] | None:
