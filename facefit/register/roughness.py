@@ -60,7 +60,7 @@ class NoiseEstimate:
     is compared with), points the sample size, spacing_mm the scan's median edge. check_sigma_mm: the same
     with check_neighbours (fewer) points; scale_ratio = sigma_mm / check_sigma_mm. Noise does not depend
     on the neighbourhood's size (ratio about 1); the surface's own departure from a quadric, or its facets,
-    grows with it (1.4-1.8 from 12 to 24 points): upper_bound is True when the ratio exceeds the limit,
+    grows with it (1.45-1.95 from 12 to 24 points): upper_bound is True when the ratio exceeds the limit,
     and the figures are then bounds on the noise, not a measurement of it."""
 
     sigma_mm: float
@@ -88,7 +88,9 @@ class NoiseEstimate:
         out = {"points": self.points, "neighbours": self.neighbours, "spacing_mm": round(self.spacing_mm, 3),
                "upper_bound": bool(self.upper_bound)}
         if self.check_neighbours:
-            out.update(check_neighbours=self.check_neighbours, scale_ratio=round(self.scale_ratio, 3))
+            ratio = self.scale_ratio
+            out.update(check_neighbours=self.check_neighbours,
+                       scale_ratio=round(ratio, 3) if np.isfinite(ratio) else None)
         if not self.upper_bound:
             return {"sigma_mm": round(self.sigma_mm, 4), "median_abs_mm": round(self.median_abs_mm, 4), **out}
         b = self.bound_mm
