@@ -473,7 +473,7 @@ def test_a_fit_binding_little_of_the_face_is_refitted_from_the_runner_up_poses(c
     turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])  # half a turn about the face's forward axis
     wrong, other = T @ turn, T @ np.diag([1.0, -1.0, -1.0, 1.0])
 
-    def fake_rigid_align(scan, head, cfg, outward=None, face_normal=None):
+    def fake_rigid_align(scan, head, cfg, outward=None, face_normal=None, area_normal=None):
         alts = (PoseAlternative(other, 0.2), PoseAlternative(T, 0.2))
         return RigidPose(wrong, 0.3, 0.25, "search", alts, {"winner": "tip"})
 

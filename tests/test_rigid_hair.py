@@ -1,7 +1,8 @@
-"""The pose search on scans with rough hair (register/rigid.py: samples drawn by projected area, nose-tip
-candidates only where a point's normal agrees with its neighbourhood's): a rough patch takes no more
-than its smooth share of the samples, a noise spike does not outrank a nose, and the simulated
-hair-volume scan whose pose the search used to get wrong (subject 1, seed 0: 57 mm off) is found."""
+"""The pose search on scans with rough hair (register/rigid.py: nose-tip candidates only where a point's
+normal agrees with its neighbourhood's; samples drawn by projected area, [register.rigid]
+projected_sampling, off by default): a noise spike does not outrank a nose, a rough patch takes no
+more than its smooth share of projected samples, and the simulated hair-volume scan whose pose the
+search used to get wrong (subject 1, seed 0: 57 degrees off) is found."""
 from __future__ import annotations
 
 import dataclasses
@@ -127,5 +128,5 @@ def test_hair_volume_scan_gets_the_right_pose(hair_db, rc):
         return float(np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1))))
 
     assert error_deg(fc.rigid) < 8.0
-    # the search as it was (raw areas, every point a candidate) takes a pose 57 degrees off here
-    assert error_deg(dataclasses.replace(fc.rigid, projected_sampling=False, prominence_agree_deg=180.0)) > 20.0
+    # the search as it was (every point a candidate) takes a pose 57 degrees off here
+    assert error_deg(dataclasses.replace(fc.rigid, prominence_agree_deg=180.0)) > 20.0

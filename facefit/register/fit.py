@@ -365,8 +365,8 @@ def search_pose(scan: Mesh, surface: ScanSurface, head, large_faces: np.ndarray 
     if large_faces is not None:  # small pieces kept near the face must not take the nose-tip candidates
         rigid_scan, rigid_n, smooth_n = Mesh(scan.vertices, scan.faces[large_faces]), rigid_n[large_faces], \
             smooth_n[large_faces]
-    # rough hair's crumpled triangles would take the face's samples: their areas projected on the
-    # averaged normals (rigid.sample_surface)
+    # projected_sampling: the triangles' areas projected on the averaged normals, so that rough hair's
+    # crumpled triangles take fewer of the face's samples (rigid.sample_surface; off: see default.toml)
     area_n = smooth_n if cfg.projected_sampling else None
     try:
         return rigid_align(rigid_scan, head, cfg, face_normal=rigid_n, area_normal=area_n)
