@@ -236,12 +236,23 @@ def test_bench_scores_the_truth_as_perfect_and_a_shifted_fit_by_the_shift(tiny_d
             "methods": ["facefit"], "modes": ["given"]}
     run = bench.bench_scan(task)["runs"]["facefit (given)"]
     assert run["error"] is None and len(run["landmark_errors"]) == 38
-    # files store the truth to about 1e-4 mm
-    assert run["landmark_mean"] < 1e-3 and run["dense_face"]["p95"] < 1e-3 and run["dense_head"]["max"] < 1e-3
+    # files store the truth to about 1e-4 mm; the truth prn is Farkas' pronasale, not the generic's vertex
+    from facefit.generic import load_generic_head
+    from facefit.io import read_landmarks
+
+    errors = run["landmark_errors"]
+    assert max(e for n, e in errors.items() if n != "prn") < 1e-3
+    prn_truth = np.asarray(read_landmarks(tiny_db / "truth" / sid / "landmarks.json")[0]["prn"])
+    prn_vertex = truth_head[load_generic_head().points("landmarks")["prn"]]
+    assert errors["prn"] == pytest.approx(np.linalg.norm(prn_vertex - prn_truth), abs=1e-3)
+    assert run["dense_face"]["p95"] < 1e-3 and run["dense_head"]["max"] < 1e-3
     assert run["scan_to_fit"]["median"] < 1.0  # the scan samples the truth surface (plus scanner noise)
     shift[:] = [0.0, 3.0, 4.0]
     run = bench.bench_scan(task)["runs"]["facefit (given)"]
-    assert run["landmark_mean"] == pytest.approx(5.0, abs=1e-3) and run["dense_face"]["mean"] == pytest.approx(5.0, abs=1e-3)
+    shifted = [e for n, e in run["landmark_errors"].items() if n != "prn"]
+    assert shifted == pytest.approx([5.0] * len(shifted), abs=1e-3)
+    assert run["landmark_errors"]["prn"] == pytest.approx(np.linalg.norm(prn_vertex + shift - prn_truth), abs=1e-3)
+    assert run["dense_face"]["mean"] == pytest.approx(5.0, abs=1e-3)
     assert run["fold_overs"] == bench.bench_scan(task)["truth_fold_overs"]  # a translation folds nothing new
     assert not run["failed"]
 
