@@ -56,3 +56,27 @@ def test_real_scan_given_points_and_process(tmp_path, markup, facefit_home):
         assert (out / name).is_file(), name
     mtl = (out / "head.mtl").read_text()
     assert "map_Kd head_texture.png" in mtl and "ear_l" in mtl and "ear_r" in mtl
+
+
+def test_real_scan_with_noise_keeps_its_face_bound(facefit_home):
+    """james subdivided twice (1.1 mm edges) with 0.1 mm of Gaussian noise along its normals (the draw
+    that folded the most: tools/bench_real_noise.py's noisy_copy, seed 2): a dozen lip triangles flip, and
+    the fold repair grew every earlier patch with each pass, re-filling the mouth and chin unbound (visible
+    face 0.785). With only the folds still flipped growing their patch: 0.883 (noise-free 0.936)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from bench_real_noise import noisy_copy
+
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.mesh import Mesh
+    from facefit.register.decimate import subdivide_midpoint
+    from facefit.register.fit import fit_scan
+
+    scan, _ = read_scan(JAMES / "james.obj", units="mm")
+    V, F, T = subdivide_midpoint(scan.vertices, scan.faces, scan.uv, 2)
+    noisy = Mesh(noisy_copy(V, F, 0.1, seed=2), F, uv=T, texture=scan.texture)
+    res = fit_scan(noisy, landmarks=None, cfg=load_config())
+    assert res.report["scan_noise"]["sigma_mm"] == pytest.approx(0.1, rel=0.25)
+    assert res.report["visible_face_bound_fraction"] > 0.85

@@ -317,7 +317,7 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     touched = np.zeros(len(V), bool)
     best = (V.copy(), touched.copy())
     last = None
-    for _ in range(passes):
+    for k in range(passes):
         flipped = (face_normals(V, faces) * ref_n).sum(1) < 0
         if last is not None and flipped.sum() >= last:
             return best
@@ -327,10 +327,12 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
             break
         hit = np.zeros(len(V), bool)
         hit[faces[flipped].ravel()] = True
+        # a fold still there after k fills may need a wider patch (a gentler displacement gradient): only its
+        # patch grows, (k + 1) x rings rings around its corners; growing every earlier patch too re-filled
+        # 250-1400 vertices for a dozen lip folds on james with 0.1-0.2 mm of noise
+        for _ in range((k + 1) * rings):
+            hit |= (adj @ hit.astype(np.float64)) > 0
         touched |= hit
-        # a fold that a fill reduced may need a wider patch (a gentler displacement gradient): grow it
-        for _ in range(rings):
-            touched |= (adj @ touched.astype(np.float64)) > 0
         if fixed is not None:
             touched[fixed] = False
         V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
