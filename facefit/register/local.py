@@ -303,7 +303,8 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
                      passes: int, fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Unfold flipped triangles: where a triangle of vertices (n, 3) points against the same triangle
     of reference (n, 3) (the generic head after the similarity), its corners and `rings` rings around
-    them take the harmonic interpolation of the surrounding displacement (vertices - reference).
+    them take the harmonic interpolation of the surrounding displacement (vertices - reference); a fold
+    still there after k such fills gets (k + 1) x rings rings, the folds already undone keep their patch.
 
     fixed (k,) int: vertices that keep their position (given points). A pass that does not lower the
     count of flipped triangles ends the repair: the folds left (held by given points or the scan's own
