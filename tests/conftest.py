@@ -30,6 +30,24 @@ def pytest_configure(config):
     os.environ["FACEFIT_HOME"] = str(facefit_home())
 
 
+def _flat_grid(n: int = 15, spacing: float = 1.0):
+    """A flat n x n grid in the z = 0 plane: vertices (n^2, 3), faces (2 (n-1)^2, 3) facing +z."""
+    import numpy as np
+
+    x, y = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    F = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return V, F
+
+
+@pytest.fixture(scope="session")
+def flat_grid():
+    """flat_grid(n=15, spacing=1.0) -> (vertices (n^2, 3), faces (2 (n-1)^2, 3)): a flat grid facing +z."""
+    return _flat_grid
+
+
 @pytest.fixture(scope="session")
 def facefit_home() -> Path:
     """The FACEFIT_HOME folder with the MakeHuman assets in it (fetched on first use)."""

@@ -6,24 +6,14 @@ import numpy as np
 import pytest
 
 
-def _grid(n: int = 15, spacing: float = 1.0):
-    """A flat n x n grid in the z = 0 plane: vertices (n^2, 3), faces (2 (n-1)^2, 3) facing +z."""
-    x, y = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
-    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None, :]).ravel()
-    F = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
-    return V, F
-
-
-def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding():
+def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding(flat_grid):
     """A fold held by a fixed vertex (a given point pushed across its neighbours): no harmonic fill can
     undo it, so the repair must not grow its patch over the mesh (it re-filled 1123 vertices of a
     fit's mouth and chin); a fold of free vertices is still repaired."""
     from facefit.mesh import face_normals
     from facefit.register.local import repair_foldovers
 
-    ref, F = _grid()
+    ref, F = flat_grid()
     centre = 7 * 15 + 7
     V = ref.copy()
     V[centre, :2] += (2.6, 0.0)  # over its right neighbours: its triangles flip
@@ -38,7 +28,7 @@ def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding():
     assert touched[centre]
 
 
-def test_excluded_vertices_stay_unbound_and_follow_their_neighbours():
+def test_excluded_vertices_stay_unbound_and_follow_their_neighbours(flat_grid):
     """local_deform's exclude (hair, clothing): those vertices never bind, and take the harmonic fill of
     the bound displacements (here a uniform 2 mm shift onto the scan plane), not the scan point below."""
     from facefit.config import load_config, section
@@ -46,10 +36,10 @@ def test_excluded_vertices_stay_unbound_and_follow_their_neighbours():
     from facefit.register.config import LocalConfig
     from facefit.register.local import ScanSurface, local_deform
 
-    scan_v, scan_f = _grid(31, 1.0)
+    scan_v, scan_f = flat_grid(31, 1.0)
     scan_v[:, :2] -= 8.0
     surface = ScanSurface.build(Mesh(scan_v, scan_f))
-    fit_v, fit_f = _grid(15, 1.0)
+    fit_v, fit_f = flat_grid(15, 1.0)
     fit_v[:, 2] = 2.0  # 2 mm above the scan plane
     fit_v[7 * 15 + 7, 2] = 4.0  # a bump the scan does not have
     exclude = np.zeros(len(fit_v), bool)

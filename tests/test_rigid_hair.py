@@ -21,20 +21,10 @@ def rc():
     return section(load_config(), "register.rigid", RigidConfig)
 
 
-def _grid(n: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """A flat n x n grid in z = 0 (vertices (n*n, 3), faces (2(n-1)^2, 3))."""
-    x, y = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
-    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None, :]).ravel()
-    F = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
-    return V, F
-
-
-def test_projected_areas_count_a_rough_patch_as_its_smooth_area():
+def test_projected_areas_count_a_rough_patch_as_its_smooth_area(flat_grid):
     from facefit.register.rigid import projected_areas, sample_surface, triangle_areas
 
-    V, F = _grid(61, 1.0)
+    V, F = flat_grid(61, 1.0)
     rough = V[:, 0] > 30.0
     V[rough, 2] = np.random.default_rng(0).normal(0.0, 1.0, rough.sum())  # 1 mm range noise, 1 mm spacing
     up = np.tile([0.0, 0.0, 1.0], (len(F), 1))
