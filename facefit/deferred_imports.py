@@ -139,3 +139,23 @@ def plain_scipy_docstrings():
     finally:
         for m in patched:
             m.FunctionDoc = real[m]
+
+
+def lazy_exports(package: str, sources: dict[str, tuple[str, ...]]):
+    """(__getattr__, __dir__, __all__) for a package whose names ({submodule: (name, ...)}) are imported
+    from their submodule on first use (PEP 562): importing the package loads none of them."""
+    source_of = {name: module for module, names in sources.items() for name in names}
+    exported = [name for names in sources.values() for name in names]
+    namespace = sys.modules[package].__dict__
+
+    def __getattr__(name: str):
+        if name in source_of:
+            value = getattr(importlib.import_module(f"{package}.{source_of[name]}"), name)
+            namespace[name] = value
+            return value
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    def __dir__() -> list[str]:
+        return sorted(set(namespace) | set(exported))
+
+    return __getattr__, __dir__, exported

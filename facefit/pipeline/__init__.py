@@ -9,7 +9,7 @@ stage:     run_stage(stage, catalog, jobs, fn): skip complete jobs, claim, run, 
 layout:    DatabaseLayout(db): the folder names (scans/, truth/, fits/, model/, textures/); the scan a fit names
 config:    the [pipeline] and [demo] sections
 """
-import importlib
+from facefit.deferred_imports import lazy_exports
 
 # the names each submodule gives, imported on first use: `facefit fit` needs only the atomic writers of
 # cache, not the catalog (sqlite3), the executors (concurrent.futures, logging) or the stage runner
@@ -21,18 +21,4 @@ _SOURCES = {
     "layout": ("DatabaseLayout",),
     "stage": ("StageJob", "StageRecord", "StageSummary", "run_stage"),
 }
-_SOURCE_OF = {name: module for module, names in _SOURCES.items() for name in names}
-
-__all__ = [name for names in _SOURCES.values() for name in names]
-
-
-def __getattr__(name: str):
-    if name in _SOURCE_OF:
-        value = getattr(importlib.import_module(f"{__name__}.{_SOURCE_OF[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _SOURCES)
