@@ -255,14 +255,8 @@ class ScanLookup:
 
     @cached_property
     def vertex_normals(self) -> np.ndarray:
-        """(n, 3) the scan's area-weighted vertex normals (bincount: a third of np.add.at's time)."""
-        from ..mesh import face_normals
-
-        fn = face_normals(self.mesh.vertices, self.mesh.faces, unit=False)
-        f = self.mesh.faces.ravel()
-        n = len(self.mesh.vertices)
-        vn = np.stack([np.bincount(f, np.repeat(fn[:, k], 3), minlength=n) for k in range(3)], 1)
-        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        """(n, 3) the scan's area-weighted unit vertex normals, computed once per lookup."""
+        return self.mesh.vertex_normals()
 
 
 # --------------------------------------------------------------------------------------------
