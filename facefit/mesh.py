@@ -252,15 +252,29 @@ def _uniform_laplacian(n_vertices: int, faces: np.ndarray):
 
 
 def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """(n,) component label per vertex (isolated vertices get their own label)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components as cc
-
-    # two edges per face are enough to connect it; duplicate entries do no harm here
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
-    graph = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
-    return cc(graph, directed=False)[1]
+    """(n,) component label per vertex (isolated vertices get their own label), numbered by each
+    component's lowest vertex index (as scipy.sparse.csgraph numbers them). Union by the lower root
+    with pointer jumping in numpy: a few rounds on a scan, and no SciPy, whose sparse and csgraph
+    imports (0.2-0.5 s) would otherwise be the first thing the reading process of `facefit fit` waits for."""
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    root = np.arange(n_vertices)
+    # two edges per face are enough to connect it
+    a = np.concatenate([faces[:, 0], faces[:, 1]])
+    b = np.concatenate([faces[:, 1], faces[:, 2]])
+    while len(a):
+        ra, rb = root[a], root[b]
+        apart = ra != rb
+        if not apart.any():
+            break
+        a, b, ra, rb = a[apart], b[apart], ra[apart], rb[apart]
+        # every root here is a root (the jumps below end at roots): hook the higher onto the lower
+        np.minimum.at(root, np.maximum(ra, rb), np.minimum(ra, rb))
+        while True:
+            jumped = root[root]
+            if np.array_equal(jumped, root):
+                break
+            root = jumped
+    return np.unique(root, return_inverse=True)[1]
 
 
 def submesh(mesh: Mesh, face_mask: np.ndarray) -> tuple[Mesh, np.ndarray]:

@@ -332,3 +332,66 @@ def test_load_fit_resources_loads_what_the_fit_uses():
     assert load_generic_head.cache_info().currsize == 1 and len(shape_prior._LOADED) == 1
     for name in ("facefit.register.evidence", "facefit.register.profile", "facefit.register.hair", "cv2"):
         assert name in sys.modules
+
+
+def test_connected_components_equal_scipys_labels():
+    """mesh.connected_components (numpy, so that the reading process needs no SciPy) numbers the
+    components as scipy.sparse.csgraph does, label for label: random triangle soups (many small
+    pieces, isolated vertices) and a scan's mesh with its junk pieces."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components as scipy_cc
+
+    from facefit.mesh import connected_components
+
+    def reference(n, faces):
+        rows = np.concatenate([faces[:, 0], faces[:, 1]])
+        cols = np.concatenate([faces[:, 1], faces[:, 2]])
+        g = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
+        return scipy_cc(g, directed=False)[1]
+
+    rng = np.random.default_rng(4)
+    for n, m in ((50, 10), (2000, 700), (20000, 30000)):
+        faces = rng.integers(0, n, (m, 3))
+        np.testing.assert_array_equal(connected_components(n, faces), reference(n, faces))
+    mesh = _mesh(2)
+    # the sphere plus two shifted copies and 5 unused vertices: 3 pieces and 5 singletons
+    k = mesh.n_vertices
+    faces = np.concatenate([mesh.faces, mesh.faces + k, mesh.faces + 2 * k])
+    faces = rng.permutation(faces)
+    n = 3 * k + 5
+    got = connected_components(n, faces)
+    np.testing.assert_array_equal(got, reference(n, faces))
+    assert got.max() + 1 == 3 + 5
+    assert len(connected_components(4, np.zeros((0, 3), np.int64))) == 4
+
+
+def test_deferred_texture_is_the_texture_read_scan_decodes(tmp_path):
+    """read_scan(texture="defer") leaves the image unread and names it; attach_texture decodes the same
+    pixels read_scan(texture=True) gives (OBJ + MTL and PLY's TextureFile); a scan without one stays as
+    it is; the fit command's child reads that way, so it imports no OpenCV (nor SciPy for the cleanup)."""
+    from facefit.io import read_scan, write_mesh
+    from facefit.io.meshes import attach_texture
+
+    mesh = _mesh(1)
+    rng = np.random.default_rng(7)
+    mesh.uv = rng.random((mesh.n_vertices, 2))
+    mesh.texture = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    for name in ("scan.obj", "scan.ply"):
+        path = tmp_path / name
+        write_mesh(path, mesh, units="mm")
+        want, _ = read_scan(path, texture=True)
+        lazy, info = read_scan(path, texture="defer")
+        assert lazy.texture is None and Path(info["texture_file"]).is_file()
+        np.testing.assert_array_equal(lazy.vertices, want.vertices)
+        np.testing.assert_array_equal(attach_texture(lazy, info).texture, want.texture)
+    bare = tmp_path / "bare.obj"
+    write_mesh(bare, replace(mesh, texture=None, uv=None), units="mm")
+    plain, info = read_scan(bare, texture="defer")
+    assert "texture_file" not in info and attach_texture(plain, info) is plain
+    code = ("import sys; from facefit.config import load_config; from facefit.register.fit_cmd import _cleanup_for_fit;"
+            "import facefit.io as io; clean = _cleanup_for_fit(load_config()); before = set(sys.modules);"
+            f"mesh, info = io.read_scan({str(tmp_path / 'scan.obj')!r}, texture='defer'); clean(mesh, info);"
+            "new = set(sys.modules) - before;"
+            "print(sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
+    assert out.stdout.strip() == "[]", out.stdout

@@ -47,14 +47,15 @@ def read_scan(
     *,
     check_size: bool = True,
     allow_nonfinite: bool = False,
-    texture: bool = True,
+    texture: bool | str = True,
 ) -> tuple[Mesh, dict]:
     """Read a scan (mesh or point cloud) and return it in millimetres.
 
     units: "auto" (the units the file declares, e.g. a facefit-written file, else detected from
     the head's size) or "mm" | "cm" | "m" (checked against the size unless check_size is False).
     allow_nonfinite: keep NaN/inf vertices (for `facefit clean`); otherwise they are an error.
-    texture: False leaves the texture image unread (OBJ and PLY; mesh.texture None, uv kept).
+    texture: False leaves the texture image unread (OBJ and PLY; mesh.texture None, uv kept); "defer"
+    too, with info["texture_file"] naming the image that attach_texture(mesh, info) decodes.
 
     Returns (mesh, info) with info = {"units", "scale_to_mm", "units_detected", "units_source"
     ("given" | "file" | "detected"), "format", "path", "n_vertices", "n_faces", "warnings"}, and for an
@@ -102,6 +103,8 @@ def read_scan(
         info["uv_seam_vertices"] = meta["uv_seam_vertices"]
     if "corner_uv" in meta:
         info["corner_uv"] = meta["corner_uv"]  # (m, 3, 2) per-corner uv of an OBJ with uv seams
+    if "texture_file" in meta:
+        info["texture_file"] = meta["texture_file"]
     return mesh, info
 
 
@@ -153,9 +156,22 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, units: str = "mm") -> list[P
 # reading
 
 
-def read_mesh_raw(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+def attach_texture(mesh: Mesh, info: dict) -> Mesh:
+    """The mesh with the texture image that read_scan(..., texture="defer") left unread decoded
+    (info["texture_file"]), or the mesh itself when there is none (`facefit fit` reads the geometry in
+    a child process that need not import OpenCV, and decodes the image beside it)."""
+    from dataclasses import replace
+
+    from .images import read_image_rgb
+
+    if "texture_file" not in info:
+        return mesh
+    return replace(mesh, texture=read_image_rgb(Path(info["texture_file"])))
+
+
+def read_mesh_raw(path: Path, texture: bool | str = True) -> tuple[Mesh, dict]:
     """The file's mesh in its own units, and {"format", "units" (declared or None), "warnings"};
-    texture=False: OBJ and PLY texture images are not read."""
+    texture=False: OBJ and PLY texture images are not read ("defer": nor, but named in meta["texture_file"])."""
     path = Path(path)
     if not path.exists():
         raise FacefitError(f"{path} not found: give the path of an existing scan file")

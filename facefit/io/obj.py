@@ -151,9 +151,10 @@ def vertex_uv(n_vertices: int, fv: np.ndarray, vt: np.ndarray, ft: np.ndarray) -
     return uv, int(len(np.unique(fv.ravel()[seam])))
 
 
-def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+def read_obj(path: Path, texture: bool | str = True) -> tuple[Mesh, dict]:
     """texture=False: the texture image is not decoded (a fit needs the uv only: james' 2400 x 1600 JPEG
-    and OpenCV's import cost 0.1-0.2 s of a command)."""
+    and OpenCV's import cost 0.1-0.2 s of a command); "defer": not decoded either, its file named in
+    meta["texture_file"] (io.attach_texture decodes it later, in another process)."""
     data = path.read_bytes()
     units = declared_units(data[:4096])
     blocks = _line_blocks(data)
@@ -196,12 +197,22 @@ def read_obj(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
     image = None
     if uv is not None and texture:
         mtllibs = [s.strip() for s in _lines(blocks[b"mtllib"], b"mtllib")]
-        image = read_obj_texture(path, mtllibs, warnings)
+        image_file = obj_texture_file(path, mtllibs, warnings)
+        if image_file is not None and texture == "defer":
+            meta["texture_file"] = str(image_file)
+        elif image_file is not None:
+            image = read_image_rgb(image_file)
     return Mesh(vertices, fv, uv=uv, vertex_colors=colors, texture=image), meta
 
 
 def read_obj_texture(path: Path, mtllibs: list[str], warnings: list[str]) -> np.ndarray | None:
     """The first map_Kd image named by the OBJ's material libraries, RGB uint8, or None."""
+    image_file = obj_texture_file(path, mtllibs, warnings)
+    return None if image_file is None else read_image_rgb(image_file)
+
+
+def obj_texture_file(path: Path, mtllibs: list[str], warnings: list[str]) -> Path | None:
+    """The first map_Kd image file named by the OBJ's material libraries, or None."""
     for lib in mtllibs:
         mtl = path.parent / lib
         if not mtl.is_file():
@@ -218,7 +229,7 @@ def read_obj_texture(path: Path, mtllibs: list[str], warnings: list[str]) -> np.
             if not img_path.is_file():
                 warnings.append(f"texture {name} named by {lib} not found: read without texture")
                 return None
-            return read_image_rgb(img_path)
+            return img_path
     return None
 
 

@@ -63,9 +63,9 @@ def _fields(records: np.ndarray, names: tuple[str, ...], dtype) -> np.ndarray:
     return np.ascontiguousarray(recfunctions.structured_to_unstructured(records[list(names)]), dtype=dtype)
 
 
-def read_ply(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
+def read_ply(path: Path, texture: bool | str = True) -> tuple[Mesh, dict]:
     """Binary little-endian PLY with numpy (triangle faces); anything else through Open3D.
-    texture=False: the TextureFile image is not read."""
+    texture=False: the TextureFile image is not read; "defer": nor, but named in meta["texture_file"]."""
     data = path.read_bytes()
     fmt, elements, body, comments = parse_ply_header(data, path)
     units = None
@@ -122,7 +122,9 @@ def read_ply(path: Path, texture: bool = True) -> tuple[Mesh, dict]:
             image = None
             if uv is not None and texture_file and texture:
                 tp = path.parent / texture_file
-                if tp.is_file():
+                if tp.is_file() and texture == "defer":
+                    meta["texture_file"] = str(tp)
+                elif tp.is_file():
                     image = read_image_rgb(tp)
                 else:
                     meta["warnings"].append(f"texture {texture_file} not found beside {path.name}")

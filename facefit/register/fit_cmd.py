@@ -39,8 +39,9 @@ def run(args: argparse.Namespace) -> int:
     # the colour image is decoded only for the colour evidence (feature points); the fit writes uv, never
     # the image. The scan is read and cleaned by a child process while this one imports Open3D and SciPy
     # (forked before them: Open3D starts threads)
+    # the colour image is decoded here, not by the child: OpenCV's import would lengthen the reading
     reading = read_scan_in_background(args.scan, then=_cleanup_for_fit(cfg), units=args.units,
-                                      texture=section(cfg, "register.evidence").enabled)
+                                      texture="defer" if section(cfg, "register.evidence").enabled else False)
     import open3d  # noqa: F401  (~0.5 s of shared libraries: timed apart from the fit's own steps)
     import scipy.sparse.linalg  # noqa: F401
 
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     t_imports = t0 - t_imports
     scan, info = reading.result()
     t_read = time.perf_counter() - t0  # the wait for the reading left after the imports
+    scan, cleaned = _with_texture(scan, info, reading.then)
     landmarks = None
     if args.landmarks:
         from ..io.landmarks import landmarks_to_mm, read_landmarks
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         raw, lm_units = read_landmarks(args.landmarks)
         # a file that does not say its units is in the scan's frame and units
         landmarks = landmarks_to_mm(raw, lm_units or info["units"])
-    result = fit_scan(scan, landmarks, cfg, method=args.method, cleaned=reading.then)
+    result = fit_scan(scan, landmarks, cfg, method=args.method, cleaned=cleaned)
     result.report["scan"] = {"path": str(args.scan), "units": info["units"], "format": info.get("format"),
                              "units_detected": info.get("units_detected")}
     result.report["seconds"]["read"] = round(t_read, 4)
@@ -84,6 +86,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: {reason}", file=sys.stderr)
     _print_input_warnings(result.report)
     return 0
+
+
+def _with_texture(scan, info: dict, cleaned):
+    """(scan, cleaned) with the colour image the reading named (read_scan's texture="defer") decoded and
+    given to both: the cleaned mesh shares the scan's texture as the cleanup made it (cleanup.CleanedScan
+    or None)."""
+    import dataclasses
+
+    from ..io.meshes import attach_texture
+
+    textured = attach_texture(scan, info)
+    if textured is scan:
+        return scan, cleaned
+    if cleaned is not None:
+        cleaned = dataclasses.replace(cleaned, mesh=dataclasses.replace(cleaned.mesh, texture=textured.texture))
+    return textured, cleaned
 
 
 def _cleanup_for_fit(cfg: dict):
