@@ -61,6 +61,28 @@ def reference_tree(work: Path, commit: str, name: str = "ref") -> Path:
     return ref
 
 
+def population_scans(work: Path, n: int) -> dict:
+    """{"pop<i>": scan entry} for n full-resolution simulated subjects (make-db --n n --seed 1 in
+    WORK/db_pop): one scan says little of a stage whose work depends on the face (the pose search's
+    cascade runs on some subjects only)."""
+    from facefit.pipeline.cache import atomic_write_json
+
+    db = work / "db_pop"
+    if not all((db / "scans" / f"s{i:04d}").is_dir() for i in range(n)):
+        subprocess.run([sys.executable, "-m", "facefit.cli", "make-db", "--out", str(db), "--n", str(n), "--workers", "1",
+                        "--seed", "1"], check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    out = {}
+    for i in range(n):
+        sid = f"s{i:04d}"
+        truth = json.loads((db / "truth" / sid / "landmarks.json").read_text())["landmarks"]
+        truth = {k: np.asarray(v, float) for k, v in truth.items()}
+        given = work / "scans" / f"pop{i}_given.json"
+        atomic_write_json(given, {"units": "mm", "landmarks": {g: truth[g].tolist() for g in GIVEN}})
+        scan = next(p for p in (db / "scans" / sid).glob("scan.*") if p.suffix in (".obj", ".ply"))
+        out[f"pop{i}"] = {"scan": scan, "truth": truth, "given": given}
+    return out
+
+
 def make_scans(work: Path, james: Path | None, large_times: int, james_times: int) -> dict:
     """{label: {"scan", "truth" (landmarks dict or None), "given" (landmarks file)}} in WORK/scans."""
     from facefit.io import read_scan, write_mesh
@@ -178,6 +200,10 @@ def main(argv=None) -> int:
     p.add_argument("--james-subdivide", type=int, default=4, help="midpoint subdivisions of james (4: 6.4k -> 1.6M vertices; 0: none)")
     p.add_argument("--scans", nargs="+", choices=["sim", "sim_dense", "sl", "james", "james_dense"],
                    help="time only these scans (default: all that are made)")
+    p.add_argument("--population", type=int, default=0,
+                   help="also time this many other simulated 150k-vertex subjects (labels pop0, pop1, ...; "
+                        "--population-repeat runs each) and give the medians over them")
+    p.add_argument("--population-repeat", type=int, default=1, help="runs per version on each population scan")
     p.add_argument("--out", type=Path, help="write the markdown table here")
     p.add_argument("--only-make-scans", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -195,10 +221,13 @@ def main(argv=None) -> int:
         subprocess.run([sys.executable, __file__, "--only-make-scans", *(argv if argv is not None else sys.argv[1:])],
                        check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     scans = make_scans(work, james, args.subdivide, args.james_subdivide)  # made: only looked up
-    if args.only_make_scans:
-        return 0
     if args.scans:
         scans = {k: v for k, v in scans.items() if k in args.scans}
+    if args.population:
+        (work / "scans").mkdir(parents=True, exist_ok=True)
+        scans.update(population_scans(work, args.population))
+    if args.only_make_scans:
+        return 0
     load_start = os.getloadavg()
     versions = {"current": current, "reference": ref}
     first = next(iter(scans.values()))
@@ -209,7 +238,8 @@ def main(argv=None) -> int:
         n_vertices = None
         for mode in args.modes:
             given = s["given"] if mode == "given" else None
-            repeat = args.large_repeat if "dense" in label else args.repeat
+            repeat = (args.large_repeat if "dense" in label else
+                      args.population_repeat if label.startswith("pop") else args.repeat)
             walls = {v: [] for v in versions}
             cpus = {v: [] for v in versions}
             fits = {}
@@ -250,6 +280,23 @@ def main(argv=None) -> int:
                  f"{r['wall']['reference'] / r['wall']['current']:.2f} | {r['cpu']['current']:.2f} / {r['cpu']['reference']:.2f} | "
                  f"{r['cpu']['reference'] / r['cpu']['current']:.2f} | {r['load']:.1f} | "
                  f"{r['peak_mb']['current']:.0f} / {r['peak_mb']['reference']:.0f} | {cur} | {ref_t} |")
+    pop = {mode: [r for (label, m), r in rows.items() if label.startswith("pop") and m == mode] for mode in args.modes}
+    if any(pop.values()):
+        L += ["", f"Over the {args.population} population subjects (make-db --seed 1, full resolution; "
+              f"{args.population_repeat} run(s) per version each), wall seconds:", "",
+              "| mode | scans | vertices (median) | current median | current max | current at most 2.0 s | reference median | "
+              "reference / current (medians) | CPU current / reference (medians) | current vs truth mm (median) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+        for mode, rs in pop.items():
+            if not rs:
+                continue
+            cur = np.array([r["wall"]["current"] for r in rs])
+            refw = np.array([r["wall"]["reference"] for r in rs])
+            L.append(f"| {mode} | {len(rs)} | {np.median([r['vertices'] for r in rs]):.0f} | {np.median(cur):.2f} | "
+                     f"{cur.max():.2f} | {int((cur <= 2.0).sum())} of {len(rs)} | {np.median(refw):.2f} | "
+                     f"{np.median(refw) / np.median(cur):.2f} | {np.median([r['cpu']['current'] for r in rs]):.2f} / "
+                     f"{np.median([r['cpu']['reference'] for r in rs]):.2f} | "
+                     f"{np.median([r['truth_mm']['current'] for r in rs]):.3f} |")
     L += ["", "Dense scan against the original (large / small wall time of each version; landmark distances, "
           "mean / max over every model landmark, and over the inner face: all but " + ", ".join(OUTER) + "; mm):", "",
           "| scan | mode | current large/small (CPU) | reference large/small (CPU) | current dense vs reference dense (full resolution) | inner face | current dense vs current original | inner face | reference dense vs reference original | inner face |",

@@ -427,6 +427,28 @@ def make_databases(work: Path, n: int, seed: int, scanner: str, split_seed: int)
     return out
 
 
+def merged_toml(base: Path, over: Path) -> str:
+    """The TOML text of over's tables merged over base's (a key of both: over's), so that the overlay
+    may set keys of the sections the OOD overlay sets ([register.prior] ...)."""
+    import tomllib
+
+    from facefit.config import _merge
+
+    def flat(d: dict, prefix: str = ""):
+        leaves = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if leaves:
+            yield prefix, leaves
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}.{k}" if prefix else k)
+
+    merged = _merge(tomllib.loads(base.read_text()), tomllib.loads(over.read_text()))
+    lines = []
+    for table, leaves in flat(merged):
+        lines += ([f"[{table}]"] if table else []) + [f"{k} = {json.dumps(v)}" for k, v in leaves.items()] + [""]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, required=True, help="folder for the two databases (made once, reused)")
@@ -458,9 +480,8 @@ def main(argv: list[str] | None = None) -> int:
     dbs = make_databases(args.work, args.n, args.seed, args.scanner, args.split_seed)
     if args.extra_config:
         # both sets' fits see the overlay: the ID set alone, the OOD set after its own
-        extra = args.extra_config.read_text()
-        both = args.work / "ood_extra.toml"
-        both.write_text(Path(dbs["ood"][1]).read_text() + "\n" + extra)
+        both = args.work / f"ood_extra_{args.extra_config.stem}.toml"
+        both.write_text(merged_toml(Path(dbs["ood"][1]), args.extra_config))
         dbs = {"id": (dbs["id"][0], str(args.extra_config)), "ood": (dbs["ood"][0], str(both))}
     names = list(load_generic_head().points("landmarks"))
     load0 = os.getloadavg()[0]
