@@ -18,14 +18,7 @@ from pathlib import Path
 from .config import load_config, section
 from .errors import FacefitError
 from .head_config import AssetsConfig
-
-
-def facefit_home() -> Path:
-    """$FACEFIT_HOME, default $XDG_CACHE_HOME/facefit (~/.cache/facefit)."""
-    env = os.environ.get("FACEFIT_HOME")
-    if env:
-        return Path(env).expanduser()
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")).expanduser() / "facefit"
+from .home import facefit_home  # noqa: F401  (facefit.assets.facefit_home, as before)
 
 
 def assets_dir() -> Path:

@@ -259,12 +259,52 @@ def validate(cfg: dict) -> dict:
     return cfg
 
 
+def checked_stamp(*paths: str) -> Path | None:
+    """The file whose presence records that the configuration made of these TOML files (in order) passed
+    its checks with the present section classes: $FACEFIT_HOME/config-checked/<a hash of the files'
+    bytes and of the size and time of every module that defines a section class or a moved-keys table>.
+    Checking builds every section (importing ~15 modules: 40-50 ms of each command's start); a text
+    checked once need not be checked again until it or the code changes. None: a file is missing."""
+    from .home import facefit_home
+
+    h = hashlib.sha256()
+    try:
+        for p in paths:
+            data = Path(p).read_bytes()
+            h.update(len(data).to_bytes(8, "little") + data)
+        package = Path(__file__).resolve().parent
+        modules = {spec_.split(":")[0] for spec_ in (*SECTION_CLASSES.values(), *MOVED_KEY_TABLES)} | {__name__}
+        for module in sorted(modules):
+            where = package.joinpath(*module.split(".")[1:])
+            source = where.with_suffix(".py") if where.with_suffix(".py").is_file() else where / "__init__.py"
+            st = source.stat()
+            h.update(f"{module}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    except OSError:
+        return None
+    return facefit_home() / "config-checked" / h.hexdigest()
+
+
+def _record_checked(stamp: Path | None) -> None:
+    """Leave the stamp of a configuration that passed its checks (an unwritable cache: checked every time)."""
+    if stamp is None:
+        return
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.touch()
+    except OSError:
+        pass
+
+
 @lru_cache(maxsize=8)
 def _validated_once(default_path: str) -> None:
+    stamp = checked_stamp(default_path)
+    if stamp is not None and stamp.is_file():
+        return
     try:
         validate(_read_toml(default_path))
     except FacefitError as exc:
         raise FacefitError(f"the default configuration {default_path} is invalid ({exc}): reinstall facefit") from None
+    _record_checked(stamp)
 
 
 def load_config(user_path: str | os.PathLike | None = None) -> dict:
@@ -289,6 +329,9 @@ def _merged_checked(default_path: str, user_path: str, mtime_ns: int | None) -> 
     check costs ~5 ms, and load_config is called by every stage). Callers must copy the result."""
     cfg = _read_toml(default_path)
     over = _read_toml(user_path)
+    stamp = checked_stamp(default_path, user_path)
+    if stamp is not None and stamp.is_file():
+        return _merge(cfg, over)
     try:
         check_overlay(cfg, over)
     except FacefitError as exc:
@@ -298,6 +341,7 @@ def _merged_checked(default_path: str, user_path: str, mtime_ns: int | None) -> 
         validate(cfg)
     except FacefitError as exc:
         raise FacefitError(f"{user_path}: {exc}") from None
+    _record_checked(stamp)
     return cfg
 
 

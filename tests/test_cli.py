@@ -155,6 +155,33 @@ def test_a_configuration_with_a_typo_or_a_bad_value_is_refused_when_read(tmp_pat
     assert expected in _one_line_error(capsys, "status")
 
 
+def test_a_checked_configuration_is_stamped_and_a_changed_one_checked_again(tmp_path, monkeypatch):
+    """load_config records a configuration that passed its checks (config.checked_stamp) and skips them
+    for the same files and code; a file changed to a bad value is refused all the same, and a bad one
+    never gets a stamp."""
+    import facefit.config as C
+    from facefit.errors import FacefitError
+
+    monkeypatch.setenv("FACEFIT_HOME", str(tmp_path / "home"))
+    user = tmp_path / "my.toml"
+    user.write_text("[demo]\nn_subjects = 3\n")
+    C._validated_once.cache_clear()
+    C.load_config(str(user))
+    stamp = C.checked_stamp(str(C.DEFAULT_CONFIG), str(user))
+    assert stamp is not None and stamp.is_file()
+    assert C.checked_stamp(str(C.DEFAULT_CONFIG)).is_file()
+    assert C.load_config(str(user))["demo"]["n_subjects"] == 3  # from the stamp: the same merge
+    user.write_text("[demo]\nn_subjects = 0\n")
+    for _ in range(2):
+        C._read_toml.cache_clear()  # as a new process: the files read again
+        C._merged_checked.cache_clear()
+        with pytest.raises(FacefitError, match="n_subjects = 0 is outside"):
+            C.load_config(str(user))
+        assert not C.checked_stamp(str(C.DEFAULT_CONFIG), str(user)).exists()
+    C._read_toml.cache_clear()
+    C._merged_checked.cache_clear()
+
+
 def test_demo_with_no_subjects_exits_2(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "out"), "--n", "0"]) == 2
     assert "--n 0" in _one_line_error(capsys, "demo")
