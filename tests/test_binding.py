@@ -28,6 +28,51 @@ def test_fold_repair_leaves_a_fold_it_cannot_undo_to_the_unfolding(flat_grid):
     assert touched[centre]
 
 
+UNFOLD = dict(area_fraction=0.1, max_passes=300, step_edges=0.25, reach_edges=2.0)
+
+
+def test_fold_repair_holds_a_pinned_vertex_beside_a_fold(flat_grid):
+    """A pinned feature point (raised 1 mm, as the warp put it on its detection) two vertices from a fold
+    of free vertices: the repair's re-fill took it back to the surrounding displacement (the pinned
+    ch and ex of OOD s0002 moved 1-3 mm so); held, it stays exactly on its point and the fold is undone
+    around it. A pinned vertex that is itself the fold (pushed across its neighbours) is released."""
+    from facefit.mesh import face_normals
+    from facefit.register.local import repair_and_unfold, repair_foldovers
+
+    ref, F = flat_grid()
+    centre, pin = 7 * 15 + 7, 7 * 15 + 9
+    V = ref.copy()
+    V[centre, :2] += (2.6, 0.0)
+    V[pin, 2] += 1.0
+    free, touched = repair_foldovers(V, ref, F, rings=2, passes=8)
+    assert touched[pin] and np.linalg.norm(free[pin] - V[pin]) > 0.5  # the old repair moved it
+    r = repair_and_unfold(V, ref, ref, F, 2, 8, UNFOLD, 0.25, held={pin: V[pin].copy()})
+    assert np.array_equal(r.vertices[pin], V[pin])
+    assert not len(r.released) and not r.touched[pin]
+    assert not ((face_normals(r.vertices, F) * face_normals(ref, F)).sum(1) < 0).any()
+    # holding the folded vertex itself cannot undo its fold: it is released and re-filled
+    r = repair_and_unfold(V, ref, ref, F, 2, 8, UNFOLD, 0.25, held={centre: V[centre].copy()})
+    assert r.released.tolist() == [centre]
+    assert not ((face_normals(r.vertices, F) * face_normals(ref, F)).sum(1) < 0).any()
+
+
+def test_folding_pins_are_those_near_the_extra_patch(facefit_home):
+    """folding_pins: of the pinned points only those within the rings of the patch the repair re-filled
+    with the pins (and not without), or whose holding folded, are unpinned; the rule before dropped all."""
+    from facefit.generic import load_generic_head
+    from facefit.register.features import model_points
+    from facefit.register.fit import folding_pins
+
+    head = load_generic_head()
+    pts = model_points(head)
+    used = {n: head.vertices[pts[n]] for n in ("en_l", "en_r", "ch_l", "ch_r", "li", "prn")}
+    extra = np.zeros(head.n_vertices, bool)
+    extra[pts["li"]] = True  # a patch at the lower lip
+    out = folding_pins(used, extra, [pts["en_r"]], head, rings=2)
+    assert set(out) == {"li", "en_r"}
+    assert "left a fold" in out["en_r"] and "rings" in out["li"]
+
+
 def test_excluded_vertices_stay_unbound_and_follow_their_neighbours(flat_grid):
     """local_deform's exclude (hair, clothing): those vertices never bind, and take the harmonic fill of
     the bound displacements (here a uniform 2 mm shift onto the scan plane), not the scan point below."""

@@ -80,3 +80,32 @@ def test_real_scan_with_noise_keeps_its_face_bound(facefit_home):
     res = fit_scan(noisy, landmarks=None, cfg=load_config())
     assert res.report["scan_noise"]["sigma_mm"] == pytest.approx(0.1, rel=0.25)
     assert res.report["visible_face_bound_fraction"] > 0.85
+
+
+def test_real_scan_with_noise_unpins_only_the_folding_points(markup, facefit_home):
+    """james subdivided, 0.3 mm of noise (seed 0): pinning the colour and shape points folds the face
+    (the repair re-filled 857 vertices, none without the pins), and the rule before unpinned every point:
+    the prior's features, crisp 10 at 3.55 mm against the markup (2.0-2.2 on the draws that kept them).
+    Unpinning only the points near the extra re-filled patch keeps the others pinned: 2.26 mm."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from bench_real_noise import noisy_copy
+
+    from facefit.config import load_config
+    from facefit.io import read_scan
+    from facefit.mesh import Mesh
+    from facefit.register.decimate import subdivide_midpoint
+    from facefit.register.fit import fit_scan
+
+    scan, _ = read_scan(JAMES / "james.obj", units="mm")
+    V, F, T = subdivide_midpoint(scan.vertices, scan.faces, scan.uv, 2)
+    res = fit_scan(Mesh(noisy_copy(V, F, 0.3, seed=0), F, uv=T, texture=scan.texture), landmarks=None,
+                   cfg=load_config())
+    ev = res.report["evidence"]
+    assert ev["pinned"] and ev["unpinned_points"]
+    kept = set(ev["used"]) - set(ev["unpinned_points"])
+    assert len(kept) >= 5 and "li" in kept, ev
+    crisp = float(np.mean([np.linalg.norm(res.landmarks[n] - markup[n]) for n in CRISP]))
+    assert crisp < 2.8, crisp
+    assert res.report["foldovers"] == 0

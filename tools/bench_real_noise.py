@@ -18,9 +18,10 @@ measured:
 * the crisp 10 landmarks against james's markup, and how far they moved from the noise-free copy's fit.
 
     python tools/bench_real_noise.py --james ../shared/real-scans/james [--sigmas 0 0.05 0.1 0.2 0.3]
-        [--times 2] [--raw] [--extra-config my.toml] [--json out.json]
+        [--seeds 0 1 2] [--times 2] [--raw] [--extra-config my.toml] [--json out.json]
 
---raw also fits the scan as it is (4.3 mm facets). Printed: a markdown table.
+--raw also fits the scan as it is (4.3 mm facets). --seeds: one noise draw per seed and sigma (the
+spread of the crisp 10 across draws is printed after the table). Printed: a markdown table.
 """
 from __future__ import annotations
 
@@ -98,6 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--james", type=Path, required=True, help="the real scan's folder (james.obj)")
     ap.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.3],
                     help="sd of the noise added along the normals, mm (0: the subdivided copy as it is)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="noise draws (noisy_copy seeds) per sigma")
     ap.add_argument("--times", type=int, default=2, help="midpoint subdivision rounds (2: 4.3 -> 1.1 mm edges)")
     ap.add_argument("--raw", action="store_true", help="also fit the scan as it is")
     ap.add_argument("--extra-config", type=Path, help="a TOML overlay for every fit")
@@ -116,13 +118,16 @@ def main(argv=None) -> int:
     V, F, T = subdivide_midpoint(scan.vertices, scan.faces, scan.uv, a.times)
     clean_lm = None
     for sigma in sorted(a.sigmas):
-        Vn = noisy_copy(V, F, sigma) if sigma > 0 else V
-        copy = Mesh(Vn, F, uv=T, texture=scan.texture)
-        m = measure(copy, cfg, markup, V, F, clean_lm, head)
-        if sigma == 0:
-            clean_lm = m["landmarks"]
-        rows.append({"copy": f"subdivided x{a.times}", "sigma_mm": sigma, "edge_mm": sampled_median_edge(Vn, F), **m})
-        print(f"bench_real_noise: sigma {sigma}: { {k: v for k, v in m.items() if k != 'landmarks'} }", file=sys.stderr, flush=True)
+        for seed in (a.seeds if sigma > 0 else [None]):
+            Vn = noisy_copy(V, F, sigma, seed) if sigma > 0 else V
+            copy = Mesh(Vn, F, uv=T, texture=scan.texture)
+            m = measure(copy, cfg, markup, V, F, clean_lm, head)
+            if sigma == 0:
+                clean_lm = m["landmarks"]
+            name = f"subdivided x{a.times}" + ("" if seed is None or len(a.seeds) == 1 else f", seed {seed}")
+            rows.append({"copy": name, "sigma_mm": sigma, "seed": seed, "edge_mm": sampled_median_edge(Vn, F), **m})
+            print(f"bench_real_noise: sigma {sigma} seed {seed}: { {k: v for k, v in m.items() if k != 'landmarks'} }",
+                  file=sys.stderr, flush=True)
 
     def f(x, fmt=".3f"):
         return "-" if x is None else format(x, fmt)
@@ -142,6 +147,13 @@ def main(argv=None) -> int:
               f"{f(s2f)} | {ex} | {f(true_ex, '+.3f')} | {f(r.get('scan_to_clean_surface_mm'))} | "
               f"{f(r.get('fit_to_clean_surface_mm'))} | {r['crisp_mm']:.2f} | {f(r.get('crisp_moved_mm'), '.2f')} | "
               f"{r['visible_bound']:.3f} | {r['cpu_s']:.1f} |")
+    noisy = [r for r in rows if r["sigma_mm"]]
+    if len(noisy) > 1:
+        crisp = np.array([r["crisp_mm"] for r in noisy])
+        vis = np.array([r["visible_bound"] for r in noisy])
+        print(f"\nnoisy draws: {len(noisy)}; crisp 10 vs markup mm: mean {crisp.mean():.2f}, sd {crisp.std():.2f}, "
+              f"range {crisp.min():.2f}-{crisp.max():.2f}; visible face bound: mean {vis.mean():.3f}, "
+              f"min {vis.min():.3f}")
     if a.json:
         from facefit.pipeline.cache import atomic_write_json
 

@@ -309,6 +309,9 @@ class EvidenceConfig(Section):
     accept_worse: float = spec(range=POS)
     pin_warp: bool = spec()
     max_repaired_vertices: int = spec(range=(0, None))
+    hold_pins: bool = spec()
+    unpin: str = spec(choices=("folding", "all"))
+    pin_rings: int = spec(range=(0, None))
 
 
 @dataclass(frozen=True)

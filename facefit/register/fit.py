@@ -37,7 +37,7 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_normals
+from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_adjacency, vertex_normals
 from .config import (
     METHODS,
     EvidenceConfig,
@@ -62,8 +62,7 @@ from .local import (
     hair_vertices,
     local_deform,
     nonrigid_refine,
-    repair_foldovers,
-    unfold_triangles,
+    repair_and_unfold,
 )
 from .rigid import (
     RigidPose,
@@ -251,6 +250,8 @@ class LocalFit:
     foldover_repaired: int = 0
     given_slid_mm: float | None = None
     hair: dict | None = None  # the hair and clothing test (local.hair_vertices): None when it did not run
+    repaired: np.ndarray | None = None  # (n,) bool: the vertices the fold-over repair re-filled
+    pins_released: tuple = ()  # the pinned vertices the repair re-filled: holding them folded (local.repair_holding)
 
 
 @dataclass(frozen=True)
@@ -530,7 +531,8 @@ class EvidenceRefit:
     warp), refit whether the prior re-fit with them as anchors was kept, mean_mm_before / after the
     fit's and the re-fit's mean closest-point distances, pinned whether they pin the warp,
     unpinned_repaired the vertices the fold-over repair re-filled when they did and the fit was redone
-    without them ([register.evidence] max_repaired_vertices: more than that many beyond the fit without them)."""
+    without them, or without those near the extra re-filled patch ([register.evidence] max_repaired_vertices:
+    more than that many beyond the fit without them; unpinned {name: why} says which)."""
 
     detections: tuple
     used: dict
@@ -541,6 +543,8 @@ class EvidenceRefit:
     unpinned_repaired: int | None = None
     geometry: tuple = ()  # the geometric detections (shape_evidence.py), apart: the confidence reads the colour ones
     sources: dict | None = None  # {name: "colour", "geometry" or "colour+geometry"} of used (None: all colour)
+    unpinned: dict | None = None  # {name: why} the points no longer pinning the warp (their pinning folded)
+    released: tuple = ()  # pinned points the fold repair re-filled, since holding them there folded
 
     def source(self, name: str) -> str:
         return (self.sources or {}).get(name, "colour")
@@ -554,8 +558,14 @@ class EvidenceRefit:
             out["geometry_detections"] = detections_report(list(self.geometry), self.used)
             out["sources"] = {n: self.source(n) for n in sorted(self.used)}
         if self.unpinned_repaired is not None:
+            which = "them" if not self.pinned else "the points near the extra re-filled patch"
             out["unpinned"] = (f"pinned, the fold-over repair re-filled {self.unpinned_repaired} vertices: "
-                               "fitted again without pinning them")
+                               f"fitted again without pinning {which}")
+        if self.unpinned:
+            out["unpinned_points"] = dict(self.unpinned)
+        if self.released:
+            out["released_by_repair"] = {n: "held through the fold repair it left a fold: re-filled as any vertex"
+                                         for n in self.released}
         if self.mean_mm_before is not None:
             out.update(mean_mm_before=round(self.mean_mm_before, 4), mean_mm_after=round(self.mean_mm_after, 4))
         return out
@@ -639,7 +649,7 @@ def count_foldovers(vertices: np.ndarray, faces: np.ndarray, reference_normals: 
 
 def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurface, anchors: dict | None,
               cfg: LocalConfig, unfold_cfg: UnfoldConfig, bind_normal_deg: float, texture_cfg=None,
-              hair_rows: np.ndarray | None = None) -> LocalFit:
+              hair_rows: np.ndarray | None = None, pins: dict | None = None, pin_rings: int = 2) -> LocalFit:
     """Step 5 from start (n, 3): every vertex to its closest scan point where it binds (the rest by a
     harmonic fill), triangles flipped against fold_ref (n, 3) re-filled against it (the prior fit where
     there is one: a re-fill against the generic head would flatten the prior's creases over a whole
@@ -649,7 +659,10 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
     With [register.local] hair_from_colour and a textured scan, the vertices the first projection put
     on hair or clothing (local.hair_vertices, texture_cfg the [texture] section's test) are projected
     again unbound: the scalp under hair keeps the prior's shape. hair_rows (n,) bool: vertices found on
-    hair before the prior's later rounds ([register.hair] unbind), never bound."""
+    hair before the prior's later rounds ([register.hair] unbind), never bound. pins {vertex: (3,) scan
+    point}: the vertices the warp pinned to the scan's feature points, held there by the fold repair and
+    the unfolding as given points are, except those whose holding leaves a fold within pin_rings rings
+    (local.repair_and_unfold: those are re-filled, LocalFit.pins_released)."""
     faces = head.faces
     ref_n = face_normals(fold_ref, faces)
     out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
@@ -665,20 +678,13 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
             out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
                                exclude=removed if hair_rows is None else removed | hair_rows)
     V, uv, bound, distance = out["vertices"], out["uv"], out["bound"], out["distance"]
-    fixed = None if anchors is None else np.fromiter(anchors, np.int64)
-    V, touched = repair_foldovers(V, fold_ref, faces, cfg.foldover_rings, cfg.foldover_passes, fixed=fixed)
-    generic_on_fit = apply_transform(procrustes(head.vertices, V, scale=True), head.vertices)
+    given_idx = None if anchors is None else np.fromiter(anchors, np.int64)
     u = unfold_cfg
     unfold = dict(area_fraction=u.area_fraction, max_passes=u.max_passes, step_edges=u.step_edges,
                   reach_edges=u.reach_edges)
-    V, unfolded = unfold_triangles(V, generic_on_fit, faces, fixed=fixed, **unfold)
-    slid = None
-    if fixed is not None and count_foldovers(V, faces, face_normals(generic_on_fit, faces)):
-        pinned = V[fixed]
-        V, again = unfold_triangles(V, generic_on_fit, faces, fixed=fixed, fixed_reach_edges=u.given_reach_edges,
-                                    **unfold)
-        unfolded |= again
-        slid = round(float(np.linalg.norm(V[fixed] - pinned, axis=1).max()), 3)
+    r = repair_and_unfold(V, fold_ref, head.vertices, faces, cfg.foldover_rings, cfg.foldover_passes, unfold,
+                          u.given_reach_edges, fixed=given_idx, held=pins, release_rings=pin_rings)
+    V, touched, unfolded, slid, released = r.vertices, r.touched, r.unfolded, r.given_slid_mm, r.released
     if unfolded.any():  # the moved corners read the scan where they now are
         c = surface.closest(V[unfolded])
         distance[unfolded] = c["distance"]
@@ -686,7 +692,8 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
             uv[unfolded & bound] = c["uv"][bound[unfolded]]
     bound &= ~touched
     uv[touched] = np.nan
-    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid, hair)
+    return LocalFit(V, uv, bound, distance, None, int(unfolded.sum()), int(touched.sum()), slid, hair, touched,
+                    tuple(int(i) for i in released))
 
 
 def face_vertex_mask(head, cfg: RigidConfig) -> np.ndarray:
@@ -976,6 +983,82 @@ def feature_step(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Given
     return FeatureStep(G, None, (), NonrigidFit(auto_fit, A, nr_rep), features)
 
 
+def _pin_vertices(ev: "EvidenceRefit | None", head, cfg: EvidenceConfig, used: dict | None = None) -> dict | None:
+    """{model vertex: (3,) scan point} of the points pinning the warp (ev.used, or used), held by the fold
+    repair with [register.evidence] hold_pins; None when there are none or they are not held."""
+    used = (ev.used if ev is not None and ev.pinned else {}) if used is None else used
+    if not used or not cfg.hold_pins:
+        return None
+    pts = model_points(head)
+    return {pts[n]: np.asarray(p, np.float64) for n, p in used.items()}
+
+
+def _pin_names(used: dict, vertices, head) -> tuple[str, ...]:
+    """The names among used {name: (3,)} whose model vertex is in vertices (k,) int."""
+    pts = model_points(head)
+    v = set(int(i) for i in vertices)
+    return tuple(n for n in sorted(used) if pts[n] in v)
+
+
+def folding_pins(used: dict, extra: np.ndarray, released, head, rings: int) -> dict[str, str]:
+    """{name: why} of the pinned points (used {name: (3,)}) to unpin: those within rings rings (of the
+    model's mesh) of extra (n,) bool, the vertices the repair re-filled with the pins and not without them,
+    and those whose holding the repair released (released (k,) int vertices)."""
+    pts = model_points(head)
+    near = np.asarray(extra, bool).copy()
+    adj = vertex_adjacency(len(near), head.faces)
+    for _ in range(rings):
+        near |= (adj @ near.astype(np.float64)) > 0
+    rel = set(int(i) for i in released)
+    out = {}
+    for n in sorted(used):
+        if pts[n] in rel:
+            out[n] = "holding it through the fold repair left a fold"
+        elif near[pts[n]]:
+            out[n] = f"within {rings} rings of the patch the fold repair re-filled only with the points pinned"
+    return out
+
+
+def _unpin_folding(local: LocalFit, warp: Warp, step: FeatureStep, head, surface: ScanSurface, anchors: dict | None,
+                   fc: FitConfig, hair_rows: np.ndarray | None) -> tuple[LocalFit, Warp, FeatureStep]:
+    """The pinned fit's repair re-filled more than [register.evidence] max_repaired_vertices: the fit
+    without the pinned points tells what of it the pinning did (hair, a cap's edge or a crease of the scan
+    re-fill both fits alike). When the pinning re-fills that many more, the points pinned near the extra
+    patch (folding_pins; with unpin = "folding") are unpinned and the fit redone with the others; when
+    that still re-fills too many more, or with unpin = "all", every point is unpinned (the fit without
+    them; the prior re-fit, when kept, stays). Returns (local, warp, step) of the fit kept."""
+    ev, ec = step.evidence, fc.evidence
+    repaired = local.foldover_repaired
+    plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
+    plain_local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
+                            fc.surface.bind_normal_deg, fc.texture, hair_rows)
+    if repaired - plain_local.foldover_repaired <= ec.max_repaired_vertices:
+        released = _pin_names(ev.used, local.pins_released, head)
+        return local, warp, dataclasses.replace(step, evidence=dataclasses.replace(ev, released=released))
+    why = f"pinned, the fold-over repair re-filled {repaired} vertices ({plain_local.foldover_repaired} without pins)"
+    if ec.unpin == "folding":
+        extra = local.repaired & ~plain_local.repaired
+        folding = folding_pins(ev.used, extra, local.pins_released, head, ec.pin_rings)
+        kept = {n: p for n, p in ev.used.items() if n not in folding}
+        if folding and kept:
+            features = with_evidence(step.plain_features, kept, head)
+            some = warp_to_points(step.base, features, fc.warp, fc.rbf)
+            some_local = local_fit(some.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
+                                   fc.surface.bind_normal_deg, fc.texture, hair_rows,
+                                   pins=_pin_vertices(ev, head, ec, kept), pin_rings=ec.pin_rings)
+            if some_local.foldover_repaired - plain_local.foldover_repaired <= ec.max_repaired_vertices:
+                unpinned = {n: f"{w} ({why})" for n, w in folding.items()}
+                evidence = dataclasses.replace(ev, used=ev.used if ev.refit else kept, unpinned=unpinned,
+                                                unpinned_repaired=repaired,
+                                               released=_pin_names(kept, some_local.pins_released, head))
+                return some_local, some, dataclasses.replace(step, features=features, evidence=evidence)
+    unpinned = {n: f"every point unpinned ({why}; with the others kept the repair still re-filled too many)"
+                if ec.unpin == "folding" else f"every point unpinned ({why})" for n in sorted(ev.used)}
+    evidence = dataclasses.replace(ev, used={} if not ev.refit else ev.used, pinned=False, unpinned=unpinned,
+                                   unpinned_repaired=repaired)
+    return plain_local, plain, dataclasses.replace(step, features=step.plain_features, evidence=evidence)
+
+
 def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: GivenPoints | None, fc: FitConfig,
                   head, method: str) -> PoseFit:
     """Steps 3-5 and the quality from a rigid pose."""
@@ -1019,23 +1102,16 @@ def fit_from_pose(pose: RigidPose, scan: Mesh, surface: ScanSurface, given: Give
             kept_out = step.hair.weights(fc.hair.prior_weight, fc.hair.colour_prior_weight, fc.hair.rough_share) < 1.0
             hair_report = {**step.hair.report, "kept_out_of_prior": int(kept_out.sum()),
                            "unbound": 0 if hair_rows is None else int(hair_rows.sum())}
-        local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
-                          fc.surface.bind_normal_deg, fc.texture, hair_rows)
         ev = step.evidence
-        if ev is not None and ev.pinned and ev.used and local.foldover_repaired > fc.evidence.max_repaired_vertices:
-            repaired = local.foldover_repaired
-            # the repair re-filled a large patch: the fit without the pinned points tells what of it the
-            # pinning did (hair, a cap's edge or a crease of the scan re-fill both fits alike)
-            plain = warp_to_points(step.base, step.plain_features, fc.warp, fc.rbf)
-            plain_local = local_fit(plain.vertices, step.base, head, surface, anchors, fc.local, fc.unfold,
-                                    fc.surface.bind_normal_deg, fc.texture, hair_rows)
-            if repaired - plain_local.foldover_repaired > fc.evidence.max_repaired_vertices:
-                # the points pinned where the warp cannot take the face without folding it: the fit without
-                # them (the prior re-fit, when kept, stays)
-                local, warp = plain_local, plain
-                step = dataclasses.replace(step, features=step.plain_features,
-                                           evidence=dataclasses.replace(ev, used={} if not ev.refit else ev.used,
-                                                                        pinned=False, unpinned_repaired=repaired))
+        pinning = ev is not None and ev.pinned and bool(ev.used)
+        local = local_fit(start, step.base if use_prior else G, head, surface, anchors, fc.local, fc.unfold,
+                          fc.surface.bind_normal_deg, fc.texture, hair_rows, pins=_pin_vertices(ev, head, fc.evidence),
+                          pin_rings=fc.evidence.pin_rings)
+        if pinning and local.foldover_repaired > fc.evidence.max_repaired_vertices:
+            local, warp, step = _unpin_folding(local, warp, step, head, surface, anchors, fc, hair_rows)
+        elif pinning and local.pins_released:
+            step = dataclasses.replace(step, evidence=dataclasses.replace(
+                ev, released=_pin_names(ev.used, local.pins_released, head)))
         local = dataclasses.replace(local, refinement=refinement)
     seconds["local_deformation"] = time.perf_counter() - t0
 

@@ -340,6 +340,77 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
     return V, touched
 
 
+@dataclass(frozen=True)
+class HeldRepair:
+    """repair_and_unfold's result: vertices (n, 3); touched (n,) bool the vertices the fold repair
+    re-filled; unfolded (n,) bool those the unfolding moved; given_slid_mm how far the fixed (given)
+    points slid to undo a fold pinned by them (None: no such fold); released (r,) int the held vertices
+    let go because holding them left a fold."""
+
+    vertices: np.ndarray
+    touched: np.ndarray
+    unfolded: np.ndarray
+    given_slid_mm: float | None
+    released: np.ndarray
+
+
+def repair_and_unfold(vertices: np.ndarray, fold_ref: np.ndarray, generic: np.ndarray, faces: np.ndarray,
+                      rings: int, passes: int, unfold: dict, given_reach_edges: float,
+                      fixed: np.ndarray | None = None, held: dict[int, np.ndarray] | None = None,
+                      release_rings: int = 2, release_extra: bool = True) -> HeldRepair:
+    """The fold repairs of a local fit (vertices (n, 3)): repair_foldovers against fold_ref (n, 3), then
+    unfold_triangles against generic (n, 3) brought onto the result by its best similarity (unfold:
+    its area_fraction, max_passes, step_edges, reach_edges). fixed (j,) int (given points) keep their
+    position, or where a fold remains pinned by them slide at most given_reach_edges.
+
+    held {vertex: (3,) position} (the points pinning the warp) are put back there (the projection may
+    have moved them) and kept as the given points are, boundary conditions of the re-fill, wherever that
+    leaves no fold: a held vertex within release_rings rings of a fold left at the end is released
+    (left where the projection put it, re-filled as any vertex) and both repairs are done again from
+    vertices, until no fold is left near a held one."""
+    from ..mesh import apply_transform, procrustes
+
+    base = np.empty(0, np.int64) if fixed is None else np.asarray(fixed, np.int64)
+    held = held or {}
+    h_idx = np.fromiter(held, np.int64, len(held))
+    h_pos = np.array([held[i] for i in h_idx], np.float64).reshape(-1, 3)
+    released = np.empty(0, np.int64)
+    adj = vertex_adjacency(len(vertices), faces) if len(h_idx) else None
+    free_touched = None
+    if len(h_idx) and release_extra:
+        _, free_touched = repair_foldovers(vertices, fold_ref, faces, rings, passes, fixed=fixed)
+    while True:
+        kept = ~np.isin(h_idx, released)
+        keep = h_idx[kept]
+        both = np.union1d(base, keep).astype(np.int64)
+        fix = both if len(both) else None
+        V0 = np.asarray(vertices, np.float64).copy()
+        V0[keep] = h_pos[kept]
+        V, touched = repair_foldovers(V0, fold_ref, faces, rings, passes, fixed=fix)
+        ref = apply_transform(procrustes(generic, V, scale=True), generic)
+        V, unfolded = unfold_triangles(V, ref, faces, fixed=fix, **unfold)
+        ref_n = face_normals(ref, faces)
+        slid = None
+        if fix is not None and ((face_normals(V, faces) * ref_n).sum(1) < 0).any():
+            pinned = V[fix]
+            V, again = unfold_triangles(V, ref, faces, fixed=fix, fixed_reach_edges=given_reach_edges, **unfold)
+            unfolded |= again
+            if len(base):  # the given points' slide (a held one may slide as far)
+                given = np.isin(fix, base)
+                slid = round(float(np.linalg.norm(V[fix[given]] - pinned[given], axis=1).max()), 3)
+        folded = (face_normals(V, faces) * ref_n).sum(1) < 0
+        extra = np.zeros(len(V), bool) if free_touched is None else touched & ~free_touched
+        if not len(keep) or not (folded.any() or extra.any()):
+            return HeldRepair(V, touched, unfolded, slid, released)
+        near = extra.copy()
+        near[faces[folded].ravel()] = True
+        for _ in range(release_rings):
+            near |= (adj @ near.astype(np.float64)) > 0
+        if not near[keep].any():
+            return HeldRepair(V, touched, unfolded, slid, released)
+        released = np.union1d(released, keep[near[keep]])
+
+
 def unfold_triangles(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray, area_fraction: float,
                      max_passes: int, step_edges: float, reach_edges: float, fixed: np.ndarray | None = None,
                      fixed_reach_edges: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
