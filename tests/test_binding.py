@@ -33,8 +33,8 @@ UNFOLD = dict(area_fraction=0.1, max_passes=300, step_edges=0.25, reach_edges=2.
 
 def test_fold_repair_holds_a_pinned_vertex_beside_a_fold(flat_grid):
     """A pinned feature point (raised 1 mm, as the warp put it on its detection) two vertices from a fold
-    of free vertices: the repair's re-fill took it back to the surrounding displacement (the pinned
-    ch and ex of OOD s0002 moved 1-3 mm so); held, it stays exactly on its point and the fold is undone
+    of free vertices: the repair's re-fill took it back to the surrounding displacement (OOD s0002's
+    pinned ch moved 0.5-0.8 mm so, s0015's en_r 5.8 mm); held, it stays exactly on its point and the fold is undone
     around it. A pinned vertex that is itself the fold (pushed across its neighbours) is released."""
     from facefit.mesh import face_normals
     from facefit.register.local import repair_and_unfold, repair_foldovers

@@ -84,7 +84,8 @@ def test_real_scan_with_noise_keeps_its_face_bound(facefit_home):
 
 def test_real_scan_with_noise_unpins_only_the_folding_points(markup, facefit_home):
     """james subdivided, 0.3 mm of noise (seed 0): pinning the colour and shape points folds the face
-    (the repair re-filled 857 vertices, none without the pins), and the rule before unpinned every point:
+    (the repair re-fills 464 vertices holding them, 857 not, none without the pins), and the rule before
+    unpinned every point:
     the prior's features, crisp 10 at 3.55 mm against the markup (2.0-2.2 on the draws that kept them).
     Unpinning only the points near the extra re-filled patch keeps the others pinned: 2.26 mm."""
     import sys

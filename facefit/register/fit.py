@@ -251,7 +251,7 @@ class LocalFit:
     given_slid_mm: float | None = None
     hair: dict | None = None  # the hair and clothing test (local.hair_vertices): None when it did not run
     repaired: np.ndarray | None = None  # (n,) bool: the vertices the fold-over repair re-filled
-    pins_released: tuple = ()  # the pinned vertices the repair re-filled: holding them folded (local.repair_holding)
+    pins_released: tuple = ()  # the pinned vertices the repair re-filled: holding them folded (local.repair_and_unfold)
 
 
 @dataclass(frozen=True)
@@ -544,7 +544,7 @@ class EvidenceRefit:
     geometry: tuple = ()  # the geometric detections (shape_evidence.py), apart: the confidence reads the colour ones
     sources: dict | None = None  # {name: "colour", "geometry" or "colour+geometry"} of used (None: all colour)
     unpinned: dict | None = None  # {name: why} the points no longer pinning the warp (their pinning folded)
-    released: tuple = ()  # pinned points the fold repair re-filled, since holding them there folded
+    released: tuple = ()  # pinned points the fold repair re-filled, since holding them folded (still pinning the warp)
 
     def source(self, name: str) -> str:
         return (self.sources or {}).get(name, "colour")
@@ -564,7 +564,8 @@ class EvidenceRefit:
         if self.unpinned:
             out["unpinned_points"] = dict(self.unpinned)
         if self.released:
-            out["released_by_repair"] = {n: "held through the fold repair it left a fold: re-filled as any vertex"
+            out["released_by_repair"] = {n: ("holding it through the fold repair left a fold or grew the re-filled patch: "
+                                             "re-filled as any vertex, still pinning the warp")
                                          for n in self.released}
         if self.mean_mm_before is not None:
             out.update(mean_mm_before=round(self.mean_mm_before, 4), mean_mm_after=round(self.mean_mm_after, 4))
@@ -661,8 +662,8 @@ def local_fit(start: np.ndarray, fold_ref: np.ndarray, head, surface: ScanSurfac
     again unbound: the scalp under hair keeps the prior's shape. hair_rows (n,) bool: vertices found on
     hair before the prior's later rounds ([register.hair] unbind), never bound. pins {vertex: (3,) scan
     point}: the vertices the warp pinned to the scan's feature points, held there by the fold repair and
-    the unfolding as given points are, except those whose holding leaves a fold within pin_rings rings
-    (local.repair_and_unfold: those are re-filled, LocalFit.pins_released)."""
+    the unfolding as given points are, except those whose holding leaves a fold, or grows the re-filled
+    patch, within pin_rings rings (local.repair_and_unfold: those are re-filled, LocalFit.pins_released)."""
     faces = head.faces
     ref_n = face_normals(fold_ref, faces)
     out = local_deform(start, faces, surface, cfg, bind_normal_deg, reference_normals=ref_n, anchors=anchors,
@@ -1013,7 +1014,7 @@ def folding_pins(used: dict, extra: np.ndarray, released, head, rings: int) -> d
     out = {}
     for n in sorted(used):
         if pts[n] in rel:
-            out[n] = "holding it through the fold repair left a fold"
+            out[n] = "holding it through the fold repair left a fold or grew the re-filled patch"
         elif near[pts[n]]:
             out[n] = f"within {rings} rings of the patch the fold repair re-filled only with the points pinned"
     return out
@@ -1049,7 +1050,7 @@ def _unpin_folding(local: LocalFit, warp: Warp, step: FeatureStep, head, surface
             if some_local.foldover_repaired - plain_local.foldover_repaired <= ec.max_repaired_vertices:
                 unpinned = {n: f"{w} ({why})" for n, w in folding.items()}
                 evidence = dataclasses.replace(ev, used=ev.used if ev.refit else kept, unpinned=unpinned,
-                                                unpinned_repaired=repaired,
+                                               unpinned_repaired=repaired,
                                                released=_pin_names(kept, some_local.pins_released, head))
                 return some_local, some, dataclasses.replace(step, features=features, evidence=evidence)
     unpinned = {n: f"every point unpinned ({why}; with the others kept the repair still re-filled too many)"

@@ -357,7 +357,7 @@ class HeldRepair:
 def repair_and_unfold(vertices: np.ndarray, fold_ref: np.ndarray, generic: np.ndarray, faces: np.ndarray,
                       rings: int, passes: int, unfold: dict, given_reach_edges: float,
                       fixed: np.ndarray | None = None, held: dict[int, np.ndarray] | None = None,
-                      release_rings: int = 2, release_extra: bool = True) -> HeldRepair:
+                      release_rings: int = 2) -> HeldRepair:
     """The fold repairs of a local fit (vertices (n, 3)): repair_foldovers against fold_ref (n, 3), then
     unfold_triangles against generic (n, 3) brought onto the result by its best similarity (unfold:
     its area_fraction, max_passes, step_edges, reach_edges). fixed (j,) int (given points) keep their
@@ -365,9 +365,11 @@ def repair_and_unfold(vertices: np.ndarray, fold_ref: np.ndarray, generic: np.nd
 
     held {vertex: (3,) position} (the points pinning the warp) are put back there (the projection may
     have moved them) and kept as the given points are, boundary conditions of the re-fill, wherever that
-    leaves no fold: a held vertex within release_rings rings of a fold left at the end is released
-    (left where the projection put it, re-filled as any vertex) and both repairs are done again from
-    vertices, until no fold is left near a held one."""
+    does not fold: a held vertex within release_rings rings of a fold left at the end, or of a vertex
+    the repair re-filled that the repair holding none of them leaves bound (holding a mouth corner grew
+    the lips' patch by 150-200 vertices on james with noise), is released (left where the projection
+    put it, re-filled as any vertex) and both repairs are done again from vertices, until no held
+    vertex is so."""
     from ..mesh import apply_transform, procrustes
 
     base = np.empty(0, np.int64) if fixed is None else np.asarray(fixed, np.int64)
@@ -377,7 +379,7 @@ def repair_and_unfold(vertices: np.ndarray, fold_ref: np.ndarray, generic: np.nd
     released = np.empty(0, np.int64)
     adj = vertex_adjacency(len(vertices), faces) if len(h_idx) else None
     free_touched = None
-    if len(h_idx) and release_extra:
+    if len(h_idx):  # what the repair re-fills holding none of them: a held one must not make it re-fill more
         _, free_touched = repair_foldovers(vertices, fold_ref, faces, rings, passes, fixed=fixed)
     while True:
         kept = ~np.isin(h_idx, released)
