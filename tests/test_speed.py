@@ -395,3 +395,43 @@ def test_deferred_texture_is_the_texture_read_scan_decodes(tmp_path):
             "print(sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_bind_near_skips_only_vertices_that_cannot_bind():
+    """shape_prior.bind_near asks the scan only for vertices that may lie within the distance limit
+    (a vertex d from the scan, moved by r, is at least d - r from it): what binds, and where, is
+    bind_vertices' exactly, and vertices far off the scan are not asked again."""
+    from facefit.register import local
+    from facefit.register.shape_prior import bind_near
+
+    scan = _mesh(4)
+    surface = local.ScanSurface.build(scan)
+    rng = np.random.default_rng(3)
+    # model vertices around the scan sphere: most within a few mm, a third 20-40 mm outside it
+    d = rng.normal(size=(600, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    radius = np.where(rng.random(600) < 0.33, 110.0, 85.0) + rng.normal(0, 3, 600)
+    V = d * radius[:, None]
+    N = d
+    c0, known = bind_near(surface, V, N, 10.0, 60.0)
+    asked = []
+    real = local.ScanSurface.closest
+
+    def counting(self, points):
+        asked.append(len(points))
+        return real(self, points)
+
+    for step in range(3):
+        V = V + rng.normal(0, 0.7, V.shape)  # the fit's next update moves every vertex a little
+        local.ScanSurface.closest = counting
+        try:
+            got, known = bind_near(surface, V, N, 10.0, 60.0, known)
+        finally:
+            local.ScanSurface.closest = real
+        want = local.bind_vertices(surface, V, N, 10.0, 60.0)
+        np.testing.assert_array_equal(got["bound"], want["bound"])
+        ok = want["bound"]
+        for key in ("point", "normal", "distance"):
+            np.testing.assert_array_equal(got[key][ok], want[key][ok])
+        assert np.isinf(got["distance"][~ok]).sum() > 0
+    assert 0 < max(asked) < 0.8 * len(V)  # the far third is not asked again

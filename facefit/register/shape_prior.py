@@ -236,6 +236,42 @@ def nearest_vertex_planes(vertices: np.ndarray, vertex_normal: np.ndarray, point
     return uq, Nm, Pm, cnt
 
 
+# a distance bound this much over the limit is trusted (the closest points are found in float32: ~1e-5 mm)
+_BOUND_MARGIN_MM = 1e-3
+
+
+def bind_near(surface, vertices: np.ndarray, normals: np.ndarray, max_distance: float, max_normal_deg: float,
+              known: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
+    """local.bind_vertices of vertices (n, 3) with unit normals (n, 3), asking the scan only for those
+    that may bind. known: (positions (n, 3), distances (n,)) of the same vertices where they were last
+    asked: a vertex moved by r from where it lay d from the scan is at least d - r from it now (the
+    distance to a surface changes no faster than the point moves), so one beyond max_distance that way
+    cannot bind and is not asked (its entries: bound False, distance inf, point and normal NaN, as
+    none of them binds). The far vertices (the back of the head off a frontal scan, the neck under
+    the scan's edge) are the slowest closest-point queries. Returns (the dict, known updated)."""
+    from .local import bind_vertices
+
+    if known is None:
+        c = bind_vertices(surface, vertices, normals, max_distance, max_normal_deg)
+        return c, (vertices.copy(), c["distance"].copy())
+    at, dist = known
+    ask = ~(dist - np.linalg.norm(vertices - at, axis=1) > max_distance + _BOUND_MARGIN_MM)
+    if ask.all():
+        c = bind_vertices(surface, vertices, normals, max_distance, max_normal_deg)
+        return c, (vertices.copy(), c["distance"].copy())
+    part = bind_vertices(surface, vertices[ask], normals[ask], max_distance, max_normal_deg)
+    n = len(vertices)
+    c = {"point": np.full((n, 3), np.nan), "distance": np.full(n, np.inf), "normal": np.full((n, 3), np.nan),
+         "border": np.zeros(n, bool), "bound": np.zeros(n, bool),
+         "uv": None if part["uv"] is None else np.full((n, 2), np.nan)}
+    for key, value in part.items():
+        if value is not None:
+            c[key][ask] = value
+    at, dist = at.copy(), dist.copy()
+    at[ask], dist[ask] = vertices[ask], part["distance"]
+    return c, (at, dist)
+
+
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: PriorConfig,
                     bind_normal_deg: float, anchors: dict[int, np.ndarray] | None = None,
                     vertex_weight: np.ndarray | None = None, coefficients: np.ndarray | None = None,
@@ -258,8 +294,6 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     lambdas on); anchor_weight overrides cfg.anchor_weight (points found on the scan, not given).
     scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
     Returns the PriorFit."""
-    from .local import bind_vertices
-
     n = len(prior.mean)
     # float32: the fit reads the (3n, k) basis a few times per update, and memory traffic is its cost
     B = prior.basis32(cfg.remove_similarity).reshape(n, 3, -1)
@@ -291,12 +325,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     mean_mm = float("inf")
     # a coarse partial scan's stiffer schedule is lambda_scale x the configured one
     schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights))
+    known = None  # where each data vertex was last asked for its closest point, and its distance then
     for lam, dmax, sym_w in schedule[first_round:]:
         for _ in range(cfg.inner):
             X = shape(c)
             V = apply_transform(S, X)
             vn = vertex_normals(V, faces)
-            c_ = bind_vertices(surface, V[sel], vn[sel], dmax, bind_normal_deg)
+            c_, known = bind_near(surface, V[sel], vn[sel], dmax, bind_normal_deg, known)
             ok = c_["bound"]
             if ok.sum() < cfg.min_bound_vertices and not len(a_idx):
                 raise FacefitError(f"no face found: only {int(ok.sum())} generic-head vertices are near the scan: "
