@@ -249,3 +249,132 @@ def test_outer_eye_corner_at_the_middle_of_a_blunt_end(evidence_cfg):
         assert np.linalg.norm(e[:2]) < 0.3, (name, e)  # a pixel (0.25 mm) and the drawing's texel
     for name, e in err[0.0].items():
         assert e[1] > 0.5, (name, e)
+
+
+# the generic head's mouth corners (the prior's mean shape): 49.8 mm apart, as the drawn lips' 48
+MEAN_MOUTH = {"ch_l": np.array([24.9, -45.0, 0.0]), "ch_r": np.array([-24.9, -45.0, 0.0])}
+
+
+def _mouth_dets(tex, prior, cfg, mean_shape=MEAN_MOUTH) -> dict:
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, _ = _plane(draw=False)
+    return {d.name: d for d in colour_features(V, F, uv, tex, prior, cfg, mean_shape=mean_shape)[0]}
+
+
+def _draw(tex, poly_mm, color) -> None:
+    """Fill a polygon given in head-frame mm (k, 2) into the plane's texture."""
+    import cv2
+
+    px, x0, y1 = 0.2, -60.0, 20.0
+    poly = np.asarray(poly_mm, np.float64)
+    cv2.fillPoly(tex, [np.round(np.c_[(poly[:, 0] - x0) / px, (y1 - poly[:, 1]) / px]).astype(np.int32)], color)
+
+
+def test_mouth_much_wider_than_the_prior_is_kept(evidence_cfg):
+    """OOD s0004: lips 53 mm wide where the prior fit's mouth is 40 (its corners 6-7 mm medial and 4-5
+    forward of them). The prior-relative rule counted that narrowness twice (the width factor, 0.45,
+    times the offset's, 0.55) and refused both corners; judged by what the width change leaves, both
+    are kept within 1 mm of the drawn corners, at a lower confidence than with the prior on them."""
+    _, _, _, tex = _plane()
+    truth = _truth()
+    prior = dict(truth)
+    prior["ch_l"] = truth["ch_l"] + np.array([-6.0, 0.0, 4.5])
+    prior["ch_r"] = truth["ch_r"] + np.array([6.0, 0.0, 4.5])
+    dets = _mouth_dets(tex, prior, evidence_cfg)
+    near = _mouth_dets(tex, truth, evidence_cfg)
+    for n in ("ch_l", "ch_r"):
+        assert dets[n].accepted, dets[n]
+        assert np.linalg.norm(dets[n].point - truth[n]) < 1.0, dets[n]
+        assert dets[n].offset_mm > 7.0  # the old rule's offset factor: 1 - 0.5 x 7.4 / 8
+        assert evidence_cfg.min_confidence <= dets[n].confidence < near[n].confidence - 0.2, (dets[n], near[n])
+    # the same without the mean shape (colour_features' default): the pair's check alone keeps them
+    assert all(_mouth_dets(tex, prior, evidence_cfg, None)[n].accepted for n in ("ch_l", "ch_r"))
+
+
+@pytest.mark.parametrize("extra_mm", [8.0, 9.0, 10.0])
+def test_one_mouth_corner_moved_is_refused(evidence_cfg, extra_mm):
+    """A wrong detection: lip-coloured shadow running on from the left corner, so that ch_l is found
+    8-10 mm lateral of the drawn corner (the prior on the truth). The pair's width change leaves half of
+    that on both corners: ch_l, as far from its own prior point, is refused; ch_r, on its prior point,
+    is kept; ls and li, found at the middle of the lips' extent (4-5 mm off the midline), are refused
+    with it (pair_residual_mm as loose as the offset limit, 8 mm, would take the wrong corner)."""
+    _, _, _, tex = _plane()
+    tex = tex.copy()
+    cx, cy = MOUTH
+    x = cx + MOUTH_HALF[0]
+    _draw(tex, [[x - 3, cy + 1.0], [x + extra_mm, cy + 0.6], [x + extra_mm, cy - 0.6], [x - 3, cy - 1.0]], LIPS)
+    truth = _truth()
+    cfg = dataclasses.replace(evidence_cfg, mouth_margin_mm=14.0)  # a window that reaches the shadow's end
+    dets = _mouth_dets(tex, truth, cfg)
+    assert abs(dets["ch_l"].point[0] - (truth["ch_l"][0] + extra_mm)) < 1.0, dets["ch_l"]  # the detector is fooled
+    assert not dets["ch_l"].accepted and "symmetric" in dets["ch_l"].why, dets["ch_l"]
+    assert dets["ch_r"].accepted and np.linalg.norm(dets["ch_r"].point - truth["ch_r"]) < 1.0, dets["ch_r"]
+    for n in ("ls", "li"):  # found at the middle of the lips' extent, half the shadow's length off the midline
+        assert not dets[n].accepted and "midline" in dets[n].why, dets[n]
+    loose = _mouth_dets(tex, truth, dataclasses.replace(cfg, pair_residual_mm=cfg.max_offset_mm))["ch_l"]
+    assert loose.accepted, loose  # the test can fail: a limit as loose as the offset's (8 mm) takes it
+
+
+def test_mouth_found_on_the_nostrils_is_refused(evidence_cfg):
+    """A wrong detection: pale lips, and dark nostrils (two blobs joined by the columella's shadow)
+    12 mm above the prior's mouth, found in their place (a search reaching that far): every point is
+    refused, the corners for their shift (what no width change explains) and their 26 mm separation."""
+    _, _, _, tex = _plane(draw=False)
+    tex = tex.copy()
+    cx, cy = MOUTH
+    ny = cy + 12.0
+    import cv2
+
+    px, x0, y1 = 0.2, -60.0, 20.0
+    for sx in (-1, 1):
+        cv2.ellipse(tex, (int((cx + sx * 8.0 - x0) / px), int((y1 - ny) / px)), (int(5.0 / px), int(2.5 / px)),
+                    0, 0, 360, (90, 45, 40), -1)
+    _draw(tex, [[cx - 4, ny + 1], [cx + 4, ny + 1], [cx + 4, ny - 1], [cx - 4, ny - 1]], (110, 60, 50))
+    cfg = dataclasses.replace(evidence_cfg, seed_mm=14.0)
+    dets = _mouth_dets(tex, _truth(), cfg)
+    assert dets["ch_l"].point is not None and abs(dets["ch_l"].point[1] - ny) < 2.0, dets["ch_l"]  # fooled
+    for n in ("ch_l", "ch_r", "ls", "li"):
+        assert not dets[n].accepted, dets[n]
+    # the pair's check by itself, without the mean shape's width range
+    dets = _mouth_dets(tex, _truth(), cfg, None)
+    for n in ("ch_l", "ch_r"):
+        assert not dets[n].accepted and "symmetric" in dets[n].why, dets[n]
+
+
+def test_mouth_corners_far_off_the_mean_shapes_width_are_refused(evidence_cfg):
+    """Symmetric corners (no pair residual) 20 % closer together than mouth_width_range allows against the
+    mean shape's are refused; the same lips with a mean shape of their own width are kept."""
+    _, _, _, tex = _plane()
+    truth = _truth()
+    narrow = {n: p * [evidence_cfg.mouth_width_range[1] * 1.25, 1.0, 1.0] for n, p in MEAN_MOUTH.items()}
+    dets = _mouth_dets(tex, truth, evidence_cfg, narrow)
+    for n in ("ch_l", "ch_r"):
+        assert not dets[n].accepted and "mean shape" in dets[n].why, dets[n]
+    assert all(_mouth_dets(tex, truth, evidence_cfg)[n].accepted for n in ("ch_l", "ch_r"))
+
+
+def test_eye_corner_on_the_eyebrow_is_refused(evidence_cfg):
+    """A wrong detection: the left eye's fissure pale (no sclera in the texture) and a dark brow 3 mm
+    above the prior's en-ex line: what the detector finds there is refused, not taken for the eye."""
+    _, _, _, tex = _plane(draw=False)
+    tex = tex.copy()
+    truth = _truth()
+    for side, (cx, cy) in EYE.items():
+        if side == "r":
+            import cv2
+
+            px, x0, y1 = 0.2, -60.0, 20.0
+            cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(EYE_HALF[0] / px), int(EYE_HALF[1] / px)),
+                        0, 0, 360, WHITE, -1)
+            cv2.ellipse(tex, (int((cx - x0) / px), int((y1 - cy) / px)), (int(3.5 / px), int(3.5 / px)), 0, 0, 360, IRIS, -1)
+    cx, cy = EYE["l"]
+    _draw(tex, [[cx - 16, cy + 3.0], [cx + 18, cy + 4.5], [cx + 18, cy + 7.5], [cx - 16, cy + 6.0]], (70, 50, 40))
+    from facefit.register.evidence import colour_features
+
+    V, F, uv, _ = _plane(draw=False)
+    dets = {d.name: d for d in colour_features(V, F, uv, tex, truth, evidence_cfg)[0]}
+    for n in ("en_l", "ex_l"):
+        assert not dets[n].accepted, dets[n]
+    for n in ("en_r", "ex_r"):
+        assert dets[n].accepted, dets[n]

@@ -302,6 +302,8 @@ class EvidenceConfig(Section):
     lip_darkness: float = spec(range=POS)
     midline_mm: float = spec(range=POS)
     mouth_width_tolerance: float = spec(range=(0.01, None))
+    mouth_width_range: tuple[float, ...] = spec(range=POS, doc="[low, high] of the mouth corners' separation / the mean shape's")
+    pair_residual_mm: float = spec(range=POS)
     mouth_holes_join: bool = spec()
     corner_end_mm: float = spec(range=(0.0, None))
     anchor_weight: float = spec(range=POS)
@@ -309,6 +311,13 @@ class EvidenceConfig(Section):
     accept_worse: float = spec(range=POS)
     pin_warp: bool = spec()
     max_repaired_vertices: int = spec(range=(0, None))
+
+    def __post_init__(self):
+        from ..errors import FacefitError
+
+        if len(self.mouth_width_range) != 2 or not self.mouth_width_range[0] < self.mouth_width_range[1]:
+            raise FacefitError(f"register.evidence mouth_width_range {list(self.mouth_width_range)}: give [low, high] "
+                               "with low < high (the corners' separation against the mean shape's, e.g. [0.7, 1.3])")
 
 
 @dataclass(frozen=True)

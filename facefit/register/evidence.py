@@ -252,18 +252,49 @@ def _reject(names, why: str, source: str = "colour") -> list[Detection]:
 
 
 def _checked(name: str, point: np.ndarray | None, prior: np.ndarray, confidence: float, max_offset_mm: float,
-             min_confidence: float, why: str) -> Detection:
+             min_confidence: float, why: str, residual_mm: float | None = None,
+             max_residual_mm: float | None = None) -> Detection:
     """A Detection of point against the prior's point (3,): accepted when found, within max_offset_mm
-    and at least min_confidence; the confidence falls linearly with the offset."""
+    and at least min_confidence; the confidence falls linearly with the offset. residual_mm (a corner
+    of a symmetric pair: the lesser of its pair_residuals and its image-plane offset): what neither the
+    prior's point nor a change of the pair's width explains; it takes the offset's place in the
+    confidence and in the check (refused over max_residual_mm; its depth, the scan's surface, within
+    max_offset_mm of the prior's), so that a face wider than the prior's is not refused for being
+    wider twice, once by the width factor in confidence and again by its corners' distance."""
     if point is None:
         return Detection(name, None, 0.0, float("nan"), False, "colour", "no surface at the found pixel")
     off = float(np.linalg.norm(point - prior))
-    conf = float(np.clip(confidence * (1.0 - 0.5 * off / max_offset_mm), 0.0, 1.0))
-    if off > max_offset_mm:
+    judged = off if residual_mm is None else float(residual_mm)
+    conf = float(np.clip(confidence * (1.0 - 0.5 * judged / max_offset_mm), 0.0, 1.0))
+    if residual_mm is None and off > max_offset_mm:
         return Detection(name, point, conf, off, False, "colour", f"{off:.1f} mm from the prior's point (over {max_offset_mm})")
+    depth = float(abs(point[2] - prior[2]))
+    if residual_mm is not None and depth > max_offset_mm:
+        return Detection(name, point, conf, off, False, "colour", f"{depth:.1f} mm in depth from the prior's point (over {max_offset_mm})")
+    if residual_mm is not None and judged > max_residual_mm:
+        return Detection(name, point, conf, off, False, "colour",
+                         f"{judged:.1f} mm off the prior's point, and off it moved by the pair's width change (over "
+                         f"{max_residual_mm}): neither the prior's corner nor a symmetric change of the feature's width")
     if conf < min_confidence:
         return Detection(name, point, conf, off, False, "colour", f"weak evidence ({why}, confidence {conf:.2f})")
     return Detection(name, point, conf, off, True, "colour", why)
+
+
+def pair_residuals(points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, float]:
+    """What a symmetric change of a pair's width does not explain. points (2, 3) the detected pair (e.g.
+    ch_l, ch_r), prior (2, 3) the prior's; returns ((2,) float mm, each detection's image-plane (x, y)
+    distance from its prior point moved outward along the prior pair's axis by half the change of the
+    pair's separation; the detected separation / the prior's). A mouth wider than the prior's leaves
+    both residuals small; one corner moved by d (a wrong detection) leaves d / 2 on both, a feature
+    found elsewhere (the mouth on the nostrils) its whole shift."""
+    a = prior[0, :2] - prior[1, :2]
+    w0 = max(float(np.linalg.norm(a)), 1e-9)
+    u = a / w0
+    w = float(np.linalg.norm(points[0, :2] - points[1, :2]))
+    half = (w - w0) / 2
+    res = np.array([np.linalg.norm(points[0, :2] - (prior[0, :2] + half * u)),
+                    np.linalg.norm(points[1, :2] - (prior[1, :2] - half * u))])
+    return res, w / w0
 
 
 def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceConfig, side: str) -> list[Detection]:
@@ -342,12 +373,16 @@ def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceC
     return out
 
 
-def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[Detection]:
+def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig, mean_shape: dict | None = None) -> list[Detection]:
     """The mouth corners (ch_l, ch_r) and the lips' midpoints on the vermilion border (ls, li) from the
     colour image: the window around the prior's ch_l, ch_r, ls, li ({name: (3,)} head frame) split by
     Otsu on redness (Lab a*) plus darkness; the lips are the component through the prior's mouth
     centre, the corners the middles of its lateral ends (mask_end; corner_end_mm 0: the extreme pixels),
-    ls and li its top and bottom at the midline."""
+    ls and li its top and bottom at the midline. The corners, both found, are checked as a pair
+    (pair_residuals: what the width change leaves, over [register.evidence] pair_residual_mm refused)
+    and, with mean_shape ({name: (3,)} the prior's mean shape, head frame), their separation against
+    the mean shape's (outside mouth_width_range refused): a mouth far wider than the prior fit's is
+    kept when it is symmetric and of an adult's width, at the width factor's lower confidence."""
     names = ("ch_l", "ch_r", "ls", "li")
     P = np.array([prior[n][:2] for n in names])
     m = float(cfg.mouth_margin_mm)
@@ -409,14 +444,14 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
         picks["ls"] = (lr[k], lc[k])
         k = int(max(bottom.values(), key=lambda i: (lr[i], -abs(lxy[i, 0] - mid))))
         picks["li"] = (lr[k], lc[k])
-    out = []
+    found, refused = {}, {}
     for name in names:
         if name not in picks:
-            out += _reject([name], "no lip pixels at the midline")
+            refused[name] = _reject([name], "no lip pixels at the midline")[0]
             continue
         r, c = (int(v) for v in picks[name])
         if _on_edge(r, c, comp.shape):
-            out += _reject([name], "the lips run to the window's edge (the prior's mouth is far off)")
+            refused[name] = _reject([name], "the lips run to the window's edge (the prior's mouth is far off)")[0]
             continue
         rc = (r + rs.start, c + cs.start)
         if name in ("ch_l", "ch_r") and cfg.corner_end_mm > 0:  # the middle of the mouth's lateral end, on its edge
@@ -430,8 +465,39 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig) -> list[De
         else:
             # a corner at a hole's end: the surface at the hole's rim next to it
             p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
-        out.append(_checked(name, p, prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why))
-    return out
+        found[name] = p
+    residual = {}
+    if found.get("ch_l") is not None and found.get("ch_r") is not None:
+        # both corners: each is judged by what the mouth's width change leaves (a symmetric pair), the
+        # width itself once, by the confidence's width factor and against the mean shape's range
+        res, _ = pair_residuals(np.array([found["ch_l"], found["ch_r"]]), np.array([prior["ch_l"], prior["ch_r"]]))
+        # the better of the two explanations: the prior's corner moved by the width change, or the prior's
+        # corner itself (a pair with one wrong corner: the other, on its prior point, is kept)
+        residual = {n: min(float(r), float(np.linalg.norm(found[n][:2] - prior[n][:2])))
+                    for n, r in zip(("ch_l", "ch_r"), res)}
+        if mean_shape is not None:
+            corners = float(np.linalg.norm(found["ch_l"][:2] - found["ch_r"][:2]))
+            ratio = corners / max(float(np.linalg.norm(mean_shape["ch_l"][:2] - mean_shape["ch_r"][:2])), 1e-9)
+            lo_w, hi_w = cfg.mouth_width_range
+            if not lo_w <= ratio <= hi_w:
+                # no adult mouth is that much wider or narrower than the mean shape's: not the corners
+                for n in ("ch_l", "ch_r"):
+                    point = found.pop(n)
+                    refused[n] = Detection(n, point, 0.0, float(np.linalg.norm(point - prior[n])), False, "colour",
+                                           f"corners {corners:.1f} mm apart, {ratio:.2f} of the mean shape's mouth "
+                                           f"(outside {lo_w}-{hi_w})")
+    out = {}
+    for name in ("ch_l", "ch_r", "ls", "li"):
+        if name in refused:
+            out[name] = refused[name]
+        elif name in ("ls", "li") and any(residual.get(n, 0.0) > cfg.pair_residual_mm for n in ("ch_l", "ch_r")):
+            # ls and li lie at the middle of the lips' extent: with one end wrong, so is their column
+            out[name] = Detection(name, found[name], 0.0, float(np.linalg.norm(found[name] - prior[name])), False,
+                                  "colour", "the lips' midline is the middle of their extent, one of whose corners is refused")
+        else:
+            out[name] = _checked(name, found[name], prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why,
+                                 residual.get(name), cfg.pair_residual_mm)
+    return [out[n] for n in names]
 
 
 def enclosed_holes(valid: np.ndarray) -> np.ndarray:
@@ -447,12 +513,13 @@ def enclosed_holes(valid: np.ndarray) -> np.ndarray:
 
 
 def colour_features(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None, texture: np.ndarray | None,
-                    prior: dict, cfg: EvidenceConfig, scene=None,
-                    scan_from_head: np.ndarray | None = None) -> tuple[list[Detection], FrontalImage | None]:
+                    prior: dict, cfg: EvidenceConfig, scene=None, scan_from_head: np.ndarray | None = None,
+                    mean_shape: dict | None = None) -> tuple[list[Detection], FrontalImage | None]:
     """Every colour detection for a textured scan (vertices (n, 3) in the head frame, faces (m, 3),
     per-vertex uv (n, 2), texture (h, w, 3) uint8) against the prior fit's points {name: (3,) head
     frame} (en_l, en_r, ex_l, ex_r, ch_l, ch_r, ls, li). Returns (detections, the frontal image or
-    None when the scan has no texture: the mouth's). scene, scan_from_head: see frontal_image."""
+    None when the scan has no texture: the mouth's). scene, scan_from_head: see frontal_image; mean_shape:
+    the prior's mean shape's points (the generic head's), see detect_mouth."""
     wanted = ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "ls", "li")
     if uv is None or texture is None or len(faces) == 0:
         return _reject(wanted, "the scan has no texture"), None
@@ -471,7 +538,7 @@ def colour_features(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | No
         img = render((f"en_{side}", f"ex_{side}"), eye_margin)
         out += detect_eye(img, prior[f"en_{side}"], prior[f"ex_{side}"], cfg, side)
     img = render(("ch_l", "ch_r", "ls", "li"), cfg.mouth_margin_mm)
-    out += detect_mouth(img, prior, cfg)
+    out += detect_mouth(img, prior, cfg, mean_shape)
     return out, img
 
 
@@ -489,8 +556,9 @@ def evidence_anchors(scan, similarity: np.ndarray, base: np.ndarray, head, cfg: 
     lm = head.points("landmarks")
     Sinv = np.linalg.inv(similarity)
     prior = {n: apply_transform(Sinv, base[lm[n]][None])[0] for n in ("en_l", "en_r", "ex_l", "ex_r", "ch_l", "ch_r", "ls", "li")}
+    mean_shape = {n: head.vertices[lm[n]] for n in ("ch_l", "ch_r")}  # the prior's mean is the generic head
     dets, _ = colour_features(apply_transform(Sinv, scan.vertices), scan.faces, scan.uv, scan.texture, prior, cfg,
-                              scene=scene, scan_from_head=similarity)
+                              scene=scene, scan_from_head=similarity, mean_shape=mean_shape)
     use = [d for d in dets if d.accepted and d.name in cfg.landmarks and d.name not in skip]
     points = {d.name: apply_transform(similarity, d.point[None])[0] for d in use}
     return {lm[n]: p for n, p in points.items()}, points, dets
