@@ -297,8 +297,8 @@ def test_one_mouth_corner_moved_is_refused(evidence_cfg, extra_mm):
     """A wrong detection: lip-coloured shadow running on from the left corner, so that ch_l is found
     8-10 mm lateral of the drawn corner (the prior on the truth). The pair's width change leaves half of
     that on both corners: ch_l, as far from its own prior point, is refused; ch_r, on its prior point,
-    is kept; ls and li, found at the middle of the lips' extent (4-5 mm off the midline), are refused
-    with it (pair_residual_mm as loose as the offset limit, 8 mm, would take the wrong corner)."""
+    is kept; ls and li, found at the middle of the lips' colour (4-5 mm off the midline), are refused
+    too (pair_residual_mm as loose as the offset limit, 8 mm, would take the wrong corner)."""
     _, _, _, tex = _plane()
     tex = tex.copy()
     cx, cy = MOUTH
@@ -310,8 +310,9 @@ def test_one_mouth_corner_moved_is_refused(evidence_cfg, extra_mm):
     assert abs(dets["ch_l"].point[0] - (truth["ch_l"][0] + extra_mm)) < 1.0, dets["ch_l"]  # the detector is fooled
     assert not dets["ch_l"].accepted and "symmetric" in dets["ch_l"].why, dets["ch_l"]
     assert dets["ch_r"].accepted and np.linalg.norm(dets["ch_r"].point - truth["ch_r"]) < 1.0, dets["ch_r"]
-    for n in ("ls", "li"):  # found at the middle of the lips' extent, half the shadow's length off the midline
+    for n in ("ls", "li"):  # found at the middle of the lips' colour, half the shadow's length off the midline
         assert not dets[n].accepted and "midline" in dets[n].why, dets[n]
+        assert abs(dets[n].point[0] - truth[n][0]) > 3.5, dets[n]
     loose = _mouth_dets(tex, truth, dataclasses.replace(cfg, pair_residual_mm=cfg.max_offset_mm))["ch_l"]
     assert loose.accepted, loose  # the test can fail: a limit as loose as the offset's (8 mm) takes it
 

@@ -191,7 +191,11 @@ def test_fit_command_on_a_structured_light_scan(sl_db, tmp_path):
     assert 0.0 < report["confidence"]["value"] <= 1.0
     # what the frontal camera saw is observed; the cap's vertex is the model's prediction
     assert set(report["landmarks_observed"]) | set(report["landmarks_predicted"]) == set(got["landmarks"])
-    assert {"prn", "sn", "ls", "li", "n"} <= set(report["landmarks_observed"])
+    # sn is not asked for: this coarse frontal scan misses the nose's underside (shape_evidence refuses its sn
+    # for that), and sn's vertex meets the hole's rim at 56-62 degrees, about the 60 of bind_normal_deg, so
+    # observed or predicted turns on a tenth of a millimetre of the fit (refusing the scan's wrong lip
+    # detections took the crisp 10 from 1.52 to 1.08 mm and sn's angle from 56 to 62 degrees)
+    assert {"prn", "ls", "li", "n"} <= set(report["landmarks_observed"])
     assert "v" in report["landmarks_predicted"]
 
 

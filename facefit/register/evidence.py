@@ -280,11 +280,11 @@ def _checked(name: str, point: np.ndarray | None, prior: np.ndarray, confidence:
     return Detection(name, point, conf, off, True, "colour", why)
 
 
-def pair_residuals(points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, float]:
+def pair_residuals(points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     """What a symmetric change of a pair's width does not explain. points (2, 3) the detected pair (e.g.
     ch_l, ch_r), prior (2, 3) the prior's; returns ((2,) float mm, each detection's image-plane (x, y)
     distance from its prior point moved outward along the prior pair's axis by half the change of the
-    pair's separation; the detected separation / the prior's). A mouth wider than the prior's leaves
+    pair's separation; the detected separation / the prior's; (2, 2) those (x, y) differences). A mouth wider than the prior's leaves
     both residuals small; one corner moved by d (a wrong detection) leaves d / 2 on both, a feature
     found elsewhere (the mouth on the nostrils) its whole shift."""
     a = prior[0, :2] - prior[1, :2]
@@ -292,9 +292,8 @@ def pair_residuals(points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, f
     u = a / w0
     w = float(np.linalg.norm(points[0, :2] - points[1, :2]))
     half = (w - w0) / 2
-    res = np.array([np.linalg.norm(points[0, :2] - (prior[0, :2] + half * u)),
-                    np.linalg.norm(points[1, :2] - (prior[1, :2] - half * u))])
-    return res, w / w0
+    d = np.stack([points[0, :2] - (prior[0, :2] + half * u), points[1, :2] - (prior[1, :2] - half * u)])
+    return np.linalg.norm(d, axis=1), w / w0, d
 
 
 def detect_eye(img: FrontalImage, en: np.ndarray, ex: np.ndarray, cfg: EvidenceConfig, side: str) -> list[Detection]:
@@ -382,7 +381,8 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig, mean_shape
     (pair_residuals: what the width change leaves, over [register.evidence] pair_residual_mm refused)
     and, with mean_shape ({name: (3,)} the prior's mean shape, head frame), their separation against
     the mean shape's (outside mouth_width_range refused): a mouth far wider than the prior fit's is
-    kept when it is symmetric and of an adult's width, at the width factor's lower confidence."""
+    kept when it is symmetric and of an adult's width, at the width factor's lower confidence. When a
+    corner the pair refuses is the lips' colour's end, ls and li (the middle of that colour) are refused."""
     names = ("ch_l", "ch_r", "ls", "li")
     P = np.array([prior[n][:2] for n in names])
     m = float(cfg.mouth_margin_mm)
@@ -466,11 +466,12 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig, mean_shape
             # a corner at a hole's end: the surface at the hole's rim next to it
             p = _point_at(img, rc, radius=4 if holes[r, c] else 2)
         found[name] = p
-    residual = {}
+    residual, residual_xy = {}, {}
     if found.get("ch_l") is not None and found.get("ch_r") is not None:
         # both corners: each is judged by what the mouth's width change leaves (a symmetric pair), the
         # width itself once, by the confidence's width factor and against the mean shape's range
-        res, _ = pair_residuals(np.array([found["ch_l"], found["ch_r"]]), np.array([prior["ch_l"], prior["ch_r"]]))
+        res, _, residual_xy = pair_residuals(np.array([found["ch_l"], found["ch_r"]]), np.array([prior["ch_l"], prior["ch_r"]]))
+        residual_xy = dict(zip(("ch_l", "ch_r"), residual_xy))
         # the better of the two explanations: the prior's corner moved by the width change, or the prior's
         # corner itself (a pair with one wrong corner: the other, on its prior point, is kept)
         residual = {n: min(float(r), float(np.linalg.norm(found[n][:2] - prior[n][:2])))
@@ -486,14 +487,21 @@ def detect_mouth(img: FrontalImage, prior: dict, cfg: EvidenceConfig, mean_shape
                     refused[n] = Detection(n, point, 0.0, float(np.linalg.norm(point - prior[n])), False, "colour",
                                            f"corners {corners:.1f} mm apart, {ratio:.2f} of the mean shape's mouth "
                                            f"(outside {lo_w}-{hi_w})")
+    # a corner the pair refuses that lies at the lips' colour's lateral end (not at a hole's beyond it) and
+    # is wrong along x by over half pair_residual_mm: ls and li, the middle of that colour, move by half of it
+    ends = {"ch_l": float(lxy[:, 0].max()), "ch_r": float(lxy[:, 0].min())}
+    wrong_end = next((n for n in ("ch_l", "ch_r") if n in found and residual.get(n, 0.0) > cfg.pair_residual_mm
+                      and abs(found[n][0] - ends[n]) <= cfg.corner_end_mm + 2 * img.pixel_mm
+                      and abs(residual_xy[n][0]) > cfg.pair_residual_mm / 2), None)
     out = {}
     for name in ("ch_l", "ch_r", "ls", "li"):
         if name in refused:
             out[name] = refused[name]
-        elif name in ("ls", "li") and any(residual.get(n, 0.0) > cfg.pair_residual_mm for n in ("ch_l", "ch_r")):
-            # ls and li lie at the middle of the lips' extent: with one end wrong, so is their column
+        elif name in ("ls", "li") and found[name] is not None and wrong_end:
+            # ls and li lie at the middle of the lips' colour: where a refused corner is that colour's end
+            # (lip-coloured shadow beyond it), their column is off by half of what is wrong
             out[name] = Detection(name, found[name], 0.0, float(np.linalg.norm(found[name] - prior[name])), False,
-                                  "colour", "the lips' midline is the middle of their extent, one of whose corners is refused")
+                                  "colour", f"the lips' colour ends at a refused corner ({wrong_end}): their midline is off with it")
         else:
             out[name] = _checked(name, found[name], prior[name], conf, cfg.max_offset_mm, cfg.min_confidence, why,
                                  residual.get(name), cfg.pair_residual_mm)
