@@ -59,6 +59,22 @@ def facefit_home() -> Path:
 
 
 @pytest.fixture(scope="session")
+def head(facefit_home):
+    """The generic head (a module's own `head` fixture takes precedence there)."""
+    from facefit.generic import load_generic_head
+
+    return load_generic_head()
+
+
+@pytest.fixture(scope="session")
+def texture_cfg(facefit_home):
+    """The [texture] configuration (facefit.texture.head.texture_config)."""
+    from facefit.texture.head import texture_config
+
+    return texture_config()
+
+
+@pytest.fixture(scope="session")
 def small_db(facefit_home, tmp_path_factory) -> Path:
     """A database folder made by `facefit make-db` with SMALL_DB_SUBJECTS low-resolution scans."""
     from facefit.cli import main

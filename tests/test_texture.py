@@ -11,17 +11,8 @@ from facefit.mesh import Mesh
 
 
 @pytest.fixture(scope="module")
-def cfg(facefit_home):
-    from facefit.texture.head import texture_config
-
-    return texture_config()
-
-
-@pytest.fixture(scope="module")
-def head(facefit_home):
-    from facefit.generic import load_generic_head
-
-    return load_generic_head()
+def cfg(texture_cfg):
+    return texture_cfg
 
 
 def test_cylinder_longitude_and_seam(head, cfg):
