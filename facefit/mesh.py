@@ -222,6 +222,14 @@ def _topology_memo(kind: str, n_vertices: int, faces: np.ndarray, make):
     return _TOPOLOGY[key].copy()
 
 
+def grow_rings(mask: np.ndarray, adjacency, rings: int) -> np.ndarray:
+    """(n,) bool: mask (n,) bool and every vertex within `rings` edges of it (adjacency: vertex_adjacency's)."""
+    out = np.asarray(mask, bool).copy()
+    for _ in range(int(rings)):
+        out |= (adjacency @ out.astype(np.float64)) > 0
+    return out
+
+
 def vertex_adjacency(n_vertices: int, faces: np.ndarray):
     """Symmetric (n, n) scipy.sparse CSR adjacency (1 where an edge joins two vertices)."""
     return _topology_memo("adjacency", n_vertices, faces, lambda: _vertex_adjacency(n_vertices, faces))

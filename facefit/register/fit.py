@@ -37,7 +37,16 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import FacefitError
-from ..mesh import Mesh, apply_transform, check_finite, face_normals, procrustes, vertex_adjacency, vertex_normals
+from ..mesh import (
+    Mesh,
+    apply_transform,
+    check_finite,
+    face_normals,
+    grow_rings,
+    procrustes,
+    vertex_adjacency,
+    vertex_normals,
+)
 from .config import (
     METHODS,
     EvidenceConfig,
@@ -1006,10 +1015,7 @@ def folding_pins(used: dict, extra: np.ndarray, released, head, rings: int) -> d
     model's mesh) of extra (n,) bool, the vertices the repair re-filled with the pins and not without them,
     and those whose holding the repair released (released (k,) int vertices)."""
     pts = model_points(head)
-    near = np.asarray(extra, bool).copy()
-    adj = vertex_adjacency(len(near), head.faces)
-    for _ in range(rings):
-        near |= (adj @ near.astype(np.float64)) > 0
+    near = grow_rings(extra, vertex_adjacency(len(extra), head.faces), rings)
     rel = set(int(i) for i in released)
     out = {}
     for n in sorted(used):

@@ -20,6 +20,7 @@ from ..mesh import (
     Mesh,
     boundary_vertex_mask,
     face_normals,
+    grow_rings,
     orient_normals_outward,
     sampled_median_edge,
     smoothed_face_normals,
@@ -289,9 +290,7 @@ def nonrigid_refine(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurfac
             if flipped.any():
                 hit = np.zeros(n, bool)
                 hit[faces[flipped].ravel()] = True
-                for _ in range(cfg.freeze_rings):  # and their neighbours: a fold is pulled from around it
-                    hit |= (adj @ hit.astype(np.float64)) > 0
-                frozen |= hit
+                frozen |= grow_rings(hit, adj, cfg.freeze_rings)  # and their neighbours: a fold is pulled from around it
         rounds.append({"alpha": alpha, "bound": int(c["bound"].sum()), "frozen": int(frozen.sum()),
                        "mean_mm": float(c["distance"][c["bound"]].mean()) if c["bound"].any() else None})
     if not np.isfinite(V).all():
@@ -331,9 +330,7 @@ def repair_foldovers(vertices: np.ndarray, reference: np.ndarray, faces: np.ndar
         # a fold still there after k fills may need a wider patch (a gentler displacement gradient): only its
         # patch grows, (k + 1) x rings rings around its corners; growing every earlier patch too re-filled
         # 250-1400 vertices for a dozen lip folds on james with 0.1-0.2 mm of noise
-        for _ in range((k + 1) * rings):
-            hit |= (adj @ hit.astype(np.float64)) > 0
-        touched |= hit
+        touched |= grow_rings(hit, adj, (k + 1) * rings)
         if fixed is not None:
             touched[fixed] = False
         V = reference + harmonic_fill(len(V), faces, V - reference, ~touched)
@@ -406,8 +403,7 @@ def repair_and_unfold(vertices: np.ndarray, fold_ref: np.ndarray, generic: np.nd
             return HeldRepair(V, touched, unfolded, slid, released)
         near = extra.copy()
         near[faces[folded].ravel()] = True
-        for _ in range(release_rings):
-            near |= (adj @ near.astype(np.float64)) > 0
+        near = grow_rings(near, adj, release_rings)
         if not near[keep].any():
             return HeldRepair(V, touched, unfolded, slid, released)
         released = np.union1d(released, keep[near[keep]])
