@@ -402,7 +402,7 @@ def test_bind_near_skips_only_vertices_that_cannot_bind():
     (a vertex d from the scan, moved by r, is at least d - r from it): what binds, and where, is
     bind_vertices' exactly, and vertices far off the scan are not asked again."""
     from facefit.register import local
-    from facefit.register.shape_prior import bind_near
+    from facefit.register.shape_prior import DistanceBounds, bind_near
 
     scan = _mesh(4)
     surface = local.ScanSurface.build(scan)
@@ -413,7 +413,8 @@ def test_bind_near_skips_only_vertices_that_cannot_bind():
     radius = np.where(rng.random(600) < 0.33, 110.0, 85.0) + rng.normal(0, 3, 600)
     V = d * radius[:, None]
     N = d
-    c0, known = bind_near(surface, V, N, 10.0, 60.0)
+    nothing = DistanceBounds(V.copy(), np.full(len(V), -np.inf))
+    c0, known = bind_near(surface, V, N, 10.0, 60.0, nothing)
     asked = []
     real = local.ScanSurface.closest
 
@@ -435,3 +436,20 @@ def test_bind_near_skips_only_vertices_that_cannot_bind():
             np.testing.assert_array_equal(got[key][ok], want[key][ok])
         assert np.isinf(got["distance"][~ok]).sum() > 0
     assert 0 < max(asked) < 0.8 * len(V)  # the far third is not asked again
+
+
+def test_distance_bounds_from_the_scan_box_are_lower_bounds():
+    """DistanceBounds.from_box: no vertex's bound exceeds its true distance to the scan, vertices far
+    outside the box get large bounds (not asked), and a fit started from them is the fit without them."""
+    from facefit.register import local
+    from facefit.register.shape_prior import DistanceBounds
+
+    scan = _mesh(4)
+    surface = local.ScanSurface.build(scan)
+    rng = np.random.default_rng(5)
+    V = rng.uniform(-250, 250, (2000, 3))
+    true = local.bind_vertices(surface, V, np.tile([0.0, 0.0, 1.0], (len(V), 1)), 1e9, 180.0)["distance"]
+    b = DistanceBounds.from_box(V, *surface.bounding_box())
+    assert (b.distance <= true + 1e-9).all()
+    far = b.could_bind(V, 10.0)
+    assert (~far).sum() > 0.5 * len(V) and (true[~far] > 10.0).all()

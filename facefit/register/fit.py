@@ -408,13 +408,15 @@ def prior_lambda_scale(generic_on_scan: np.ndarray, surface, cfg: PriorConfig) -
 def fit_prior(prior, head, surface: ScanSurface, S: np.ndarray, cfg: PriorConfig, bind_normal_deg: float,
               lambda_scale: float, anchors: dict | None, scan_points, vertex_weight: np.ndarray,
               coefficients: np.ndarray | None = None, first_round: int = 0,
-              anchor_weight: float | None = None) -> PriorFit:
-    """shape_prior.fit_shape_prior of the generic head's faces (arguments as there)."""
+              anchor_weight: float | None = None, bounds=None) -> PriorFit:
+    """shape_prior.fit_shape_prior of the generic head's faces (arguments as there; bounds: an earlier
+    fit's PriorFit.bounds on this surface)."""
     from .shape_prior import fit_shape_prior
 
     return fit_shape_prior(prior, head.faces, S, surface, cfg, bind_normal_deg, anchors=anchors,
                            vertex_weight=vertex_weight, coefficients=coefficients, first_round=first_round,
-                           anchor_weight=anchor_weight, scan_points=scan_points, lambda_scale=lambda_scale)
+                           anchor_weight=anchor_weight, scan_points=scan_points, lambda_scale=lambda_scale,
+                           bounds=bounds)
 
 
 def points_away_from(points, vertices: np.ndarray, mask: np.ndarray):
@@ -464,12 +466,14 @@ def prior_under_hair(prior, head, surface: ScanSurface, S: np.ndarray, fc: FitCo
                             vertex_weight)
         else:
             fit = fit_prior(prior, head, surface, stiff.similarity, p, bind_normal_deg, lambda_scale, anchors,
-                            scan_points, vertex_weight, coefficients=stiff.coefficients, first_round=k)
+                            scan_points, vertex_weight, coefficients=stiff.coefficients, first_round=k,
+                            bounds=stiff.bounds)
             fit = dataclasses.replace(fit, report={**fit.report, "rounds": stiff.report["rounds"] + fit.report["rounds"]})
         return fit, vertex_weight, scan_points, hair
     vw = vertex_weight * factor
     pts = points_away_from(scan_points, probe, factor < 1.0)
-    fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, pts, vw)
+    fit = fit_prior(prior, head, surface, S, p, bind_normal_deg, lambda_scale, anchors, pts, vw,
+                    bounds=None if k == 0 else stiff.bounds)
     return fit, vw, pts, hair
 
 
@@ -518,7 +522,7 @@ def profile_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit, 
         return fit, ProfileRefit(check)
     fits = [fit_prior(prior, head, surface, fit.similarity, prior_cfg, bind_normal_deg, fit.lambda_scale, anchors,
                       scan_points, vertex_weight, coefficients=fit.coefficients, first_round=pc.refit_first_round,
-                      anchor_weight=pc.anchor_weight)
+                      anchor_weight=pc.anchor_weight, bounds=fit.bounds)
             for anchors in check.anchor_sets]
     after = [f.mean_mm for f in fits]
     k = int(np.argmin(after))
@@ -609,7 +613,7 @@ def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit,
     weight = cfg.anchor_weight if given is None else prior_cfg.anchor_weight
     new = fit_prior(prior, head, surface, fit.similarity, prior_cfg, bind_normal_deg, fit.lambda_scale, both,
                     scan_points, vertex_weight, coefficients=fit.coefficients, first_round=cfg.refit_first_round,
-                    anchor_weight=weight)
+                    anchor_weight=weight, bounds=fit.bounds)
     keep = new.mean_mm <= fit.mean_mm * (1.0 + cfg.accept_worse)
     # without pin_warp the points act through a kept re-fit only (the features are then read off it)
     used = points if cfg.pin_warp or keep else {}

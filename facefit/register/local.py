@@ -52,6 +52,10 @@ class ScanSurface:
     outward: bool | None = None  # the mesh's own face orientation points outward
     _vertex_tree: object = None
 
+    def bounding_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (3,), hi (3,)) of the scan's vertices: the surface lies inside."""
+        return self.mesh.vertices.min(0), self.mesh.vertices.max(0)
+
     def vertex_tree(self):
         """A scipy cKDTree over the scan's vertices (made once: the hair's roughness and the noise use it)."""
         if self.tree is not None:

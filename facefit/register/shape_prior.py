@@ -118,6 +118,37 @@ class PriorFit:
     mean_mm: float
     lambda_scale: float
     report: dict
+    bounds: "DistanceBounds | None" = None  # what the fit learnt of each vertex's distance to the scan: the next fit starts with it
+
+
+@dataclass(frozen=True)
+class DistanceBounds:
+    """Lower bounds on the distance from each generic-head vertex to the scan: the vertex at at (n, 3)
+    was at least distance (n,) from the scan surface (-inf: nothing known). A vertex moved by r from
+    there is at least distance - r from it (the distance to a surface changes no faster than the point
+    moves), so bind_near does not ask the scan for one that cannot come within reach."""
+
+    at: np.ndarray
+    distance: np.ndarray
+
+    @classmethod
+    def from_box(cls, vertices: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> "DistanceBounds":
+        """The distance of vertices (n, 3) from the box [lo, hi] (3,) holding the scan: the surface lies
+        in its vertices' bounding box, so none of it is nearer (the back of the head off a frontal
+        scan, the neck below its edge: the slowest closest-point queries)."""
+        outside = np.maximum(np.maximum(lo - vertices, vertices - hi), 0.0)
+        return cls(vertices.copy(), np.linalg.norm(outside, axis=1))
+
+    def could_bind(self, vertices: np.ndarray, max_distance: float) -> np.ndarray:
+        """(n,) bool: the vertices (n, 3) that may lie within max_distance of the scan."""
+        return ~(self.distance - np.linalg.norm(vertices - self.at, axis=1) > max_distance + _BOUND_MARGIN_MM)
+
+    def updated(self, ask: np.ndarray, vertices: np.ndarray, distance: np.ndarray) -> "DistanceBounds":
+        """The bounds with the vertices where ask (n,) bool replaced by their positions (a, 3) and
+        measured distances (a,)."""
+        at, dist = self.at.copy(), self.distance.copy()
+        at[ask], dist[ask] = vertices, distance
+        return DistanceBounds(at, dist)
 
 
 _PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are then ignored
@@ -241,24 +272,17 @@ _BOUND_MARGIN_MM = 1e-3
 
 
 def bind_near(surface, vertices: np.ndarray, normals: np.ndarray, max_distance: float, max_normal_deg: float,
-              known: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
+              bounds: DistanceBounds) -> tuple[dict, DistanceBounds]:
     """local.bind_vertices of vertices (n, 3) with unit normals (n, 3), asking the scan only for those
-    that may bind. known: (positions (n, 3), distances (n,)) of the same vertices where they were last
-    asked: a vertex moved by r from where it lay d from the scan is at least d - r from it now (the
-    distance to a surface changes no faster than the point moves), so one beyond max_distance that way
-    cannot bind and is not asked (its entries: bound False, distance inf, point and normal NaN, as
-    none of them binds). The far vertices (the back of the head off a frontal scan, the neck under
-    the scan's edge) are the slowest closest-point queries. Returns (the dict, known updated)."""
+    that may bind (bounds.could_bind: lower bounds on the same vertices' distances). One that cannot
+    bind gets bound False, distance inf, point and normal NaN (as none of them binds). Returns (the
+    dict, bounds updated with the distances measured)."""
     from .local import bind_vertices
 
-    if known is None:
-        c = bind_vertices(surface, vertices, normals, max_distance, max_normal_deg)
-        return c, (vertices.copy(), c["distance"].copy())
-    at, dist = known
-    ask = ~(dist - np.linalg.norm(vertices - at, axis=1) > max_distance + _BOUND_MARGIN_MM)
+    ask = bounds.could_bind(vertices, max_distance)
     if ask.all():
         c = bind_vertices(surface, vertices, normals, max_distance, max_normal_deg)
-        return c, (vertices.copy(), c["distance"].copy())
+        return c, DistanceBounds(vertices.copy(), c["distance"].copy())
     part = bind_vertices(surface, vertices[ask], normals[ask], max_distance, max_normal_deg)
     n = len(vertices)
     c = {"point": np.full((n, 3), np.nan), "distance": np.full(n, np.inf), "normal": np.full((n, 3), np.nan),
@@ -267,16 +291,14 @@ def bind_near(surface, vertices: np.ndarray, normals: np.ndarray, max_distance: 
     for key, value in part.items():
         if value is not None:
             c[key][ask] = value
-    at, dist = at.copy(), dist.copy()
-    at[ask], dist[ask] = vertices[ask], part["distance"]
-    return c, (at, dist)
+    return c, bounds.updated(ask, vertices[ask], part["distance"])
 
 
 def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface, cfg: PriorConfig,
                     bind_normal_deg: float, anchors: dict[int, np.ndarray] | None = None,
                     vertex_weight: np.ndarray | None = None, coefficients: np.ndarray | None = None,
                     first_round: int = 0, anchor_weight: float | None = None, scan_points=None,
-                    lambda_scale: float = 1.0) -> PriorFit:
+                    lambda_scale: float = 1.0, bounds: DistanceBounds | None = None) -> PriorFit:
     """Fit prior coefficients and the similarity S (4x4 head -> scan) to the scan surface.
 
     Rounds (cfg.lambdas x lambda_scale, cfg.max_mm): closest points of the current model (bound: not on
@@ -293,6 +315,8 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     coefficients (k,) and first_round continue an earlier fit (its coefficients, from that round of
     lambdas on); anchor_weight overrides cfg.anchor_weight (points found on the scan, not given).
     scan_points (a rigid.PointSet of scan samples with outward normals m_q) adds the scan -> model rows.
+    bounds: an earlier fit's PriorFit.bounds on the same surface (None: from the scan's bounding box);
+    they only skip queries of vertices that cannot bind, the fit is the same without them.
     Returns the PriorFit."""
     n = len(prior.mean)
     # float32: the fit reads the (3n, k) basis a few times per update, and memory traffic is its cost
@@ -325,7 +349,9 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     mean_mm = float("inf")
     # a coarse partial scan's stiffer schedule is lambda_scale x the configured one
     schedule = list(zip([lambda_scale * float(v) for v in cfg.lambdas], cfg.max_mm, cfg.symmetric_weights))
-    known = None  # where each data vertex was last asked for its closest point, and its distance then
+    if bounds is None:
+        bounds = DistanceBounds.from_box(apply_transform(S, shape(c)), *surface.bounding_box())
+    known = DistanceBounds(bounds.at[sel], bounds.distance[sel])  # the data vertices'
     for lam, dmax, sym_w in schedule[first_round:]:
         for _ in range(cfg.inner):
             X = shape(c)
@@ -409,4 +435,5 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
     V = apply_transform(S, shape(c))
     if not np.isfinite(V).all():
         raise FacefitError("the shape-prior fit diverged (NaN): check the scan for degenerate geometry")
-    return PriorFit(V, c, S, mean_mm, lambda_scale, {"rounds": rounds, "components": k})
+    return PriorFit(V, c, S, mean_mm, lambda_scale, {"rounds": rounds, "components": k},
+                    bounds.updated(sel, known.at, known.distance))
