@@ -185,16 +185,54 @@ def small_piece_triangles(vertices: np.ndarray, faces: np.ndarray, min_fraction:
     if near_fraction is not None and near_gap > 0:
         candidate = small & (area >= near_fraction * area.max())
         if candidate.any():
-            from scipy.spatial import cKDTree
-
-            big_v = np.unique(faces[large])
-            cand_v = np.unique(faces[candidate[label]])
-            gap, _ = cKDTree(vertices[big_v]).query(vertices[cand_v], distance_upper_bound=near_gap)
+            big = np.zeros(len(vertices), bool)
+            big[faces[large]] = True
             near = np.zeros(len(area), bool)
-            near[component[cand_v[np.isfinite(gap)]]] = True
+            for piece in np.flatnonzero(candidate):  # a few pieces: an ear or two, a lock of hair
+                mine = np.zeros(len(vertices), bool)
+                mine[faces[label == piece]] = True
+                near[piece] = comes_within(vertices[mine], vertices[big], near_gap)
             kept_near = int((candidate & near).sum())
             small &= ~(candidate & near)
     return SmallPieces(small[label], large, int(small[used].sum()), kept_near)
+
+
+# comes_within's quick look: every k-th point of each set, at most this many pairs
+_PAIRS_LOOKED_AT = 1 << 20
+
+
+def comes_within(P: np.ndarray, Q: np.ndarray, gap: float) -> bool:
+    """Whether some point of P (m, 3) lies closer than gap to some point of Q (k, 3), decided without
+    SciPy in most cases (the scan's reading process does not import it: 0.2 s): a pair of every-k-th
+    points closer than gap answers yes; no point of Q in the cells of side gap around P's answers no;
+    only between the two is a KD-tree asked."""
+    if not len(P) or not len(Q):
+        return False
+    side = max(1, int(np.sqrt(_PAIRS_LOOKED_AT)))
+    p, q = P[:: max(1, len(P) // side)], Q[:: max(1, len(Q) // side)]
+    d2 = (p * p).sum(1)[:, None] + (q * q).sum(1)[None, :] - 2.0 * p @ q.T
+    i, j = np.unravel_index(np.argmin(d2), d2.shape)
+    if np.linalg.norm(p[i] - q[j]) < gap:  # the nearest pair seen, measured directly
+        return True
+    cell_p = np.floor(P / gap).astype(np.int64)
+    cell_q = np.floor(Q / gap).astype(np.int64)
+    lo = np.minimum(cell_p.min(0), cell_q.min(0)) - 1
+    span = np.maximum(cell_p.max(0), cell_q.max(0)) - lo + 2
+
+    def key(c: np.ndarray) -> np.ndarray:
+        c = c - lo
+        return (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
+
+    occupied = np.sort(key(cell_q))
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    around = key((cell_p[:, None, :] + offsets[None]).reshape(-1, 3))
+    at = np.minimum(np.searchsorted(occupied, around), len(occupied) - 1)
+    if not (occupied[at] == around).any():
+        return False  # a point within gap lies in one of the 27 cells around
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(Q).query(P, distance_upper_bound=gap)
+    return bool(np.isfinite(d).any())
 
 
 def cloud_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:

@@ -453,3 +453,51 @@ def test_distance_bounds_from_the_scan_box_are_lower_bounds():
     assert (b.distance <= true + 1e-9).all()
     far = b.could_bind(V, 10.0)
     assert (~far).sum() > 0.5 * len(V) and (true[~far] > 10.0).all()
+
+
+def test_comes_within_answers_as_a_kd_tree_does():
+    """cleanup.comes_within (the near-piece test, without SciPy in most cases) against cKDTree on random
+    sets near and far apart, at gaps from 1 to 100 mm."""
+    from scipy.spatial import cKDTree
+
+    from facefit.cleanup import comes_within
+
+    rng = np.random.default_rng(11)
+    answers = []
+    for _ in range(200):
+        Q = rng.normal(0, 50, (int(rng.integers(1, 3000)), 3))
+        P = rng.normal(0, 5, (int(rng.integers(1, 500)), 3)) + rng.normal(0, 120, 3)
+        gap = float(rng.uniform(1, 100))
+        d, _ = cKDTree(Q).query(P, distance_upper_bound=gap)
+        want = bool(np.isfinite(d).any())
+        assert comes_within(P, Q, gap) == want
+        answers.append(want)
+    assert 0.2 < np.mean(answers) < 0.8  # both answers were tried
+
+
+def test_the_reading_child_keeps_a_near_piece_without_scipy(tmp_path):
+    """A small piece near the head (an ear seen apart) is kept and one far off is dropped by the fit's
+    cleanup, and the reading process still imports no SciPy for it (0.2 s of its time)."""
+    import open3d as o3d
+
+    from facefit.io import write_mesh
+    from facefit.mesh import Mesh
+
+    head = _mesh(2)
+    ear = o3d.geometry.TriangleMesh.create_sphere(radius=10.0, resolution=10)
+    ev, ef = np.asarray(ear.vertices), np.asarray(ear.triangles, np.int64)
+    parts = [(head.vertices, head.faces), (ev + [0.0, 0.0, 130.0], ef), (ev + [0.0, 0.0, 400.0], ef)]
+    V, F, off = [], [], 0
+    for v, f in parts:
+        V.append(v)
+        F.append(f + off)
+        off += len(v)
+    path = tmp_path / "pieces.ply"
+    write_mesh(path, Mesh(np.concatenate(V), np.concatenate(F)), units="mm")
+    code = ("import sys; from facefit.config import load_config; from facefit.register.fit_cmd import _cleanup_for_fit;"
+            "import facefit.io as io; clean = _cleanup_for_fit(load_config()); before = set(sys.modules);"
+            f"mesh, info = io.read_scan({str(path)!r}, texture='defer'); c = clean(mesh, info);"
+            "new = set(sys.modules) - before;"
+            "print(c.mesh.vertices[:, 2].max().round(1), sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
+    assert out.stdout.strip() == "140.0 []", out.stdout

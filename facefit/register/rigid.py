@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -565,11 +566,55 @@ _TEMPLATES: dict = {}
 
 
 def rigid_templates(head, cfg: RigidConfig) -> RigidTemplates:
-    """The RigidTemplates of head under cfg (cached: the sampling is the same every call)."""
+    """The RigidTemplates of head under cfg (cached in the process, and on disk: the sampling is the
+    same every call and costs 20-25 ms of every fit's start)."""
     key = (id(head), cfg.template_points, cfg.coarse_points, cfg.first_points, cfg.face_min_z_frac,
            cfg.face_min_y_frac, cfg.tip_radius_mm, cfg.head_points, cfg.inner_face_min_triangles)
     if key in _TEMPLATES and _TEMPLATES[key][0] is head:
         return _TEMPLATES[key][1]
+    from ..array_cache import cached_arrays
+
+    a = cached_arrays(_templates_cache_path(head, key[1:]), _TEMPLATE_ARRAYS, lambda: _template_arrays(head, cfg))
+    sets = {name: None if not len(a[f"{name}_points"]) else PointSet(a[f"{name}_points"], a[f"{name}_normals"])
+            for name in ("face", "coarse", "first", "inner", "inner_coarse", "head_surface")}
+    out = RigidTemplates(sets["face"], sets["coarse"], sets["first"], sets["inner"], sets["inner_coarse"],
+                         a["tip"], a["tip_normal"], sets["head_surface"], float(a["neck_y"][0]))
+    _TEMPLATES.clear()  # one head at a time: keep the cache small
+    _TEMPLATES[key] = (head, out)
+    return out
+
+
+_TEMPLATE_SETS = ("face", "coarse", "first", "inner", "inner_coarse", "head_surface")
+_TEMPLATE_ARRAYS = tuple(f"{s}_{a}" for s in _TEMPLATE_SETS for a in ("points", "normals")) + ("tip", "tip_normal", "neck_y")
+
+
+def _templates_cache_path(head, settings: tuple):
+    """FACEFIT_HOME/cache/rigid_templates_<key>: keyed by the head (its exact vertices, faces,
+    landmarks and regions), the settings, this module's source and facefit's version."""
+    import hashlib
+    import json
+
+    import facefit
+
+    from ..home import facefit_home
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(head.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(head.faces, np.int64).tobytes())
+    inner = inner_face_vertices(head)
+    h.update(b"-" if inner is None else inner.tobytes())
+    try:
+        h.update(json.dumps(head.points("landmarks"), sort_keys=True).encode())
+    except (FacefitError, KeyError, AttributeError):
+        pass
+    h.update(json.dumps([list(settings), facefit.__version__]).encode())
+    h.update(Path(__file__).read_bytes())
+    return facefit_home() / "cache" / f"rigid_templates_{h.hexdigest()[:16]}"
+
+
+def _template_arrays(head, cfg: RigidConfig) -> dict[str, np.ndarray]:
+    """The RigidTemplates' arrays ({set}_points, {set}_normals for _TEMPLATE_SETS, empty for a set the
+    head has not; tip, tip_normal (3,), neck_y (1,))."""
     face = face_template(head, cfg, cfg.template_points)
     step = max(1, len(face.points) // cfg.coarse_points)
     coarse = PointSet(face.points[::step], face.normals[::step])
@@ -587,11 +632,14 @@ def rigid_templates(head, cfg: RigidConfig) -> RigidTemplates:
         k = max(1, len(inner.points) // cfg.coarse_points)
         inner_coarse = PointSet(inner.points[::k], inner.normals[::k])
     lo, hi = head.vertices.min(0), head.vertices.max(0)
-    out = RigidTemplates(face, coarse, first, inner, inner_coarse, np.asarray(tip, float), n / np.linalg.norm(n),
-                         sample_surface(Mesh(head.vertices, head.faces), int(cfg.head_points), seed=4),
-                         float(lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1])))
-    _TEMPLATES.clear()  # one head at a time: keep the cache small
-    _TEMPLATES[key] = (head, out)
+    sets = dict(face=face, coarse=coarse, first=first, inner=inner, inner_coarse=inner_coarse,
+                head_surface=sample_surface(Mesh(head.vertices, head.faces), int(cfg.head_points), seed=4))
+    out = {}
+    for name, ps in sets.items():
+        out[f"{name}_points"] = np.zeros((0, 3)) if ps is None else ps.points
+        out[f"{name}_normals"] = np.zeros((0, 3)) if ps is None else ps.normals
+    out.update(tip=np.asarray(tip, float), tip_normal=n / np.linalg.norm(n),
+               neck_y=np.array([lo[1] + cfg.face_min_y_frac * (hi[1] - lo[1])]))
     return out
 
 
