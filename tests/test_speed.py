@@ -501,3 +501,42 @@ def test_the_reading_child_keeps_a_near_piece_without_scipy(tmp_path):
             "print(c.mesh.vertices[:, 2].max().round(1), sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
     assert out.stdout.strip() == "140.0 []", out.stdout
+
+
+def test_a_surface_built_with_threads_is_the_surface_built_in_line():
+    """ScanSurface.build makes the boundary and the KD-tree in threads (facefit.threads): the border
+    faces are the boundary's, the tree answers as a fresh one does, and a failing call's error reaches
+    the caller of result()."""
+    from scipy.spatial import cKDTree
+
+    from facefit.mesh import boundary_vertex_mask
+    from facefit.register import local
+    from facefit.threads import in_thread
+
+    scan = _mesh(5)
+    scan = type(scan)(scan.vertices, scan.faces[scan.vertices[scan.faces].mean(1)[:, 2] < 40.0])  # an open cap: a rim
+    surface = local.ScanSurface.build(scan)
+    want = boundary_vertex_mask(scan.n_vertices, scan.faces)[scan.faces].any(1)
+    assert want.any() and np.array_equal(surface.border_face, want)
+    q = np.random.default_rng(0).normal(0, 60, (300, 3))
+    np.testing.assert_array_equal(surface.vertex_tree().query(q)[1], cKDTree(scan.vertices).query(q)[1])
+
+    def fails():
+        raise ValueError("no such scan")
+
+    with pytest.raises(ValueError, match="no such scan"):
+        in_thread(fails).result()
+    assert in_thread(sum, [1, 2, 3]).result() == 6
+
+
+def test_pooled_fits_use_one_query_thread():
+    """`facefit register` with 2+ workers fits with [register.rigid] query_workers = 1 in each process
+    (the pool takes the cores); the key of a fit does not change with it."""
+    from facefit.config import load_config
+    from facefit.register.batch import _one_query_thread
+    from facefit.register.config import fit_config
+
+    cfg = load_config()
+    assert fit_config(cfg).rigid.query_workers == -1
+    assert fit_config(_one_query_thread(cfg)).rigid.query_workers == 1
+    assert cfg["register"]["rigid"]["query_workers"] == -1  # the caller's configuration is not changed

@@ -113,13 +113,22 @@ def fit_one(job: StageJob) -> dict:
     if task["landmarks_path"]:
         points, units = read_landmarks(task["landmarks_path"])
         landmarks = landmarks_to_mm(points, units or info["units"])  # no units: the scan file's own
-    result = fit_scan(scan, landmarks=landmarks, cfg=task["cfg"], method=task["method"])
+    cfg = _one_query_thread(task["cfg"]) if task.get("pooled") else task["cfg"]
+    result = fit_scan(scan, landmarks=landmarks, cfg=cfg, method=task["method"])
     with atomic_dir(job.artifact_dir) as tmp:
         result.save(tmp, units=info["units"])
     metrics = fit_metrics(result)
     metrics["landmarks"] = "file" if landmarks is not None else "automatic"
     metrics["units"] = info["units"]
     return metrics
+
+
+def _one_query_thread(cfg: dict) -> dict:
+    """cfg with [register.rigid] query_workers = 1: a pool's processes already take every core (the
+    fits are the same with any number of query threads)."""
+    register = dict(cfg.get("register", {}))
+    register["rigid"] = {**register.get("rigid", {}), "query_workers": 1}
+    return {**cfg, "register": register}
 
 
 def plan_jobs(db_dir: str | Path, cfg: dict, method: str = "facefit", scan_ids: list[str] | None = None,
@@ -171,6 +180,8 @@ def register_database(db_dir: str | Path, workers: int | None = None, dask_sched
         workers = section(cfg, "register_batch", RegisterBatchConfig).workers
     check(isinstance(workers, int) and workers >= 1, f"--workers {workers} is not a positive number: give 1 or more")
     jobs = plan_jobs(db_dir, cfg, method=method, scan_ids=scan_ids, units=units)
+    for job in jobs:  # not in the key: the fits are the same either way
+        job.payload["pooled"] = workers > 1
     return run_stage(STAGE, Catalog(db_dir), jobs, fit_one, workers=workers, dask_scheduler=dask_scheduler,
                      force=force)
 

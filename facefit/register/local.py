@@ -28,6 +28,7 @@ from ..mesh import (
     vertex_normals,
     winding_points_outward,
 )
+from ..threads import Pending, in_thread
 from .config import LocalConfig, NonrigidConfig, SurfaceConfig
 
 
@@ -57,13 +58,14 @@ class ScanSurface:
         return self.mesh.vertices.min(0), self.mesh.vertices.max(0)
 
     def vertex_tree(self):
-        """A scipy cKDTree over the scan's vertices (made once: the hair's roughness and the noise use it)."""
+        """A scipy cKDTree over the scan's vertices (made once: the hair's roughness and the noise use it;
+        a mesh surface starts making it in a thread when it is built)."""
         if self.tree is not None:
             return self.tree
         if self._vertex_tree is None:
-            from scipy.spatial import cKDTree
-
-            self._vertex_tree = cKDTree(self.mesh.vertices)
+            self._vertex_tree = _kd_tree(self.mesh.vertices)
+        if isinstance(self._vertex_tree, Pending):
+            self._vertex_tree = self._vertex_tree.result()
         return self._vertex_tree
 
     @classmethod
@@ -89,14 +91,16 @@ class ScanSurface:
             return cls(mesh, rim_spacings, tree=tree, vertex_normal=vn, spacing=d[:, 1:].mean(1))
         import open3d as o3d
 
+        # the boundary's sorts and the KD-tree run outside the GIL: beside the normals, in threads
+        border = in_thread(_border_faces, mesh.n_vertices, mesh.faces)
+        tree = in_thread(_kd_tree, mesh.vertices)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
-        border_v = boundary_vertex_mask(mesh.n_vertices, mesh.faces)
         edge = sampled_median_edge(mesh.vertices, mesh.faces)
         outward = winding_points_outward(mesh.vertices, mesh.faces if winding_faces is None else mesh.faces[winding_faces])
-        surface = cls(mesh, rim_spacings, scene=scene, border_face=border_v[mesh.faces].any(1), outward=outward,
-                      spacing=edge)
+        surface = cls(mesh, rim_spacings, scene=scene, outward=outward, spacing=edge, _vertex_tree=tree)
         surface.face_normal = surface.outward_face_normals(normal_scale_mm)
+        surface.border_face = border.result()
         return surface
 
     def outward_face_normals(self, scale_mm: float) -> np.ndarray:
@@ -138,6 +142,17 @@ def tangential_offset(offsets: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(n,) length of offsets (n, 3) within the planes of unit normals (n, 3): how far a point lies beside
     its closest surface point rather than above it."""
     return np.linalg.norm(offsets - np.einsum("ij,ij->i", offsets, normals)[:, None] * normals, axis=1)
+
+
+def _border_faces(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: the faces with a vertex on the mesh's boundary."""
+    return boundary_vertex_mask(n_vertices, faces)[faces].any(1)
+
+
+def _kd_tree(points: np.ndarray):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
 
 
 def bind_vertices(surface: ScanSurface, vertices: np.ndarray, normals: np.ndarray, max_distance: float,
