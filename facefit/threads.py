@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
+
 
 class Pending:
     """A call running in its own daemon thread (in_thread)."""
@@ -37,3 +39,15 @@ class Pending:
 def in_thread(fn, *args) -> Pending:
     """fn(*args) started in a daemon thread: a Pending."""
     return Pending(fn, *args)
+
+
+def by_halves(fn, rows, min_rows: int = 512):
+    """fn(rows) for a row-wise fn (each output row depends on its input row alone; rows (q, ...)): the
+    first half in a thread, the second here, concatenated, when there are at least min_rows. The same
+    arrays as fn(rows), on two cores when its work runs outside the GIL."""
+    if len(rows) < min_rows:
+        return fn(rows)
+    half = len(rows) // 2
+    first = in_thread(fn, rows[:half])
+    second = fn(rows[half:])
+    return np.concatenate([first.result(), second])

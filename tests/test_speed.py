@@ -540,3 +540,22 @@ def test_pooled_fits_use_one_query_thread():
     assert fit_config(cfg).rigid.query_workers == -1
     assert fit_config(_one_query_thread(cfg)).rigid.query_workers == 1
     assert cfg["register"]["rigid"]["query_workers"] == -1  # the caller's configuration is not changed
+
+
+def test_quadric_roughness_by_halves_is_the_same_as_in_one_piece():
+    """roughness.local_quadric_rms fits each query's neighbourhood on its own: split in two threads
+    (threads.by_halves) the figures are those of one call on all the queries."""
+    from scipy.spatial import cKDTree
+
+    from facefit.register.roughness import _quadric_rms, local_quadric_rms
+    from facefit.threads import by_halves
+
+    scan = _mesh(6)
+    rng = np.random.default_rng(2)
+    P = scan.vertices + rng.normal(0, 0.2, scan.vertices.shape)
+    q = P[rng.choice(len(P), 1500)]
+    tree = cKDTree(P)
+    whole = _quadric_rms(P, q, 20, tree)
+    np.testing.assert_array_equal(local_quadric_rms(P, q, 20, tree=tree), whole)
+    np.testing.assert_array_equal(by_halves(lambda x: _quadric_rms(P, x, 20, tree), q, min_rows=2), whole)
+    assert np.isfinite(whole).all() and (whole > 0).all()

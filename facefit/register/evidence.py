@@ -132,7 +132,8 @@ def lab(rgb: np.ndarray) -> np.ndarray:
     import cv2
 
     shape = rgb.shape
-    return cv2.cvtColor(np.ascontiguousarray(rgb.reshape(-1, 1, 3), np.float32), cv2.COLOR_RGB2LAB).reshape(shape)
+    # one row of pixels: OpenCV converts row by row, and a column of 1-pixel rows is 10x slower
+    return cv2.cvtColor(np.ascontiguousarray(rgb.reshape(1, -1, 3), np.float32), cv2.COLOR_RGB2LAB).reshape(shape)
 
 
 def otsu_threshold(values: np.ndarray, bins: int = 64) -> tuple[float, float]:

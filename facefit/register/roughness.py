@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..threads import by_halves
+
 # a Gaussian's median absolute value is this times its sd
 MEDIAN_ABS_PER_SD = 0.6744897501960817
 
@@ -35,6 +37,12 @@ def local_quadric_rms(points: np.ndarray, queries: np.ndarray, k: int, tree=None
     if k < 10 or not len(queries):
         return np.full(len(queries), np.nan)
     tree = tree if tree is not None else cKDTree(points)
+    # each query's fit is its own: the halves on two cores give the same figures
+    return by_halves(lambda q: _quadric_rms(points, q, k, tree), queries)
+
+
+def _quadric_rms(points: np.ndarray, queries: np.ndarray, k: int, tree) -> np.ndarray:
+    """local_quadric_rms of queries (q, 3) with tree made and k checked."""
     _, nb = tree.query(queries, k)
     P = points[nb]                                           # (q, k, 3)
     P = P - P.mean(1, keepdims=True)

@@ -332,7 +332,7 @@ def raster_mask(shape: tuple[int, int], triangles: np.ndarray) -> np.ndarray:
 def _to_lab(rgb: np.ndarray) -> np.ndarray:
     import cv2
 
-    return cv2.cvtColor(np.asarray(rgb, np.float32).reshape(-1, 1, 3) / 255.0, cv2.COLOR_RGB2Lab).reshape(-1, 3)
+    return cv2.cvtColor(np.asarray(rgb, np.float32).reshape(1, -1, 3) / 255.0, cv2.COLOR_RGB2Lab).reshape(-1, 3)
 
 
 def skin_colour(fit, image: np.ndarray, side: str, cfg: EarConfig) -> tuple[np.ndarray, np.ndarray, int]:
