@@ -77,10 +77,29 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def keep_freed_memory() -> None:
+    """Let glibc's malloc keep and reuse freed memory (mallopt): by default each array of 128 kB or more
+    is mapped anew and returned when freed, so the fit's many large temporaries fault their pages in
+    again every time (~100k page faults, 0.1 s of system time a fit). Nothing on other C libraries."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+        libc.mallopt(m_mmap_threshold, 512 << 20)
+        libc.mallopt(m_trim_threshold, 1 << 30)
+        libc.mallopt(m_top_pad, 64 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run `facefit ARGV`; returns the exit status. Without argv (the process's entry: the `facefit`
     script, `python -m facefit.cli`) a command that returns ends the process at once (leave_now)."""
     if argv is None:
+        keep_freed_memory()
         leave_now(_main(sys.argv[1:]))
     return _main(list(argv))
 

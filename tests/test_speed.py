@@ -559,3 +559,27 @@ def test_quadric_roughness_by_halves_is_the_same_as_in_one_piece():
     np.testing.assert_array_equal(local_quadric_rms(P, q, 20, tree=tree), whole)
     np.testing.assert_array_equal(by_halves(lambda x: _quadric_rms(P, x, 20, tree), q, min_rows=2), whole)
     assert np.isfinite(whole).all() and (whole > 0).all()
+
+
+def test_freed_memory_is_reused_without_new_page_faults():
+    """cli.keep_freed_memory (the CLI's mallopt): arrays of 0.5-14 MB made and freed as a fit's (n, 3)
+    temporaries are, reuse freed pages instead of faulting new ones in (glibc by default returns them)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc's malloc only")
+    code = ("import resource, sys, numpy as np\n"
+            "from facefit.cli import keep_freed_memory\n"
+            "if sys.argv[1] == 'keep': keep_freed_memory()\n"
+            "rng = np.random.default_rng(0)\n"
+            "def cycle():\n"
+            "    kept = []\n"
+            "    for i in range(40):\n"
+            "        a = np.ones(3 * int(rng.integers(20_000, 600_000)))\n"
+            "        if i % 3 == 0: kept.append(a)\n"
+            "        if len(kept) > 4: kept.pop(0)\n"
+            "cycle()\n"
+            "f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+            "cycle(); cycle()\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)\n")
+    faults = {how: int(subprocess.run([sys.executable, "-c", code, how], capture_output=True, text=True, check=True,
+                                      cwd=str(REPO)).stdout) for how in ("keep", "default")}
+    assert faults["keep"] < 0.3 * faults["default"], faults
