@@ -82,6 +82,39 @@ def deferred_plotting_imports():
 NUMPY_UNUSED = ("numpy.f2py", "numpy.testing", "numpy.ma")
 
 
+class _DeferredMa(types.ModuleType):
+    """numpy.ma until its first real use. np.median asks `np.ma.isMaskedArray` of every result, which
+    would import numpy.ma (10 ms of each process's start); no masked array exists before numpy.ma is
+    imported, so that question is answered here, and any other name imports the real module."""
+
+    @classmethod
+    def install(cls, numpy) -> None:
+        module = cls("numpy.ma")
+        module.isMaskedArray = module.isMA = _is_masked_array
+        module.is_masked = _is_masked  # np.unique's question
+        sys.modules["numpy.ma"] = module
+        numpy.ma = module
+
+    def __getattr__(self, attr: str):
+        import numpy
+
+        if sys.modules.get("numpy.ma") is self:
+            del sys.modules["numpy.ma"]
+        real = importlib.import_module("numpy.ma")
+        numpy.ma = real
+        return getattr(real, attr)
+
+
+def _is_masked_array(x) -> bool:
+    core = sys.modules.get("numpy.ma.core")
+    return core is not None and isinstance(x, core.MaskedArray)
+
+
+def _is_masked(x) -> bool:
+    core = sys.modules.get("numpy.ma.core")
+    return core is not None and bool(core.is_masked(x))
+
+
 def defer_numpy_submodules(names: tuple[str, ...] = NUMPY_UNUSED) -> list[str]:
     """Install lazy modules for the numpy submodules `names` not yet imported (see the module
     docstring); returns the names deferred. The lazy module is also numpy's attribute (as an import
@@ -91,6 +124,10 @@ def defer_numpy_submodules(names: tuple[str, ...] = NUMPY_UNUSED) -> list[str]:
     deferred = []
     for name in names:
         if name in sys.modules:
+            continue
+        if name == "numpy.ma":
+            _DeferredMa.install(numpy)
+            deferred.append(name)
             continue
         spec = importlib.util.find_spec(name)
         if spec is None or spec.loader is None:

@@ -94,14 +94,16 @@ def test_deferred_numpy_submodules_load_on_use():
                "from facefit.deferred_imports import defer_numpy_submodules\n"
                "print(defer_numpy_submodules())\n"
                "import scipy.sparse, scipy.spatial\n"
+               "import numpy as np\n"
+               "np.median([3.0, 1.0, 2.0]); np.unique([2, 1, 2]); np.percentile(np.arange(9.0), 90)\n"
                "print('numpy.f2py.f2py2e' in sys.modules, 'numpy.ma.core' in sys.modules)\n"
-               "import numpy as np, numpy.ma\n"
+               "import numpy.ma\n"
                "print(int(np.ma.masked_array([1, 2, 3], [0, 1, 0]).sum()))\n"
                "from numpy.testing import assert_array_equal\n"
                "assert_array_equal([1], [1]); print('numpy.ma.core' in sys.modules)\n")
     lines = out.splitlines()
     assert lines[0] == "['numpy.f2py', 'numpy.testing', 'numpy.ma']"
-    assert lines[1] == "False False"  # scipy did not load them
+    assert lines[1] == "False False"  # scipy, np.median and np.unique did not load them
     assert lines[2] == "4" and lines[3] == "True"  # they work, loaded on first use
 
 
