@@ -44,5 +44,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || ! .venv/bin/python -
   echo "$want" > "$stamp"
 fi
 
+# facefit's modules compiled once (with PYTHONDONTWRITEBYTECODE set, every command would compile its
+# ~50 modules again: 0.1-0.2 s of each start); a no-op when they are up to date
+.venv/bin/python -m compileall -q facefit >/dev/null
+
 # the MakeHuman CC0 assets (a no-op when cached)
 .venv/bin/facefit assets
