@@ -585,3 +585,27 @@ def test_freed_memory_is_reused_without_new_page_faults():
     faults = {how: int(subprocess.run([sys.executable, "-c", code, how], capture_output=True, text=True, check=True,
                                       cwd=str(REPO)).stdout) for how in ("keep", "default")}
     assert faults["keep"] < 0.3 * faults["default"], faults
+
+
+def test_batch_icp_in_two_halves_is_the_batch_in_one_piece(head):
+    """rigid.batch_icp refines 4+ poses in two threads, each half on its own: the poses and scales are
+    those of one batch (rigid._batch_icp), with a scale fit and without."""
+    from facefit.config import load_config, section
+    from facefit.register import rigid
+    from facefit.register.config import RigidConfig
+
+    cfg = section(load_config(), "register.rigid", RigidConfig)
+    T = rigid.rigid_templates(head, cfg)
+    rng = np.random.default_rng(4)
+    scan = rigid.PointSet(T.head_surface.points * 1.05 + [3.0, -2.0, 5.0], T.head_surface.normals)
+    h = 9
+    Rs = rigid.rotation_from_vector(rng.normal(0, 0.15, (h, 3)))
+    ts = rng.normal(0, 4, (h, 3))
+    for scales, fit_scale in ((None, True), (np.ones(h), True), (np.full(h, 1.02), False)):
+        split = rigid.batch_icp(T.coarse, scan, Rs, ts, 4, 20.0, cfg, scales, 1, None, 1.0, fit_scale)
+        whole = rigid._batch_icp(T.coarse, scan, Rs, ts, 4, 20.0, cfg, scales, 1, None, 1.0, fit_scale)
+        for a, b in zip(split, whole):
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
+        assert not np.allclose(split[1], ts)  # the poses moved

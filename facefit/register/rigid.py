@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import FacefitError
 from ..mesh import Mesh, apply_transform, orient_normals_outward, rotation_from_vector, winding_points_outward
+from ..threads import in_thread
 from .config import RigidConfig
 
 
@@ -441,6 +442,11 @@ def _batch_matches(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.nd
     return P, N, np.maximum(j, 0), np.where((j >= 0) & (d <= max_mm), d, np.inf)
 
 
+# batch_icp refines this many poses or more in two halves, on two threads (NumPy's work on each
+# half runs outside the GIL; each pose's ICP is its own, so the results are the same)
+_HALVES_MIN_POSES = 4
+
+
 def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
               max_mm: float, cfg: RigidConfig, scales: np.ndarray | None = None, workers: int = 1,
               grid: NearestGrid | None = None, trim: float = 1.0, fit_scale: bool = True
@@ -450,6 +456,20 @@ def batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray
     Correspondences farther than max_mm or with normals differing more than cfg.icp_normal_deg are
     dropped, and with trim < 1 all but that fraction of each pose's closest ones; one batched small
     solve per iteration, its steps capped (cfg.step_*), the scales kept within cfg.scale_min..max."""
+    args = (iterations, max_mm, cfg)
+    rest = (workers, grid, trim, fit_scale)
+    if len(Rs) < _HALVES_MIN_POSES:
+        return _batch_icp(template, scan, Rs, ts, *args, scales, *rest)
+    k = len(Rs) // 2
+    first = in_thread(_batch_icp, template, scan, Rs[:k], ts[:k], *args, None if scales is None else scales[:k], *rest)
+    second = _batch_icp(template, scan, Rs[k:], ts[k:], *args, None if scales is None else scales[k:], *rest)
+    return tuple(None if a is None else np.concatenate([a, b]) for a, b in zip(first.result(), second))
+
+
+def _batch_icp(template: PointSet, scan: PointSet, Rs: np.ndarray, ts: np.ndarray, iterations: int,
+               max_mm: float, cfg: RigidConfig, scales: np.ndarray | None, workers: int,
+               grid: NearestGrid | None, trim: float, fit_scale: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """batch_icp of all the poses here."""
     normal_deg, scale_range = cfg.icp_normal_deg, (cfg.scale_min, cfg.scale_max)
     max_dw, max_ds = cfg.step_rotation_max_rad, cfg.step_scale_max
     cos_min = np.cos(np.radians(normal_deg))
