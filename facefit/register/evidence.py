@@ -127,6 +127,15 @@ def frontal_image(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, textu
     return FrontalImage(rgb, pts.reshape(rows, cols, 3), valid, x0, y0, pixel_mm)
 
 
+def prepare_lab() -> None:
+    """Make OpenCV build its float RGB -> Lab tables (35-50 ms, on the first conversion of a process);
+    fit_scan has a thread do it while the fit works towards the colour evidence (OpenCV runs
+    outside the GIL)."""
+    import cv2
+
+    cv2.cvtColor(np.zeros((1, 1, 3), np.float32), cv2.COLOR_RGB2LAB)
+
+
 def lab(rgb: np.ndarray) -> np.ndarray:
     """(..., 3) CIE Lab (L 0-100) of rgb (..., 3) float in [0, 1]."""
     import cv2

@@ -1213,6 +1213,11 @@ def _fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None
     # 1. cleanup and the scan surface ----------------------------------------------------
     cleaned, surface = prepare_scan(scan, fc, seconds, cleaned)
     mesh = cleaned.mesh
+    if method == "facefit" and fc.prior.enabled and fc.evidence.enabled and scan.texture is not None:
+        from ..threads import in_thread
+        from .evidence import prepare_lab
+
+        in_thread(prepare_lab)  # the colour evidence's first Lab conversion, made ready beside the fit
 
     # 2. rigid normalisation ----------------------------------------------------------
     t0 = time.perf_counter()
