@@ -2,6 +2,7 @@
 plain computation gives, and every cache must notice when what it was made from changes."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -609,3 +610,25 @@ def test_batch_icp_in_two_halves_is_the_batch_in_one_piece(head):
             if a is not None:
                 np.testing.assert_array_equal(a, b)
         assert not np.allclose(split[1], ts)  # the poses moved
+
+
+def test_the_shape_prior_cache_is_the_same_whatever_the_blas_threads(tmp_path, facefit_home):
+    """The shape prior is built on one BLAS thread: built with OPENBLAS_NUM_THREADS 1 or 2, the cached
+    bases are the same bits (with 2 threads the SVD's moved them by up to 2e-7, and every later fit
+    on that machine with them)."""
+    code = ("from facefit.generic import load_generic_head\n"
+            "from facefit.register.shape_prior import load_shape_prior, _prior_cache_path\n"
+            "from facefit.register.config import fit_config\n"
+            "from facefit.config import load_config\n"
+            "fc = fit_config(load_config()); head = load_generic_head()\n"
+            "load_shape_prior(head, fc.prior); print(_prior_cache_path(head, fc.prior))\n")
+    built = {}
+    for threads in ("1", "2"):
+        home = tmp_path / f"home{threads}"
+        home.mkdir()
+        (home / "assets").symlink_to(facefit_home / "assets")
+        env = {**os.environ, "FACEFIT_HOME": str(home), "OPENBLAS_NUM_THREADS": threads}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO), env=env)
+        built[threads] = Path(out.stdout.strip().splitlines()[-1])
+    for name in ("basis", "free_basis", "free_basis32"):
+        np.testing.assert_array_equal(np.load(built["1"] / f"{name}.npy"), np.load(built["2"] / f"{name}.npy"))

@@ -62,16 +62,21 @@ class ShapePrior:
         float32 precision (as the compressed cache was) in the float64 the fit computes with."""
         from ..array_cache import save_arrays
 
-        save_arrays(path, {"mean": self.mean, "basis": self.basis.astype(np.float32).astype(np.float64),
-                           "free_basis": self.similarity_free_basis().astype(np.float32).astype(np.float64),
-                           "folders": np.array(self.folders)})
+        raw32, free32 = self.basis.astype(np.float32), self.similarity_free_basis().astype(np.float32)
+        # the float32 copies too, which the fit computes with: mapped as they are (no conversion at start)
+        save_arrays(path, {"mean": self.mean, "basis": raw32.astype(np.float64), "free_basis": free32.astype(np.float64),
+                           "basis32": raw32, "free_basis32": free32, "folders": np.array(self.folders)})
 
     @classmethod
     def load(cls, path) -> "ShapePrior":
         from ..array_cache import load_arrays
 
-        z = load_arrays(path, ("mean", "basis", "free_basis", "folders"))
-        return cls(z["mean"], z["basis"], tuple(str(f) for f in z["folders"]), z["free_basis"])
+        # plain arrays over the mapped files: np.memmap's indexing costs a Python call each time
+        z = {k: np.asarray(v) for k, v in load_arrays(path, ("mean", "basis", "free_basis", "basis32", "free_basis32",
+                                                             "folders")).items()}
+        prior = cls(z["mean"], z["basis"], tuple(str(f) for f in z["folders"]), z["free_basis"])
+        prior._cache.update(_raw32=z["basis32"], _free32=z["free_basis32"])
+        return prior
 
     @classmethod
     def build(cls, head, folders: list[str], components: int, energy: float, targets_half: str = "all",
@@ -151,7 +156,7 @@ class DistanceBounds:
         return DistanceBounds(at, dist)
 
 
-_PRIOR_FORMAT = 4  # bump when ShapePrior.build changes: old cache files are then ignored
+_PRIOR_FORMAT = 5  # bump when ShapePrior.build changes: old cache files are then ignored
 
 
 _LOADED: dict = {}  # {cache path: ShapePrior}, the one prior this process uses
@@ -197,10 +202,15 @@ def _read_or_build(path, head, cfg: PriorConfig) -> ShapePrior:
             return ShapePrior.load(path)
         except (OSError, ValueError, KeyError):
             pass
-    prior = ShapePrior.build(head, list(cfg.folders), cfg.components, cfg.energy, cfg.targets_half,
-                             cfg.targets_split_seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    prior.save(path)
+    from threadpoolctl import threadpool_limits
+
+    # BLAS on one thread: the SVD's bits change with the thread count (2 threads moved the bases by
+    # up to 2e-7), and every fit on this machine inherits the cached prior
+    with threadpool_limits(limits=1, user_api="blas"):
+        prior = ShapePrior.build(head, list(cfg.folders), cfg.components, cfg.energy, cfg.targets_half,
+                                 cfg.targets_split_seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        prior.save(path)  # with the similarity-free basis it computes
     # read back: the run that builds the prior fits with the very arrays (float32-rounded bases) that
     # every later run maps from the cache
     return ShapePrior.load(path)
