@@ -23,6 +23,9 @@ import sys
 # at load 3 on 2 cores); Open3D's own threads are not affected. A user's setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
+if "numpy" not in sys.modules and os.environ["OPENBLAS_NUM_THREADS"] == os.environ["MKL_NUM_THREADS"] == "1":
+    # BLAS starts on one thread in this process and its children: fit_scan need not limit it (8 ms)
+    os.environ["FACEFIT_BLAS_ONE_THREAD"] = "1"
 
 from . import __version__
 from .deferred_imports import defer_numpy_submodules, deferred_plotting_imports, plain_scipy_docstrings

@@ -237,13 +237,15 @@ def test_command_runs_blas_on_one_thread_unless_told():
     import os
 
     code = ("import facefit.cli, numpy, os; "
-            "print(os.environ['OPENBLAS_NUM_THREADS'], numpy.__config__ is not None)")
-    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+            "print(os.environ['OPENBLAS_NUM_THREADS'], numpy.__config__ is not None, "
+            "os.environ.get('FACEFIT_BLAS_ONE_THREAD'))")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "FACEFIT_BLAS_ONE_THREAD")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split()[0] == "1"
+    assert out.stdout.split() == ["1", "True", "1"]  # and fit_scan knows it need not limit BLAS
     env["OPENBLAS_NUM_THREADS"] = "2"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split()[0] == "2"
+    assert out.stdout.split() == ["2", "True", "None"]
 
 
 def test_commands_import_open3d_without_its_plotting_packages():

@@ -1164,6 +1164,9 @@ def fit_scan(scan: Mesh, landmarks: dict | None = None, cfg: dict | None = None,
     """The fit of _fit_scan (arguments and result there), with BLAS on one thread: OpenBLAS splits a
     product's sums differently with more threads (2 threads moved vertices by up to 2.6e-6 mm), and the
     same input must give the same fit bit for bit, whatever OPENBLAS_NUM_THREADS is."""
+    if os.environ.get("FACEFIT_BLAS_ONE_THREAD") == "1" and os.environ.get("OPENBLAS_NUM_THREADS") == "1":
+        # the CLI started BLAS on one thread (cli.py): finding its libraries to limit them costs 8 ms
+        return _fit_scan(scan, landmarks, cfg, method, head, initial_similarity, cleaned)
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
