@@ -598,12 +598,19 @@ def evidence_refit(prior, head, scan: Mesh, surface: ScanSurface, fit: PriorFit,
     from .evidence import evidence_anchors
 
     skip = tuple(given.names) if given is not None else ()
+    geometry = None
+    if shape_cfg is not None and shape_cfg.enabled:
+        from ..threads import in_thread
+        from .shape_evidence import shape_evidence
+
+        # the scan's geometry beside its colour (each reads only the fit): on two cores
+        geometry = in_thread(shape_evidence, scan, fit.similarity, fit.vertices, head, shape_cfg, skip)
     anchors, points, dets = evidence_anchors(scan, fit.similarity, fit.vertices, head, cfg, skip, scene=surface.scene)
     gdets, sources = [], None
-    if shape_cfg is not None and shape_cfg.enabled:
-        from .shape_evidence import combine, shape_evidence
+    if geometry is not None:
+        from .shape_evidence import combine
 
-        geometric, gdets = shape_evidence(scan, fit.similarity, fit.vertices, head, shape_cfg, skip)
+        geometric, gdets = geometry.result()
         points, sources = combine(points, dets, geometric, gdets)
         lm = head.points("landmarks")
         anchors = {lm[n]: p for n, p in points.items()}
