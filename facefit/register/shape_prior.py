@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import FacefitError
 from ..mesh import apply_transform, procrustes, rotation_from_vector, vertex_normals
+from ..threads import in_thread
 from .config import PriorConfig
 
 
@@ -376,22 +377,13 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
             R = S[:3, :3] / s
             Sinv = np.linalg.inv(S)
             # work in the head frame: targets and normals taken back through S (distances / s)
-            P = apply_transform(Sinv, c_["point"][ok])
-            Nn = c_["normal"][ok] @ R
-            w = vw[sel][ok]
-            Bi = Bs[ok]                                   # (m, 3, k)
-            r0 = prior.mean[sel][ok] - P                  # (m, 3) residual of the mean shape
-            An = np.einsum("mj,mjk->mk", Nn, Bi)          # point-to-plane rows (m, k)
-            if joint:
-                # the similarity's 7 parameters are solved with c, unpenalised: a uniform scale that the
-                # rigid stage got wrong is taken up by S, not paid for by the ridge on c, and the
-                # point-to-plane step determines it in a few rounds (Umeyama on closest points creeps)
-                mu = X[sel][ok].mean(0)
-                Js = similarity_jacobian(X[sel][ok], mu)
-                An = np.concatenate([An, np.einsum("mj,mjk->mk", Nn, Js)], 1)
-            bn = -(Nn * r0).sum(1)
-            M, rhs = weighted_normal_equations(An, w, bn)
-            if scan_points is not None and sym_w > 0:
+            # the similarity's 7 parameters are solved with c, unpenalised: a uniform scale that the
+            # rigid stage got wrong is taken up by S, not paid for by the ridge on c, and the
+            # point-to-plane step determines it in a few rounds (Umeyama on closest points creeps)
+            mu = X[sel][ok].mean(0) if joint else None
+            n_rows = int(ok.sum())
+
+            def scan_rows(X=X, vn=vn, R=R, Sinv=Sinv, s=s, dmax=dmax, sym_w=sym_w, mu=mu, n_rows=n_rows):
                 # scan -> model: every scan point near the model pulls its nearest model vertex. On a
                 # partial (frontal) scan the model -> scan rows alone let the model shrink or slide
                 # (a smaller face further forward fits as well); the scan's own extent forbids it
@@ -401,8 +393,25 @@ def fit_shape_prior(prior: ShapePrior, faces: np.ndarray, S: np.ndarray, surface
                 if joint:
                     As = np.concatenate([As, np.einsum("mj,mjk->mk", Nm, similarity_jacobian(X[uq], mu))], 1)
                 bs = -(Nm * (prior.mean[uq] - Pm)).sum(1)
-                ws = cnt * (sym_w * len(bn) / max(int(cnt.sum()), 1))  # the two directions weigh alike in all
-                Ms, rs = weighted_normal_equations(As, ws, bs)
+                ws = cnt * (sym_w * n_rows / max(int(cnt.sum()), 1))  # the two directions weigh alike in all
+                return weighted_normal_equations(As, ws, bs)
+
+            # the two directions' rows are independent: the scan's in a thread (NumPy, the KD-tree and
+            # BLAS run outside the GIL), summed in the same order as ever
+            scan_side = in_thread(scan_rows) if scan_points is not None and sym_w > 0 else None
+            P = apply_transform(Sinv, c_["point"][ok])
+            Nn = c_["normal"][ok] @ R
+            w = vw[sel][ok]
+            Bi = Bs[ok]                                   # (m, 3, k)
+            r0 = prior.mean[sel][ok] - P                  # (m, 3) residual of the mean shape
+            An = np.einsum("mj,mjk->mk", Nn, Bi)          # point-to-plane rows (m, k)
+            if joint:
+                Js = similarity_jacobian(X[sel][ok], mu)
+                An = np.concatenate([An, np.einsum("mj,mjk->mk", Nn, Js)], 1)
+            bn = -(Nn * r0).sum(1)
+            M, rhs = weighted_normal_equations(An, w, bn)
+            if scan_side is not None:
+                Ms, rs = scan_side.result()
                 M += Ms
                 rhs += rs
             pw = cfg.point_weight
