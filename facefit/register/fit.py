@@ -854,7 +854,7 @@ def scan_noise_report(V: np.ndarray, faces: np.ndarray, face: np.ndarray, surfac
     P = scan.vertices
     step = max(1, len(P) // (8 * cfg.max_points))  # an even subsample: the median needs no more
     sub = np.arange(0, len(P), step)
-    d, j = cKDTree(V).query(P[sub])
+    d, j = cKDTree(V).query(P[sub], workers=-1)  # the same answer on every core
     on = sub[face[j] & (d < cfg.face_reach_mm)]
     if len(on) < 50:
         return None
