@@ -22,6 +22,10 @@ from .register.config import CleanupConfig
 # argsort of one 64-bit key per row (radix sort) is 20-40x faster.
 
 
+# three vertex indices below this make one int64 key (n^3 < 2^63)
+_ONE_KEY_MAX_VERTICES = 2_000_000
+
+
 def _row_hash(a: np.ndarray) -> np.ndarray:
     """(n,) uint64 hash of each row of a (n, k) int or float array (equal rows, equal hashes)."""
     if a.dtype.kind == "f":
@@ -113,7 +117,19 @@ def duplicate_triangles(faces: np.ndarray) -> np.ndarray:
     """(m,) bool: triangles over the same three vertices as an earlier one (either orientation)."""
     if len(faces) == 0:
         return np.zeros(0, bool)
-    first, _ = unique_rows(np.sort(faces, axis=1))
+    corners = np.sort(faces, axis=1)
+    n = int(corners[:, 2].max()) + 1
+    if n <= _ONE_KEY_MAX_VERTICES:
+        # one exact int64 key per triangle and a stable (radix) sort: each key's first triangle is kept
+        # (unique_rows' answer, 5x faster: it hashes the rows and checks them)
+        key = (corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2]
+        order = np.argsort(key, kind="stable")
+        k = key[order]
+        new = np.ones(len(k), bool)
+        new[1:] = k[1:] != k[:-1]
+        first = order[new]
+    else:
+        first, _ = unique_rows(corners)
     dup = np.ones(len(faces), bool)
     dup[first] = False
     return dup

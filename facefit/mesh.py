@@ -282,7 +282,9 @@ def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
             if np.array_equal(jumped, root):
                 break
             root = jumped
-    return np.unique(root, return_inverse=True)[1]
+    # every vertex's root is its component's lowest vertex: label the roots in order (np.unique's
+    # labels, without its hash table)
+    return (np.cumsum(root == np.arange(n_vertices)) - 1)[root]
 
 
 def submesh(mesh: Mesh, face_mask: np.ndarray) -> tuple[Mesh, np.ndarray]:

@@ -632,3 +632,19 @@ def test_the_shape_prior_cache_is_the_same_whatever_the_blas_threads(tmp_path, f
         built[threads] = Path(out.stdout.strip().splitlines()[-1])
     for name in ("basis", "free_basis", "free_basis32"):
         np.testing.assert_array_equal(np.load(built["1"] / f"{name}.npy"), np.load(built["2"] / f"{name}.npy"))
+
+
+def test_duplicate_triangles_by_one_key_equal_the_row_hash_answer():
+    """cleanup.duplicate_triangles' one-key sort flags the triangles unique_rows flags: repeated in
+    either orientation, the first copy kept."""
+    from facefit.cleanup import duplicate_triangles, unique_rows
+
+    rng = np.random.default_rng(8)
+    faces = rng.integers(0, 500, (4000, 3))
+    faces = np.concatenate([faces, faces[:300][:, ::-1], faces[100:200], faces[:50, [1, 2, 0]]])
+    rng.shuffle(faces)
+    first, _ = unique_rows(np.sort(faces, axis=1))
+    want = np.ones(len(faces), bool)
+    want[first] = False
+    got = duplicate_triangles(faces)
+    assert got.sum() >= 450 and np.array_equal(got, want)
