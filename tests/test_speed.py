@@ -391,13 +391,22 @@ def test_deferred_texture_is_the_texture_read_scan_decodes(tmp_path):
     write_mesh(bare, replace(mesh, texture=None, uv=None), units="mm")
     plain, info = read_scan(bare, texture="defer")
     assert "texture_file" not in info and attach_texture(plain, info) is plain
+    heavy, _ = _read_and_clean_as_the_child(tmp_path / "scan.obj")
+    assert heavy == "[]"
+
+
+def _read_and_clean_as_the_child(path: Path) -> tuple[str, str]:
+    """(the cv2, scipy and open3d modules imported, the cleaned mesh's highest z rounded to 0.1 mm) of
+    reading and cleaning path as the fit command's reading process does, in a fresh interpreter."""
     code = ("import sys; from facefit.config import load_config; from facefit.register.fit_cmd import _cleanup_for_fit;"
             "import facefit.io as io; clean = _cleanup_for_fit(load_config()); before = set(sys.modules);"
-            f"mesh, info = io.read_scan({str(tmp_path / 'scan.obj')!r}, texture='defer'); clean(mesh, info);"
+            f"mesh, info = io.read_scan({str(path)!r}, texture='defer'); c = clean(mesh, info);"
             "new = set(sys.modules) - before;"
-            "print(sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
+            "print(sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')));"
+            "print(c.mesh.vertices[:, 2].max().round(1))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
-    assert out.stdout.strip() == "[]", out.stdout
+    heavy, top = out.stdout.strip().splitlines()[-2:]
+    return heavy, top
 
 
 def test_bind_near_skips_only_vertices_that_cannot_bind():
@@ -497,13 +506,7 @@ def test_the_reading_child_keeps_a_near_piece_without_scipy(tmp_path):
         off += len(v)
     path = tmp_path / "pieces.ply"
     write_mesh(path, Mesh(np.concatenate(V), np.concatenate(F)), units="mm")
-    code = ("import sys; from facefit.config import load_config; from facefit.register.fit_cmd import _cleanup_for_fit;"
-            "import facefit.io as io; clean = _cleanup_for_fit(load_config()); before = set(sys.modules);"
-            f"mesh, info = io.read_scan({str(path)!r}, texture='defer'); c = clean(mesh, info);"
-            "new = set(sys.modules) - before;"
-            "print(c.mesh.vertices[:, 2].max().round(1), sorted(m for m in new if m.split('.')[0] in ('cv2', 'scipy', 'open3d')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
-    assert out.stdout.strip() == "140.0 []", out.stdout
+    assert _read_and_clean_as_the_child(path) == ("[]", "140.0")
 
 
 def test_a_surface_built_with_threads_is_the_surface_built_in_line():
