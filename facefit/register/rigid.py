@@ -585,6 +585,10 @@ class RigidTemplates:
 _TEMPLATES: dict = {}
 
 
+_TEMPLATE_SETS = ("face", "coarse", "first", "inner", "inner_coarse", "head_surface")
+_TEMPLATE_ARRAYS = tuple(f"{s}_{a}" for s in _TEMPLATE_SETS for a in ("points", "normals")) + ("tip", "tip_normal", "neck_y")
+
+
 def rigid_templates(head, cfg: RigidConfig) -> RigidTemplates:
     """The RigidTemplates of head under cfg (cached in the process, and on disk: the sampling is the
     same every call and costs 20-25 ms of every fit's start)."""
@@ -596,16 +600,12 @@ def rigid_templates(head, cfg: RigidConfig) -> RigidTemplates:
 
     a = cached_arrays(_templates_cache_path(head, key[1:]), _TEMPLATE_ARRAYS, lambda: _template_arrays(head, cfg))
     sets = {name: None if not len(a[f"{name}_points"]) else PointSet(a[f"{name}_points"], a[f"{name}_normals"])
-            for name in ("face", "coarse", "first", "inner", "inner_coarse", "head_surface")}
+            for name in _TEMPLATE_SETS}
     out = RigidTemplates(sets["face"], sets["coarse"], sets["first"], sets["inner"], sets["inner_coarse"],
                          a["tip"], a["tip_normal"], sets["head_surface"], float(a["neck_y"][0]))
     _TEMPLATES.clear()  # one head at a time: keep the cache small
     _TEMPLATES[key] = (head, out)
     return out
-
-
-_TEMPLATE_SETS = ("face", "coarse", "first", "inner", "inner_coarse", "head_surface")
-_TEMPLATE_ARRAYS = tuple(f"{s}_{a}" for s in _TEMPLATE_SETS for a in ("points", "normals")) + ("tip", "tip_normal", "neck_y")
 
 
 def _templates_cache_path(head, settings: tuple):
