@@ -60,11 +60,11 @@ class ShapePrior:
 
     def save(self, path) -> None:
         """A folder of .npy files (facefit.array_cache): memory-mapped by load. The bases are kept at
-        float32 precision (as the compressed cache was) in the float64 the fit computes with."""
+        float32 precision (as the compressed cache was), in float64 and as the float32 the fit computes
+        with (mapped as they are: no conversion at each start)."""
         from ..array_cache import save_arrays
 
         raw32, free32 = self.basis.astype(np.float32), self.similarity_free_basis().astype(np.float32)
-        # the float32 copies too, which the fit computes with: mapped as they are (no conversion at start)
         save_arrays(path, {"mean": self.mean, "basis": raw32.astype(np.float64), "free_basis": free32.astype(np.float64),
                            "basis32": raw32, "free_basis32": free32, "folders": np.array(self.folders)})
 
