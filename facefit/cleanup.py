@@ -13,7 +13,7 @@ import numpy as np
 
 from .config import load_config, section
 from .errors import FacefitError
-from .mesh import Mesh, connected_components, edges_unique, take_vertices, triangle_areas
+from .mesh import Mesh, connected_components, edges_unique, sorted_runs, take_vertices, triangle_areas
 from .register.config import CleanupConfig
 
 # -------------------------------------------------------------------------------------------
@@ -122,12 +122,8 @@ def duplicate_triangles(faces: np.ndarray) -> np.ndarray:
     if n <= _ONE_KEY_MAX_VERTICES:
         # one exact int64 key per triangle and a stable (radix) sort: each key's first triangle is kept
         # (unique_rows' answer, 5x faster: it hashes the rows and checks them)
-        key = (corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2]
-        order = np.argsort(key, kind="stable")
-        k = key[order]
-        new = np.ones(len(k), bool)
-        new[1:] = k[1:] != k[:-1]
-        first = order[new]
+        order, starts, _ = sorted_runs((corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2])
+        first = order[starts]
     else:
         first, _ = unique_rows(corners)
     dup = np.ones(len(faces), bool)

@@ -150,7 +150,7 @@ def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e, lo * (int(faces.max(initial=0)) + 1) + hi
 
 
-def _sorted_runs(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sorted_runs(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(order, starts, lengths) of the runs of equal values in key sorted by order.
     A sort beats np.unique here: numpy 2's hash-based unique is ~40x slower on 1M int64 keys."""
     order = np.argsort(key, kind="stable")
@@ -172,7 +172,7 @@ def edges_unique(faces: np.ndarray) -> np.ndarray:
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """(b, 2) edges used by exactly one face, oriented as in that face."""
     e, key = _edge_keys(faces)
-    order, starts, lengths = _sorted_runs(key)
+    order, starts, lengths = sorted_runs(key)
     return e[order[starts[lengths == 1]]]
 
 
